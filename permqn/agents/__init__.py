@@ -1,0 +1,39 @@
+"""Agents: the exact tabular PERM-QN (:mod:`permqn.agents.tabular`) and the neural one
+(:mod:`permqn.agents.dqn`), and loading either from a checkpoint for evaluation."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable
+
+import torch
+
+from permqn.errors import InputError
+
+
+def read_checkpoint(path: str | Path) -> dict:
+    """Load a permqn checkpoint with ``weights_only=True``; problems become :class:`InputError`."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "checkpoint not found")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises many types for corrupt files
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise InputError(path, f"not a readable checkpoint ({first[:120]})") from None
+    if not isinstance(ckpt, dict) or ckpt.get("kind") not in ("tabular", "dqn"):
+        raise InputError(path, "not a permqn checkpoint (no 'kind' of tabular or dqn)")
+    return ckpt
+
+
+def checkpoint_policy(path: str | Path) -> tuple[dict, Callable]:
+    """``(env_kwargs, make_policy)`` for a checkpoint: the env options the agent was trained with
+    (observation or state encoding) and a factory building its greedy policy for an env."""
+    ckpt = read_checkpoint(path)
+    if ckpt["kind"] == "tabular":
+        from permqn.agents import tabular
+
+        return tabular.policy_from_checkpoint(ckpt, Path(path))
+    from permqn.agents import dqn
+
+    return dqn.policy_from_checkpoint(ckpt, Path(path))

@@ -1,0 +1,466 @@
+"""Typed configuration: YAML files grouped by component, loaded into dataclasses.
+
+A config file has one mapping per component (``env``, ``reward``, ``replay``, ``memory``,
+``agent``, ``train``, ``logging``); each is loaded into the dataclass of that name below. Unknown
+keys and values of the wrong type are errors (:class:`~permqn.errors.InputError`, naming the file
+and the key). Command-line overrides are ``group.key=value`` with ``value`` parsed as YAML.
+
+Every default here is ours: the paper's parameter tables are not in the text we implement. Each
+default is documented in ``docs/configuration.md`` with its reason.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, Optional, Union
+
+import yaml
+
+from permqn.errors import InputError
+
+
+# ----------------------------------------------------------------------------------------------
+# Component groups
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass
+class EnvConfig:
+    """The world (SPEC section 1).
+
+    Args:
+        map: a map file (``.map``, ``.yaml``, ``.npy``, ``.png``) or ``random``.
+        random_height: height of generated maps, an int or ``[lo, hi]`` (inclusive).
+        random_width: width of generated maps, an int or ``[lo, hi]``.
+        obstacle_density: obstacle density of generated maps, a float or ``[lo, hi]``.
+        batch_size: number of robots stepped together (0 = an unbatched env).
+        start: base cell ``[row, col]``; ``None`` = seeded random cell of the largest free component.
+        budget_factor: energy budget = ``budget_factor * n_free`` (used when ``energy_budget`` is None).
+        energy_budget: absolute energy budget, overrides ``budget_factor``.
+        sensor_range: cells revealed ahead of the robot (the paper's is 1).
+        return_to_base: the episode only terminates successfully back at the base.
+        max_steps: truncation horizon; ``None`` = 2 x the energy budget.
+        high_cost_density: fraction of free cells that are high-cost terrain (0 = off).
+        high_cost: energy drained by entering a high-cost cell.
+        dynamic_obstacles: number of randomly walking obstacles (0 = off).
+        state_encoding: tabular ``state`` index: ``position`` (the paper's) or ``position_neighbours``.
+        obs_crop: side of each square view of the observation.
+        obs_scales: cell sizes of the robot-centred pooled views (1 = full resolution).
+        obs_global: add a pooled view of the whole map.
+    """
+
+    map: str = "random"
+    random_height: Union[int, list] = 16
+    random_width: Union[int, list] = 16
+    obstacle_density: Union[float, list] = 0.2
+    batch_size: int = 0
+    start: Optional[list] = None
+    budget_factor: float = 3.0
+    energy_budget: Optional[float] = None
+    sensor_range: int = 1
+    return_to_base: bool = False
+    max_steps: Optional[int] = None
+    high_cost_density: float = 0.0
+    high_cost: float = 3.0
+    dynamic_obstacles: int = 0
+    state_encoding: Literal["position", "position_neighbours"] = "position"
+    obs_crop: int = 11
+    obs_scales: list = field(default_factory=lambda: [1, 3, 9])
+    obs_global: bool = True
+
+
+@dataclass
+class RewardConfig:
+    """How the environment assembles the paper's reward (SPEC section 2, ``docs/reward.md``).
+
+    Used by :func:`permqn.rewards.reward_terms`. Every default is ours (the paper's Tables 1-2 are
+    not in the text); ``docs/reward.md`` gives the reason for each.
+
+    Args:
+        coverage_modulation: Eq 2 ``literal`` (sin(pi*s) = 0 for integer s, so it is pure decay) or
+            ``periodic`` (our form, ``decay**s * (1 + 0.5 sin(2 pi s / T))``: T really is the period).
+        decay_factor: Eq 2 DecayFactor.
+        period: Eq 2 T (only a divisor in the literal form).
+        path_length_mode: Eq 3 PathLength is the ``step`` just made (1 if the robot moved, else 0) or
+            the ``cumulative`` length.
+        path_sign: sign (and scale) with which the path term enters Eq 7; negative = a cost.
+        path_k: Eq 3 K.
+        energy_mode: ``literal`` pays Eq 4 every step; ``delta`` pays its change (potential-based).
+        a1: Eq 5. b1: Eq 5. c2: Eq 6. energy_k: Eq 6 k. n: battery threshold of Eqs 4, 6, 8.
+        energy_aware: use the battery-dependent weights of Eqs 8-10; off = ``constant_weights``.
+        k1: Eq 8. k2: Eq 9. weight_gamma: Eq 10 gamma. weight_epsilon: Eq 10 epsilon.
+        eta1: Eq 8. eta2: Eq 9. eta3: Eq 10 (offsets inside the denominators, as printed).
+        constant_weights: ``[w1, w2, w3]`` when ``energy_aware`` is off (the default is close to the
+            Eqs 8-10 weights at a full battery: about 1.0, 0.073, 0.095).
+        revisit_penalty: paid (as a negative reward) on moving into an already-visited cell.
+        bump_penalty: paid on a bump.
+        coverage_bonus: terminal bonus on full coverage (extension, 0 = off).
+        return_bonus: terminal bonus for ending at the base (extension, 0 = off).
+        empty_battery_penalty: terminal penalty for running the battery empty (extension, 0 = off).
+    """
+
+    coverage_modulation: Literal["literal", "periodic"] = "literal"
+    decay_factor: float = 0.999
+    period: float = 50.0
+    path_length_mode: Literal["step", "cumulative"] = "step"
+    path_sign: float = -1.0
+    path_k: float = 100.0
+    energy_mode: Literal["literal", "delta"] = "literal"
+    a1: float = 0.5
+    b1: float = 0.1
+    c2: float = 1.0
+    energy_k: float = 10.0
+    n: float = 0.3
+    energy_aware: bool = True
+    k1: float = 10.0
+    k2: float = 0.1
+    weight_gamma: float = 0.1
+    weight_epsilon: float = 0.05
+    eta1: float = 0.0
+    eta2: float = 0.0
+    eta3: float = 0.0
+    constant_weights: list = field(default_factory=lambda: [1.0, 0.1, 0.1])
+    revisit_penalty: float = 0.1
+    bump_penalty: float = 0.3
+    coverage_bonus: float = 0.0
+    return_bonus: float = 0.0
+    empty_battery_penalty: float = 0.0
+
+
+# ----------------------------------------------------------------------------------------------
+# Loading
+# ----------------------------------------------------------------------------------------------
+
+
+def _type_name(tp: Any) -> str:
+    return getattr(tp, "__name__", str(tp))
+
+
+def _coerce(value: Any, tp: Any, where: str, source: str) -> Any:
+    """Check (and lightly coerce) ``value`` against the annotation ``tp``."""
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if tp is Any:
+        return value
+    if origin is Union or origin is types.UnionType:
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _coerce(value, arg, where, source)
+            except InputError as err:
+                errors.append(err.problem)
+        raise InputError(source, f"{where}: {value!r} is not a valid value ({'; '.join(errors)})")
+    if origin is Literal:
+        if value not in args:
+            raise InputError(source, f"{where}: {value!r} is not one of {list(args)}")
+        return value
+    if origin in (list, tuple) or tp in (list, tuple):
+        if not isinstance(value, (list, tuple)):
+            raise InputError(source, f"{where}: expected a list, got {value!r}")
+        if args:
+            return [_coerce(v, args[0], f"{where}[{i}]", source) for i, v in enumerate(value)]
+        return list(value)
+    if dataclasses.is_dataclass(tp):
+        return from_dict(tp, value, source, prefix=where)
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise InputError(source, f"{where}: expected true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise InputError(source, f"{where}: expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise InputError(source, f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise InputError(source, f"{where}: expected a string, got {value!r}")
+        return value
+    raise InputError(source, f"{where}: unsupported type {_type_name(tp)}")
+
+
+def from_dict(cls: type, data: Any, source: str = "<config>", prefix: str = "") -> Any:
+    """Build the dataclass ``cls`` from a mapping, rejecting unknown keys and wrong types.
+
+    Args:
+        cls: the dataclass type.
+        data: a mapping (``None`` = all defaults).
+        source: the file name used in error messages.
+        prefix: dotted path of ``data`` inside the file, for error messages.
+    """
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise InputError(source, f"{prefix or 'config'}: expected a mapping, got {data!r}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        where = f"{prefix}." if prefix else ""
+        raise InputError(
+            source, f"unknown key {where}{unknown[0]} (known keys: {', '.join(sorted(names))})"
+        )
+    kwargs = {}
+    for key, value in data.items():
+        where = f"{prefix}.{key}" if prefix else key
+        kwargs[key] = _coerce(value, hints[key], where, source)
+    return cls(**kwargs)
+
+
+def to_dict(obj: Any) -> dict:
+    """A plain-dict (YAML/JSON-serialisable) copy of a config dataclass."""
+    return dataclasses.asdict(obj)
+
+
+def read_yaml(path: str | Path) -> dict:
+    """Read a YAML mapping, raising :class:`InputError` naming the file on any problem."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "config file not found")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except (OSError, UnicodeDecodeError) as err:
+        raise InputError(path, f"cannot read config: {err}") from None
+    except yaml.YAMLError as err:
+        raise InputError(path, f"invalid YAML: {str(err).splitlines()[0]}") from None
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise InputError(path, "config must be a mapping of component groups")
+    return data
+
+
+def apply_overrides(data: dict, overrides: list[str], source: str = "command line") -> dict:
+    """Apply ``group.key=value`` overrides (value parsed as YAML) to a nested dict, in place."""
+    for item in overrides:
+        if "=" not in item:
+            raise InputError(source, f"override {item!r} is not of the form group.key=value")
+        key, raw = item.split("=", 1)
+        try:
+            value = yaml.safe_load(raw)
+        except yaml.YAMLError:
+            value = raw
+        parts = key.split(".")
+        node = data
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise InputError(source, f"override {item!r}: {part} is not a group")
+        node[parts[-1]] = value
+    return data
+
+
+# ----------------------------------------------------------------------------------------------
+# Agents, replay, memory, training, logging
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass
+class ReplayConfig:
+    """Prioritized replay (SPEC section 3). Shared by both modes; tabular-only and neural-only
+    fields say so.
+
+    Args:
+        enabled: replay on/off (off = plain online Q-learning).
+        capacity: buffer size.
+        n_step: N of Eq 12 (rewards in the multi-step window).
+        gamma: discount of Eq 12.
+        time_decay: TimeDecayFactor of Eq 11.
+        epsilon: epsilon of Eq 11 (also the floor negative priorities are clipped to).
+        batch_size: transitions replayed per update.
+        update_weight: tabular Eq 14 ``probability`` (literal P_i) or ``normalized`` (P_i * size).
+        replay_every: tabular: replay a batch every this many env steps.
+        sampler: neural: ``perm`` (the paper's priority), ``td`` (torchrl PrioritizedSampler) or ``uniform``.
+        td_error_mix: neural: add this times |TD error| to the paper's priority (0 = off).
+        importance_weights: neural: correct the sampling bias with importance weights.
+    """
+
+    enabled: bool = True
+    capacity: int = 10000
+    n_step: int = 5
+    gamma: float = 0.9
+    time_decay: float = 0.999
+    epsilon: float = 0.01
+    batch_size: int = 32
+    update_weight: Literal["probability", "normalized"] = "probability"
+    replay_every: int = 1
+    sampler: Literal["perm", "td", "uniform"] = "perm"
+    td_error_mix: float = 0.0
+    importance_weights: bool = False
+
+
+@dataclass
+class MemoryConfig:
+    """Trajectory memory and stagnation-triggered recall (SPEC section 4).
+
+    Args:
+        enabled: memory on/off.
+        capacity: M, trajectories kept.
+        mu: ``[mu1, mu2, mu3]`` of Eq 16 (must sum to 1).
+        retrieve_k: trajectories retrieved by Eq 15 distance.
+        window: stagnation when no new cell for this many steps.
+        repeat_limit: stagnation when one transition repeats more than this within the window.
+    """
+
+    enabled: bool = True
+    capacity: int = 20
+    mu: list = field(default_factory=lambda: [0.5, 0.3, 0.2])
+    retrieve_k: int = 3
+    window: int = 10
+    repeat_limit: int = 3
+
+
+@dataclass
+class TabularConfig:
+    """Exact tabular PERM-QN (Algorithm 1).
+
+    Args:
+        alpha: learning rate of Eqs 1 and 14.
+        gamma: discount of Eq 1.
+        epsilon_start: initial epsilon of epsilon-greedy.
+        epsilon_end: final epsilon.
+        epsilon_decay: multiplicative decay of epsilon per episode.
+        q_init: initial Q value (optimistic values explore).
+    """
+
+    alpha: float = 0.1
+    gamma: float = 0.9
+    epsilon_start: float = 1.0
+    epsilon_end: float = 0.05
+    epsilon_decay: float = 0.99
+    q_init: float = 0.0
+
+
+@dataclass
+class DQNConfig:
+    """Neural PERM-QN: CNN Q-network trained with torchrl's DQNLoss.
+
+    Args:
+        channels: conv channels per layer.
+        hidden: MLP hidden width.
+        lr: Adam learning rate.
+        gamma: discount.
+        double_dqn: use double DQN targets.
+        loss: ``l2`` or ``smooth_l1``.
+        target_update: ``soft`` (tau) or ``hard`` (every ``target_update_interval`` updates).
+        tau: soft-update rate.
+        target_update_interval: hard-update period in updates.
+        grad_clip: gradient-norm clip.
+        eps_start: initial exploration epsilon.
+        eps_end: final epsilon.
+        eps_frames: frames over which epsilon anneals.
+        frames_per_batch: frames collected per collector batch (all envs together).
+        updates_per_batch: gradient updates per collected batch.
+        warmup_frames: frames collected before learning starts.
+    """
+
+    channels: list = field(default_factory=lambda: [32, 64, 64])
+    hidden: int = 256
+    lr: float = 5e-4
+    gamma: float = 0.97
+    double_dqn: bool = True
+    loss: Literal["l2", "smooth_l1"] = "smooth_l1"
+    target_update: Literal["soft", "hard"] = "soft"
+    tau: float = 0.01
+    target_update_interval: int = 500
+    grad_clip: float = 10.0
+    eps_start: float = 1.0
+    eps_end: float = 0.05
+    eps_frames: int = 100000
+    frames_per_batch: int = 512
+    updates_per_batch: int = 4
+    warmup_frames: int = 2000
+
+
+@dataclass
+class TrainConfig:
+    """The training run.
+
+    Args:
+        episodes: tabular: training episodes.
+        total_frames: neural: env frames collected in total.
+        eval_every: evaluate greedily every this many episodes (tabular) or frames (neural).
+        eval_episodes: episodes per greedy evaluation.
+        eval_maps: map files for the final evaluation (``metrics.json``); empty = the training map
+            (tabular) or held-out generated maps (neural).
+        checkpoint_every: write ``checkpoint.pt`` every this many episodes/frames (0 = only at the end).
+        stop_at: stop after this many episodes/frames even if more are configured (for tests and
+            resume checks; 0 = off).
+    """
+
+    episodes: int = 300
+    total_frames: int = 200000
+    eval_every: int = 50
+    eval_episodes: int = 3
+    eval_maps: list = field(default_factory=list)
+    checkpoint_every: int = 0
+    stop_at: int = 0
+
+
+@dataclass
+class LoggingConfig:
+    """TensorBoard and console output.
+
+    Args:
+        tensorboard: write TensorBoard events.
+        image_every: log a coverage-map image every this many episodes (tabular) / evals (neural).
+        progress: show a progress bar.
+    """
+
+    tensorboard: bool = True
+    image_every: int = 50
+    progress: bool = True
+
+
+@dataclass
+class Config:
+    """A whole run: one group per component.
+
+    Args:
+        name: run name prefix (run dirs are ``runs/{name}__{seed}__{time}``).
+        seed: the one seed of the run.
+        device: ``cpu`` or ``cuda``.
+        mode: ``tabular`` (exact PERM-QN) or ``dqn`` (neural).
+    """
+
+    name: str = "default"
+    seed: int = 0
+    device: str = "cpu"
+    mode: Literal["tabular", "dqn"] = "tabular"
+    env: EnvConfig = field(default_factory=EnvConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    replay: ReplayConfig = field(default_factory=ReplayConfig)
+    memory: MemoryConfig = field(default_factory=MemoryConfig)
+    tabular: TabularConfig = field(default_factory=TabularConfig)
+    dqn: DQNConfig = field(default_factory=DQNConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    logging: LoggingConfig = field(default_factory=LoggingConfig)
+
+
+def load_config(path: Optional[str | Path] = None, overrides: Optional[list[str]] = None,
+                data: Optional[dict] = None) -> Config:
+    """Load a :class:`Config` from a YAML file (or ``data``) plus ``group.key=value`` overrides.
+
+    Args:
+        path: YAML file; ``None`` = all defaults.
+        overrides: command-line overrides, applied after the file.
+        data: an already-read mapping (e.g. a resumed run's resolved config).
+    """
+    source = str(path) if path is not None else "<defaults>"
+    if data is None:
+        data = read_yaml(path) if path is not None else {}
+    data = apply_overrides(dict(data), overrides or [], source="command line")
+    cfg = from_dict(Config, data, source)
+    if abs(sum(cfg.memory.mu) - 1.0) > 1e-6 or len(cfg.memory.mu) != 3:
+        raise InputError(source, f"memory.mu must be three numbers summing to 1, got {cfg.memory.mu}")
+    return cfg

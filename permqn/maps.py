@@ -1,0 +1,732 @@
+"""Grid maps: loading map files, generating random maps, and the connectivity helpers.
+
+A map is a 2-D ``numpy`` bool array ``[H, W]`` in which ``True`` is an obstacle and ``False`` a free
+cell. Cell ``(r, c)`` is row ``r`` (counted from the top of the file or image) and column ``c``
+(counted from the left); the robot moves between 4-connected free cells (SPEC section 1).
+
+File formats understood by :func:`load_map`, chosen by the file extension (case-insensitive):
+
+``.map``
+    The MovingAI pathfinding benchmark format (Sturtevant, "Benchmarks for Grid-Based
+    Pathfinding", 2012): a header ``type octile`` / ``height H`` / ``width W`` / ``map`` (``height``
+    and ``width`` may come in either order) followed by exactly ``H`` rows of exactly ``W``
+    characters. ``.`` and ``G`` are free; ``@ O T S W`` are obstacles. MovingAI itself lets some
+    agents cross swamp ``S`` and water ``W``; this project follows SPEC and treats both as
+    obstacles. Any other character (a space included) is an error. Blank lines after the last row
+    are ignored; Windows line endings are accepted.
+
+``.yaml`` / ``.yml``
+    A ROS ``map_server`` map: a YAML mapping with ``image`` (the image file, relative to the YAML
+    file unless absolute), ``occupied_thresh`` and ``free_thresh`` (required), and optionally
+    ``negate`` (0 or 1, default 0), ``mode`` (``trinary`` or ``scale``; ``raw`` is rejected),
+    ``resolution`` and ``origin`` (accepted and ignored: this project works in cells). Any other
+    key is an error, so a misspelt key is reported instead of silently ignored. The image is a
+    PGM (``P5`` binary or ``P2`` plain, 8- or 16-bit) or anything Pillow reads (``.png``, ...).
+    Each pixel value ``v`` (maximum ``maxval``, 255 for 8-bit) becomes an occupancy probability as
+    in ROS: ``p = (maxval - v) / maxval`` if ``negate`` is 0, else ``p = v / maxval``. ``p >
+    occupied_thresh`` is an obstacle, ``p < free_thresh`` is free, and a cell in between is
+    *unknown* in ROS: here it is treated as an obstacle (a robot must not plan through space
+    nobody has seen). Colour pixels are averaged over their colour channels first, as
+    ``map_server`` does; an alpha channel is ignored.
+
+``.npy``
+    A 2-D numpy array, bool or numeric: nonzero (``True``) is an obstacle. Saved with
+    ``numpy.save``; object arrays (pickles) are refused.
+
+``.png`` (and a bare ``.pgm``)
+    A grayscale image: a dark pixel (value below 128 of 255, i.e. below half of the maximum for
+    16-bit images) is an obstacle, a light one is free. Colour images are averaged over their
+    colour channels.
+
+Every problem with a file (missing file, unknown extension, malformed header, wrong row length,
+unknown character, bad YAML key or value, missing or unreadable image, not 2-D, empty) raises
+:class:`~permqn.errors.InputError` naming the file, so the command-line tools can print one line.
+
+Random maps (:class:`RandomMaps`) are drawn from a ``torch.Generator`` so that a seed reproduces
+them. Only the 4-connected free component containing the base is coverable
+(:func:`coverable_mask`); an unreachable pocket may exist and is simply never counted.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from pathlib import Path
+from typing import Optional, Sequence, Union
+
+import numpy as np
+import torch
+import yaml
+from scipy import ndimage
+
+from permqn.errors import InputError
+
+__all__ = [
+    "load_map",
+    "validate_map",
+    "largest_component",
+    "coverable_mask",
+    "pick_start",
+    "RandomMaps",
+    "list_maps",
+    "map_name",
+    "shipped_map",
+]
+
+PathLike = Union[str, Path]
+
+#: MovingAI characters: free ones and obstacle ones (SPEC section 1).
+MOVINGAI_FREE = frozenset(".G")
+MOVINGAI_OBSTACLE = frozenset("@OTSW")
+
+#: Extensions :func:`list_maps` picks up when it expands a directory.
+DIRECTORY_EXTENSIONS = (".map", ".yaml", ".yml", ".npy", ".png")
+
+_IMAGE_EXTENSIONS_ALONE = (".png", ".pgm")
+_ROS_KEYS_REQUIRED = ("image", "occupied_thresh", "free_thresh")
+_ROS_KEYS_OPTIONAL = ("negate", "mode", "resolution", "origin")
+_MAPS_DIR = Path(__file__).parent / "data" / "maps"
+# Largest width/height accepted from a header before allocating anything (a corrupt header must
+# not make us allocate gigabytes).
+_MAX_SIDE = 1 << 15
+
+
+def _short(text: str, limit: int = 40) -> str:
+    """``repr`` of a piece of a user's file, cut to ``limit`` characters for a one-line message."""
+    return repr(text if len(text) <= limit else text[:limit] + "...")
+
+
+# ----------------------------------------------------------------------------------------------
+# Loading
+# ----------------------------------------------------------------------------------------------
+
+
+def load_map(path: PathLike) -> np.ndarray:
+    """Read a map file into a bool obstacle grid.
+
+    Args:
+        path: a ``.map`` (MovingAI), ``.yaml``/``.yml`` (ROS ``map_server``), ``.npy``, ``.png`` or
+            ``.pgm`` file; see the module docstring for each format's conventions.
+
+    Returns:
+        A C-contiguous ``np.ndarray`` of dtype bool and shape ``[H, W]``, ``True`` = obstacle.
+
+    Raises:
+        InputError: naming ``path`` and the problem, for anything wrong with the file.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise InputError(path, "no such file")
+    if path.is_dir():
+        raise InputError(path, "is a directory, expected a map file")
+    ext = path.suffix.lower()
+    if ext == ".map":
+        grid = _load_movingai(path)
+    elif ext in (".yaml", ".yml"):
+        grid = _load_ros(path)
+    elif ext == ".npy":
+        grid = _load_npy(path)
+    elif ext in _IMAGE_EXTENSIONS_ALONE:
+        try:
+            values, maxval = _read_image(path)
+        except _ImageProblem as err:
+            raise InputError(path, str(err)) from None
+        # v < 128 on the 0-255 scale; v * 255 < 127.5 * maxval is the same test for 8-bit
+        # integers and extends it to 16-bit images without float round-off at the boundary.
+        grid = values * 255.0 < 127.5 * maxval
+    else:
+        raise InputError(
+            path,
+            f"unknown map extension {path.suffix!r} "
+            "(expected .map, .yaml, .yml, .npy, .png or .pgm)",
+        )
+    if grid.size == 0:
+        raise InputError(path, "the map is empty")
+    return np.ascontiguousarray(grid, dtype=bool)
+
+
+def _read_text(path: Path) -> str:
+    try:
+        data = path.read_bytes()
+    except OSError as err:
+        raise InputError(path, f"cannot read: {err.strerror or err}") from None
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError:
+        raise InputError(path, "not a text file (invalid UTF-8)") from None
+
+
+def _load_movingai(path: Path) -> np.ndarray:
+    """Parse a MovingAI ``.map`` file (header, then ``height`` rows of ``width`` characters)."""
+    lines = _read_text(path).splitlines()
+    if not any(line.strip() for line in lines):
+        raise InputError(path, "empty file")
+
+    header: dict[str, str] = {}
+    map_line = None
+    for i, line in enumerate(lines):
+        words = line.split()
+        if len(words) == 1 and words[0].lower() == "map":
+            map_line = i
+            break
+        if len(words) != 2 or words[0].lower() not in ("type", "height", "width"):
+            raise InputError(
+                path,
+                f"malformed header line {i + 1} {_short(line)} "
+                "(expected 'type octile', 'height H', 'width W', then 'map')",
+            )
+        key = words[0].lower()
+        if key in header:
+            raise InputError(path, f"header line {i + 1}: duplicate {key!r}")
+        header[key] = words[1]
+    if map_line is None:
+        raise InputError(path, "header has no 'map' line")
+    for key in ("type", "height", "width"):
+        if key not in header:
+            raise InputError(path, f"header has no {key!r} line")
+    if header["type"].lower() != "octile":
+        raise InputError(path, f"unsupported map type {header['type']!r} (expected 'octile')")
+    size = {}
+    for key in ("height", "width"):
+        try:
+            value = int(header[key])
+        except ValueError:
+            value = 0
+        if not 1 <= value <= _MAX_SIDE:
+            raise InputError(
+                path, f"header {key} must be an integer from 1 to {_MAX_SIDE}, got {header[key]!r}"
+            )
+        size[key] = value
+    height, width = size["height"], size["width"]
+
+    rows = lines[map_line + 1 :]
+    while rows and not rows[-1].strip():
+        rows.pop()
+    if len(rows) != height:
+        raise InputError(path, f"header says height {height} but the map has {len(rows)} rows")
+    first_row_line = map_line + 2  # 1-based line number of map row 0
+    for r, row in enumerate(rows):
+        if len(row) != width:
+            raise InputError(
+                path,
+                f"map row {r} (line {first_row_line + r}) has {len(row)} characters, "
+                f"header says width {width}",
+            )
+    joined = "".join(rows)
+    unknown = set(joined) - MOVINGAI_FREE - MOVINGAI_OBSTACLE
+    if unknown:
+        k = min(joined.index(ch) for ch in unknown)
+        r, c = divmod(k, width)
+        raise InputError(
+            path,
+            f"unknown character {joined[k]!r} at row {r}, column {c} (line {first_row_line + r}); "
+            "expected one of . G @ O T S W",
+        )
+    chars = np.frombuffer(joined.encode("ascii"), dtype=np.uint8).reshape(height, width)
+    return ~np.isin(chars, [ord(ch) for ch in MOVINGAI_FREE])
+
+
+def _load_npy(path: Path) -> np.ndarray:
+    """Read a 2-D bool or numeric ``.npy`` array; nonzero = obstacle."""
+    try:
+        arr = np.load(path, allow_pickle=False)
+    except (ValueError, OSError, EOFError) as err:
+        raise InputError(path, f"not a readable .npy array ({err})") from None
+    if not isinstance(arr, np.ndarray):
+        # np.load returns an NpzFile for a zip archive saved under a .npy name.
+        close = getattr(arr, "close", None)
+        if close is not None:
+            close()
+        raise InputError(path, "not a single .npy array (an .npz archive?)")
+    if arr.ndim != 2:
+        raise InputError(path, f"expected a 2-D array, got shape {tuple(arr.shape)}")
+    if arr.size == 0:
+        raise InputError(path, f"the array is empty (shape {tuple(arr.shape)})")
+    if arr.dtype == bool:
+        return arr.astype(bool, copy=True)
+    if np.issubdtype(arr.dtype, np.integer):
+        return arr != 0
+    if np.issubdtype(arr.dtype, np.floating):
+        if np.isnan(arr).any():
+            raise InputError(path, "the array contains NaN")
+        return arr != 0
+    raise InputError(path, f"unsupported array dtype {arr.dtype} (expected bool or numeric)")
+
+
+def _load_ros(path: Path) -> np.ndarray:
+    """Read a ROS ``map_server`` YAML file and the image it names (ROS occupancy semantics)."""
+    try:
+        meta = yaml.safe_load(_read_text(path))
+    except yaml.YAMLError as err:
+        where = getattr(err, "problem_mark", None)
+        line = f" at line {where.line + 1}" if where is not None else ""
+        raise InputError(path, f"invalid YAML{line}") from None
+    if not isinstance(meta, dict):
+        raise InputError(
+            path, "expected a YAML mapping with 'image', 'occupied_thresh' and 'free_thresh'"
+        )
+    unknown = sorted(str(k) for k in meta if k not in _ROS_KEYS_REQUIRED + _ROS_KEYS_OPTIONAL)
+    if unknown:
+        raise InputError(
+            path,
+            f"unknown key {unknown[0]!r} (allowed: {', '.join(_ROS_KEYS_REQUIRED + _ROS_KEYS_OPTIONAL)})",
+        )
+    for key in _ROS_KEYS_REQUIRED:
+        if key not in meta:
+            raise InputError(path, f"missing key {key!r}")
+
+    image = meta["image"]
+    if not isinstance(image, str) or not image.strip():
+        raise InputError(path, f"'image' must be a file name, got {image!r}")
+    thresholds = {}
+    for key in ("occupied_thresh", "free_thresh"):
+        value = meta[key]
+        if isinstance(value, bool) or not isinstance(value, numbers.Real) or not 0.0 <= value <= 1.0:
+            raise InputError(path, f"{key!r} must be a number in [0, 1], got {value!r}")
+        thresholds[key] = float(value)
+    occupied, free = thresholds["occupied_thresh"], thresholds["free_thresh"]
+    if free > occupied:
+        raise InputError(
+            path, f"'free_thresh' ({free}) must not exceed 'occupied_thresh' ({occupied})"
+        )
+    negate = meta.get("negate", 0)
+    if negate not in (0, 1) or not isinstance(negate, (int, bool)):
+        raise InputError(path, f"'negate' must be 0 or 1, got {negate!r}")
+    mode = meta.get("mode", "trinary")
+    if mode not in ("trinary", "scale"):
+        raise InputError(
+            path, f"unsupported 'mode' {mode!r} (expected 'trinary' or 'scale'; 'raw' is not supported)"
+        )
+
+    image_path = Path(image)
+    if not image_path.is_absolute():
+        image_path = path.parent / image_path
+    if not image_path.is_file():
+        raise InputError(path, f"image {image!r} not found (looked for {image_path})")
+    try:
+        values, maxval = _read_image(image_path)
+    except _ImageProblem as err:
+        raise InputError(path, f"image {image!r}: {err}") from None
+
+    if negate:
+        p = values / maxval
+    else:
+        p = (maxval - values) / maxval
+    obstacle = p > occupied
+    is_free = (p < free) & ~obstacle
+    # Neither free nor occupied = ROS "unknown": an obstacle here (module docstring).
+    return ~is_free
+
+
+class _ImageProblem(Exception):
+    """An image could not be read; the caller decides which file the message names."""
+
+
+def _read_image(path: Path) -> tuple[np.ndarray, int]:
+    """Read a grayscale image as ``(values, maxval)``: float64 ``[H, W]`` in ``[0, maxval]``.
+
+    PGM (``P5``/``P2``) is parsed here; anything else goes through Pillow. Colour pixels become the
+    mean of their colour channels (ROS ``map_server`` does the same); alpha is ignored.
+    """
+    if path.suffix.lower() == ".pgm":
+        return _read_pgm(path)
+    try:
+        from PIL import Image
+    except ImportError:  # pragma: no cover - pillow is a declared dependency
+        raise _ImageProblem("reading this image needs Pillow (pip install pillow)") from None
+    try:
+        with Image.open(path) as img:
+            img.load()
+            mode = img.mode
+            if mode in ("I;16", "I;16L", "I;16B", "I"):
+                values = np.asarray(img, dtype=np.float64)
+                maxval = 65535
+            elif mode in ("L", "LA", "1"):
+                values = np.asarray(img.convert("L"), dtype=np.float64)
+                maxval = 255
+            else:
+                rgb = np.asarray(img.convert("RGB"), dtype=np.float64)
+                values = rgb.mean(axis=2)
+                maxval = 255
+    except (OSError, ValueError, SyntaxError, Image.DecompressionBombError) as err:
+        raise _ImageProblem(f"not a readable image ({err})") from None
+    if values.ndim != 2 or values.size == 0:
+        raise _ImageProblem(f"expected a non-empty 2-D image, got shape {values.shape}")
+    return values, maxval
+
+
+def _read_pgm(path: Path) -> tuple[np.ndarray, int]:
+    """Parse a binary (``P5``) or plain (``P2``) PGM file with numpy (8- or 16-bit samples)."""
+    try:
+        data = path.read_bytes()
+    except OSError as err:
+        raise _ImageProblem(f"cannot read: {err.strerror or err}") from None
+    magic = data[:2]
+    if magic not in (b"P5", b"P2"):
+        if magic in (b"P1", b"P3", b"P4", b"P6"):
+            raise _ImageProblem("only grayscale PGM (P2 or P5) is supported")
+        raise _ImageProblem("not a PGM file (it must start with P5 or P2)")
+
+    pos = 2
+    tokens: list[int] = []
+    while len(tokens) < 3:
+        while pos < len(data) and data[pos : pos + 1].isspace():
+            pos += 1
+        if pos >= len(data):
+            raise _ImageProblem("truncated PGM header")
+        if data[pos : pos + 1] == b"#":
+            end = data.find(b"\n", pos)
+            pos = len(data) if end < 0 else end + 1
+            continue
+        start = pos
+        while pos < len(data) and data[pos : pos + 1].isdigit():
+            pos += 1
+        if start == pos or (pos < len(data) and not data[pos : pos + 1].isspace()):
+            raise _ImageProblem("malformed PGM header (expected width, height and maxval)")
+        tokens.append(int(data[start:pos]))
+    width, height, maxval = tokens
+    if not (1 <= width <= _MAX_SIDE and 1 <= height <= _MAX_SIDE):
+        raise _ImageProblem(f"bad PGM size {width}x{height}")
+    if not 1 <= maxval <= 65535:
+        raise _ImageProblem(f"bad PGM maxval {maxval} (expected 1 to 65535)")
+    count = width * height
+
+    if magic == b"P5":
+        raster = data[pos + 1 :]  # exactly one whitespace byte follows maxval
+        dtype = np.dtype(">u2") if maxval > 255 else np.dtype(np.uint8)
+        need = count * dtype.itemsize
+        if len(raster) < need:
+            raise _ImageProblem(f"truncated PGM data ({len(raster)} of {need} bytes)")
+        values = np.frombuffer(raster[:need], dtype=dtype).astype(np.float64)
+    else:
+        text = data[pos:].decode("ascii", errors="replace")
+        words = [w for line in text.splitlines() for w in line.split("#", 1)[0].split()]
+        if len(words) != count:
+            raise _ImageProblem(f"expected {count} PGM samples, found {len(words)}")
+        try:
+            values = np.array([int(w) for w in words], dtype=np.float64)
+        except ValueError:
+            raise _ImageProblem("non-integer PGM sample") from None
+    if values.max(initial=0) > maxval:
+        raise _ImageProblem(f"PGM sample above maxval {maxval}")
+    return values.reshape(height, width), maxval
+
+
+# ----------------------------------------------------------------------------------------------
+# Validation and connectivity
+# ----------------------------------------------------------------------------------------------
+
+
+def validate_map(
+    obstacle: np.ndarray, source: object, start: Optional[Sequence[int]] = None
+) -> None:
+    """Check that a map can host an episode, raising a user-facing error if not.
+
+    Args:
+        obstacle: bool ``[H, W]`` grid, ``True`` = obstacle.
+        source: what to name in the error (the map file, or e.g. ``"--start"``).
+        start: an optional base cell ``(row, col)`` to check as well.
+
+    Raises:
+        InputError: ``(source, "no free cell")`` if every cell is an obstacle; ``start (r, c) is out
+            of bounds ...`` or ``start (r, c) is on an obstacle`` for a bad ``start``.
+    """
+    obstacle = np.asarray(obstacle, dtype=bool)
+    if obstacle.ndim != 2 or obstacle.size == 0:
+        raise InputError(source, f"expected a non-empty 2-D map, got shape {tuple(obstacle.shape)}")
+    if obstacle.all():
+        raise InputError(source, "no free cell")
+    if start is None:
+        return
+    try:
+        r, c = start
+        ok = all(isinstance(v, numbers.Integral) and not isinstance(v, bool) for v in (r, c))
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise InputError(source, f"start must be two integers (row, col), got {start!r}")
+    r, c = int(r), int(c)
+    height, width = obstacle.shape
+    if not (0 <= r < height and 0 <= c < width):
+        raise InputError(
+            source, f"start ({r}, {c}) is out of bounds for a {height}x{width} map"
+        )
+    if obstacle[r, c]:
+        raise InputError(source, f"start ({r}, {c}) is on an obstacle")
+
+
+def _label_free(obstacle: np.ndarray) -> tuple[np.ndarray, int]:
+    """Label the 4-connected components of free cells (scipy's default 2-D structure is the cross)."""
+    obstacle = np.asarray(obstacle, dtype=bool)
+    if obstacle.ndim != 2:
+        raise ValueError(f"expected a 2-D obstacle grid, got shape {obstacle.shape}")
+    labels, count = ndimage.label(~obstacle)
+    return labels, count
+
+
+def largest_component(obstacle: np.ndarray) -> np.ndarray:
+    """Mask of the largest 4-connected component of free cells.
+
+    Args:
+        obstacle: bool ``[H, W]`` grid, ``True`` = obstacle.
+
+    Returns:
+        bool ``[H, W]``, ``True`` on the cells of the largest free component. On a tie the
+        component met first in row-major order wins (deterministic). All ``False`` if the map has
+        no free cell.
+    """
+    labels, count = _label_free(obstacle)
+    if count == 0:
+        return np.zeros(labels.shape, dtype=bool)
+    sizes = np.bincount(labels.ravel(), minlength=count + 1)
+    sizes[0] = 0  # label 0 = obstacles
+    return labels == int(np.argmax(sizes))
+
+
+def coverable_mask(obstacle: np.ndarray, base: Sequence[int]) -> np.ndarray:
+    """The coverable cells: the 4-connected free component containing ``base`` (SPEC section 1).
+
+    Args:
+        obstacle: bool ``[H, W]`` grid, ``True`` = obstacle.
+        base: the base cell ``(row, col)``; must be a free cell inside the map.
+
+    Returns:
+        bool ``[H, W]``, ``True`` on every free cell reachable from ``base`` (``base`` included).
+
+    Raises:
+        ValueError: if ``base`` is outside the map or on an obstacle (check user input first with
+            :func:`validate_map`).
+    """
+    obstacle = np.asarray(obstacle, dtype=bool)
+    r, c = (int(v) for v in base)
+    height, width = obstacle.shape
+    if not (0 <= r < height and 0 <= c < width):
+        raise ValueError(f"base ({r}, {c}) is outside the {height}x{width} map")
+    if obstacle[r, c]:
+        raise ValueError(f"base ({r}, {c}) is on an obstacle")
+    labels, _ = _label_free(obstacle)
+    return labels == labels[r, c]
+
+
+def pick_start(obstacle: np.ndarray, rng: np.random.Generator) -> tuple[int, int]:
+    """A uniformly random cell of the largest free component (the default base, SPEC section 7).
+
+    Args:
+        obstacle: bool ``[H, W]`` grid, ``True`` = obstacle.
+        rng: the numpy generator to draw from (seeded by the caller for reproducibility).
+
+    Returns:
+        ``(row, col)`` as Python ints.
+
+    Raises:
+        ValueError: if the map has no free cell.
+    """
+    cells = np.argwhere(largest_component(obstacle))
+    if len(cells) == 0:
+        raise ValueError("the map has no free cell")
+    r, c = cells[int(rng.integers(len(cells)))]
+    return int(r), int(c)
+
+
+# ----------------------------------------------------------------------------------------------
+# Random maps
+# ----------------------------------------------------------------------------------------------
+
+
+def _int_range(name: str, value: object) -> tuple[int, int]:
+    """``value`` (an int or an inclusive ``(lo, hi)`` pair) as ``(lo, hi)``, sizes >= 2."""
+    pair = tuple(value) if isinstance(value, (tuple, list)) else (value, value)
+    if len(pair) != 2 or not all(
+        isinstance(v, numbers.Integral) and not isinstance(v, bool) for v in pair
+    ):
+        raise ValueError(f"{name} must be an int or a (lo, hi) pair of ints, got {value!r}")
+    lo, hi = int(pair[0]), int(pair[1])
+    if lo < 2 or hi < lo:
+        raise ValueError(f"{name} must be >= 2 (and lo <= hi for a range), got {value!r}")
+    return lo, hi
+
+
+def _density_range(value: object) -> tuple[float, float]:
+    """``value`` (a float or a uniform ``(lo, hi)`` range) as ``(lo, hi)``, both in [0, 1)."""
+    pair = tuple(value) if isinstance(value, (tuple, list)) else (value, value)
+    if len(pair) != 2 or not all(
+        isinstance(v, numbers.Real) and not isinstance(v, bool) for v in pair
+    ):
+        raise ValueError(
+            f"obstacle_density must be a number or a (lo, hi) pair, got {value!r}"
+        )
+    lo, hi = float(pair[0]), float(pair[1])
+    if not (0.0 <= lo < 1.0 and 0.0 <= hi < 1.0 and lo <= hi) or math.isnan(lo + hi):
+        raise ValueError(f"obstacle_density must lie in [0, 1) (and lo <= hi), got {value!r}")
+    return lo, hi
+
+
+class RandomMaps:
+    """A seeded source of random maps with independent Bernoulli obstacles.
+
+    Each of ``height``, ``width`` and ``obstacle_density`` is a single value or a ``(lo, hi)``
+    pair: sizes are then drawn uniformly from the inclusive integer range and the density
+    uniformly from ``[lo, hi)``, per map, so one source can give maps of mixed sizes. Maps smaller
+    than :attr:`max_shape` sit in the top-left corner and are padded with obstacles. A map whose
+    cells all came out as obstacles gets one random cell cleared, so every map has a free cell;
+    unreachable pockets are allowed (only the base's component is coverable).
+
+    Args:
+        height: map height (rows), an int >= 2 or an inclusive ``(lo, hi)`` range.
+        width: map width (columns), an int >= 2 or an inclusive ``(lo, hi)`` range.
+        obstacle_density: probability that a cell is an obstacle, in ``[0, 1)``, or a ``(lo, hi)``
+            range.
+
+    Raises:
+        ValueError: on a size below 2, a density outside ``[0, 1)``, or a reversed range.
+    """
+
+    def __init__(
+        self,
+        height: Union[int, Sequence[int]],
+        width: Union[int, Sequence[int]],
+        obstacle_density: Union[float, Sequence[float]],
+    ):
+        self._height_arg, self._width_arg, self._density_arg = height, width, obstacle_density
+        self.height_range = _int_range("height", height)
+        self.width_range = _int_range("width", width)
+        self.density_range = _density_range(obstacle_density)
+
+    @property
+    def max_shape(self) -> tuple[int, int]:
+        """``(Hmax, Wmax)``: the shape every sampled batch is padded to."""
+        return self.height_range[1], self.width_range[1]
+
+    def sample(self, count: int, generator: Optional[torch.Generator] = None) -> torch.Tensor:
+        """Draw ``count`` maps.
+
+        The draws happen in a fixed order (heights, widths, densities, cells, fallback cells), so
+        the result depends only on the generator's state and ``count``.
+
+        Args:
+            count: number of maps (>= 0).
+            generator: the ``torch.Generator`` to draw from; ``None`` uses torch's global one.
+
+        Returns:
+            ``torch.BoolTensor [count, Hmax, Wmax]`` (on the generator's device), ``True`` =
+            obstacle; map ``i`` occupies ``[:h_i, :w_i]`` and the rest is ``True``.
+        """
+        if isinstance(count, bool) or not isinstance(count, numbers.Integral) or count < 0:
+            raise ValueError(f"count must be a non-negative int, got {count!r}")
+        count = int(count)
+        device = generator.device if generator is not None else torch.device("cpu")
+        hmax, wmax = self.max_shape
+        (hlo, hhi), (wlo, whi), (dlo, dhi) = self.height_range, self.width_range, self.density_range
+
+        heights = torch.randint(hlo, hhi + 1, (count,), generator=generator, device=device)
+        widths = torch.randint(wlo, whi + 1, (count,), generator=generator, device=device)
+        density = dlo + (dhi - dlo) * torch.rand(
+            count, generator=generator, device=device, dtype=torch.float64
+        )
+        u = torch.rand(count, hmax, wmax, generator=generator, device=device, dtype=torch.float64)
+        rows = torch.arange(hmax, device=device)
+        cols = torch.arange(wmax, device=device)
+        inside = (rows[None, :, None] < heights[:, None, None]) & (
+            cols[None, None, :] < widths[:, None, None]
+        )
+        maps = (u < density[:, None, None]) | ~inside
+
+        # Fallback cell for each map (drawn for all, used where a map came out all obstacle).
+        fallback = torch.rand(count, 2, generator=generator, device=device, dtype=torch.float64)
+        fr = (fallback[:, 0] * heights).long().clamp(max=hmax - 1)
+        fc = (fallback[:, 1] * widths).long().clamp(max=wmax - 1)
+        full = maps.flatten(1).all(dim=1)
+        if bool(full.any()):
+            idx = torch.nonzero(full).flatten()
+            maps[idx, fr[idx], fc[idx]] = False
+        return maps
+
+    def __repr__(self) -> str:
+        return (
+            f"RandomMaps(height={self._height_arg!r}, width={self._width_arg!r}, "
+            f"obstacle_density={self._density_arg!r})"
+        )
+
+
+# ----------------------------------------------------------------------------------------------
+# Finding maps
+# ----------------------------------------------------------------------------------------------
+
+
+def _ros_image_of(yaml_path: Path) -> Optional[Path]:
+    """The image a ROS YAML file names, resolved, or ``None`` if it cannot be told (no error)."""
+    try:
+        meta = yaml.safe_load(yaml_path.read_text(encoding="utf-8"))
+        image = Path(meta["image"])
+    except Exception:  # a broken YAML is reported by load_map later, not here
+        return None
+    return (image if image.is_absolute() else yaml_path.parent / image).resolve()
+
+
+def list_maps(paths: Sequence[PathLike]) -> list[Path]:
+    """Expand map files and directories into a list of map files.
+
+    A file is kept as given (its format is checked when it is loaded). A directory gives its
+    ``.map``, ``.yaml``, ``.yml``, ``.npy`` and ``.png`` files (not recursively), sorted by name;
+    an image that a ROS YAML file in the same directory names is left out, since it is loaded
+    through that YAML file.
+
+    Args:
+        paths: files and/or directories.
+
+    Returns:
+        The map files, in the order given (each directory's files sorted by name).
+
+    Raises:
+        InputError: for a path that does not exist, or a directory with no map file.
+    """
+    if isinstance(paths, (str, Path)):
+        paths = [paths]
+    found: list[Path] = []
+    for item in paths:
+        p = Path(item)
+        if not p.exists():
+            raise InputError(p, "no such file or directory")
+        if not p.is_dir():
+            found.append(p)
+            continue
+        files = sorted(
+            (f for f in p.iterdir() if f.is_file() and f.suffix.lower() in DIRECTORY_EXTENSIONS),
+            key=lambda f: f.name,
+        )
+        images = {
+            img
+            for f in files
+            if f.suffix.lower() in (".yaml", ".yml")
+            for img in [_ros_image_of(f)]
+            if img is not None
+        }
+        files = [f for f in files if f.resolve() not in images]
+        if not files:
+            raise InputError(
+                p, f"directory has no map file ({', '.join(DIRECTORY_EXTENSIONS)})"
+            )
+        found.extend(files)
+    return found
+
+
+def map_name(path: PathLike) -> str:
+    """A map's display name: its file name without the extension (``maps/lak307d.map`` -> ``lak307d``)."""
+    return Path(path).stem
+
+
+def shipped_map(name: str) -> Path:
+    """Path of a map shipped in ``permqn/data/maps/`` (MovingAI benchmark copies).
+
+    Args:
+        name: the map's name, with or without ``.map`` (e.g. ``"random-32-32-20"``).
+
+    Raises:
+        InputError: if there is no such shipped map (the message lists the available ones).
+    """
+    stem = name[:-4] if name.lower().endswith(".map") else name
+    path = _MAPS_DIR / f"{stem}.map"
+    if not path.is_file():
+        available = ", ".join(sorted(f.stem for f in _MAPS_DIR.glob("*.map")))
+        raise InputError(name, f"no shipped map of that name (available: {available})")
+    return path

@@ -1,0 +1,85 @@
+"""Episode metrics (SPEC section 6): one definition, used by eval.py and by training.
+
+An episode's metrics are read off the TensorDict of its last step (the env keeps the running
+counts), so every consumer computes them the same way.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Iterable, Mapping, Optional
+
+import torch
+from tensordict import TensorDictBase
+
+#: Every per-episode metric, in the order tables print them.
+METRICS = (
+    "coverage", "steps", "path_length", "bumps", "revisits", "steps_ratio",
+    "t90", "t99", "energy_used", "returned", "success",
+)
+
+
+def _item(td: TensorDictBase, key: str) -> float:
+    return float(td.get(key).reshape(-1)[0])
+
+
+def episode_metrics(final: TensorDictBase, return_to_base: bool = False) -> dict:
+    """Metrics of one finished episode from its last step's (unbatched) TensorDict.
+
+    Args:
+        final: the ``"next"`` TensorDict of the episode's last step (batch size ``[]``).
+        return_to_base: whether success also requires ending at the base.
+
+    Returns:
+        ``coverage`` (visited coverable cells / n_free), ``steps``, ``path_length``, ``bumps``,
+        ``revisits``, ``steps_ratio`` (steps / (n_free - 1); 1.0 is the lower bound for covering
+        every cell), ``t90``/``t99`` (steps to 90%/99% coverage, ``None`` if never reached),
+        ``energy_used`` (fraction of the budget), ``returned`` (at the base at the end) and
+        ``success`` (coverage >= 0.99 and, with ``return_to_base``, returned), plus ``n_free``.
+    """
+    n_free = _item(final, "n_free")
+    coverage = _item(final, "n_visited") / max(n_free, 1.0)
+    steps = _item(final, "step_count")
+    returned = bool(_item(final, "at_base"))
+    t90, t99 = _item(final, "t90"), _item(final, "t99")
+    return {
+        "coverage": coverage,
+        "steps": steps,
+        "path_length": _item(final, "path_length"),
+        "bumps": _item(final, "bumps"),
+        "revisits": _item(final, "revisits"),
+        "steps_ratio": steps / max(n_free - 1.0, 1.0),
+        "t90": None if t90 < 0 else t90,
+        "t99": None if t99 < 0 else t99,
+        "energy_used": _item(final, "energy_used"),
+        "returned": float(returned),
+        "success": float(coverage >= 0.99 and (returned or not return_to_base)),
+        "n_free": n_free,
+    }
+
+
+def aggregate(episodes: Iterable[Mapping[str, Optional[float]]]) -> dict:
+    """Mean, std and count of each metric over episodes (or maps); ``None`` values are skipped.
+
+    Returns:
+        ``{METRIC: mean, METRIC + "_std": std, METRIC + "_count": count}``; a metric that is
+        ``None`` in every input (``t99`` never reached) has mean and std ``None``.
+    """
+    episodes = list(episodes)
+    out: dict = {}
+    keys = [k for k in METRICS if any(k in e for e in episodes)]
+    for key in keys:
+        vals = [float(e[key]) for e in episodes if e.get(key) is not None]
+        out[key] = sum(vals) / len(vals) if vals else None
+        if vals:
+            mean = out[key]
+            out[f"{key}_std"] = math.sqrt(sum((v - mean) ** 2 for v in vals) / len(vals))
+        else:
+            out[f"{key}_std"] = None
+        out[f"{key}_count"] = len(vals)
+    return out
+
+
+def finished_mask(done: torch.Tensor, already: torch.Tensor) -> torch.Tensor:
+    """Envs whose episode ends at this step for the first time (``done`` and not ``already``)."""
+    return done.reshape(-1) & ~already
