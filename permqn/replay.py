@@ -237,7 +237,9 @@ def _insert_slots(ranks: torch.Tensor, size: int, new: torch.Tensor) -> tuple[to
     result in one shot (only the ``B`` lowest stored entries can be displaced by ``B`` new ones, so
     it costs one top-k over the buffer and a sort of ``2B`` values). An entry appended or inserted
     earlier in the same batch and displaced later in it gets -1, exactly as if it had been written
-    and then overwritten.
+    and then overwritten. The freed slots go, lowest evicted rank first, to the surviving newcomers
+    in arrival order; when newcomers displace each other within one batch the slot of a survivor
+    may differ from one-by-one insertion (the stored set is the same).
 
     Args:
         ranks: float64 ``[capacity]`` ranks of the stored entries (the first ``size`` are valid).
@@ -265,8 +267,9 @@ def _insert_slots(ranks: torch.Tensor, size: int, new: torch.Tensor) -> tuple[to
         # stable: among equal ranks the earlier candidate (stored before, or arrived earlier) wins
         order = torch.sort(candidates, descending=True, stable=True).indices
         keep, drop = order[:m], order[m:]
-        freed = low_slots[drop[drop < m]]
-        incoming = keep[keep >= m] - m + k
+        # lowest freed slot to the earliest surviving newcomer, as one-by-one insertion would
+        freed = low_slots[torch.sort(drop[drop < m]).values]
+        incoming = torch.sort(keep[keep >= m]).values - m + k
         displaced_appended = (freed >= appended_from) & (freed < appended_from + k)
         slot[freed[displaced_appended] - appended_from] = -1
         slot[incoming] = freed
