@@ -288,23 +288,12 @@ class CoverageEnv(EnvBase):
         cols = torch.clamp(self.W - torch.arange(0, self.W, s), max=s)
         return (rows[:, None] * cols[None, :]).float().to(self.device)
 
-    def _new_maps(self, idx: torch.Tensor) -> torch.Tensor:
+    def _new_maps(self, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Obstacle maps ``[n, H, W]`` for the envs ``idx`` being reset (with their in-map masks)."""
         n = idx.numel()
         if self.random_maps is not None:
-            grids, sizes = self.random_maps.sample(n, self._cpu_gen), None
-            grids = grids.to(self.device)
-            inside = torch.zeros_like(grids)
-            hs, ws = self.random_maps.last_sizes if hasattr(self.random_maps, "last_sizes") else (None, None)
-            if hs is None:
-                inside[:] = True
-            else:
-                rr = torch.arange(self.H, device=self.device)[None, :, None]
-                cc = torch.arange(self.W, device=self.device)[None, None, :]
-                inside = (rr < torch.as_tensor(hs, device=self.device)[:, None, None]) & (
-                    cc < torch.as_tensor(ws, device=self.device)[:, None, None]
-                )
-            return grids, inside
+            grids, inside = self.random_maps.sample_with_inside(n, self._cpu_gen)
+            return grids.to(self.device), inside.to(self.device)
         grids = self._fixed[idx]
         return grids, torch.ones_like(grids)
 
@@ -423,7 +412,7 @@ class CoverageEnv(EnvBase):
         new_cell = moved & ~was_visited
         revisit = moved & was_visited
         self._set_visited(ar, r, c, new_cell)
-        self._heading = action
+        self._heading.copy_(action)  # a copy: `action` is the caller's tensor, and reset writes here
         cost = torch.where(moved, self._cost[ar, r, c], torch.ones_like(self._energy))
         self._energy = (self._energy - cost).clamp(min=0.0)
         self._steps += 1
@@ -632,7 +621,6 @@ class CoverageEnv(EnvBase):
         B, L, dev = self.B, self.obs_crop, self.device
         pool, area = self._pools[s], self._areas[s]
         Hs, Ws = pool.shape[-2:]
-        ar = torch.arange(B, device=dev)[:, None, None]
         if centred:
             rows, cols, valid = self._crop_index(cr, cc, Hs, Ws, L // 2)
         else:
@@ -640,12 +628,15 @@ class CoverageEnv(EnvBase):
             rows = idx.clamp(max=Hs - 1).expand(B, L)
             cols = idx.clamp(max=Ws - 1).expand(B, L)
             valid = ((idx < Hs)[:, None] & (idx < Ws)[None, :]).expand(B, L, L)
-        block = pool[ar, :, rows[:, :, None], cols[:, None, :]]  # [B, L, L, 3]
-        a = area[rows[:, :, None], cols[:, None, :]]
+        # One flat gather per view: advanced indexing with a slice between the index tensors
+        # (pool[ar, :, rows, cols]) takes a slow path, about 4x slower on CPU.
+        flat = (rows[:, :, None] * Ws + cols[:, None, :]).reshape(B, 1, L * L)
+        block = pool.flatten(2).gather(2, flat.expand(B, 3, L * L)).view(B, 3, L, L)
+        a = area.flatten()[flat.view(B, L, L)]
         s2 = float(s * s)
-        free = torch.where(valid, block[..., 0], 0.0) / s2
-        obst = torch.where(valid, block[..., 1] + (s2 - a), s2) / s2
-        vis = torch.where(valid, block[..., 2], 0.0) / s2
+        free = torch.where(valid, block[:, 0], 0.0) / s2
+        obst = torch.where(valid, block[:, 1] + (s2 - a), s2) / s2
+        vis = torch.where(valid, block[:, 2], 0.0) / s2
         rblk = rows[:, :, None].expand(B, L, L)
         cblk = cols[:, None, :].expand(B, L, L)
         base_here = valid & (rblk == (self._base[:, 0] // s)[:, None, None]) & (cblk == (self._base[:, 1] // s)[:, None, None])

@@ -598,7 +598,13 @@ class RandomMaps:
         return self.height_range[1], self.width_range[1]
 
     def sample(self, count: int, generator: Optional[torch.Generator] = None) -> torch.Tensor:
-        """Draw ``count`` maps.
+        """Draw ``count`` maps (see :meth:`sample_with_inside`, which also returns the in-map masks)."""
+        return self.sample_with_inside(count, generator)[0]
+
+    def sample_with_inside(
+        self, count: int, generator: Optional[torch.Generator] = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Draw ``count`` maps and their in-map masks.
 
         The draws happen in a fixed order (heights, widths, densities, cells, fallback cells), so
         the result depends only on the generator's state and ``count``.
@@ -608,8 +614,9 @@ class RandomMaps:
             generator: the ``torch.Generator`` to draw from; ``None`` uses torch's global one.
 
         Returns:
-            ``torch.BoolTensor [count, Hmax, Wmax]`` (on the generator's device), ``True`` =
-            obstacle; map ``i`` occupies ``[:h_i, :w_i]`` and the rest is ``True``.
+            ``(maps, inside)``: ``torch.BoolTensor [count, Hmax, Wmax]`` each (on the generator's
+            device). ``maps`` is ``True`` = obstacle; map ``i`` occupies ``[:h_i, :w_i]`` and the
+            rest (padding, ``inside`` False there) is ``True``.
         """
         if isinstance(count, bool) or not isinstance(count, numbers.Integral) or count < 0:
             raise ValueError(f"count must be a non-negative int, got {count!r}")
@@ -639,7 +646,7 @@ class RandomMaps:
         if bool(full.any()):
             idx = torch.nonzero(full).flatten()
             maps[idx, fr[idx], fc[idx]] = False
-        return maps
+        return maps, inside
 
     def __repr__(self) -> str:
         return (

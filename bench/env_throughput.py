@@ -1,0 +1,171 @@
+"""Robot-steps per second of the batched ``CoverageEnv`` against the one-env-at-a-time numpy reference.
+
+    python bench/env_throughput.py                 # full run (a few minutes on 2 CPU cores)
+    python bench/env_throughput.py --quick         # CI smoke: small maps/batches, a few steps
+    python bench/env_throughput.py --maps 32 --batch 1024 --device cpu --steps 50 --threads 1
+
+A robot-step is one robot taking one action, so the torch rate is ``B * env.step calls / s``. For
+every (device, map size, batch) the env gets random maps (``RandomMaps``, obstacle density 0.2),
+is reset (reset time is reported but not counted), and is stepped with pre-generated random
+actions, first through the public ``env.step`` (torchrl's spec checks and ``"next"`` nesting are real
+cost) and then through the raw ``env._step``. The numpy reference (``bench/numpy_reference.py``,
+one robot per object, Python loop over robots) steps copies of a few of the same maps; its rate
+does not depend on B (one robot at a time), so for large B only a subset of robots is timed and
+the rate is the measured robot-steps / s (the table says how many robots and steps were timed).
+The numpy reference computes no reward; the torch env does (so the ratio slightly favours numpy).
+
+Observation bytes per robot-step is the uint8 ``"observation"`` tensor written for one robot; the
+"implied bandwidth" is that times the torch rate (a lower bound on memory traffic: the env also
+reads maps and writes float intermediates).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import common  # noqa: F401  (puts the repository root on sys.path)
+from common import format_info, machine_info, table
+
+import torch
+from tensordict import TensorDict
+
+from bench.numpy_reference import from_env
+from permqn.envs import CoverageEnv
+from permqn.maps import RandomMaps
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--quick", action="store_true", help="small counts, for a CI smoke run")
+    p.add_argument("--maps", type=int, nargs="+", default=None, help="square map sides (default 32 128)")
+    p.add_argument("--batch", type=int, nargs="+", default=None, help="batch sizes (default 1 64 1024 4096)")
+    p.add_argument("--steps", type=int, default=None,
+                   help="most env.step calls timed per configuration (default 40; also bounded by --seconds)")
+    p.add_argument("--seconds", type=float, default=None,
+                   help="time budget per timed loop; a loop stops after this once it has 3 steps (default 2)")
+    p.add_argument("--device", nargs="+", default=None,
+                   help="devices (default: cpu, and cuda when torch.cuda.is_available())")
+    p.add_argument("--numpy-envs", type=int, default=8, help="most robots of the numpy reference timed")
+    p.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
+    p.add_argument("--density", type=float, default=0.2, help="obstacle density of the random maps")
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args(argv)
+    if args.quick:
+        args.maps = args.maps or [16]
+        args.batch = args.batch or [1, 8]
+        args.steps = args.steps or 5
+        args.seconds = args.seconds or 0.5
+        args.numpy_envs = min(args.numpy_envs, 2)
+    args.maps = args.maps or [32, 128]
+    args.batch = args.batch or [1, 64, 1024, 4096]
+    args.steps = args.steps or 40
+    args.seconds = args.seconds or 2.0
+    if args.device is None:
+        args.device = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+    return args
+
+
+def timed_loop(step_fn, max_steps: int, seconds: float, sync) -> tuple[int, float]:
+    """Call ``step_fn(i)`` up to ``max_steps`` times, stopping after ``seconds`` (at least 3 calls)."""
+    sync()
+    t0 = time.perf_counter()
+    n = 0
+    while n < max_steps:
+        step_fn(n)
+        n += 1
+        if n >= 3 and time.perf_counter() - t0 > seconds:
+            break
+    sync()
+    return n, time.perf_counter() - t0
+
+
+def bench_torch(env: CoverageEnv, args, sync) -> dict:
+    B, dev = env.B, env.device
+    g = torch.Generator(device="cpu").manual_seed(args.seed)
+    n_pre = args.steps + 2
+    actions = torch.randint(0, 4, (n_pre, B), generator=g).to(dev)
+    tds = [TensorDict({"action": actions[i]}, batch_size=[B], device=dev) for i in range(n_pre)]
+    env.step(tds[-1])  # warm-up (allocator, first-call paths)
+    env.step(tds[-2])
+    n_pub, t_pub = timed_loop(lambda i: env.step(tds[i]), args.steps, args.seconds, sync)
+    out = env._step(tds[0])
+    n_raw, t_raw = timed_loop(lambda i: env._step(tds[i]), args.steps, args.seconds, sync)
+    td_bytes = sum(v.numel() * v.element_size() for v in out.values(True, True)) / B
+    obs = out["observation"]
+    return dict(
+        step_rate=B * n_pub / t_pub, raw_rate=B * n_raw / t_raw, n_steps=n_pub,
+        obs_bytes=obs.numel() * obs.element_size() / B, td_bytes=td_bytes,
+    )
+
+
+def bench_numpy(env: CoverageEnv, args) -> dict:
+    """One-env-at-a-time rate on copies of the first robots' maps (a Python loop over robots)."""
+    n_envs = min(env.B, args.numpy_envs)
+    refs = [from_env(env, b) for b in range(n_envs)]
+    g = torch.Generator().manual_seed(args.seed + 1)
+    actions = torch.randint(0, 4, (args.steps, n_envs), generator=g).tolist()
+    for ref in refs:
+        ref.step(0)  # warm-up
+
+    def step_all(i):
+        for ref, a in zip(refs, actions[i]):
+            ref.step(a)
+
+    n, t = timed_loop(step_all, args.steps, args.seconds, lambda: None)
+    return dict(rate=n_envs * n / t, n_envs=n_envs, n_steps=n)
+
+
+def main(argv=None) -> None:
+    args = parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    print("# CoverageEnv throughput (robot-steps/s = B x env.step calls / s)")
+    print(format_info(machine_info()))
+    print(f"settings      : maps {args.maps} (RandomMaps, density {args.density}), batch {args.batch}, "
+          f"devices {args.device}, <= {args.steps} steps or {args.seconds:g} s per timed loop, "
+          f"numpy reference on <= {args.numpy_envs} robots, seed {args.seed}")
+    print("env options   : CoverageEnv defaults (obs_crop 11, obs_scales (1, 3, 9), global view, "
+          "sensor_range 1, reward on)\n")
+    rows = []
+    obs_line = {}
+    t_start = time.perf_counter()
+    for dev in args.device:
+        sync = (lambda: torch.cuda.synchronize()) if dev.startswith("cuda") else (lambda: None)
+        for hw in args.maps:
+            for B in args.batch:
+                env = CoverageEnv(RandomMaps(hw, hw, args.density), batch_size=(B,), seed=args.seed, device=dev)
+                t0 = time.perf_counter()
+                env.reset()
+                sync()
+                t_reset = time.perf_counter() - t0
+                res = bench_torch(env, args, sync)
+                # The numpy rate is per robot (independent of B), but it is measured again next to
+                # every torch measurement so that both see the same machine load.
+                npr = bench_numpy(env, args)
+                obs_line[hw] = (res["obs_bytes"], res["td_bytes"])
+                rows.append([
+                    dev, f"{hw}x{hw}", B, f"{res['step_rate']:,.0f}", f"{res['raw_rate']:,.0f}",
+                    f"{npr['rate']:,.0f}", f"{res['step_rate'] / npr['rate']:.2f}",
+                    f"{res['raw_rate'] / npr['rate']:.2f}", res["n_steps"],
+                    f"{npr['n_envs']}x{npr['n_steps']}", f"{t_reset:.2f}",
+                    f"{res['obs_bytes'] * res['step_rate'] / 1e6:,.1f}",
+                ])
+                print(" | ".join(str(c) for c in rows[-1]), flush=True)
+                del env
+    print()
+    print(table(rows, ["device", "map", "B", "steps/s torch", "steps/s _step", "steps/s numpy",
+                       "ratio", "ratio _step", "torch steps", "numpy robots x steps", "reset s",
+                       "obs MB/s"]))
+    print()
+    for hw, (ob, tb) in obs_line.items():
+        print(f"{hw}x{hw}: observation {ob:,.0f} B per robot-step (uint8 [C, L, L]); the whole step "
+              f"TensorDict of _step {tb:,.0f} B per robot-step")
+    print("obs MB/s = observation bytes per robot-step x torch env.step rate (implied write bandwidth)")
+    print("steps/s numpy: one robot at a time (rate independent of B); 'numpy robots x steps' is what "
+          "was timed. ratio = torch / numpy. The numpy reference computes no reward.")
+    print(f"total wall {time.perf_counter() - t_start:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
