@@ -27,6 +27,8 @@ import time
 import common  # noqa: F401  (puts the repository root on sys.path)
 from common import format_info, machine_info, table
 
+import sys
+from pathlib import Path
 import torch
 from tensordict import TensorDict
 
@@ -50,6 +52,7 @@ def parse_args(argv=None):
     p.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
     p.add_argument("--density", type=float, default=0.2, help="obstacle density of the random maps")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=str, default=None, help="also write the report to this file")
     args = p.parse_args(argv)
     if args.quick:
         args.maps = args.maps or [16]
@@ -118,6 +121,26 @@ def bench_numpy(env: CoverageEnv, args) -> dict:
 
 def main(argv=None) -> None:
     args = parse_args(argv)
+    if args.out:
+        import contextlib
+        import io
+
+        buf = io.StringIO()
+
+        class Tee(io.TextIOBase):
+            def write(self, text):
+                buf.write(text)
+                return sys.__stdout__.write(text)
+
+        with contextlib.redirect_stdout(Tee()):
+            run(args)
+        Path(args.out).write_text("\n".join(line for line in buf.getvalue().splitlines()
+                                             if " | " not in line or "device" in line) + "\n")
+        return
+    run(args)
+
+
+def run(args) -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     print("# CoverageEnv throughput (robot-steps/s = B x env.step calls / s)")
