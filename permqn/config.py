@@ -322,23 +322,56 @@ class MemoryConfig:
 
 @dataclass
 class TabularConfig:
-    """Exact tabular PERM-QN (Algorithm 1).
+    """Exact tabular PERM-QN (Algorithm 1), ``permqn.agents.tabular``; every default is ours.
+
+    The training map is fixed for a tabular run (a Q-table indexes cells of one map): a map file,
+    or with ``env.map: random`` one map drawn from the generator with the run seed. The base is
+    ``env.start``, else one seeded cell of the largest free component, fixed for the whole run.
 
     Args:
+        state: the Q-table's state. ``position`` (the paper's: the cell index);
+            ``position_neighbours`` (cell x 4 bits "neighbour visited or known obstacle", the env's
+            encoding); ``position_coverage`` (cell x cells covered so far, ours); and
+            ``position_neighbours_coverage`` (both, ours); ``frontier_neighbours`` (ours,
+            map-independent, computed from ``known_map``: with a target — a cell neither visited
+            nor a known obstacle — next to the robot, 4 bits "neighbour is a target"; else 4 bits
+            "this move starts a shortest known path to the nearest target" and that path's length
+            clipped at 4; both x 4 bits "neighbour is a known obstacle"; 1,280 states). The
+            coverage count is read off the step's ``n_visited`` key.
+        battery_bins: also split the state by battery level into this many equal bins (0 = off,
+            ours; used by the energy study so that the policy can react to the battery).
+        robots: robots stepped together, sharing the one Q-table, replay buffer and memory (an
+            extension for throughput; 1 = Algorithm 1 exactly). Training runs in rounds of one
+            episode per robot.
         alpha: learning rate of Eqs 1 and 14.
-        gamma: discount of Eq 1.
+        gamma: discount of Eqs 1 and 14 (``replay.gamma`` is Eq 12's, for priorities only).
         epsilon_start: initial epsilon of epsilon-greedy.
         epsilon_end: final epsilon.
-        epsilon_decay: multiplicative decay of epsilon per episode.
-        q_init: initial Q value (optimistic values explore).
+        epsilon_decay: multiplicative decay of epsilon per round (per episode with one robot).
+        q_init: initial Q value (optimistic values explore untried actions).
+        recall_match: Algorithm 3 matching, ``first`` (literal) or ``first_viable``
+            (see :func:`permqn.memory.recall_actions`).
+        eval_stuck: in-training greedy evaluations stop after this many steps without a new cell
+            (0 = the number of free cells); the final ``metrics.json`` evaluation never does.
+        distance_shaping: ours, ``frontier_neighbours`` only: add the potential-based shaping term
+            ``c * (d - gamma * d')`` (Ng et al. 1999; potential ``-c * d``, ``d`` = known path length
+            to the nearest target) to the reward the Q-table learns from. It leaves the optimal
+            policy unchanged and rewards each step of a long backtrack at once (0 = off).
     """
 
-    alpha: float = 0.1
-    gamma: float = 0.9
-    epsilon_start: float = 1.0
-    epsilon_end: float = 0.05
-    epsilon_decay: float = 0.99
-    q_init: float = 0.0
+    state: Literal["position", "position_neighbours", "position_coverage",
+                   "position_neighbours_coverage", "frontier_neighbours"] = "frontier_neighbours"
+    battery_bins: int = 0
+    robots: int = 4
+    alpha: float = 0.5
+    gamma: float = 0.95
+    epsilon_start: float = 0.5
+    epsilon_end: float = 0.0
+    epsilon_decay: float = 0.9
+    q_init: float = 2.0
+    recall_match: Literal["first", "first_viable"] = "first"
+    eval_stuck: int = 0
+    distance_shaping: float = 0.0
 
 
 @dataclass
@@ -362,6 +395,13 @@ class DQNConfig:
         frames_per_batch: frames collected per collector batch (all envs together).
         updates_per_batch: gradient updates per collected batch.
         warmup_frames: frames collected before learning starts.
+        eval_random: held-out generated maps of the periodic (and, without ``train.eval_maps``,
+            the final) greedy evaluation: a list of ``[H, W, density, count]``; their seeds are
+            disjoint from the training env's.
+        eval_epsilon: loop breaker of the evaluated greedy policy: while the robot stagnates
+            (``memory.window`` / ``memory.repeat_limit``), a random action with this probability
+            (0 = pure greedy). Part of the policy, stored with the checkpoint and used by eval.py.
+        threads: torch CPU threads (0 = torch's default).
     """
 
     channels: list = field(default_factory=lambda: [32, 64, 64])
@@ -380,6 +420,9 @@ class DQNConfig:
     frames_per_batch: int = 512
     updates_per_batch: int = 4
     warmup_frames: int = 2000
+    eval_random: list = field(default_factory=lambda: [[24, 24, 0.1, 2], [40, 40, 0.2, 2]])
+    eval_epsilon: float = 0.0
+    threads: int = 0
 
 
 @dataclass
@@ -398,7 +441,7 @@ class TrainConfig:
             resume checks; 0 = off).
     """
 
-    episodes: int = 300
+    episodes: int = 40
     total_frames: int = 200000
     eval_every: int = 50
     eval_episodes: int = 3

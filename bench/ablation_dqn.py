@@ -1,0 +1,131 @@
+"""Ablations of the neural agent at one small, equal training budget, 3 seeds, real maps.
+
+    python bench/ablation_dqn.py [--frames 15000] [--seeds 0 1 2] [--jobs 2] [--no-write]
+
+Variants (everything else is configs/dqn.yaml, shrunk to the same small budget for all):
+
+* ``uniform``       -- the shipped default: uniform replay, memory on, the paper's reward terms;
+* ``td``            -- |TD error| priority (torchrl PrioritizedSampler, or its documented fallback);
+* ``perm``          -- the paper's Eq 11 priority (PERMPrioritySampler + Algorithm 2's writer, via
+                       make_perm_replay_buffer);
+* ``memory_off``    -- trajectory memory / recall module switched off;
+* ``plain_reward``  -- +1 per new cell, -0.05 per action (no decay, no energy terms, no revisit
+                       penalty), instead of the paper's terms.
+
+Each run trains in-process (``permqn.agents.dqn.train``) and is evaluated greedily on shipped
+MovingAI maps never seen in training. Rewrites the "ablation" block of the ``## Neural`` section
+of docs/results.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import statistics
+import sys
+import tempfile
+import time
+from multiprocessing import get_context
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+MAPS = ["random-32-32-20.map", "empty-32-32.map"]
+PLAIN = ["reward.coverage_modulation=literal", "reward.decay_factor=1.0", "reward.energy_aware=false",
+         "reward.constant_weights=[1.0, 0.0, 0.05]", "reward.path_k=1000000000.0", "reward.energy_mode=delta",
+         "reward.revisit_penalty=0.0", "reward.bump_penalty=0.05"]
+VARIANTS = {
+    "uniform": ["replay.sampler=uniform"],
+    "td": ["replay.sampler=td"],
+    "perm": ["replay.sampler=perm"],
+    "memory_off": ["memory.enabled=false"],
+    "plain_reward": PLAIN,
+}
+
+
+def budget(frames: int) -> list:
+    """The same small budget for every variant (ours; sized for a shared 2-core CPU)."""
+    return [
+        "env.random_height=[12, 28]", "env.random_width=[12, 28]", "env.batch_size=8",
+        "dqn.frames_per_batch=128", "dqn.updates_per_batch=4", "dqn.warmup_frames=2000",
+        f"dqn.eps_frames={int(frames * 0.6)}", f"train.total_frames={frames}", "train.eval_every=0",
+        "train.checkpoint_every=0", "train.eval_episodes=1", "dqn.eval_random=[]",
+        "train.eval_maps=[" + ", ".join(str(ROOT / "permqn/data/maps" / m) for m in MAPS) + "]",
+        "logging.progress=false", "dqn.threads=1", "replay.capacity=20000",
+    ]
+
+
+def run_one(job: tuple) -> dict:
+    import torch
+
+    torch.set_num_threads(1)
+    from permqn.agents import dqn
+    from permqn.config import load_config
+    from permqn.logging import RunLogger
+
+    variant, seed, frames = job
+    cfg = load_config(ROOT / "configs/dqn.yaml", budget(frames) + VARIANTS[variant] + [f"seed={seed}"])
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        res = dqn.train(cfg, Path(tmp), RunLogger(Path(tmp), "abl", enabled=False))
+    agg = res["aggregate"]
+    return {"variant": variant, "seed": seed, "coverage": agg["coverage"], "steps_ratio": agg["steps_ratio"],
+            "success": agg["success"], "wall_s": time.perf_counter() - t0}
+
+
+def fmt(vals: list) -> str:
+    vals = [v for v in vals if v is not None]
+    if not vals:
+        return "-"
+    sd = statistics.pstdev(vals) if len(vals) > 1 else 0.0
+    return f"{statistics.mean(vals):.3f} ± {sd:.3f}"
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--frames", type=int, default=12000)
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    p.add_argument("--jobs", type=int, default=1, help="runs in parallel (processes)")
+    p.add_argument("--no-write", action="store_true")
+    args = p.parse_args(argv)
+    jobs = [(v, s, args.frames) for v in args.variants for s in args.seeds]
+    t0 = time.perf_counter()
+    if args.jobs > 1:
+        with get_context("spawn").Pool(args.jobs) as pool:
+            rows = pool.map(run_one, jobs, chunksize=1)
+    else:
+        rows = [run_one(j) for j in jobs]
+    wall = time.perf_counter() - t0
+    (ROOT / "bench" / "ablation_dqn.json").write_text(json.dumps(rows, indent=2))
+    lines = [
+        "### Ablations (equal small budget, 3 seeds, real maps)",
+        "",
+        f"`python bench/ablation_dqn.py --frames {args.frames} --jobs {args.jobs}`: each variant trained for "
+        f"{args.frames:,} env frames (8 robots, generated maps 12-28, 4 updates of 128 per 128 frames), seeds "
+        f"{' '.join(map(str, args.seeds))}, then evaluated greedily (1 episode per map, energy budget "
+        f"3 x n_free) on {', '.join(m[:-4] for m in MAPS)} (never seen in training). Mean ± std over seeds of "
+        f"the per-seed mean over maps. Total wall {wall / 60:.1f} min.",
+        "",
+        "| variant | coverage | steps_ratio | success | wall per run (s) |",
+        "| --- | ---: | ---: | ---: | ---: |",
+    ]
+    for v in args.variants:
+        rs = [r for r in rows if r["variant"] == v]
+        lines.append(f"| {v} | {fmt([r['coverage'] for r in rs])} | {fmt([r['steps_ratio'] for r in rs])} | "
+                     f"{fmt([r['success'] for r in rs])} | {statistics.mean(r['wall_s'] for r in rs):.0f} |")
+    lines += ["", "This budget is about 2% of the shipped model's; it ranks the variants early in learning only "
+              "(see docs/neural.md for how to read it)."]
+    text = "\n".join(lines)
+    print(text)
+    if not args.no_write:
+        from train_throughput import write_block
+
+        write_block("ablation", text)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,76 @@
+# Neural PERM-QN: CNN Q-network (torchrl DQNLoss), the paper's priority as a replay Sampler,
+# trajectory memory as a policy module. Every value here is ours (the paper's tables are missing);
+# docs/neural.md gives the reasons. The shipped checkpoints/cnn-default.pt was trained with this
+# file by scripts/train_default_model.sh.
+name: dqn
+seed: 0
+device: cpu
+mode: dqn
+env:
+  map: random
+  random_height: [16, 48]      # mixed sizes ...
+  random_width: [16, 48]
+  obstacle_density: [0.0, 0.3] # ... and densities
+  batch_size: 16               # robots stepped together by the collector
+  budget_factor: 3.0           # energy budget 3 x n_free, as eval.py
+  obs_crop: 11
+  obs_scales: [1, 3, 9]
+  obs_global: true
+reward:
+  # The paper's terms (Eqs 2-10) with penalties, in the forms that learn: literal Eq 2 (pure decay)
+  # with a slow decay (0.999**s is ~0 after a few thousand steps on big maps), Eq 4 paid as its
+  # change (the literal per-step Eq 4 is a bonus for staying alive), energy-aware weights (Eqs 8-10).
+  coverage_modulation: literal
+  decay_factor: 0.9998
+  period: 50.0
+  path_length_mode: step
+  path_sign: -1.0
+  energy_mode: delta
+  energy_aware: true
+  revisit_penalty: 0.1
+  bump_penalty: 0.3
+replay:
+  # uniform for the shipped model: with the paper's Eq 11 priority (sampler: perm) transitions with a
+  # negative multi-step return sit at the epsilon floor (almost never replayed, and dropped by
+  # Algorithm 2's full-buffer rule), so revisits and loops are hardly learned; see docs/neural.md
+  # and the ablation in docs/results.md.
+  sampler: uniform
+  capacity: 50000
+  n_step: 5
+  gamma: 0.9
+  time_decay: 0.9998           # Eq 11; 0.999**s would starve late-episode transitions on big maps
+  epsilon: 0.01
+  batch_size: 128
+memory:
+  enabled: true
+  capacity: 20
+  window: 10
+  repeat_limit: 3
+dqn:
+  channels: [32, 64, 64]
+  hidden: 256
+  lr: 0.0005
+  gamma: 0.98
+  double_dqn: true
+  loss: smooth_l1
+  target_update: soft
+  tau: 0.005
+  grad_clip: 10.0
+  eps_start: 1.0
+  eps_end: 0.05
+  eps_frames: 300000
+  frames_per_batch: 256
+  updates_per_batch: 4
+  warmup_frames: 5000
+  eval_random: [[24, 24, 0.1, 2], [32, 32, 0.2, 2]]
+  eval_epsilon: 0.2
+  threads: 1
+train:
+  total_frames: 500000
+  eval_every: 100000
+  eval_episodes: 2
+  checkpoint_every: 100000
+logging:
+  tensorboard: true
+  image_every: 2
+  progress: true

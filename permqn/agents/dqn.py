@@ -1,0 +1,792 @@
+"""Neural PERM-QN: a map-size independent CNN Q-network trained with torchrl (SPEC section 5).
+
+Pieces, all torchrl / tensordict components:
+
+* :class:`QNetwork` -- a small CNN over the env's ``"observation"`` (uint8 ``[C, L, L]``: robot-centred
+  crops at several scales plus a pooled global view, see :mod:`permqn.envs` and ``docs/neural.md``).
+  The input size depends on the view settings only, never on the map, so one network runs on 16x16
+  and on 256x256 maps.
+* :func:`build_learner` -- the network inside a :class:`~torchrl.modules.QValueActor`,
+  :class:`~torchrl.objectives.DQNLoss` (double DQN optional), a target network
+  (:class:`~torchrl.objectives.SoftUpdate` or :class:`~torchrl.objectives.HardUpdate`), Adam and
+  gradient clipping; :func:`learner_update` is one gradient step.
+* :func:`make_replay_buffer` -- ``replay.sampler``: ``perm`` (the paper's Eq 11 priority through
+  :func:`permqn.replay.make_perm_replay_buffer`), ``td`` (torchrl's ``PrioritizedSampler`` on |TD error|)
+  or ``uniform``; :func:`transition_priorities` computes Eq 11 for a collected batch.
+* :class:`StagnationEpsilon` -- an optional loop breaker of the greedy policy (random action with
+  probability ``dqn.eval_epsilon`` while the robot stagnates).
+* :func:`train` -- the training loop (a torchrl ``Collector`` over the batched env, epsilon-greedy,
+  the trajectory memory of :mod:`permqn.memory` as a policy module, periodic greedy evaluation,
+  TensorBoard, checkpoints, resume) and :func:`policy_from_checkpoint` for ``eval.py``.
+
+Every default value is ours (the paper's parameter tables are not in the text we implement).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import tempfile
+import time
+import warnings
+from pathlib import Path
+from typing import Any, Callable, Optional
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
+from torch import nn
+
+from permqn.config import Config, from_dict, to_dict
+from permqn.errors import InputError
+
+#: Keys a stored transition keeps (what DQNLoss needs, plus the replay priority).
+TRANSITION_KEYS = (
+    "observation", "action", ("next", "observation"), ("next", "reward"),
+    ("next", "done"), ("next", "terminated"),
+)
+#: Base priority of the ``td`` sampler's fallback (see :func:`make_replay_buffer`); ours.
+TD_FALLBACK_BASE = 0.1
+#: Reward parts summed per episode for logging.
+REWARD_PARTS = ("reward", "r_coverage", "r_energy", "r_path", "r_penalty", "r_terminal")
+
+
+# ----------------------------------------------------------------------------------------------
+# The network
+# ----------------------------------------------------------------------------------------------
+
+
+class QNetwork(nn.Module):
+    """CNN Q-network: uint8 observation ``[*, C, L, L]`` -> Q-values ``[*, n_actions]``.
+
+    The first conv keeps the ``L x L`` resolution (3x3, padding 1); every later conv halves it
+    (3x3, stride 2, padding 1); an MLP with one hidden layer maps the flattened features to the
+    four action values. The input size depends only on ``C`` and ``L`` (the env's view settings),
+    so the network is independent of the map size. Observations are scaled from 0-255 to 0-1.
+
+    Args:
+        in_channels: observation channels ``C``.
+        crop: view side ``L``.
+        channels: output channels of each conv layer (ours: ``[32, 64, 64]``).
+        hidden: hidden width of the MLP head (ours: 256).
+        n_actions: number of actions (4: up, down, left, right).
+    """
+
+    def __init__(self, in_channels: int, crop: int, channels=(32, 64, 64), hidden: int = 256, n_actions: int = 4):
+        super().__init__()
+        if not channels:
+            raise ValueError("QNetwork needs at least one conv layer")
+        layers: list[nn.Module] = []
+        c_in, side = int(in_channels), int(crop)
+        for i, c_out in enumerate(channels):
+            stride = 1 if i == 0 else 2
+            layers += [nn.Conv2d(c_in, int(c_out), 3, stride=stride, padding=1), nn.ReLU()]
+            c_in = int(c_out)
+            side = (side + 2 - 3) // stride + 1
+        self.features = nn.Sequential(*layers)
+        self.head = nn.Sequential(
+            nn.Flatten(), nn.Linear(c_in * side * side, int(hidden)), nn.ReLU(), nn.Linear(int(hidden), n_actions)
+        )
+        self.in_channels, self.crop = int(in_channels), int(crop)
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        lead = observation.shape[:-3]
+        x = observation.reshape(-1, *observation.shape[-3:]).float() / 255.0
+        return self.head(self.features(x)).reshape(*lead, -1)
+
+
+def env_obs_kwargs(cfg: Config) -> dict:
+    """The observation settings a checkpoint stores, so evaluation builds a matching env."""
+    return {"obs_crop": int(cfg.env.obs_crop), "obs_scales": [int(s) for s in cfg.env.obs_scales],
+            "obs_global": bool(cfg.env.obs_global)}
+
+
+def make_qnet(cfg: Config, n_channels: int) -> QNetwork:
+    """The :class:`QNetwork` of a config for an observation with ``n_channels`` channels."""
+    return QNetwork(n_channels, cfg.env.obs_crop, cfg.dqn.channels, cfg.dqn.hidden)
+
+
+def make_actor(qnet: QNetwork, env) -> TensorDictModuleBase:
+    """``qnet`` in a :class:`~torchrl.modules.QValueActor` (writes ``action_value`` and ``action``)."""
+    from torchrl.modules import QValueActor
+
+    return QValueActor(qnet, in_keys=["observation"], spec=env.full_action_spec_unbatched)
+
+
+# ----------------------------------------------------------------------------------------------
+# Learner
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class Learner:
+    """What one DQN gradient step needs (built by :func:`build_learner`)."""
+
+    qnet: QNetwork
+    actor: TensorDictModuleBase
+    loss: Any
+    optimizer: torch.optim.Optimizer
+    updater: Any
+    grad_clip: float
+
+
+def build_learner(cfg: Config, env, device: torch.device | str = "cpu") -> Learner:
+    """Q-network, QValueActor, DQNLoss (target network, ``dqn.double_dqn``), target updater, Adam.
+
+    Args:
+        cfg: the run config (``dqn`` group; ``replay.importance_weights`` only matters through the
+            sampled ``priority_weight`` key, which DQNLoss uses when present).
+        env: a :class:`~permqn.envs.CoverageEnv` (for the observation size and the action spec).
+        device: where the networks live.
+    """
+    from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate
+
+    d = cfg.dqn
+    qnet = make_qnet(cfg, env.n_channels).to(device)
+    actor = make_actor(qnet, env).to(device)
+    loss = DQNLoss(actor, loss_function=d.loss, delay_value=True, double_dqn=d.double_dqn)
+    loss.make_value_estimator(gamma=d.gamma)
+    if d.target_update == "soft":
+        updater = SoftUpdate(loss, tau=d.tau)
+    else:
+        updater = HardUpdate(loss, value_network_update_interval=d.target_update_interval)
+    optimizer = torch.optim.Adam(loss.parameters(), lr=d.lr)
+    return Learner(qnet, actor, loss, optimizer, updater, float(d.grad_clip))
+
+
+def learner_update(learner: Learner, batch: TensorDictBase) -> dict:
+    """One gradient step on ``batch`` (DQNLoss, clipped gradient norm, Adam, target update).
+
+    ``batch`` gets ``td_error`` written (by DQNLoss), for priority updates.
+
+    Returns:
+        ``{"loss": float, "grad_norm": float}`` (the loss before the step).
+    """
+    out = learner.loss(batch)
+    loss = out["loss"]
+    learner.optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    params = [p for g in learner.optimizer.param_groups for p in g["params"]]
+    norm = torch.nn.utils.clip_grad_norm_(params, learner.grad_clip)
+    learner.optimizer.step()
+    learner.updater.step()
+    return {"loss": float(loss.detach()), "grad_norm": float(norm)}
+
+
+# ----------------------------------------------------------------------------------------------
+# Replay
+# ----------------------------------------------------------------------------------------------
+
+
+def transition_priorities(data: TensorDictBase, replay_cfg) -> torch.Tensor:
+    """The paper's priority (Eqs 11-12) of every transition of a collected ``[B, T]`` batch.
+
+    ``explored`` = cells covered and ``path_length`` = path so far after the transition,
+    ``R_multi`` = :func:`permqn.replay.window_returns` over the next ``replay.n_step`` rewards, cut at
+    the episode's end; the last ``n_step - 1`` steps of a batch that did not end get shortened
+    windows (the next batch is not waited for: a small, documented bias). Negative priorities are
+    clipped to ``replay.epsilon`` by the sampler.
+
+    Returns:
+        float ``[B, T]``.
+    """
+    from permqn.replay import perm_priority, window_returns
+
+    nxt = data["next"]
+    shape = data.shape
+    rewards = nxt["reward"].reshape(shape).float()
+    done = nxt["done"].reshape(shape)
+    r_multi = window_returns(rewards, done, replay_cfg.gamma, replay_cfg.n_step)
+    return perm_priority(
+        nxt["n_visited"].reshape(shape).float(), nxt["path_length"].reshape(shape).float(), r_multi,
+        nxt["step_count"].reshape(shape).float(), replay_cfg.time_decay, replay_cfg.epsilon,
+    ).float()
+
+
+def make_replay_buffer(replay_cfg, seed: int = 0):
+    """The replay buffer of ``replay.sampler``.
+
+    * ``perm``: :func:`permqn.replay.make_perm_replay_buffer` (Eq 11 priority stored under
+      ``"priority"``, Eq 13 sampling, Algorithm 2's full-buffer rule; ``replay.td_error_mix`` and
+      ``replay.importance_weights`` as documented there).
+    * ``td``: torchrl's ``PrioritizedSampler`` (alpha 0.6, beta 0.4, |TD error| priorities). It needs
+      torchrl's C++ segment trees; where they are not available (as in our build) the fallback is
+      :class:`permqn.replay.PERMPrioritySampler` with a constant stored priority
+      :data:`TD_FALLBACK_BASE` and ``td_error_mix = 1``, i.e. sampling proportional to
+      ``0.1 + |TD error|`` (alpha 1), with a ring-buffer writer.
+    * ``uniform``: ring buffer, uniform sampling.
+
+    Returns:
+        ``(buffer, kind)`` where ``kind`` is ``"perm"``, ``"td"``, ``"td_fallback"`` or ``"uniform"``.
+    """
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+    gen = torch.Generator().manual_seed(int(seed))
+    cap, bs = int(replay_cfg.capacity), int(replay_cfg.batch_size)
+    if replay_cfg.sampler == "perm":
+        from permqn.replay import make_perm_replay_buffer
+
+        rb = make_perm_replay_buffer(
+            cap, bs, generator=gen, epsilon=replay_cfg.epsilon, td_error_mix=replay_cfg.td_error_mix,
+            importance_weights=replay_cfg.importance_weights,
+        )
+        return rb, "perm"
+    if replay_cfg.sampler == "td":
+        try:
+            from torchrl.data import PrioritizedSampler
+
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                sampler = PrioritizedSampler(cap, alpha=0.6, beta=0.4)
+            rb = TensorDictReplayBuffer(storage=LazyTensorStorage(cap), sampler=sampler, batch_size=bs,
+                                        priority_key="td_error", generator=gen)
+            return rb, "td"
+        except RuntimeError:
+            from permqn.replay import PERMPrioritySampler
+
+            sampler = PERMPrioritySampler(cap, epsilon=1e-6, td_error_mix=1.0,
+                                          importance_weights=replay_cfg.importance_weights)
+            rb = TensorDictReplayBuffer(storage=LazyTensorStorage(cap), sampler=sampler, batch_size=bs,
+                                        priority_key="td_error", generator=gen)
+            return rb, "td_fallback"
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(cap), batch_size=bs, generator=gen)
+    return rb, "uniform"
+
+
+def _transitions(data: TensorDictBase, replay_cfg, kind: str) -> TensorDictBase:
+    """The ``[B * T]`` transitions to store (only the keys the loss needs, plus priority)."""
+    flat = data.select(*TRANSITION_KEYS)
+    if kind == "perm":
+        flat.set("priority", transition_priorities(data, replay_cfg))
+    elif kind == "td_fallback":
+        flat.set("priority", torch.full(data.shape, TD_FALLBACK_BASE))
+    return flat.reshape(-1)
+
+
+# ----------------------------------------------------------------------------------------------
+# Policy modules
+# ----------------------------------------------------------------------------------------------
+
+
+class _InitFlag(TensorDictModuleBase):
+    """Writes ``is_init`` (``step_count == 0``: the first step of an episode) for the memory module."""
+
+    def __init__(self):
+        super().__init__()
+        self.in_keys, self.out_keys = ["step_count"], ["is_init"]
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        td.set("is_init", td.get("step_count").reshape(td.batch_size) == 0)
+        return td
+
+
+class StagnationEpsilon(TensorDictModuleBase):
+    """Loop breaker: while the robot stagnates, replace the action by a random one with prob ``eps``.
+
+    A deterministic greedy policy can cycle between a few cells (the observation barely changes).
+    This module runs whatever the exploration type (it is part of the evaluated policy, and it is
+    documented as such), uses :class:`permqn.memory.StagnationDetector` (no new cell for ``window``
+    steps, or a transition repeated more than ``repeat_limit`` times in the window) and a private
+    seeded generator, so evaluations stay reproducible. ``eps = 0`` makes it a pass-through.
+
+    Args:
+        batch: number of envs.
+        eps: random-action probability while stagnating.
+        window: stagnation window (``memory.window``).
+        repeat_limit: allowed repeats of one transition (``memory.repeat_limit``).
+        seed: seed of the generator.
+    """
+
+    def __init__(self, batch: int, eps: float, window: int = 10, repeat_limit: int = 3, seed: int = 0):
+        super().__init__()
+        from permqn.memory import StagnationDetector
+
+        self.eps = float(eps)
+        self.detector = StagnationDetector(batch, window, repeat_limit)
+        self.prev_key = torch.full((batch,), -1, dtype=torch.long)
+        self.gen = torch.Generator().manual_seed(int(seed))
+        self.in_keys, self.out_keys = ["action", "state", "new_cell", "step_count"], ["action"]
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        if self.eps <= 0:
+            return td
+        action = td.get("action")
+        b = self.prev_key.numel()
+        flat = action.reshape(-1).long().cpu()
+        init = (td.get("step_count").reshape(-1) == 0).cpu()
+        self.detector.reset(init)
+        prev = torch.where(init, torch.full_like(self.prev_key, -1), self.prev_key)
+        new_cell = td.get("new_cell").reshape(-1).bool().cpu() | init
+        stag = self.detector.update(new_cell, prev)
+        rand = torch.rand(b, generator=self.gen) < self.eps
+        rnd_action = torch.randint(0, 4, (b,), generator=self.gen)
+        final = torch.where(stag & rand, rnd_action, flat)
+        self.prev_key = td.get("state").reshape(-1).long().cpu() * 4 + final
+        td.set("action", final.to(action.device, action.dtype).reshape(action.shape))
+        return td
+
+
+def _signature_fn(channel_names: list) -> Callable[[TensorDictBase], torch.Tensor]:
+    """Eq 15 query vector of the memory: the visited fraction of the global (else coarsest) view.
+
+    A fixed-size, map-size independent picture of where the episode has been, read off the
+    observation (no ``known_map`` needed).
+    """
+    name = "global/visited" if "global/visited" in channel_names else [n for n in channel_names if n.endswith("/visited")][-1]
+    idx = channel_names.index(name)
+
+    def fn(td: TensorDictBase) -> torch.Tensor:
+        obs = td.get("observation")
+        return obs[..., idx, :, :].float().flatten(-2) / 255.0
+
+    return fn
+
+
+def make_memory_module(cfg: Config, batch: int, channel_names: list, memory=None):
+    """:class:`permqn.memory.MemoryRecallModule` for ``batch`` envs (``memory.enabled`` switches it)."""
+    from permqn.memory import MemoryRecallModule, StagnationDetector, TrajectoryMemory
+
+    m = cfg.memory
+    if memory is None:
+        memory = TrajectoryMemory(m.capacity, m.mu, m.retrieve_k)
+    detector = StagnationDetector(batch, m.window, m.repeat_limit)
+    return MemoryRecallModule(memory, detector, enabled=m.enabled, signature_fn=_signature_fn(channel_names))
+
+
+class _TrajectoryRecorder:
+    """Collects each env's (state, position, action) across collector batches; finished episodes go
+    to the trajectory memory (Eq 16 stats: success = coverage >= 0.99, efficiency = coverage per
+    energy fraction used, path length)."""
+
+    def __init__(self, batch: int, memory, signature_fn):
+        self.parts: list[list] = [[] for _ in range(batch)]
+        self.memory, self.signature_fn = memory, signature_fn
+
+    def feed(self, data: TensorDictBase) -> None:
+        done = data["next", "done"].reshape(data.shape)
+        for b in range(data.shape[0]):
+            seg = data[b]
+            ends = done[b].nonzero().reshape(-1).tolist()
+            start = 0
+            for t in ends:
+                self.parts[b].append(seg[start: t + 1].select("state", "position", "action"))
+                self._finish(b, seg[t])
+                start = t + 1
+            if start < seg.shape[0]:
+                self.parts[b].append(seg[start:].select("state", "position", "action"))
+
+    def _finish(self, b: int, last: TensorDictBase) -> None:
+        parts, self.parts[b] = self.parts[b], []
+        traj = torch.cat(parts) if len(parts) > 1 else parts[0]
+        nxt = last["next"]
+        states = torch.cat([traj["state"].reshape(-1), nxt["state"].reshape(1)])
+        positions = torch.cat([traj["position"].reshape(-1, 2), nxt["position"].reshape(1, 2)])
+        actions = torch.cat([traj["action"].reshape(-1), torch.full((1,), -1, dtype=torch.long)])
+        cov = float(nxt["coverage"].reshape(-1)[0])
+        used = max(float(nxt["energy_used"].reshape(-1)[0]), 1e-6)
+        self.memory.add(states.cpu(), positions.cpu(), actions.cpu(), float(cov >= 0.99), cov / used,
+                        float(nxt["path_length"].reshape(-1)[0]), self.signature_fn(nxt).reshape(-1).cpu())
+
+
+# ----------------------------------------------------------------------------------------------
+# Evaluation and checkpoints
+# ----------------------------------------------------------------------------------------------
+
+
+def _greedy_policy(cfg: Config, qnet: QNetwork, env, memory=None, seed: int = 0):
+    """The evaluated policy: greedy Q, then the memory module (if enabled), then the loop breaker."""
+    modules = [make_actor(qnet, env)]
+    if cfg.memory.enabled and memory is not None:
+        modules += [_InitFlag(), make_memory_module(cfg, env.B, env.channel_names, memory)]
+    if cfg.dqn.eval_epsilon > 0:
+        modules.append(StagnationEpsilon(env.B, cfg.dqn.eval_epsilon, cfg.memory.window,
+                                         cfg.memory.repeat_limit, seed=seed))
+    return TensorDictSequential(*modules) if len(modules) > 1 else modules[0]
+
+
+def _checkpoint_config(ckpt: dict, path: Path) -> Config:
+    try:
+        return from_dict(Config, ckpt["config"], str(path))
+    except (KeyError, TypeError):
+        raise InputError(path, "dqn checkpoint has no readable 'config'") from None
+
+
+def policy_from_checkpoint(ckpt: dict, path: Path) -> tuple[dict, Callable]:
+    """``(env_kwargs, make_policy)`` for a ``kind: dqn`` checkpoint (used by ``eval.py``).
+
+    ``env_kwargs`` are the observation settings the network was trained with (``obs_crop``,
+    ``obs_scales``, ``obs_global``); ``make_policy(env)`` builds the greedy policy for any env built
+    with them, on any map size (the Q-network input does not depend on the map).
+    """
+    path = Path(path)
+    cfg = _checkpoint_config(ckpt, path)
+    env_kwargs = ckpt.get("env_kwargs")
+    if not isinstance(env_kwargs, dict) or "qnet" not in ckpt:
+        raise InputError(path, "dqn checkpoint lacks 'env_kwargs' or 'qnet'")
+    env_kwargs = {"obs_crop": int(env_kwargs["obs_crop"]), "obs_scales": tuple(env_kwargs["obs_scales"]),
+                  "obs_global": bool(env_kwargs["obs_global"])}
+    memory_state = ckpt.get("memory")
+
+    def make_policy(env):
+        if list(env.channel_names) != list(ckpt.get("channel_names", env.channel_names)):
+            raise InputError(path, "the env's observation channels differ from the checkpoint's")
+        qnet = make_qnet(cfg, env.n_channels).to(env.device)
+        try:
+            qnet.load_state_dict(ckpt["qnet"])
+        except RuntimeError as err:
+            raise InputError(path, f"weights do not fit the network ({str(err).splitlines()[0][:100]})") from None
+        qnet.eval()
+        memory = None
+        if cfg.memory.enabled and memory_state:
+            from permqn.memory import TrajectoryMemory
+
+            memory = TrajectoryMemory(cfg.memory.capacity, cfg.memory.mu, cfg.memory.retrieve_k)
+            memory.load_state_dict(memory_state)
+        return _greedy_policy(cfg, qnet, env, memory, seed=int(ckpt.get("seed", 0)))
+
+    return env_kwargs, make_policy
+
+
+def _save_atomic(obj: Any, path: Path) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+    os.close(fd)
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def export_checkpoint(src: str | Path, dst: str | Path) -> dict:
+    """Copy a training checkpoint without its training-only state (optimizer, loss/target
+    parameters): what ``checkpoints/cnn-default.pt`` ships. Returns the exported dict."""
+    ckpt = torch.load(Path(src), map_location="cpu", weights_only=True)
+    slim = {k: v for k, v in ckpt.items() if k not in ("optimizer", "loss")}
+    Path(dst).parent.mkdir(parents=True, exist_ok=True)
+    _save_atomic(slim, Path(dst))
+    return slim
+
+
+def _eval_sources(cfg: Config) -> tuple[list, list]:
+    """(map files, [H, W, density, count] lists) of the periodic greedy evaluation."""
+    return list(cfg.train.eval_maps), [list(x) for x in cfg.dqn.eval_random]
+
+
+def evaluate(cfg: Config, qnet: QNetwork, memory, seed: int, plot: bool = False):
+    """Greedy evaluation on the held-out generated maps (``dqn.eval_random``) and ``train.eval_maps``.
+
+    Held-out: generated with seeds ``seed + 10_000 + i``, never used by the training env (which
+    draws its maps from its own generator seeded with ``cfg.seed``).
+
+    Returns:
+        ``(result, figures)`` shaped like :func:`permqn.evaluation.evaluate_maps`'s.
+    """
+    from permqn.evaluation import evaluate_maps
+    from permqn.metrics import METRICS, aggregate
+
+    kwargs = env_obs_kwargs(cfg)
+    kwargs["obs_scales"] = tuple(kwargs["obs_scales"])
+    make = lambda env: _greedy_policy(cfg, qnet, env, memory, seed=seed)  # noqa: E731
+    was_training = qnet.training
+    qnet.eval()
+    per_map, figures = [], {}
+    files, randoms = _eval_sources(cfg)
+    common = dict(episodes=cfg.train.eval_episodes, budget_factor=cfg.env.budget_factor,
+                  return_to_base=cfg.env.return_to_base, reward=cfg.reward, device=cfg.device,
+                  env_kwargs=kwargs)
+    plot_dir = Path(".") if plot else None
+    if files:
+        res, figs = evaluate_maps(make, files, seed=seed, plot_dir=plot_dir, **common)
+        per_map += res["per_map"]
+        figures.update(figs)
+    for i, (h, w, density, count) in enumerate(randoms):
+        res, figs = evaluate_maps(make, [], seed=seed + 10_000 + i, random_maps=(int(h), int(w), float(density), int(count)),
+                                  plot_dir=plot_dir if not figures else None, **common)
+        per_map += res["per_map"]
+        figures.update(figs)
+    qnet.train(was_training)
+    overall = aggregate(per_map)
+    return {"per_map": per_map, "aggregate": {k: overall.get(k) for k in METRICS}}, figures
+
+
+def _figure_rgb(fig) -> np.ndarray:
+    fig.canvas.draw()
+    img = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    return img
+
+
+# ----------------------------------------------------------------------------------------------
+# Training
+# ----------------------------------------------------------------------------------------------
+
+
+def _epsilon_at(cfg: Config, frames: int) -> float:
+    d = cfg.dqn
+    frac = min(1.0, frames / max(1, d.eps_frames))
+    return d.eps_start + (d.eps_end - d.eps_start) * frac
+
+
+def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
+    """Train the CNN Q-network (``mode: dqn``); writes ``checkpoint.pt`` and ``metrics.json``.
+
+    Loop: a torchrl ``Collector`` steps the batched env (``env.batch_size`` robots, maps from
+    ``env.map``: ``random`` = :class:`permqn.maps.RandomMaps` of mixed sizes and densities) with the
+    policy QValueActor -> EGreedyModule -> MemoryRecallModule; each batch of
+    ``dqn.frames_per_batch`` frames is written to the replay buffer (with its Eq 11 priority for the
+    ``perm`` sampler), finished episodes go to the trajectory memory, and after
+    ``dqn.warmup_frames`` frames ``dqn.updates_per_batch`` gradient steps follow each batch.
+    Every ``train.eval_every`` frames a greedy evaluation runs (:func:`evaluate`), every
+    ``train.checkpoint_every`` frames ``checkpoint.pt`` is written. ``resume`` restores the
+    networks, optimizer, counters and memory from ``run_dir/checkpoint.pt``; the replay buffer is
+    not checkpointed (it would be hundreds of MB) and refills during a new warm-up.
+
+    Args:
+        cfg: the run config (``mode: dqn``).
+        run_dir: the run directory.
+        logger: a :class:`permqn.logging.RunLogger`.
+        resume: continue from ``run_dir/checkpoint.pt``.
+
+    Returns:
+        The final evaluation (``metrics.json``'s content).
+    """
+    from torchrl.collectors import Collector
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+    from torchrl.modules import EGreedyModule
+
+    from permqn.envs import make_env
+
+    run_dir = Path(run_dir)
+    if cfg.dqn.threads > 0:
+        torch.set_num_threads(cfg.dqn.threads)
+    device = torch.device(cfg.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise InputError("device", "CUDA was asked for but is not available")
+    torch.manual_seed(cfg.seed)
+    if cfg.env.batch_size < 1:
+        raise InputError("env.batch_size", "dqn training needs a batched env (env.batch_size >= 1)")
+
+    ckpt = None
+    frames = updates = episodes = evals = 0
+    if resume:
+        from permqn.agents import read_checkpoint
+
+        ckpt = read_checkpoint(run_dir / "checkpoint.pt")
+        if ckpt["kind"] != "dqn" or "optimizer" not in ckpt:
+            raise InputError(run_dir / "checkpoint.pt", "not a resumable dqn training checkpoint")
+        frames, updates = int(ckpt["frames"]), int(ckpt["updates"])
+        episodes, evals = int(ckpt["episodes"]), int(ckpt.get("evals", 0))
+        torch.manual_seed(cfg.seed + frames)
+
+    env = make_env(cfg.env, cfg.reward, seed=cfg.seed + frames, device=device)
+    learner = build_learner(cfg, env, device)
+    memory_module = make_memory_module(cfg, env.B, env.channel_names)
+    memory = memory_module.memory
+    if ckpt is not None:
+        learner.qnet.load_state_dict(ckpt["qnet"])
+        learner.loss.load_state_dict(ckpt["loss"])
+        learner.optimizer.load_state_dict(ckpt["optimizer"])
+        if ckpt.get("memory"):
+            memory.load_state_dict(ckpt["memory"])
+    greedy = make_actor(learner.qnet, env)
+    egreedy = EGreedyModule(env.full_action_spec_unbatched["action"], eps_init=cfg.dqn.eps_start,
+                            eps_end=cfg.dqn.eps_end, annealing_num_steps=max(1, cfg.dqn.eps_frames))
+    egreedy = egreedy.to(device)
+    egreedy.eps.fill_(_epsilon_at(cfg, frames))
+    modules = [greedy, egreedy]
+    if cfg.memory.enabled:
+        modules += [_InitFlag(), memory_module]
+    policy = TensorDictSequential(*modules)
+
+    rb, rb_kind = make_replay_buffer(cfg.replay, seed=cfg.seed + frames)
+    recorder = _TrajectoryRecorder(env.B, memory, _signature_fn(env.channel_names)) if cfg.memory.enabled else None
+
+    total = cfg.train.total_frames
+    stop = min(total, cfg.train.stop_at) if cfg.train.stop_at > 0 else total
+    fpb = cfg.dqn.frames_per_batch
+    if fpb % env.B:
+        raise InputError("dqn.frames_per_batch", f"must be a multiple of env.batch_size ({env.B}), got {fpb}")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FutureWarning)
+        collector = Collector(env, policy, frames_per_batch=fpb, total_frames=-1, device=device,
+                              auto_register_policy_transforms=False)
+
+    bar = None
+    if cfg.logging.progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=stop, initial=min(frames, stop), unit="frames", dynamic_ncols=True, mininterval=2.0)
+    acc = {k: torch.zeros(env.B) for k in REWARD_PARTS}
+    t_start, frames_start = time.perf_counter(), frames
+    next_eval = (frames // cfg.train.eval_every + 1) * cfg.train.eval_every if cfg.train.eval_every > 0 else math.inf
+    ce = cfg.train.checkpoint_every
+    next_ckpt = (frames // ce + 1) * ce if ce > 0 else math.inf
+    loss_hist: list = []
+    t_collect = t_update = 0.0
+
+    def save(final: bool = False) -> None:
+        state = {
+            "kind": "dqn", "version": 1, "config": to_dict(cfg), "seed": int(cfg.seed),
+            "env_kwargs": env_obs_kwargs(cfg), "channel_names": list(env.channel_names),
+            "in_channels": int(env.n_channels), "qnet": {k: v.cpu() for k, v in learner.qnet.state_dict().items()},
+            "loss": {k: v.cpu() for k, v in learner.loss.state_dict().items()},
+            "optimizer": learner.optimizer.state_dict(),
+            "frames": int(frames), "updates": int(updates), "episodes": int(episodes), "evals": int(evals),
+            "memory": memory.state_dict() if cfg.memory.enabled and len(memory) else {},
+            "replay_sampler": rb_kind, "final": bool(final),
+        }
+        _save_atomic(state, run_dir / "checkpoint.pt")
+
+    it = iter(collector)
+    tc = time.perf_counter()
+    while frames < stop:
+        data = next(it)
+        n = data.numel()
+        frames += n
+        egreedy.step(n)
+        # ---- bookkeeping of finished episodes ----------------------------------------------
+        nxt = data["next"]
+        done = nxt["done"].reshape(data.shape)
+        ep_rows = []
+        for t in range(data.shape[1]):
+            for k in REWARD_PARTS:
+                acc[k] += nxt[k][:, t].reshape(-1).cpu()
+            d = done[:, t].cpu()
+            if d.any():
+                for b in d.nonzero().reshape(-1).tolist():
+                    last = nxt[b, t]
+                    n_free = float(last["n_free"].reshape(-1)[0])
+                    row = {"coverage": float(last["coverage"].reshape(-1)[0]),
+                           "steps_ratio": float(last["step_count"].reshape(-1)[0]) / max(n_free - 1, 1.0),
+                           "steps": float(last["step_count"].reshape(-1)[0]),
+                           "n_free": n_free}
+                    row.update({("episode_reward" if k == "reward" else k): float(acc[k][b]) for k in REWARD_PARTS})
+                    ep_rows.append(row)
+                    for k in REWARD_PARTS:
+                        acc[k][b] = 0.0
+        if recorder is not None:
+            recorder.feed(data)
+        rb.extend(_transitions(data.cpu(), cfg.replay, rb_kind))
+        t_collect += time.perf_counter() - tc
+        # ---- learning -------------------------------------------------------------------------
+        tu = time.perf_counter()
+        if frames >= cfg.dqn.warmup_frames and len(rb) >= cfg.replay.batch_size:
+            for _ in range(cfg.dqn.updates_per_batch):
+                batch = rb.sample().to(device)
+                out = learner_update(learner, batch)
+                loss_hist.append(out["loss"])
+                updates += 1
+                if rb_kind == "td":
+                    rb.update_tensordict_priority(batch)
+                elif rb_kind == "td_fallback" or (rb_kind == "perm" and cfg.replay.td_error_mix > 0):
+                    rb.update_priority(batch["index"], batch["td_error"].detach().reshape(-1).cpu())
+            collector.update_policy_weights_()
+        t_update += time.perf_counter() - tu
+        # ---- logging ----------------------------------------------------------------------------
+        for row in ep_rows:
+            episodes += 1
+            logger.scalars({f"train/{k}": v for k, v in row.items()}, frames)
+        wall = time.perf_counter() - t_start
+        logger.scalars({
+            "train/loss": float(np.mean(loss_hist)) if loss_hist else None,
+            "train/epsilon": float(egreedy.eps), "train/buffer_size": len(rb),
+            "train/recalls": memory.recalls, "train/memory_size": len(memory), "train/episodes": episodes,
+            "train/updates": updates, "train/recall_rate": float(data["recalled"].float().mean()) if "recalled" in data.keys() else None,
+            "time/env_steps_per_s": (frames - frames_start) / max(wall, 1e-9),
+            "time/collect_s": t_collect, "time/update_s": t_update,
+        }, frames)
+        loss_hist = []
+        if bar is not None:
+            bar.update(min(n, max(0, stop - bar.n)))
+            bar.set_postfix(eps=f"{float(egreedy.eps):.2f}", eps_done=episodes, refresh=False)
+        if frames >= next_eval:
+            next_eval += cfg.train.eval_every
+            evals += 1
+            want_img = cfg.logging.image_every > 0 and evals % cfg.logging.image_every == 1 % cfg.logging.image_every
+            res, figs = evaluate(cfg, learner.qnet, memory if cfg.memory.enabled else None, cfg.seed, plot=want_img)
+            agg = res["aggregate"]
+            logger.scalars({f"eval/{k}": agg[k] for k in ("coverage", "steps_ratio", "success", "t90", "revisits", "bumps")}, frames)
+            if figs:
+                logger.image("eval/path", _figure_rgb(next(iter(figs.values()))), frames)
+            for f in list(figs.values())[1:]:
+                _figure_rgb(f)
+        if frames >= next_ckpt:
+            next_ckpt += ce
+            save()
+        tc = time.perf_counter()
+    collector.shutdown()
+    if bar is not None:
+        bar.close()
+    save(final=frames >= total)
+    result, figs = evaluate(cfg, learner.qnet, memory if cfg.memory.enabled else None, cfg.seed)
+    for f in figs.values():
+        _figure_rgb(f)
+    result = {"policy": str(run_dir / "checkpoint.pt"), "seed": int(cfg.seed), **result}
+    logger.scalars({f"eval/final_{k}": result["aggregate"][k] for k in ("coverage", "steps_ratio", "success")}, frames)
+    import json
+
+    fd, tmp = tempfile.mkstemp(dir=run_dir, suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        json.dump(result, f, indent=2)
+    os.replace(tmp, run_dir / "metrics.json")
+    return result
+
+
+# ----------------------------------------------------------------------------------------------
+# Learning curve
+# ----------------------------------------------------------------------------------------------
+
+
+def read_scalars(run_dir: str | Path) -> dict:
+    """All scalars of a run's TensorBoard events: ``{tag: (steps, values)}`` (numpy arrays)."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    out: dict = {}
+    for events in sorted(Path(run_dir, "tensorboard").rglob("events.out.tfevents.*")):
+        acc = EventAccumulator(str(events), size_guidance={"scalars": 0})
+        acc.Reload()
+        for tag in acc.Tags()["scalars"]:
+            ev = acc.Scalars(tag)
+            steps, vals = out.get(tag, (np.zeros(0), np.zeros(0)))
+            out[tag] = (np.concatenate([steps, [e.step for e in ev]]), np.concatenate([vals, [e.value for e in ev]]))
+    return out
+
+
+def plot_learning_curve(run_dir: str | Path, out_png: str | Path) -> None:
+    """Plot a run's learning curve (training episodes' coverage and steps_ratio, smoothed, and the
+    greedy evaluations) from its TensorBoard events to ``out_png``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    s = read_scalars(run_dir)
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6), dpi=110)
+    for ax, key in zip(axes[:2], ("coverage", "steps_ratio")):
+        if f"train/{key}" in s:
+            x, y = s[f"train/{key}"]
+            order = np.argsort(x, kind="stable")
+            x, y = x[order], y[order]
+            k = max(1, len(y) // 20)
+            smooth = np.convolve(y, np.ones(k) / k, mode="valid")
+            ax.plot(x, y, ".", alpha=0.25, color="tab:blue", label="training episodes")
+            ax.plot(x[k - 1:], smooth, color="tab:blue", label=f"running mean ({k})")
+        if f"eval/{key}" in s:
+            x, y = s[f"eval/{key}"]
+            ax.plot(x, y, "o-", color="tab:red", label="greedy eval (held-out maps)")
+        ax.set_xlabel("env frames")
+        ax.set_title(key)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    if "train/loss" in s:
+        x, y = s["train/loss"]
+        axes[2].semilogy(x, y, color="tab:green")
+        axes[2].set_title("TD loss")
+        axes[2].set_xlabel("env frames")
+        axes[2].grid(alpha=0.3)
+    fig.suptitle(f"DQN learning curve: {Path(run_dir).name}")
+    fig.tight_layout()
+    Path(out_png).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_png)
+    plt.close(fig)

@@ -1,0 +1,469 @@
+"""Classical coverage baselines (SPEC section 5), as policies with the interface of learned ones.
+
+Every baseline is a :class:`tensordict.nn.TensorDictModuleBase`: called on a step's TensorDict it
+writes ``"action"`` (long, the env's batch shape) and returns the TensorDict. Baselines read only
+what the robot has sensed, never ``env.true_map``:
+
+* ``"known_map"`` (int8 ``[B, H, W]`` cell codes of :mod:`permqn.envs`: UNKNOWN, FREE = known free
+  and unvisited, OBSTACLE, VISITED; the env must be built with ``include_known_map=True``, as
+  :func:`permqn.evaluation.evaluate_maps` does),
+* ``"position"``, ``"base"``, ``"energy"`` and ``"step_count"`` (0 marks a new episode, which clears
+  a baseline's per-robot plan).
+
+The policies:
+
+* :class:`RandomPolicy` -- uniform actions from its own seeded generator.
+* :class:`FrontierPolicy` -- walk the shortest path over cells not known to be obstacles to the
+  nearest cell that is neither visited nor a known obstacle (unknown or known-free); replan on
+  discovery.
+* :class:`BoustrophedonPolicy` -- BA*-like: sweep with the fixed motion priority up, down, right,
+  left (which traces columns up and down, shifting one column right at each end), and when no
+  neighbour is open, backtrack along the shortest known path to the nearest open cell (the same
+  planner as the frontier) and resume sweeping.
+* :class:`SafeReturn` -- wraps any policy and walks home when the remaining energy only just covers
+  the known shortest path to the base plus a margin.
+
+All planning is one breadth-first search, :func:`shortest_path`, over the flattened known map
+(Python over ``bytes``, stopping at the first target, so a 256x256 map plans in milliseconds). A
+policy keeps the planned path per robot and replans only when it is no longer valid: the robot is
+not where the plan expects, the next cell became a known obstacle (a bump), or the target got
+visited or turned out to be an obstacle. The loop over the robots of a batch is plain Python: a
+baseline is a policy, not the env step, and evaluation batches are a few episodes.
+
+When nothing reachable is left to cover, the planners head for the base and stay there ("stay" =
+bump into a known obstacle or the map edge; with none around the base, try an unknown neighbour,
+else step out and come back). Every tie-break and default here is ours (the paper describes its
+baselines only by name).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Optional, Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from permqn.envs import FREE, OBSTACLE, UNKNOWN, VISITED
+
+#: Action -> (row, col) offset, in the paper's order 0 up, 1 down, 2 left, 3 right.
+DELTAS = ((-1, 0), (1, 0), (0, -1), (0, 1))
+UP, DOWN, LEFT, RIGHT = 0, 1, 2, 3
+
+#: Per cell code (index): may a path pass through it / end on it.
+NOT_OBSTACLE = tuple(code != OBSTACLE for code in range(4))  # frontier paths: unknown allowed
+KNOWN_FREE = tuple(code in (FREE, VISITED) for code in range(4))  # paths home: sensed free only
+OPEN = tuple(code in (UNKNOWN, FREE) for code in range(4))  # cells still to cover
+
+BASELINES = ("random", "frontier", "boustrophedon")
+
+
+# ----------------------------------------------------------------------------------------------
+# The planner
+# ----------------------------------------------------------------------------------------------
+
+
+def shortest_path(
+    codes: bytes | Sequence[int],
+    height: int,
+    width: int,
+    start: int,
+    passable: Sequence[bool],
+    target: Optional[Sequence[bool]] = None,
+    goal: Optional[int] = None,
+) -> Optional[list[int]]:
+    """Shortest 4-connected path on a known map by breadth-first search (the one planner).
+
+    The search stops at the first target it reaches, so its cost is the number of cells closer
+    than the nearest target, not the map size. Neighbours are expanded in action order (up,
+    down, left, right), which fixes the tie-break between equally short paths.
+
+    Args:
+        codes: cell codes, row-major, ``height * width`` long (``known_map[b].numpy().tobytes()``).
+        height: map rows.
+        width: map columns.
+        start: flat index ``row * width + col`` of the robot.
+        passable: indexed by cell code: may the path pass through such a cell.
+        target: indexed by cell code: is such a cell a target (reached even if not passable).
+        goal: a flat cell index that is the target (e.g. the base); with ``target`` both count.
+
+    Returns:
+        The flat cells of the path after ``start``, ending at the nearest target (``[]`` if
+        ``start`` is the goal), or ``None`` if no target is reachable.
+    """
+    if goal is not None and start == goal:
+        return []
+    parent = {start: -1}
+    layer = [start]
+    last = height * width - width  # first cell of the bottom row
+    while layer:
+        nxt = []
+        for cell in layer:
+            col = cell % width
+            # Unrolled neighbour expansion (this loop is the hot path of every baseline).
+            for nb, inside in (
+                (cell - width, cell >= width),
+                (cell + width, cell < last),
+                (cell - 1, col > 0),
+                (cell + 1, col < width - 1),
+            ):
+                if not inside or nb in parent:
+                    continue
+                code = codes[nb]
+                if nb == goal or (target is not None and target[code]):
+                    parent[nb] = cell
+                    return _trace(parent, nb)
+                if passable[code]:
+                    parent[nb] = cell
+                    nxt.append(nb)
+        layer = nxt
+    return None
+
+
+def _trace(parent: dict, cell: int) -> list[int]:
+    path = []
+    while parent[cell] != -1:
+        path.append(cell)
+        cell = parent[cell]
+    path.reverse()
+    return path
+
+
+def step_action(cell: int, nxt: int, width: int) -> int:
+    """The action moving from flat cell ``cell`` to its 4-neighbour ``nxt``."""
+    dr = nxt // width - cell // width
+    dc = nxt % width - cell % width
+    return DELTAS.index((dr, dc))
+
+
+def neighbour(cell: int, action: int, height: int, width: int) -> Optional[int]:
+    """Flat index of the cell ``action`` leads to, or ``None`` off the map."""
+    r, c = divmod(cell, width)
+    dr, dc = DELTAS[action]
+    r, c = r + dr, c + dc
+    if 0 <= r < height and 0 <= c < width:
+        return r * width + c
+    return None
+
+
+def stay_action(codes: bytes, height: int, width: int, cell: int) -> int:
+    """An action that keeps the robot on ``cell``: a bump into the map edge or a known obstacle.
+
+    With neither around, an unknown neighbour is tried (it may be an obstacle), else action 0
+    (the robot steps out and the caller walks it back).
+    """
+    unknown = None
+    for a in range(4):
+        nb = neighbour(cell, a, height, width)
+        if nb is None or codes[nb] == OBSTACLE:
+            return a
+        if unknown is None and codes[nb] == UNKNOWN:
+            unknown = a
+    return UP if unknown is None else unknown
+
+
+class _Plan:
+    """A robot's cached path: cells still to walk (next cell last, for O(1) pops)."""
+
+    __slots__ = ("cells", "home")
+
+    def __init__(self) -> None:
+        self.cells: list[int] = []
+        self.home = False  # a path to the base (else to a cell to cover)
+
+    def set(self, path: list[int], home: bool) -> None:
+        self.cells = path[::-1]
+        self.home = home
+
+    def clear(self) -> None:
+        self.cells = []
+
+    def next_cell(self, codes: bytes, width: int, pos: int, goal: Optional[int]) -> Optional[int]:
+        """The next cell of the plan if the plan still holds at ``pos``, else ``None`` (replan)."""
+        cells = self.cells
+        if cells and cells[-1] == pos:  # the last step went as planned
+            cells.pop()
+        if not cells:
+            return None
+        nxt, end = cells[-1], cells[0]
+        adjacent = abs(nxt - pos) == width or (abs(nxt - pos) == 1 and nxt // width == pos // width)
+        if not adjacent or codes[nxt] == OBSTACLE:  # off course, or the next cell was a bump
+            return None
+        if self.home and end != goal:
+            return None
+        if not self.home and not OPEN[codes[end]]:  # the target got covered or is an obstacle
+            return None
+        return nxt
+
+
+def _batch_view(td: TensorDictBase) -> tuple[Any, ...]:
+    """``(known [B, H, W] numpy int8, positions, bases, new-episode flags)`` of a step, flattened."""
+    if "known_map" not in td.keys():
+        raise KeyError(
+            "classical baselines read 'known_map': build the env with include_known_map=True"
+        )
+    known = td.get("known_map")
+    height, width = known.shape[-2:]
+    known = known.reshape(-1, height, width).to("cpu", torch.int8).numpy()
+    pos = td.get("position").reshape(-1, 2).tolist()
+    base = td.get("base").reshape(-1, 2).tolist() if "base" in td.keys() else [p for p in pos]
+    steps = td.get("step_count") if "step_count" in td.keys() else None
+    new = [False] * len(pos) if steps is None else (steps.reshape(-1) == 0).tolist()
+    return known, pos, base, new
+
+
+def _write_action(td: TensorDictBase, actions: list[int]) -> TensorDictBase:
+    device = td.get("position").device
+    td.set("action", torch.tensor(actions, dtype=torch.long, device=device).reshape(td.batch_size))
+    return td
+
+
+# ----------------------------------------------------------------------------------------------
+# Policies
+# ----------------------------------------------------------------------------------------------
+
+
+class RandomPolicy(TensorDictModuleBase):
+    """Uniformly random actions from a private seeded generator (same seed, same actions).
+
+    Args:
+        env: the env it acts in (unused beyond the interface; the batch shape is read per call).
+        seed: seed of the policy's own ``torch.Generator``.
+    """
+
+    def __init__(self, env: Any = None, seed: int = 0):
+        super().__init__()
+        self.in_keys = ["position"]
+        self.out_keys = ["action"]
+        self.generator = torch.Generator().manual_seed(int(seed))
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        n = td.get("position").reshape(-1, 2).shape[0]
+        actions = torch.randint(0, 4, (n,), generator=self.generator)
+        return _write_action(td, actions.tolist())
+
+
+class _PlannerPolicy(TensorDictModuleBase):
+    """Shared machinery of the planning baselines: per-robot plans, covering, heading home.
+
+    A subclass gives :meth:`local_action`, the move it makes without planning (``None`` = no open
+    neighbour to take); otherwise the robot walks the shortest path to the nearest open cell, and
+    when none is reachable it walks home and stays there.
+    """
+
+    def __init__(self, env: Any = None):
+        super().__init__()
+        self.in_keys = ["known_map", "position", "base", "step_count"]
+        self.out_keys = ["action"]
+        self._plans: list[_Plan] = []
+        self._heading: list[int] = []
+        self._exhausted: list[bool] = []  # nothing reachable left to cover (stop searching)
+
+    def _reset_robot(self, b: int) -> None:
+        self._plans[b].clear()
+        self._heading[b] = UP
+        self._exhausted[b] = False
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        known, pos, base, new = _batch_view(td)
+        n, height, width = known.shape
+        while len(self._plans) < n:
+            self._plans.append(_Plan())
+            self._heading.append(UP)
+            self._exhausted.append(False)
+        actions = []
+        for b in range(n):
+            if new[b]:
+                self._reset_robot(b)
+            codes = known[b].tobytes()
+            cell = pos[b][0] * width + pos[b][1]
+            home = base[b][0] * width + base[b][1]
+            a = self._act(b, codes, height, width, cell, home)
+            self._heading[b] = a
+            actions.append(a)
+        return _write_action(td, actions)
+
+    def local_action(self, b: int, codes: bytes, height: int, width: int, cell: int) -> Optional[int]:
+        raise NotImplementedError
+
+    def _act(self, b: int, codes: bytes, height: int, width: int, cell: int, home: int) -> int:
+        plan = self._plans[b]
+        a = self.local_action(b, codes, height, width, cell)
+        if a is not None:
+            plan.clear()
+            self._exhausted[b] = False
+            return a
+        nxt = plan.next_cell(codes, width, cell, home)
+        if nxt is None and not self._exhausted[b]:
+            path = shortest_path(codes, height, width, cell, NOT_OBSTACLE, target=OPEN)
+            if path:
+                plan.set(path, home=False)
+                nxt = path[0]
+            else:
+                self._exhausted[b] = True
+        if nxt is None:  # nothing reachable left to cover: go home and stay
+            if cell == home:
+                plan.clear()
+                return stay_action(codes, height, width, cell)
+            path = shortest_path(codes, height, width, cell, KNOWN_FREE, goal=home)
+            if not path:  # no known way home (only with dynamic obstacles): wait here
+                return stay_action(codes, height, width, cell)
+            plan.set(path, home=True)
+            nxt = path[0]
+        return step_action(cell, nxt, width)
+
+
+class FrontierPolicy(_PlannerPolicy):
+    """Nearest-frontier exploration: always head for the closest cell still to cover.
+
+    A target is any cell that is neither visited nor a known obstacle (unknown or known free);
+    paths may cross any cell not known to be an obstacle. An adjacent target is taken at once
+    (preferring a known-free one, then the current heading, then action order: ours), else the
+    cached shortest path is followed, replanned on discovery. Moving into an unknown cell may
+    bump; the robot then knows it is an obstacle and replans.
+
+    Args:
+        env: the env it acts in (unused beyond the interface; sizes are read per call).
+    """
+
+    def local_action(self, b: int, codes: bytes, height: int, width: int, cell: int) -> Optional[int]:
+        best, best_key = None, None
+        heading = self._heading[b]
+        for a in range(4):
+            nb = neighbour(cell, a, height, width)
+            if nb is None or not OPEN[codes[nb]]:
+                continue
+            key = (codes[nb] != FREE, a != heading)
+            if best_key is None or key < best_key:
+                best, best_key = a, key
+        return best
+
+
+class BoustrophedonPolicy(_PlannerPolicy):
+    """Boustrophedon sweeping with backtracking (BA*-like).
+
+    Motion priority up, down, right, left (BA*'s north-south-east-west): the robot runs along a
+    column while the cell ahead is open (not visited, not a known obstacle), and at the column's
+    end shifts one column right, where the priority turns it back the other way. With no open
+    neighbour it backtracks along the shortest known path to the nearest open cell (the
+    frontier's planner) and resumes sweeping there. An unknown cell counts as open, so a sweep
+    may bump into obstacles it discovers.
+
+    Args:
+        env: the env it acts in (unused beyond the interface; sizes are read per call).
+    """
+
+    PRIORITY = (UP, DOWN, RIGHT, LEFT)
+
+    def local_action(self, b: int, codes: bytes, height: int, width: int, cell: int) -> Optional[int]:
+        for a in self.PRIORITY:
+            nb = neighbour(cell, a, height, width)
+            if nb is not None and OPEN[codes[nb]]:
+                return a
+        return None
+
+
+class SafeReturn(TensorDictModuleBase):
+    """Wrap a policy with a safe-return rule: head home when energy only just covers the way back.
+
+    Each step the wrapped policy proposes the actions of the whole batch. For each robot let
+    ``d`` be the length of the shortest known path home (BFS over known-free and visited cells to
+    ``"base"``) and ``E`` the remaining ``"energy"``. The wrapped action may take the robot one
+    cell further away (``d + 1``) at a cost of 1, so it is allowed while
+    ``E - 1 >= d + 1 + margin``; once ``E < d + 2 + margin`` the rule takes over for the rest of the
+    episode: it walks the known path home and then stays at the base (bumping the map edge or a
+    known obstacle where there is one).
+
+    The path home is not searched every step: ``d`` changes by at most one per move, so after an
+    exact search the rule carries the bound ``d + steps since`` and searches again only when the
+    bound comes within reach of the threshold.
+
+    The rule assumes every action costs 1 energy unit (the default terrain). With terrain costs
+    (``high_cost_density``/``terrain_cost``) raise ``margin``: the path home may cost more.
+
+    Args:
+        policy: any policy ``td -> td`` writing ``"action"``.
+        env: the env it acts in (unused beyond the interface).
+        margin: spare energy units kept beyond the path home (default 2: ours).
+    """
+
+    def __init__(self, policy: Any, env: Any = None, margin: float = 2.0):
+        super().__init__()
+        if margin < 0:
+            raise ValueError(f"margin must be >= 0, got {margin}")
+        self.policy = policy
+        self.margin = float(margin)
+        self.in_keys = ["known_map", "position", "base", "energy", "step_count"]
+        self.out_keys = ["action"]
+        self._bound: list[Optional[float]] = []  # upper bound on d (None = search)
+        self._active: list[bool] = []
+        self._plans: list[_Plan] = []
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        td = self.policy(td)
+        known, pos, base, new = _batch_view(td)
+        n, height, width = known.shape
+        energy = td.get("energy").reshape(-1).tolist()
+        while len(self._plans) < n:
+            self._bound.append(None)
+            self._active.append(False)
+            self._plans.append(_Plan())
+        actions = td.get("action").reshape(-1).tolist()
+        for b in range(n):
+            if new[b]:
+                self._bound[b], self._active[b] = None, False
+                self._plans[b].clear()
+            codes = known[b].tobytes()
+            cell = pos[b][0] * width + pos[b][1]
+            home = base[b][0] * width + base[b][1]
+            if not self._active[b] and not self._safe(b, codes, height, width, cell, home, energy[b]):
+                self._active[b] = True
+            if self._active[b]:
+                actions[b] = self._go_home(b, codes, height, width, cell, home)
+        return _write_action(td, actions)
+
+    def _safe(self, b, codes, height, width, cell, home, energy) -> bool:
+        """Whether the wrapped policy may act this step (and update the distance bound)."""
+        need = lambda d: d + 2 + self.margin  # noqa: E731
+        bound = self._bound[b]
+        if bound is None or energy < need(bound):
+            path = shortest_path(codes, height, width, cell, KNOWN_FREE, goal=home)
+            if path is None:  # no known way home (dynamic obstacles): nothing to protect
+                self._bound[b] = None
+                return True
+            bound = len(path)
+            if energy < need(bound):
+                return False
+        self._bound[b] = bound + 1  # the coming action moves the robot at most one cell
+        return True
+
+    def _go_home(self, b, codes, height, width, cell, home) -> int:
+        if cell == home:
+            return stay_action(codes, height, width, cell)
+        plan = self._plans[b]
+        plan.home = True
+        nxt = plan.next_cell(codes, width, cell, home)
+        if nxt is None:
+            path = shortest_path(codes, height, width, cell, KNOWN_FREE, goal=home)
+            if not path:
+                return stay_action(codes, height, width, cell)
+            plan.set(path, home=True)
+            nxt = path[0]
+        return step_action(cell, nxt, width)
+
+
+def make_baseline(name: str, env: Any = None, seed: int = 0) -> TensorDictModuleBase:
+    """Build a classical baseline by name (``random``, ``frontier`` or ``boustrophedon``).
+
+    Args:
+        name: the baseline.
+        env: the env it will act in (built with ``include_known_map=True`` for the planners).
+        seed: seed of the random policy (the planners are deterministic).
+    """
+    if name == "random":
+        return RandomPolicy(env, seed=seed)
+    if name == "frontier":
+        return FrontierPolicy(env)
+    if name == "boustrophedon":
+        return BoustrophedonPolicy(env)
+    raise ValueError(f"unknown baseline {name!r}; expected one of {', '.join(BASELINES)}")

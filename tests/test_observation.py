@@ -1,0 +1,103 @@
+"""The network input ("observation") of CoverageEnv on hand-made maps, channel by channel.
+
+Values are uint8 = round(255 * fraction) (torch rounds half to even: 127.5 -> 128).
+"""
+
+import numpy as np
+import pytest
+import torch
+
+from permqn.envs import CoverageEnv, observation_channels
+
+
+def _obs(env, td):
+    return {name: td["observation"][0, i].tolist() for i, name in enumerate(env.channel_names)}
+
+
+def test_channel_names_default_views():
+    names = observation_channels((1, 3, 9), True)
+    # 5 (scale 1, with frontier) + 4 + 4 (scales 3, 9) + 5 (global) + battery + step fraction = 20
+    assert len(names) == 20
+    assert names[:5] == ["s1/free", "s1/obstacle", "s1/visited", "s1/base", "s1/frontier"]
+    assert names[-2:] == ["battery", "step_fraction"]
+    assert observation_channels((1,), False) == [
+        "s1/free", "s1/obstacle", "s1/visited", "s1/base", "s1/frontier", "battery", "step_fraction"]
+
+
+def _map5():
+    grid = np.zeros((5, 5), dtype=bool)
+    grid[1, 1] = True  # one obstacle, up-left of the base
+    return grid
+
+
+def test_local_view_after_reset_and_a_bump():
+    env = CoverageEnv(_map5(), batch_size=[1], start=(2, 2), obs_crop=3, obs_scales=(1,), obs_global=False)
+    td = env.reset()
+    o = _obs(env, td)
+    # Known after reset: base (2,2) visited; heading up, the sensor reveals (1,2) free.
+    # The 3x3 crop covers rows 1..3, cols 1..3: (1,2) -> [0][1], (2,2) -> [1][1].
+    assert o["s1/free"] == [[0, 255, 0], [0, 255, 0], [0, 0, 0]]
+    assert o["s1/obstacle"] == [[0] * 3] * 3  # the obstacle at (1,1) is not known yet
+    assert o["s1/visited"] == [[0, 0, 0], [0, 255, 0], [0, 0, 0]]
+    assert o["s1/base"] == [[0, 0, 0], [0, 255, 0], [0, 0, 0]]
+    # frontier = known free with an unknown 4-neighbour: both known cells are
+    assert o["s1/frontier"] == [[0, 255, 0], [0, 255, 0], [0, 0, 0]]
+    assert o["battery"] == [[255] * 3] * 3
+    assert o["step_fraction"] == [[0] * 3] * 3
+
+    td = env.step(td.set("action", torch.tensor([2])))["next"]  # left to (2,1); senses (2,0) free
+    td = env.step(td.set("action", torch.tensor([0])))["next"]  # up: bump into (1,1)
+    o = _obs(env, td)
+    # crop rows 1..3, cols 0..2: [i][j] = cell (1+i, j)
+    assert o["s1/free"] == [[0, 0, 255], [255, 255, 255], [0, 0, 0]]
+    assert o["s1/obstacle"] == [[0, 255, 0], [0, 0, 0], [0, 0, 0]]
+    assert o["s1/visited"] == [[0, 0, 0], [0, 255, 255], [0, 0, 0]]
+    assert o["s1/base"] == [[0, 0, 0], [0, 0, 255], [0, 0, 0]]
+    # (2,1) still has the unknown (3,1) below it; every known free cell touches an unknown one
+    assert o["s1/frontier"] == [[0, 0, 255], [255, 255, 255], [0, 0, 0]]
+    # n_free = 24, budget 3 * 24 = 72, 2 used: 70/72 * 255 = 247.9 -> 248
+    assert o["battery"] == [[248] * 3] * 3
+    # max_steps = 2 * 72 = 144: 2/144 * 255 = 3.54 -> 4
+    assert o["step_fraction"] == [[4] * 3] * 3
+
+
+def test_off_map_reads_as_obstacle():
+    env = CoverageEnv(np.zeros((4, 4), dtype=bool), batch_size=[1], start=(0, 0), obs_crop=3,
+                      obs_scales=(1,), obs_global=False)
+    o = _obs(env, env.reset())
+    # crop rows -1..1, cols -1..1: row 0 and col 0 of the crop are off the map
+    assert o["s1/obstacle"] == [[255, 255, 255], [255, 0, 0], [255, 0, 0]]
+    # heading up from row 0: the sensed cell is off the map, so only the base is known free
+    assert o["s1/free"] == [[0, 0, 0], [0, 255, 0], [0, 0, 0]]
+
+
+def test_coarse_and_global_views_with_partial_blocks():
+    env = CoverageEnv(np.zeros((5, 5), dtype=bool), batch_size=[1], start=(1, 1), obs_crop=3,
+                      obs_scales=(3,), obs_global=True)
+    assert env.channel_names == observation_channels((3,), True)
+    o = _obs(env, env.reset())
+    # Known: base (1,1) visited and (0,1) sensed free.
+    # Scale 3: blocks of 3x3 cells; the 5x5 map has 2x2 blocks with areas 9, 6 / 6, 4.
+    # The crop of blocks is centred on block (0,0): crop [1][1] = block (0,0).
+    # Free 2/9 -> 56.7 -> 57; visited 1/9 -> 28.3 -> 28.
+    assert o["s3/free"] == [[0, 0, 0], [0, 57, 0], [0, 0, 0]]
+    assert o["s3/visited"] == [[0, 0, 0], [0, 28, 0], [0, 0, 0]]
+    assert o["s3/base"] == [[0, 0, 0], [0, 255, 0], [0, 0, 0]]
+    # Off-grid blocks are obstacle (255); the part of a block outside the map counts as obstacle:
+    # block (0,1) area 6 -> 3/9 -> 85; block (1,1) area 4 -> 5/9 -> 141.7 -> 142.
+    assert o["s3/obstacle"] == [[255, 255, 255], [255, 0, 85], [255, 85, 142]]
+    # Global view: ceil(5 / 3) = 2-cell blocks, 3x3 of them, areas rows [2, 2, 1] x cols [2, 2, 1].
+    # Block (0,0): free 2/4 -> 127.5 -> 128, visited 1/4 -> 63.75 -> 64.
+    assert o["global/free"] == [[128, 0, 0], [0, 0, 0], [0, 0, 0]]
+    assert o["global/visited"] == [[64, 0, 0], [0, 0, 0], [0, 0, 0]]
+    # out-of-map share: area 2 -> 2/4 -> 128; area 1 -> 3/4 -> 191.25 -> 191
+    assert o["global/obstacle"] == [[0, 0, 128], [0, 0, 128], [128, 128, 191]]
+    assert o["global/robot"] == [[255, 0, 0], [0, 0, 0], [0, 0, 0]]
+    assert o["global/base"] == [[255, 0, 0], [0, 0, 0], [0, 0, 0]]
+
+
+@pytest.mark.parametrize("size", [8, 40])
+def test_observation_size_independent_of_map(size):
+    env = CoverageEnv(np.zeros((size, size), dtype=bool), batch_size=[2], obs_crop=11)
+    obs = env.reset()["observation"]
+    assert obs.shape == (2, 20, 11, 11) and obs.dtype == torch.uint8

@@ -1,0 +1,74 @@
+"""A tiny ``train.py --config configs/dqn.yaml`` end to end: checkpoint, metrics, resume, evaluation."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import train
+from permqn.agents import checkpoint_policy, read_checkpoint
+
+ROOT = Path(__file__).resolve().parents[1]
+
+TINY = [
+    "env.random_height=[6, 9]", "env.random_width=[6, 9]", "env.batch_size=4", "env.budget_factor=1.5",
+    "dqn.channels=[8, 16]", "dqn.hidden=32", "dqn.frames_per_batch=64", "dqn.warmup_frames=64",
+    "dqn.updates_per_batch=2", "dqn.eps_frames=256", "dqn.eval_random=[[7, 7, 0.1, 1]]",
+    "replay.capacity=2000", "replay.batch_size=16", "train.total_frames=384", "train.eval_every=192",
+    "train.eval_episodes=1", "train.checkpoint_every=128", "logging.progress=false", "memory.window=4",
+]
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("dqn") / "run"
+    train.main(["--config", str(ROOT / "configs/dqn.yaml"), "--run-dir", str(run_dir), *TINY, "train.stop_at=192"])
+    return run_dir
+
+
+def test_stopped_run_writes_checkpoint_and_metrics(run):
+    ckpt = read_checkpoint(run / "checkpoint.pt")  # weights_only=True
+    assert ckpt["kind"] == "dqn" and ckpt["frames"] == 192 and not ckpt["final"]
+    assert ckpt["env_kwargs"] == {"obs_crop": 11, "obs_scales": [1, 3, 9], "obs_global": True}
+    # 3 batches of 64 frames; the first one already completes the 64 warm-up frames: 3 x 2 updates
+    assert ckpt["updates"] == 2 * (192 // 64)
+    metrics = json.loads((run / "metrics.json").read_text())
+    assert metrics["seed"] == 0 and {"coverage", "steps_ratio", "success"} <= set(metrics["aggregate"])
+    assert list((run / "tensorboard").rglob("events.out.tfevents.*"))
+
+
+def test_resume_continues_to_total_frames(run):
+    train.main(["--resume", str(run), "train.stop_at=0"])  # the stored config stopped at 192
+    ckpt = read_checkpoint(run / "checkpoint.pt")
+    assert ckpt["frames"] == 384 and ckpt["final"]
+    assert ckpt["updates"] == 2 * (384 // 64)  # 6 more after the resume (warm-up again: 64 frames)
+    from permqn.agents.dqn import read_scalars
+
+    tags = read_scalars(run)
+    for tag in ("train/loss", "train/epsilon", "train/buffer_size", "train/recalls", "time/env_steps_per_s",
+                "eval/coverage", "eval/steps_ratio"):
+        assert tag in tags, tag
+
+
+def test_checkpoint_runs_on_any_map_size(run):
+    from permqn.evaluation import evaluate_maps
+
+    env_kwargs, make_policy = checkpoint_policy(run / "checkpoint.pt")
+    grids = [np.zeros((5, 7), dtype=bool), np.zeros((40, 40), dtype=bool)]
+    for i, grid in enumerate(grids):
+        path = run / f"m{i}.npy"
+        np.save(path, grid)
+    result, _ = evaluate_maps(make_policy, [run / "m0.npy", run / "m1.npy"], episodes=1, seed=0,
+                              budget_factor=0.2, env_kwargs=env_kwargs)
+    assert [r["n_free"] for r in result["per_map"]] == [35, 1600]
+    assert all(0 < r["coverage"] <= 1 for r in result["per_map"])
+
+
+def test_bad_config_value_is_an_input_error(tmp_path):
+    from permqn.errors import InputError
+
+    with pytest.raises(InputError):
+        train.main(["--config", str(ROOT / "configs/dqn.yaml"), "--run-dir", str(tmp_path / "r"),
+                    "dqn.frames_per_batch=63", *TINY[:2]])

@@ -1,0 +1,59 @@
+"""Subprocess smoke tests of train.py in tabular mode (tiny overrides)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ["env.random_height=8", "env.random_width=8", "env.budget_factor=1.0", "tabular.robots=2",
+        "train.episodes=4", "replay.capacity=64", "replay.batch_size=4", "train.eval_every=2",
+        "logging.image_every=2", "logging.progress=false"]
+
+
+def _train(*args):
+    return subprocess.run([sys.executable, str(ROOT / "train.py"), *args], capture_output=True, text=True,
+                          cwd=ROOT, timeout=240)
+
+
+def test_run_outputs_resume_and_events(tmp_path):
+    full, part = tmp_path / "full", tmp_path / "part"
+    r = _train("--run-dir", str(full), *TINY)
+    assert r.returncode == 0, r.stderr
+    for name in ("config.yaml", "checkpoint.pt", "metrics.json"):
+        assert (full / name).is_file()
+    m = json.loads((full / "metrics.json").read_text())
+    assert {"policy", "seed", "per_map", "aggregate"} <= set(m) and "coverage" in m["aggregate"]
+    ck = torch.load(full / "checkpoint.pt", weights_only=True)
+    assert ck["kind"] == "tabular" and ck["episodes"] == 4
+
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = list((full / "tensorboard").rglob("events.out.tfevents*"))
+    assert events
+    acc = EventAccumulator(str(events[0].parent))
+    acc.Reload()
+    tags = acc.Tags()
+    for tag in ("train/coverage", "train/steps", "train/epsilon", "train/buffer_size", "train/memory_size",
+                "train/recalls", "train/r_coverage", "train/r_energy", "train/r_path", "eval/coverage"):
+        assert tag in tags["scalars"], tag
+    assert "images/coverage" in tags["images"]
+
+    # stop after 2 episodes (one round of 2 robots), then resume: same as uninterrupted
+    r = _train("--run-dir", str(part), *TINY, "train.stop_at=2")
+    assert r.returncode == 0, r.stderr
+    assert torch.load(part / "checkpoint.pt", weights_only=True)["episodes"] == 2
+    r = _train("--resume", str(part), "train.stop_at=0")
+    assert r.returncode == 0, r.stderr
+    ck2 = torch.load(part / "checkpoint.pt", weights_only=True)
+    assert torch.equal(ck2["q"], ck["q"])
+    assert json.loads((part / "metrics.json").read_text())["aggregate"] == m["aggregate"]
+
+
+def test_bad_config_key_exits_2_with_one_line(tmp_path):
+    r = _train("--run-dir", str(tmp_path / "x"), "tabular.no_such_key=1")
+    assert r.returncode == 2
+    assert len(r.stderr.strip().splitlines()) == 1 and "no_such_key" in r.stderr
+    assert not (tmp_path / "x").exists()
