@@ -84,14 +84,60 @@ def fmt(vals: list) -> str:
     return f"{statistics.mean(vals):.3f} ± {sd:.3f}"
 
 
+def model_table(model_json: Path, frontier_json: Path, note: str = "") -> str:
+    """The shipped model's eval.py JSON next to frontier's, per map (a Markdown block)."""
+    model = json.loads(Path(model_json).read_text())
+    front = {r["map"]: r for r in json.loads(Path(frontier_json).read_text())["per_map"]}
+    lines = [
+        "### The shipped model on real maps (checkpoints/cnn-default.pt vs frontier)",
+        "",
+        "`python eval.py --policy checkpoints/cnn-default.pt --maps permqn/data/maps --episodes 2 --seed 0 "
+        "--json out.json` and the same with `--policy frontier`; energy budget 3 x n_free; none of these maps "
+        "was seen in training. Means over the 2 episodes.",
+        "",
+        "| map | n_free | coverage | steps_ratio | frontier coverage | frontier steps_ratio | target met |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | :---: |",
+    ]
+    f = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
+    for r in model["per_map"]:
+        fr = front.get(r["map"], {})
+        big = r["n_free"] > 10000
+        ok = "n/a (256x256)" if big else ("yes" if r["coverage"] >= 0.95 and r["steps_ratio"] <= 2.0 else "no")
+        lines.append(f"| {r['map']} | {int(r['n_free'])} | {f(r['coverage'])} | {f(r['steps_ratio'])} | "
+                     f"{f(fr.get('coverage'))} | {f(fr.get('steps_ratio'))} | {ok} |")
+    small = [r for r in model["per_map"] if r["n_free"] <= 10000]
+    if small:
+        cov = statistics.mean(r["coverage"] for r in small)
+        sr = statistics.mean(r["steps_ratio"] for r in small)
+        fs = [front[r["map"]] for r in small if r["map"] in front]
+        fcov = statistics.mean(x["coverage"] for x in fs) if fs else None
+        fsr = statistics.mean(x["steps_ratio"] for x in fs) if fs else None
+        lines.append(f"| **mean, maps up to 84x84** | | **{cov:.3f}** | **{sr:.3f}** | {f(fcov)} | {f(fsr)} | "
+                     f"{'yes' if cov >= 0.95 and sr <= 2.0 else 'no'} |")
+    if note:
+        lines += ["", note]
+    return "\n".join(lines)
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--model-table", nargs=2, type=Path, metavar=("MODEL_JSON", "FRONTIER_JSON"),
+                   help="only rewrite the shipped-model block from two eval.py JSON files")
+    p.add_argument("--note", default="", help="text under the model table")
     p.add_argument("--frames", type=int, default=12000)
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     p.add_argument("--jobs", type=int, default=1, help="runs in parallel (processes)")
     p.add_argument("--no-write", action="store_true")
     args = p.parse_args(argv)
+    if args.model_table:
+        text = model_table(*args.model_table, note=args.note)
+        print(text)
+        if not args.no_write:
+            from train_throughput import write_block
+
+            write_block("model", text)
+        return
     jobs = [(v, s, args.frames) for v in args.variants for s in args.seeds]
     t0 = time.perf_counter()
     if args.jobs > 1:

@@ -70,7 +70,7 @@ REWARD_KEYS = ("r_coverage", "r_energy", "r_path", "r_penalty", "r_terminal", "r
 
 
 def q_update(q: torch.Tensor, state, action, reward, next_state, terminal, alpha: float, gamma: float,
-             weight=1.0) -> torch.Tensor:
+             weight=1.0, encoder: Optional["StateEncoder"] = None) -> torch.Tensor:
     """Eq 1 (``weight = 1``) or Eq 14 (``weight = P_i``) on a Q-table, in place, for a batch.
 
     ``Q(s,a) += alpha * weight * (r + gamma * max_a' Q(s',a') - Q(s,a))``; a terminal transition
@@ -91,12 +91,16 @@ def q_update(q: torch.Tensor, state, action, reward, next_state, terminal, alpha
         alpha: learning rate.
         gamma: discount.
         weight: float or ``[N]`` (Eq 14's ``P_i``, or ``P_i * size`` when normalized).
+        encoder: if given, ``max_a'`` runs over the actions the policy can take in ``s'`` (see
+            :func:`action_values`): a masked action's entry is never updated, so letting it into
+            the max would bootstrap from its initial value forever.
 
     Returns:
         The TD errors ``[N]``.
     """
     state, action, next_state = state.long(), action.long(), next_state.long()
-    boot = q[next_state].max(-1).values * (~terminal.bool()).to(q.dtype)
+    nxt = q[next_state] if encoder is None else action_values(q, next_state, encoder)
+    boot = nxt.max(-1).values * (~terminal.bool()).to(q.dtype)
     td = reward.to(q.dtype) + gamma * boot - q[state, action]
     step = (alpha * torch.as_tensor(weight, dtype=q.dtype)).clamp(max=1.0).expand_as(td)
     counts = torch.zeros_like(q).index_put_((state, action), torch.ones_like(td), accumulate=True)
@@ -586,7 +590,7 @@ class TabularTrainer:
                 r = r + t.distance_shaping * (dist - t.gamma * d2)
                 dist = enc.last_distance
             idx = active.nonzero().reshape(-1)
-            q_update(q, s[idx], a[idx], r[idx], s2[idx], term[idx], t.alpha, t.gamma)
+            q_update(q, s[idx], a[idx], r[idx], s2[idx], term[idx], t.alpha, t.gamma, encoder=enc)
             sums[idx] += torch.stack([nxt.get(k).reshape(B) for k in REWARD_KEYS], -1)[idx]
             pos = nxt.get("position")
             visited[ar, pos[:, 0], pos[:, 1]] = True
@@ -596,7 +600,7 @@ class TabularTrainer:
                     _, probs, batch = self.buffer.sample(rp.batch_size, gen)
                     w = probs if rp.update_weight == "probability" else probs * len(self.buffer)
                     q_update(q, batch["state"], batch["action"], batch["reward"], batch["next_state"],
-                             batch["done"], t.alpha, t.gamma, w)
+                             batch["done"], t.alpha, t.gamma, w, encoder=enc)
             ended = (done & active).nonzero().reshape(-1).tolist()
             for b in ended:
                 final[b] = (nxt[b].clone(), s2[b].item(), pos[b].clone())
