@@ -77,8 +77,13 @@ def main(argv=None) -> None:
     if args.device.startswith("cuda") and not torch.cuda.is_available():
         raise InputError("--device", "CUDA was asked for but is not available")
 
+    if args.device == "cpu":
+        # Evaluation steps small batches: torch's per-op threading costs more than it gains there.
+        torch.set_num_threads(1)
     env_kwargs: dict = {}
     if args.policy in BASELINES:
+        # The classical baselines read the known map, not the network observation: keep it tiny.
+        env_kwargs = dict(obs_crop=3, obs_scales=(1,), obs_global=False)
         make = lambda env: baselines.make_baseline(args.policy, env, seed=args.seed)  # noqa: E731
     else:
         env_kwargs, make = checkpoint_policy(args.policy)

@@ -340,6 +340,8 @@ class TabularConfig:
             coverage count is read off the step's ``n_visited`` key.
         battery_bins: also split the state by battery level into this many equal bins (0 = off,
             ours; used by the energy study so that the policy can react to the battery).
+        frontier_dist: ``frontier_neighbours`` keeps known path lengths 1 .. ``frontier_dist - 1``
+            to the nearest target apart; longer ones share one value (ours).
         robots: robots stepped together, sharing the one Q-table, replay buffer and memory (an
             extension for throughput; 1 = Algorithm 1 exactly). Training runs in rounds of one
             episode per robot.
@@ -357,11 +359,17 @@ class TabularConfig:
             ``c * (d - gamma * d')`` (Ng et al. 1999; potential ``-c * d``, ``d`` = known path length
             to the nearest target) to the reward the Q-table learns from. It leaves the optimal
             policy unchanged and rewards each step of a long backtrack at once (0 = off).
+        loop_guard: ours: the greedy action (in training and in evaluation) is, among the allowed
+            actions whose Q is within this margin of the best, the one taken least often from the
+            robot's cell so far in the episode (:func:`permqn.agents.tabular.guarded_greedy`);
+            it breaks the cycles of a deterministic greedy policy over an aliased state.
+            Negative = off (plain greedy); 0 = only exact ties rotate.
     """
 
     state: Literal["position", "position_neighbours", "position_coverage",
                    "position_neighbours_coverage", "frontier_neighbours"] = "frontier_neighbours"
     battery_bins: int = 0
+    frontier_dist: int = 4
     robots: int = 4
     alpha: float = 0.5
     gamma: float = 0.95
@@ -372,6 +380,7 @@ class TabularConfig:
     recall_match: Literal["first", "first_viable"] = "first"
     eval_stuck: int = 0
     distance_shaping: float = 0.0
+    loop_guard: float = -1.0
 
 
 @dataclass

@@ -124,15 +124,19 @@ class StateEncoder:
         battery_bins: split by battery level into this many bins (0 = off).
     """
 
-    def __init__(self, state: str, height: int, width: int, max_count: int, battery_bins: int = 0):
+    def __init__(self, state: str, height: int, width: int, max_count: int, battery_bins: int = 0,
+                 frontier_dist: int = FRONTIER_DIST):
         if state not in STATES:
             raise ValueError(f"unknown tabular state {state!r}")
+        if frontier_dist < 1:
+            raise ValueError(f"frontier_dist must be >= 1, got {frontier_dist}")
         self.state, self.H, self.W = state, int(height), int(width)
+        self.frontier_dist = int(frontier_dist)
         self.max_count, self.battery_bins = int(max_count), int(battery_bins)
         self.neighbours = "neighbours" in state
         self.coverage = state.endswith("coverage")
         self.frontier = state.startswith("frontier")
-        n = 16 * 16 + 16 * FRONTIER_DIST * 16 if self.frontier else self.H * self.W * (16 if self.neighbours else 1)
+        n = 16 * 16 + 16 * self.frontier_dist * 16 if self.frontier else self.H * self.W * (16 if self.neighbours else 1)
         if self.coverage:
             n *= self.max_count + 1
         if self.battery_bins:
@@ -161,7 +165,8 @@ class StateEncoder:
             # them: one tie-broken direction aliases different situations and the greedy policy
             # then loops), that path's length (clipped) and the blocked bits.
             near = (neighbour_codes(known, pos) * torch.tensor([1, 4, 16, 64])).sum(-1)
-            far = 256 + (first * FRONTIER_DIST + dist.clamp(max=FRONTIER_DIST) - 1) * 16 + blocked
+            fd = self.frontier_dist
+            far = 256 + (first * fd + dist.clamp(max=fd) - 1) * 16 + blocked
             s = torch.where(targets > 0, near, far)
             self.last_distance = torch.where(first > 0, dist, torch.zeros_like(dist)).float()
         if self.coverage:
@@ -174,7 +179,7 @@ class StateEncoder:
 
     def meta(self) -> dict:
         return {"state": self.state, "height": self.H, "width": self.W, "max_count": self.max_count,
-                "battery_bins": self.battery_bins}
+                "battery_bins": self.battery_bins, "frontier_dist": self.frontier_dist}
 
 
 def frontier_direction(known: torch.Tensor, position: torch.Tensor, return_first_moves: bool = False):
@@ -270,6 +275,31 @@ def action_values(q: torch.Tensor, s: torch.Tensor, encoder: StateEncoder) -> to
     return v
 
 
+def guarded_greedy(values: torch.Tensor, taken: torch.Tensor, margin: float) -> torch.Tensor:
+    """Greedy action with the loop guard (ours, ``tabular.loop_guard``), batched ``[B]``.
+
+    Among the allowed actions whose value is within ``margin`` of the best, take the one taken
+    least often from the robot's cell so far this episode (ties: the higher value, then the lower
+    index). With ``margin = 0`` only exact ties are candidates (plain greedy up to ties). Why: a
+    deterministic greedy policy over an aliased state repeats itself in a cycle forever; the guard
+    makes it rotate through near-equal actions instead, so the cycle is left.
+
+    Args:
+        values: ``[B, 4]`` action values (masked actions at ``-1e9``).
+        taken: ``[B, 4]`` times each action was taken from the current cell this episode.
+        margin: the value margin.
+
+    Returns:
+        long ``[B]`` actions.
+    """
+    best = values.max(-1, keepdim=True).values
+    cand = (values >= best - margin) & (values > -1e8)
+    cand = cand | ~cand.any(-1, keepdim=True)
+    # lexicographic: fewest times taken, then highest value (values are far below 1e6 in size)
+    score = -taken.to(values.dtype) * 1e6 + values.clamp(min=-1e5)
+    return score.masked_fill(~cand, float("-inf")).argmax(-1)
+
+
 # ----------------------------------------------------------------------------------------------
 # Recall wiring (Algorithm 3 inside the tabular loop)
 # ----------------------------------------------------------------------------------------------
@@ -349,15 +379,25 @@ class GreedyPolicy:
     """
 
     def __init__(self, q, encoder: StateEncoder, batch: int, memory: Optional[TrajectoryMemory] = None,
-                 window: int = 10, repeat_limit: int = 3, match: str = "first"):
+                 window: int = 10, repeat_limit: int = 3, match: str = "first", loop_guard: float = -1.0):
         self.q, self.encoder, self.B = q, encoder, batch
+        self.loop_guard = float(loop_guard)
+        self.taken = torch.zeros(batch, encoder.H, encoder.W, 4, dtype=torch.long)
         self.recaller = Recaller(memory, batch, window, repeat_limit, match) if memory is not None else None
         self.visited = torch.zeros(batch, encoder.H, encoder.W, dtype=torch.bool)
         self.recalls = 0
 
     def __call__(self, td: TensorDictBase) -> TensorDictBase:
         s = self.encoder(td)
-        action = action_values(self.q, s, self.encoder).argmax(-1)
+        values = action_values(self.q, s, self.encoder)
+        if self.loop_guard >= 0:
+            pos = td.get("position").reshape(-1, 2)
+            start = td.get("step_count").reshape(-1) == 0
+            self.taken[start] = 0
+            ar = torch.arange(self.B)
+            action = guarded_greedy(values, self.taken[ar, pos[:, 0], pos[:, 1]], self.loop_guard)
+        else:
+            action = values.argmax(-1)
         if self.recaller is not None:
             pos = td.get("position").reshape(-1, 2)
             start = td.get("step_count").reshape(-1) == 0
@@ -370,6 +410,8 @@ class GreedyPolicy:
             action, fired = self.recaller(s, action, new_cell, td.get("free_unvisited").reshape(-1, 4),
                                           self.visited)
             self.recalls += int(fired.sum())
+        if self.loop_guard >= 0:
+            self.taken[ar, pos[:, 0], pos[:, 1], action] += 1
         td.set("action", action.reshape(td.batch_size))
         return td
 
@@ -384,7 +426,7 @@ def policy_from_checkpoint(ckpt: dict, path: Path) -> tuple[dict, Callable]:
     try:
         meta = ckpt["encoder"]
         encoder = StateEncoder(meta["state"], meta["height"], meta["width"], meta["max_count"],
-                               meta["battery_bins"])
+                               meta["battery_bins"], meta.get("frontier_dist", FRONTIER_DIST))
         q = ckpt["q"].float()
         cfg = from_dict(Config, ckpt["config"], str(path))
     except (KeyError, TypeError, ValueError, AttributeError) as err:
@@ -401,7 +443,7 @@ def policy_from_checkpoint(ckpt: dict, path: Path) -> tuple[dict, Callable]:
             raise InputError(path, f"mismatched checkpoint: trained on a {encoder.H}x{encoder.W} map, "
                                    f"asked to run on {env.H}x{env.W}")
         return GreedyPolicy(q, encoder, env.B, memory, cfg.memory.window, cfg.memory.repeat_limit,
-                            cfg.tabular.recall_match)
+                            cfg.tabular.recall_match, cfg.tabular.loop_guard)
 
     env_kwargs = dict(LIGHT_OBS, state_encoding=encoder.env_encoding, sensor_range=cfg.env.sensor_range)
     return env_kwargs, make_policy
@@ -477,7 +519,7 @@ class TabularTrainer:
         H, W = self.grid.shape
         n_cells = int((~self.grid).sum())
         t = cfg.tabular
-        self.encoder = StateEncoder(t.state, H, W, n_cells, t.battery_bins)
+        self.encoder = StateEncoder(t.state, H, W, n_cells, t.battery_bins, t.frontier_dist)
         self.q = torch.full((self.encoder.n_states, 4), float(t.q_init))
         self.gen = torch.Generator().manual_seed(cfg.seed)
         rp = cfg.replay
@@ -549,6 +591,7 @@ class TabularTrainer:
         visited = torch.zeros(B, enc.H, enc.W, dtype=torch.bool)
         pos = td.get("position")
         visited[ar, pos[:, 0], pos[:, 1]] = True
+        taken = torch.zeros(B, enc.H, enc.W, 4, dtype=torch.long)
         recaller = None
         if self.memory is not None:
             recaller = Recaller(self.memory, B, cfg.memory.window, cfg.memory.repeat_limit, t.recall_match)
@@ -565,7 +608,12 @@ class TabularTrainer:
         step = 0
         while True:
             values = action_values(q, s, enc)
-            greedy = (values + 1e-6 * torch.rand(B, 4, generator=gen)).argmax(-1)
+            noisy = values + 1e-6 * torch.rand(B, 4, generator=gen)
+            if t.loop_guard >= 0:
+                cur = td.get("position")
+                greedy = guarded_greedy(noisy, taken[ar, cur[:, 0], cur[:, 1]], t.loop_guard)
+            else:
+                greedy = noisy.argmax(-1)
             explore = torch.rand(B, generator=gen) < eps
             # random action among the allowed ones (all four unless masked)
             rand = (torch.rand(B, 4, generator=gen) + (values > -1e8).float()).argmax(-1)
@@ -573,6 +621,9 @@ class TabularTrainer:
             if recaller is not None:
                 a, fired = recaller(s, a, new_cell, td.get("free_unvisited"), visited, active)
                 recalls += fired.long()
+            if t.loop_guard >= 0:
+                cur = td.get("position")
+                taken[ar, cur[:, 0], cur[:, 1], a] += 1
             hist_s.append(s)
             hist_p.append(td.get("position"))
             hist_a.append(a)
@@ -655,7 +706,7 @@ class TabularTrainer:
         env = CoverageEnv(self.grid, batch_size=[1], seed=cfg.seed, **_env_kwargs(cfg, self.encoder, self.start))
         saved = self.memory.recalls if self.memory is not None else 0
         policy = GreedyPolicy(self.q, self.encoder, 1, self.memory, cfg.memory.window,
-                              cfg.memory.repeat_limit, cfg.tabular.recall_match)
+                              cfg.memory.repeat_limit, cfg.tabular.recall_match, cfg.tabular.loop_guard)
         stuck_limit = cfg.tabular.eval_stuck or int((~self.grid).sum())
         td = env.reset()
         since_new = 0
@@ -689,7 +740,7 @@ class TabularTrainer:
 
         def make_policy(env):
             return GreedyPolicy(self.q, self.encoder, env.B, self.memory, cfg.memory.window,
-                                cfg.memory.repeat_limit, cfg.tabular.recall_match)
+                                cfg.memory.repeat_limit, cfg.tabular.recall_match, cfg.tabular.loop_guard)
 
         result, _ = evaluate_maps(make_policy, [map_path], episodes=cfg.train.eval_episodes, seed=cfg.seed,
                                   start=self.start, budget_factor=e.budget_factor,
@@ -786,6 +837,7 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
         "buffer_size": len(trainer.buffer) if trainer.buffer is not None else 0,
         "memory_size": len(trainer.memory) if trainer.memory is not None else 0,
         "start": list(trainer.start), "train_map": str(trainer.map_path or run_dir / "train_map.npy"),
+        "eval_history": trainer.history["eval"], "episode_coverage": trainer.history["episode_coverage"],
     }}
     _write_json_atomic(run_dir / "metrics.json", metrics)
     return metrics
