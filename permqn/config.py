@@ -370,13 +370,13 @@ class TabularConfig:
                    "position_neighbours_coverage", "frontier_neighbours"] = "frontier_neighbours"
     battery_bins: int = 0
     frontier_dist: int = 4
-    robots: int = 4
-    alpha: float = 0.5
-    gamma: float = 0.95
-    epsilon_start: float = 0.5
+    robots: int = 16
+    alpha: float = 0.1
+    gamma: float = 0.98
+    epsilon_start: float = 0.3
     epsilon_end: float = 0.0
-    epsilon_decay: float = 0.9
-    q_init: float = 2.0
+    epsilon_decay: float = 0.7
+    q_init: float = 0.0
     recall_match: Literal["first", "first_viable"] = "first"
     eval_stuck: int = 0
     distance_shaping: float = 0.0
@@ -411,6 +411,9 @@ class DQNConfig:
             (``memory.window`` / ``memory.repeat_limit``), a random action with this probability
             (0 = pure greedy). Part of the policy, stored with the checkpoint and used by eval.py.
         threads: torch CPU threads (0 = torch's default).
+        mask_known_obstacles: ours: the Q-values of moves into a cell the robot knows is an
+            obstacle (or off the map) are pushed far down inside the network and exploration never
+            picks them, so neither the greedy policy nor the bootstrap wastes steps on known bumps.
     """
 
     channels: list = field(default_factory=lambda: [32, 64, 64])
@@ -432,6 +435,7 @@ class DQNConfig:
     eval_random: list = field(default_factory=lambda: [[24, 24, 0.1, 2], [40, 40, 0.2, 2]])
     eval_epsilon: float = 0.0
     threads: int = 0
+    mask_known_obstacles: bool = False
 
 
 @dataclass
@@ -450,7 +454,7 @@ class TrainConfig:
             resume checks; 0 = off).
     """
 
-    episodes: int = 40
+    episodes: int = 64
     total_frames: int = 200000
     eval_every: int = 50
     eval_episodes: int = 3

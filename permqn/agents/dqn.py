@@ -72,9 +72,13 @@ class QNetwork(nn.Module):
         channels: output channels of each conv layer (ours: ``[32, 64, 64]``).
         hidden: hidden width of the MLP head (ours: 256).
         n_actions: number of actions (4: up, down, left, right).
+        mask_channel: index of the ``s1/obstacle`` channel: if given, the values of moves into a
+            known obstacle (or off the map) are lowered by ``MASK_PENALTY`` (ours, see
+            ``DQNConfig.mask_known_obstacles``).
     """
 
-    def __init__(self, in_channels: int, crop: int, channels=(32, 64, 64), hidden: int = 256, n_actions: int = 4):
+    def __init__(self, in_channels: int, crop: int, channels=(32, 64, 64), hidden: int = 256, n_actions: int = 4,
+                 mask_channel: Optional[int] = None):
         super().__init__()
         if not channels:
             raise ValueError("QNetwork needs at least one conv layer")
@@ -90,11 +94,55 @@ class QNetwork(nn.Module):
             nn.Flatten(), nn.Linear(c_in * side * side, int(hidden)), nn.ReLU(), nn.Linear(int(hidden), n_actions)
         )
         self.in_channels, self.crop = int(in_channels), int(crop)
+        self.mask_channel = mask_channel
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
         lead = observation.shape[:-3]
         x = observation.reshape(-1, *observation.shape[-3:]).float() / 255.0
-        return self.head(self.features(x)).reshape(*lead, -1)
+        q = self.head(self.features(x)).reshape(*lead, -1)
+        if self.mask_channel is not None:
+            q = q - MASK_PENALTY * blocked_moves(observation, self.mask_channel).to(q.dtype)
+        return q
+
+
+#: Subtracted from the value of a move into a known obstacle when masking is on: far below any
+#: return, so the greedy policy, the bootstrap ``max`` and double-DQN's argmax all skip such moves.
+MASK_PENALTY = 1.0e4
+
+
+def blocked_moves(observation: torch.Tensor, obstacle_channel: int) -> torch.Tensor:
+    """Bool ``[*, 4]``: the neighbour in each action's direction (up, down, left, right) is a
+    known obstacle or off the map, read off the full-resolution crop's obstacle channel."""
+    h = observation.shape[-1] // 2
+    rows = torch.tensor([h - 1, h + 1, h, h], device=observation.device)
+    cols = torch.tensor([h, h, h - 1, h + 1], device=observation.device)
+    return observation[..., obstacle_channel, rows, cols] == 255
+
+
+def obstacle_channel(cfg: Config) -> Optional[int]:
+    """The ``s1/obstacle`` channel index when ``dqn.mask_known_obstacles`` is on, else ``None``."""
+    if not cfg.dqn.mask_known_obstacles:
+        return None
+    from permqn.envs import observation_channels
+
+    names = observation_channels(cfg.env.obs_scales, cfg.env.obs_global)
+    if "s1/obstacle" not in names:
+        raise InputError("dqn.mask_known_obstacles", "needs 1 in env.obs_scales (the full-resolution crop)")
+    return names.index("s1/obstacle")
+
+
+class ActionMask(TensorDictModuleBase):
+    """Writes ``"action_mask"`` (moves not into a known obstacle) so exploration skips bumps."""
+
+    def __init__(self, obstacle_channel: int):
+        super().__init__()
+        self.channel = int(obstacle_channel)
+        self.in_keys, self.out_keys = ["observation"], ["action_mask"]
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        mask = ~blocked_moves(td.get("observation"), self.channel)
+        td.set("action_mask", mask | ~mask.any(-1, keepdim=True))
+        return td
 
 
 def env_obs_kwargs(cfg: Config) -> dict:
@@ -105,7 +153,8 @@ def env_obs_kwargs(cfg: Config) -> dict:
 
 def make_qnet(cfg: Config, n_channels: int) -> QNetwork:
     """The :class:`QNetwork` of a config for an observation with ``n_channels`` channels."""
-    return QNetwork(n_channels, cfg.env.obs_crop, cfg.dqn.channels, cfg.dqn.hidden)
+    return QNetwork(n_channels, cfg.env.obs_crop, cfg.dqn.channels, cfg.dqn.hidden,
+                    mask_channel=obstacle_channel(cfg))
 
 
 def make_actor(qnet: QNetwork, env) -> TensorDictModuleBase:
@@ -590,11 +639,13 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
         if ckpt.get("memory"):
             memory.load_state_dict(ckpt["memory"])
     greedy = make_actor(learner.qnet, env)
+    mask_ch = obstacle_channel(cfg)
     egreedy = EGreedyModule(env.full_action_spec_unbatched["action"], eps_init=cfg.dqn.eps_start,
-                            eps_end=cfg.dqn.eps_end, annealing_num_steps=max(1, cfg.dqn.eps_frames))
+                            eps_end=cfg.dqn.eps_end, annealing_num_steps=max(1, cfg.dqn.eps_frames),
+                            action_mask_key="action_mask" if mask_ch is not None else None)
     egreedy = egreedy.to(device)
     egreedy.eps.fill_(_epsilon_at(cfg, frames))
-    modules = [greedy, egreedy]
+    modules = ([ActionMask(mask_ch)] if mask_ch is not None else []) + [greedy, egreedy]
     if cfg.memory.enabled:
         modules += [_InitFlag(), memory_module]
     policy = TensorDictSequential(*modules)
