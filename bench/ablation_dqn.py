@@ -46,14 +46,14 @@ VARIANTS = {
 }
 
 
-def budget(frames: int) -> list:
+def budget(frames: int, maps: list = MAPS) -> list:
     """The same small budget for every variant (ours; sized for a shared 2-core CPU)."""
     return [
         "env.random_height=[12, 28]", "env.random_width=[12, 28]", "env.batch_size=8",
         "dqn.frames_per_batch=128", "dqn.updates_per_batch=4", "dqn.warmup_frames=2000",
         f"dqn.eps_frames={int(frames * 0.6)}", f"train.total_frames={frames}", "train.eval_every=0",
         "train.checkpoint_every=0", "train.eval_episodes=1", "dqn.eval_random=[]",
-        "train.eval_maps=[" + ", ".join(str(ROOT / "permqn/data/maps" / m) for m in MAPS) + "]",
+        "train.eval_maps=[" + ", ".join(str(ROOT / "permqn/data/maps" / m) for m in maps) + "]",
         "logging.progress=false", "dqn.threads=1", "replay.capacity=20000",
     ]
 
@@ -66,8 +66,8 @@ def run_one(job: tuple) -> dict:
     from permqn.config import load_config
     from permqn.logging import RunLogger
 
-    variant, seed, frames = job
-    cfg = load_config(ROOT / "configs/dqn.yaml", budget(frames) + VARIANTS[variant] + [f"seed={seed}"])
+    variant, seed, frames, maps = job
+    cfg = load_config(ROOT / "configs/dqn.yaml", budget(frames, maps) + VARIANTS[variant] + [f"seed={seed}"])
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         res = dqn.train(cfg, Path(tmp), RunLogger(Path(tmp), "abl", enabled=False))
@@ -128,6 +128,7 @@ def main(argv=None) -> None:
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     p.add_argument("--jobs", type=int, default=1, help="runs in parallel (processes)")
+    p.add_argument("--maps", nargs="+", default=MAPS, help="shipped map files (names) to evaluate on")
     p.add_argument("--no-write", action="store_true")
     args = p.parse_args(argv)
     if args.model_table:
@@ -138,7 +139,7 @@ def main(argv=None) -> None:
 
             write_block("model", text)
         return
-    jobs = [(v, s, args.frames) for v in args.variants for s in args.seeds]
+    jobs = [(v, s, args.frames, args.maps) for v in args.variants for s in args.seeds]
     t0 = time.perf_counter()
     if args.jobs > 1:
         with get_context("spawn").Pool(args.jobs) as pool:
@@ -150,10 +151,10 @@ def main(argv=None) -> None:
     lines = [
         "### Ablations (equal small budget, 3 seeds, real maps)",
         "",
-        f"`python bench/ablation_dqn.py --frames {args.frames} --jobs {args.jobs}`: each variant trained for "
+        f"`python bench/ablation_dqn.py --frames {args.frames} --jobs {args.jobs} --maps {' '.join(args.maps)}`: each variant trained for "
         f"{args.frames:,} env frames (8 robots, generated maps 12-28, 4 updates of 128 per 128 frames), seeds "
         f"{' '.join(map(str, args.seeds))}, then evaluated greedily (1 episode per map, energy budget "
-        f"3 x n_free) on {', '.join(m[:-4] for m in MAPS)} (never seen in training). Mean ± std over seeds of "
+        f"3 x n_free) on {', '.join(m[:-4] for m in args.maps)} (never seen in training). Mean ± std over seeds of "
         f"the per-seed mean over maps. Total wall {wall / 60:.1f} min.",
         "",
         "| variant | coverage | steps_ratio | success | wall per run (s) |",
@@ -163,8 +164,13 @@ def main(argv=None) -> None:
         rs = [r for r in rows if r["variant"] == v]
         lines.append(f"| {v} | {fmt([r['coverage'] for r in rs])} | {fmt([r['steps_ratio'] for r in rs])} | "
                      f"{fmt([r['success'] for r in rs])} | {statistics.mean(r['wall_s'] for r in rs):.0f} |")
-    lines += ["", "This budget is about 2% of the shipped model's; it ranks the variants early in learning only "
-              "(see docs/neural.md for how to read it)."]
+    from permqn.config import load_config
+
+    full = load_config(ROOT / "configs/dqn.yaml").train.total_frames
+    lines += ["", f"This budget is {100 * args.frames / full:.1f}% of the shipped model's ({full:,} frames), "
+              "reduced because the 2 shared CPU cores allowed no more in the time we had: it compares the "
+              "variants at the very start of learning only, and the differences are within the seed-to-seed "
+              "spread (see docs/neural.md)."]
     text = "\n".join(lines)
     print(text)
     if not args.no_write:

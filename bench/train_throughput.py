@@ -5,8 +5,8 @@
 Measures, with configs/dqn.yaml (16 robots on mixed 16-48 maps):
   * env only: batched env steps with random actions;
   * collection: the torchrl Collector with the full policy (CNN, epsilon-greedy, memory module);
-  * training: the whole loop of permqn.agents.dqn.train (collection + replay writes with the Eq 11
-    priority + 4 updates of 128 per 256 frames), i.e. env steps/s including learning.
+  * training: the whole loop of permqn.agents.dqn.train (collection + replay writes + 4 updates of
+    128 per 256 frames), i.e. env steps/s including learning.
 and rewrites the "throughput" block of the "## Neural" section of docs/results.md.
 """
 
@@ -115,10 +115,11 @@ CNN {cfg.dqn.channels} + {cfg.dqn.hidden}, {upd} updates of {cfg.replay.batch_si
 | --- | ---: |
 | env only (random actions) | {env_fps:,.0f} |
 | collection (Collector + CNN policy + epsilon-greedy + memory module) | {collect_fps:,.0f} |
-| **training: collection + replay (Eq 11 priority) + learning** ({args.frames + warm:,} frames, {warm:,} warm-up, wall {wall:.0f} s) | **{train_fps:,.0f}** |
+| **training: collection + replay ({cfg.replay.sampler} sampler) + learning** ({args.frames + warm:,} frames, {warm:,} warm-up, wall {wall:.0f} s) | **{train_fps:,.0f}** |
 
 More than one torch thread is slower on this shared 2-core machine (thread contention); the
-default config sets `dqn.threads: 1`."""
+default config sets `dqn.threads: 1`. The numbers depend heavily on what else runs on the
+machine (load average at the end of this measurement: {os.getloadavg()[0]:.1f})."""
     print(text)
     if not args.no_write:
         write_block("throughput", text)

@@ -53,9 +53,9 @@ def test_one_update_lowers_the_loss_on_a_fixed_batch(double_dqn, loss):
     cfg = _cfg(f"dqn.double_dqn={str(double_dqn).lower()}", f"dqn.loss={loss}", "dqn.lr=0.001")
     env = _env(cfg)
     learner, batch = _fixed_batch(cfg, env)
-    before = float(learner.loss(batch.clone())["loss"])
+    before = float(learner.loss(batch.clone())["loss"].detach())
     out = learner_out = dqn.learner_update(learner, batch.clone())
-    after = float(learner.loss(batch.clone())["loss"])
+    after = float(learner.loss(batch.clone())["loss"].detach())
     assert out["loss"] == pytest.approx(before, rel=1e-5)
     assert after < before
     assert np.isfinite(learner_out["grad_norm"])

@@ -88,3 +88,25 @@ def test_checkpoint_round_trip(tmp_path):
     tr.run_round()
     tr2.run_round()
     assert torch.equal(tr2.q, tr.q)
+
+
+@pytest.mark.parametrize("margin,taken,expected", [
+    # values [1.0, 0.98, 0.5, -1e9 (masked)]
+    (-0.0, [5, 0, 0, 0], 0),   # margin 0: only action 0 is a candidate, taken or not
+    (0.05, [0, 0, 0, 0], 0),   # candidates {0, 1}, none taken: the higher value
+    (0.05, [2, 1, 0, 0], 1),   # candidates {0, 1}: 1 taken fewer times (1 < 2)
+    (1.0, [2, 1, 0, 0], 2),    # candidates {0, 1, 2} (0.5 >= 1.0 - 1.0): 2 never taken; 3 stays masked
+])
+def test_guarded_greedy(margin, taken, expected):
+    from permqn.agents.tabular import guarded_greedy
+
+    values = torch.tensor([[1.0, 0.98, 0.5, -1e9]])
+    assert guarded_greedy(values, torch.tensor([taken]), margin).item() == expected
+
+
+@pytest.mark.parametrize("fd,n", [(4, 256 + 16 * 4 * 16), (40, 256 + 16 * 40 * 16)])
+def test_frontier_dist_sets_table_size(fd, n):
+    from permqn.agents.tabular import StateEncoder
+
+    # 256 near states + 16 first-move patterns x fd distances x 16 blocked patterns
+    assert StateEncoder("frontier_neighbours", 8, 8, 10, frontier_dist=fd).n_states == n

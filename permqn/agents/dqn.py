@@ -502,6 +502,7 @@ def _save_atomic(obj: Any, path: Path) -> None:
     fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
     os.close(fd)
     torch.save(obj, tmp)
+    os.chmod(tmp, 0o644)  # mkstemp makes 0600 files; checkpoints are meant to be shared
     os.replace(tmp, path)
 
 

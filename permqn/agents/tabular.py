@@ -27,8 +27,9 @@ every robot's episode has ended (a finished robot's further steps are ignored). 
 at the start of every round from ``(seed, round)``, so a run stopped at a round boundary and resumed
 from its checkpoint gives exactly the result of an uninterrupted run.
 
-Greedy evaluation (:class:`GreedyPolicy`) takes the first maximal action and, when the run had the
-memory on, applies the same stagnation-triggered recall (documented in ``docs/tabular.md``).
+Greedy evaluation (:class:`GreedyPolicy`) takes the first maximal action (or, with
+``tabular.loop_guard`` >= 0, the :func:`guarded_greedy` action, as in training) and, when the run had
+the memory on, applies the same stagnation-triggered recall (documented in ``docs/tabular.md``).
 
 Every default value is ours (the paper's parameter tables are not in the text we implement).
 """
