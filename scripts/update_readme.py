@@ -1,11 +1,12 @@
 """Regenerate the results section of README.md (between the results markers).
 
-    python scripts/update_readme.py            # runs the evaluations below (a few minutes on 2 cores)
+    python scripts/update_readme.py            # reuse docs/eval/*.json where present
+    python scripts/update_readme.py --rerun    # rerun every evaluation (about 30 min on 2 cores)
 
-It runs eval.py (seed 0) for the frontier baseline and, when present, the shipped neural model on the
-shipped maps, and includes the saved outputs of the benchmarks (docs/bench-env.txt written by
-`python bench/env_throughput.py --out docs/bench-env.txt`) and docs/results.md's sources. Nothing
-in the section is typed in by hand.
+Each number comes from an eval.py JSON in docs/eval/ (seed 0), written by this script with the
+command shown in the README; the benchmark table is bench/env_throughput.py's saved output
+(docs/bench-env.txt, from `python bench/env_throughput.py --out docs/bench-env.txt`). Nothing in
+the section is typed in by hand.
 """
 
 from __future__ import annotations
@@ -13,7 +14,6 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -22,14 +22,26 @@ BIG = "Berlin_1_256"
 MODEL = ROOT / "checkpoints" / "cnn-default.pt"
 
 
-def run_eval(policy: str, maps: list[str], episodes: int) -> dict:
-    with tempfile.TemporaryDirectory() as tmp:
-        out = Path(tmp) / "out.json"
-        cmd = [sys.executable, "eval.py", "--policy", policy, "--maps",
-               *[f"permqn/data/maps/{m}.map" for m in maps], "--episodes", str(episodes), "--seed", "0",
-               "--json", str(out)]
-        subprocess.run(cmd, cwd=ROOT, check=True, stdout=subprocess.DEVNULL)
-        return json.loads(out.read_text())
+RERUN = "--rerun" in sys.argv
+EVAL_DIR = ROOT / "docs" / "eval"
+
+
+def run_eval(policy: str, maps: list[str], episodes: int, extra: tuple = ()) -> dict:
+    """eval.py's JSON for ``policy`` on ``maps`` (one file per map, cached in docs/eval/)."""
+    rows = []
+    for m in maps:
+        tag = Path(policy).stem + "__" + m + "".join(extra).replace("--", "__").replace(" ", "")
+        out = EVAL_DIR / f"{tag}.json"
+        if RERUN or not out.is_file():
+            EVAL_DIR.mkdir(parents=True, exist_ok=True)
+            cmd = [sys.executable, "eval.py", "--policy", policy, "--maps", f"permqn/data/maps/{m}.map",
+                   "--episodes", str(episodes), "--seed", "0", "--json", str(out), *extra]
+            subprocess.run(cmd, cwd=ROOT, check=True, stdout=subprocess.DEVNULL)
+        rows.append(json.loads(out.read_text()))
+    per_map = [r["per_map"][0] for r in rows]
+    agg = {k: (sum(r[k] for r in per_map if r[k] is not None) / max(1, sum(r[k] is not None for r in per_map)))
+           for k in ("coverage", "steps_ratio")}
+    return {"per_map": per_map, "aggregate": agg}
 
 
 def fmt(v, digits=3):
@@ -63,11 +75,13 @@ def main() -> None:
                     if MODEL.is_file() else "."))
     lines.append("")
     if MODEL.is_file():
-        big = run_eval(str(MODEL.relative_to(ROOT)), [BIG], 1)["per_map"][0]
-        fbig = run_eval("frontier", [BIG], 1)["per_map"][0]
-        lines += [f"On {BIG} (256×256, {int(big['n_free'])} coverable cells), one episode: cnn-default coverage "
-                  f"{fmt(big['coverage'])}, steps_ratio {fmt(big['steps_ratio'])} ({big['wall_s']:.0f} s); frontier "
-                  f"coverage {fmt(fbig['coverage'])}, steps_ratio {fmt(fbig['steps_ratio'])} ({fbig['wall_s']:.0f} s).", ""]
+        # 256x256 with a reduced budget (0.5 x n_free): a full 3 x n_free episode is ~140k steps.
+        extra = ("--budget-factor", "0.5")
+        big = run_eval(str(MODEL.relative_to(ROOT)), [BIG], 1, extra)["per_map"][0]
+        fbig = run_eval("frontier", [BIG], 1, extra)["per_map"][0]
+        lines += [f"On {BIG} (256×256, {int(big['n_free'])} coverable cells), one episode with energy budget "
+                  f"0.5 × n_free (`--budget-factor 0.5`): cnn-default coverage {fmt(big['coverage'])} "
+                  f"({big['wall_s']:.0f} s); frontier coverage {fmt(fbig['coverage'])} ({fbig['wall_s']:.0f} s).", ""]
     bench = ROOT / "docs" / "bench-env.txt"
     if bench.is_file():
         lines += ["### Env throughput", "",
