@@ -65,6 +65,7 @@ dqn:
   eval_random: [[24, 24, 0.1, 2], [32, 32, 0.2, 2]]
   eval_epsilon: 0.2
   threads: 1
+  mask_known_obstacles: true   # moves into known obstacles are masked (ours; docs/neural.md)
 train:
   total_frames: 500000
   eval_every: 100000
