@@ -82,6 +82,33 @@ def main() -> None:
         lines += [f"On {BIG} (256×256, {int(big['n_free'])} coverable cells), one episode with energy budget "
                   f"0.5 × n_free (`--budget-factor 0.5`): cnn-default coverage {fmt(big['coverage'])} "
                   f"({big['wall_s']:.0f} s); frontier coverage {fmt(fbig['coverage'])} ({fbig['wall_s']:.0f} s).", ""]
+    tab = EVAL_DIR / "tabular-plus__metrics.json"
+    if RERUN or not tab.is_file():
+        import shutil
+        import tempfile
+
+        with tempfile.TemporaryDirectory() as tmp:
+            subprocess.run([sys.executable, "train.py", "--config", "configs/tabular-plus.yaml", "--run-dir",
+                            tmp + "/run", "logging.progress=false"], cwd=ROOT, check=True, stdout=subprocess.DEVNULL)
+            EVAL_DIR.mkdir(parents=True, exist_ok=True)
+            shutil.copy(tmp + "/run/metrics.json", tab)
+            shutil.copy(tmp + "/run/train_map.npy", EVAL_DIR / "tabular-plus__train_map.npy")
+            ftab = EVAL_DIR / "frontier__tabular-plus-map.json"
+            start = [str(v) for v in json.loads(tab.read_text())["training"]["start"]] \
+                if "start" in json.loads(tab.read_text()).get("training", {}) else []
+            cmd = [sys.executable, "eval.py", "--policy", "frontier", "--maps", str(EVAL_DIR / "tabular-plus__train_map.npy"),
+                   "--episodes", "1", "--seed", "0", "--json", str(ftab)] + (["--start", *start] if start else [])
+            subprocess.run(cmd, cwd=ROOT, check=True, stdout=subprocess.DEVNULL)
+    t = json.loads(tab.read_text())["aggregate"]
+    ftab = EVAL_DIR / "frontier__tabular-plus-map.json"
+    f = json.loads(ftab.read_text())["aggregate"] if ftab.is_file() else None
+    lines += ["### Tabular PERM-QN", "",
+              "A Q-table is tied to the map it was trained on: `python train.py --config configs/tabular-plus.yaml` "
+              "(seed 0, its 16×16 random training map and base) gives, in its `metrics.json`, coverage "
+              f"{fmt(t['coverage'])}, steps_ratio {fmt(t['steps_ratio'])}"
+              + (f"; frontier on the same map and base: coverage {fmt(f['coverage'])}, steps_ratio {fmt(f['steps_ratio'])}"
+                 if f else "") + ". The paper-fidelity `configs/tabular.yaml` (position state) and the ablations "
+              "are in [docs/results.md](docs/results.md).", ""]
     bench = ROOT / "docs" / "bench-env.txt"
     if bench.is_file():
         lines += ["### Env throughput", "",
