@@ -53,6 +53,8 @@ def parse_args(argv=None):
     p.add_argument("--density", type=float, default=0.2, help="obstacle density of the random maps")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=str, default=None, help="also write the report to this file")
+    p.add_argument("--guide", action="store_true",
+                   help="also time the env with obs_guide=True (the guide channel) side by side")
     args = p.parse_args(argv)
     if args.quick:
         args.maps = args.maps or [16]
@@ -167,19 +169,27 @@ def run(args) -> None:
                 # every torch measurement so that both see the same machine load.
                 npr = bench_numpy(env, args)
                 obs_line[hw] = (res["obs_bytes"], res["td_bytes"])
+                extra = []
+                if args.guide:
+                    genv = CoverageEnv(RandomMaps(hw, hw, args.density), batch_size=(B,), seed=args.seed,
+                                       device=dev, obs_guide=True)
+                    genv.reset()
+                    gres = bench_torch(genv, args, sync)
+                    extra = [f"{gres['step_rate']:,.0f}", f"{gres['step_rate'] / res['step_rate']:.2f}"]
+                    del genv
                 rows.append([
                     dev, f"{hw}x{hw}", B, f"{res['step_rate']:,.0f}", f"{res['raw_rate']:,.0f}",
                     f"{npr['rate']:,.0f}", f"{res['step_rate'] / npr['rate']:.2f}",
                     f"{res['raw_rate'] / npr['rate']:.2f}", res["n_steps"],
                     f"{npr['n_envs']}x{npr['n_steps']}", f"{t_reset:.2f}",
-                    f"{res['obs_bytes'] * res['step_rate'] / 1e6:,.1f}",
+                    f"{res['obs_bytes'] * res['step_rate'] / 1e6:,.1f}", *extra,
                 ])
                 print(" | ".join(str(c) for c in rows[-1]), flush=True)
                 del env
     print()
     print(table(rows, ["device", "map", "B", "steps/s torch", "steps/s _step", "steps/s numpy",
                        "ratio", "ratio _step", "torch steps", "numpy robots x steps", "reset s",
-                       "obs MB/s"]))
+                       "obs MB/s"] + (["steps/s +guide", "guide/plain"] if args.guide else [])))
     print()
     for hw, (ob, tb) in obs_line.items():
         print(f"{hw}x{hw}: observation {ob:,.0f} B per robot-step (uint8 [C, L, L]); the whole step "
@@ -187,6 +197,9 @@ def run(args) -> None:
     print("obs MB/s = observation bytes per robot-step x torch env.step rate (implied write bandwidth)")
     print("steps/s numpy: one robot at a time (rate independent of B); 'numpy robots x steps' is what "
           "was timed. ratio = torch / numpy. The numpy reference computes no reward.")
+    if args.guide:
+        print("steps/s +guide: the same env with obs_guide=True; with random actions the nearest target is "
+              "usually a few cells away, so this is the cost while sweeping, not when crossing a covered map.")
     print(f"total wall {time.perf_counter() - t_start:.0f} s")
 
 

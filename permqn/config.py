@@ -51,6 +51,8 @@ class EnvConfig:
         obs_crop: side of each square view of the observation.
         obs_scales: cell sizes of the robot-centred pooled views (1 = full resolution).
         obs_global: add a pooled view of the whole map.
+        obs_guide: add the ``guide`` channel: the moves that start a shortest known path to the
+            nearest unknown or unvisited cell (ours, off by default; docs/neural.md).
     """
 
     map: str = "random"
@@ -71,6 +73,7 @@ class EnvConfig:
     obs_crop: int = 11
     obs_scales: list = field(default_factory=lambda: [1, 3, 9])
     obs_global: bool = True
+    obs_guide: bool = False
 
 
 @dataclass
@@ -98,6 +101,8 @@ class RewardConfig:
             Eqs 8-10 weights at a full battery: about 1.0, 0.073, 0.095).
         revisit_penalty: paid (as a negative reward) on moving into an already-visited cell.
         bump_penalty: paid on a bump.
+        guide_shaping: scale of the distance-to-nearest-target shaping (ours, not in the paper;
+            :func:`permqn.rewards.guide_shaping_reward`); 0 = off.
         coverage_bonus: terminal bonus on full coverage (extension, 0 = off).
         return_bonus: terminal bonus for ending at the base (extension, 0 = off).
         empty_battery_penalty: terminal penalty for running the battery empty (extension, 0 = off).
@@ -126,6 +131,7 @@ class RewardConfig:
     constant_weights: list = field(default_factory=lambda: [1.0, 0.1, 0.1])
     revisit_penalty: float = 0.1
     bump_penalty: float = 0.3
+    guide_shaping: float = 0.0
     coverage_bonus: float = 0.0
     return_bonus: float = 0.0
     empty_battery_penalty: float = 0.0

@@ -26,6 +26,9 @@ map pooled to ``L x L``. Channels, in order (see :func:`observation_channels`):
   obstacle), visited fraction, base-in-block;
 * scale 1 only: frontier (known free cell with an unknown 4-neighbour);
 * global view: known-free, known-obstacle, visited, robot-in-block, base-in-block;
+* with ``obs_guide`` (off by default): ``guide``, 1 at the robot's 4-neighbours in the local crop
+  that start a shortest known path to the nearest target (an unknown cell or a known-free cell not
+  yet visited), see :meth:`CoverageEnv.guide_moves`;
 * two constant planes: battery fraction and step fraction (steps / max_steps).
 
 Coarse views use world-aligned blocks (block ``(r // s, c // s)``) kept up to date incrementally,
@@ -56,14 +59,14 @@ CELL_CODES = {"unknown": UNKNOWN, "free": FREE, "obstacle": OBSTACLE, "visited":
 ACTION_NAMES = ("up", "down", "left", "right")
 MOVES = torch.tensor([[-1, 0], [1, 0], [0, -1], [0, 1]], dtype=torch.long)
 
-REWARD_PART_KEYS = ("r_coverage", "r_energy", "r_path", "r_penalty", "r_terminal", "w1", "w2", "w3")
+REWARD_PART_KEYS = ("r_coverage", "r_energy", "r_path", "r_penalty", "r_terminal", "r_shaping", "w1", "w2", "w3")
 STAT_KEYS = (
     "step_count", "path_length", "bumps", "revisits", "n_visited", "n_free",
     "t90", "t99", "energy_used", "at_base",
 )
 
 
-def observation_channels(obs_scales: Sequence[int], obs_global: bool) -> list[str]:
+def observation_channels(obs_scales: Sequence[int], obs_global: bool, obs_guide: bool = False) -> list[str]:
     """Names of the observation channels, in order, for the given view settings."""
     names = []
     for s in obs_scales:
@@ -72,6 +75,8 @@ def observation_channels(obs_scales: Sequence[int], obs_global: bool) -> list[st
             names.append("s1/frontier")
     if obs_global:
         names += ["global/free", "global/obstacle", "global/visited", "global/robot", "global/base"]
+    if obs_guide:
+        names.append("guide")
     names += ["battery", "step_fraction"]
     return names
 
@@ -103,6 +108,8 @@ class CoverageEnv(EnvBase):
         obs_crop: side ``L`` of each observation view (odd).
         obs_scales: block sizes of the robot-centred views.
         obs_global: add the whole-map pooled view.
+        obs_guide: add the ``guide`` channel (ours, off by default): the moves that start a shortest
+            path over the known map to the nearest unknown or unvisited known-free cell.
         include_known_map: add ``"known_map"`` (int8 ``[H, W]`` cell codes) to every step, for the
             classical baselines and plots (off by default: it costs ``H*W`` bytes per step).
         map_name: name used in error messages when ``map_source`` is an array.
@@ -130,6 +137,7 @@ class CoverageEnv(EnvBase):
         obs_crop: int = 11,
         obs_scales: Sequence[int] = (1, 3, 9),
         obs_global: bool = True,
+        obs_guide: bool = False,
         include_known_map: bool = False,
         map_name: Optional[str] = None,
     ):
@@ -160,7 +168,9 @@ class CoverageEnv(EnvBase):
         self.obs_crop = int(obs_crop)
         self.obs_scales = tuple(int(s) for s in obs_scales)
         self.obs_global = bool(obs_global)
+        self.obs_guide = bool(obs_guide)
         self.include_known_map = bool(include_known_map)
+        self._needs_guide = self.obs_guide or self.reward_cfg.guide_shaping > 0
         self._moves = MOVES.to(device)
 
         # ---- map source -------------------------------------------------------------------
@@ -204,7 +214,7 @@ class CoverageEnv(EnvBase):
         self._global_scale = max(1, math.ceil(max(self.H, self.W) / L)) if self.obs_global else None
         if self._global_scale is not None and self._global_scale > 1:
             self._pool_scales = sorted(set(self._pool_scales) | {self._global_scale})
-        self.channel_names = observation_channels(self.obs_scales, self.obs_global)
+        self.channel_names = observation_channels(self.obs_scales, self.obs_global, self.obs_guide)
         self.n_channels = len(self.channel_names)
 
         # ---- state buffers ------------------------------------------------------------------
@@ -223,6 +233,8 @@ class CoverageEnv(EnvBase):
                      "_t90", "_t99", "_max_steps"):
             self.register_buffer(name, z(B))
         self.register_buffer("_energy", z(B, dtype=torch.float32))
+        self.register_buffer("_gdist", z(B))  # distance to the nearest target (guide / shaping)
+        self._guide_now: Optional[torch.Tensor] = None
         self.register_buffer("_budget", torch.ones(B, device=device))
         self.register_buffer("_dyn", z(B, max(self.n_dynamic, 0), 2))
         self._pools = {s: z(B, 3, -(-H // s), -(-W // s), dtype=torch.float32) for s in self._pool_scales}
@@ -305,6 +317,10 @@ class CoverageEnv(EnvBase):
         if idx.numel():
             self._reset_envs(idx)
         self._initialised = True
+        if self._needs_guide:
+            moves, dist = self._guide()
+            self._gdist[idx] = dist[idx]
+            self._guide_now = moves
         out = self._observe(new_cell=torch.ones(self.B, dtype=torch.bool, device=self.device),
                             bump=torch.zeros(self.B, dtype=torch.bool, device=self.device))
         zeros = torch.zeros(self.B, 1, device=self.device)
@@ -426,13 +442,16 @@ class CoverageEnv(EnvBase):
         self._update_t_marks(ar)
 
         p = self._energy / self._budget
+        gdist_prev = self._gdist.clone()
+        if self._needs_guide:
+            self._guide_now, self._gdist = self._guide()
         full = self._n_visited >= self._n_free
         at_base = (self._pos == self._base).all(-1)
         empty = self._energy <= 0
         parts = reward_terms(
             self.reward_cfg, new_cell=new_cell, revisit=revisit, bump=bump, step_count=self._steps.float(),
             path_length=self._path, p_battery=p, p_battery_prev=p_prev, full_coverage=full,
-            at_base=at_base, battery_empty=empty,
+            at_base=at_base, battery_empty=empty, guide_dist_prev=gdist_prev, guide_dist=self._gdist,
         )
         success = full & (at_base if self.return_to_base else torch.ones_like(full))
         terminated = success | empty
@@ -565,6 +584,56 @@ class CoverageEnv(EnvBase):
             out["known_map"] = self.known_map()
         return out
 
+    def guide_moves(self) -> torch.Tensor:
+        """Bool ``[B, 4]``: the moves that start a shortest known path to the nearest target (see
+        :meth:`_guide`, which also gives the distance)."""
+        return self._guide()[0]
+
+    def _guide(self, check_every: int = 4) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(moves, dist)``: bool ``[B, 4]``, the moves (up, down, left, right) that start a shortest path, over cells not
+        known to be obstacles, from the robot to its nearest *target*: an unknown cell or a known-free
+        cell not yet visited, and long ``[B]``, the length of that path (1 = a neighbour is a
+        target). All False and 0 when no target is reachable (the map is covered).
+
+        A breadth-first wavefront grown from all targets at once, batched over the robots: each
+        iteration dilates the reached set by one cell (4-neighbourhood) within the passable cells,
+        and a robot's moves are fixed at the first iteration that reaches one of its neighbours.
+        The Python loop runs over wavefront depth (up to the distance to the nearest target, usually
+        a few cells), never over robots or cells; it stops when every robot is decided or the
+        wavefront stops growing. It reads only what the robot knows, never the true map.
+
+        Args:
+            check_every: iterations between the (synchronising) checks for early stopping.
+        """
+        B, H, W, dev = self.B, self.H, self.W, self.device
+        passable = self._known != OBSTACLE
+        reached = passable & ((self._known == UNKNOWN) | ((self._known == FREE) & ~self._visited))
+        nbr = self._pos[:, None, :] + self._moves[None]
+        nin = (nbr[..., 0] >= 0) & (nbr[..., 0] < H) & (nbr[..., 1] >= 0) & (nbr[..., 1] < W)
+        flat = nbr[..., 0].clamp(0, H - 1) * W + nbr[..., 1].clamp(0, W - 1)
+        moves = torch.zeros(B, 4, dtype=torch.bool, device=dev)
+        dist = torch.zeros(B, dtype=torch.long, device=dev)
+        decided = torch.zeros(B, dtype=torch.bool, device=dev)
+        prev_count = -1
+        for it in range(H * W):
+            hit = reached.view(B, -1).gather(1, flat) & nin
+            new = hit.any(-1) & ~decided
+            moves = torch.where(new[:, None], hit, moves)
+            dist = torch.where(new, it + 1, dist)
+            decided |= new
+            if it % check_every == check_every - 1:
+                count = int(reached.sum())
+                if bool(decided.all()) or count == prev_count:
+                    break
+                prev_count = count
+            grown = reached.clone()
+            grown[:, 1:] |= reached[:, :-1]
+            grown[:, :-1] |= reached[:, 1:]
+            grown[:, :, 1:] |= reached[:, :, :-1]
+            grown[:, :, :-1] |= reached[:, :, 1:]
+            reached = grown & passable
+        return moves, dist
+
     def known_map(self) -> torch.Tensor:
         """Cell codes ``[B, H, W]`` (int8) of what the robots have sensed (never the true map)."""
         return torch.where(self._visited, torch.full_like(self._known, VISITED), self._known)
@@ -610,6 +679,14 @@ class CoverageEnv(EnvBase):
                 planes += self._pooled_view_raw_global()
             else:
                 planes += self._pooled_view(g, None, None, centred=False)
+        if self.obs_guide:
+            guide = torch.zeros(B, L, L, device=dev)
+            rows = torch.tensor([half - 1, half + 1, half, half], device=dev)
+            cols = torch.tensor([half, half, half - 1, half + 1], device=dev)
+            moves = self._guide_now if self._guide_now is not None else self.guide_moves()
+            self._guide_now = None
+            guide[:, rows, cols] = moves.float()
+            planes.append(guide)
         planes.append(p[:, None, None].expand(B, L, L))
         frac = (self._steps.float() / self._max_steps.clamp(min=1).float()).clamp(0, 1)
         planes.append(frac[:, None, None].expand(B, L, L))
@@ -735,6 +812,7 @@ def make_env(
         obs_crop=env_cfg.obs_crop,
         obs_scales=tuple(env_cfg.obs_scales),
         obs_global=env_cfg.obs_global,
+        obs_guide=env_cfg.obs_guide,
     )
     kwargs.update(overrides)
     return CoverageEnv(source, **kwargs)

@@ -20,7 +20,7 @@ are ours: the paper's parameter tables (Tables 1-2) are not in the text we imple
 from __future__ import annotations
 
 import math
-from typing import Union
+from typing import Optional, Union
 
 import torch
 from torch import Tensor
@@ -365,6 +365,25 @@ def _check(cfg) -> None:
         )
 
 
+def guide_shaping_reward(dist_prev: Tensor, dist: Tensor, scale: float) -> Tensor:
+    """Distance-to-target shaping (ours, not in the paper): ``scale * (dist_prev - dist)``.
+
+    Potential-based shaping (Ng, Harada and Russell, 1999) with the potential
+    ``Phi(s) = -scale * d(s)``, ``d`` = the known-map path length from the robot to its nearest unknown
+    or unvisited known-free cell (0 once nothing is left; :meth:`permqn.envs.CoverageEnv.guide_moves`),
+    and a discount of 1: it pays ``+scale`` for a step towards the nearest target and ``-scale`` for a
+    step away, and over an episode it sums to ``scale * (d(start) - d(end))``, so it does not change
+    which policies are optimal for the undiscounted return. It turns "walk to a far pocket" from a
+    long-horizon credit-assignment problem into an immediate signal.
+
+    Args:
+        dist_prev: ``d`` before the step.
+        dist: ``d`` after the step.
+        scale: reward per cell of progress (``RewardConfig.guide_shaping``).
+    """
+    return float(scale) * (torch.as_tensor(dist_prev, dtype=torch.float32) - torch.as_tensor(dist, dtype=torch.float32))
+
+
 def reward_terms(
     cfg,
     *,
@@ -378,6 +397,8 @@ def reward_terms(
     full_coverage: Tensor,
     at_base: Tensor,
     battery_empty: Tensor,
+    guide_dist_prev: Optional[Tensor] = None,
+    guide_dist: Optional[Tensor] = None,
 ) -> dict[str, Tensor]:
     """One step's reward for a batch of robots, and its parts (for logging).
 
@@ -397,6 +418,9 @@ def reward_terms(
         full_coverage: bool [B], every coverable cell is now visited (pays ``coverage_bonus``).
         at_base: bool [B], the robot is at the base (with full coverage pays ``return_bonus``).
         battery_empty: bool [B], the battery is now empty (pays ``-empty_battery_penalty``).
+        guide_dist_prev: [B], distance to the nearest target before the step (only read when
+            ``cfg.guide_shaping > 0``; see :func:`guide_shaping_reward`).
+        guide_dist: [B], the same after the step.
 
     Returns:
         float32 tensors [B] under ``r_coverage`` (Eq 2, 0 unless ``new_cell``), ``r_energy`` (Eq 4
@@ -448,8 +472,14 @@ def reward_terms(
         - cfg.empty_battery_penalty * battery_empty.to(dt)
     )
 
+    r_shaping = zero
+    if cfg.guide_shaping > 0:
+        if guide_dist_prev is None or guide_dist is None:
+            raise ValueError("reward.guide_shaping > 0 needs guide_dist_prev and guide_dist")
+        r_shaping = guide_shaping_reward(guide_dist_prev, guide_dist, cfg.guide_shaping).to(p.device)
+
     reward = total_reward(r_coverage, r_energy, cfg.path_sign * r_path, w1, w2, w3)
-    reward = reward + r_penalty + r_terminal
+    reward = reward + r_penalty + r_terminal + r_shaping
 
     out = {
         "r_coverage": r_coverage,
@@ -460,6 +490,7 @@ def reward_terms(
         "w3": w3,
         "r_penalty": r_penalty,
         "r_terminal": r_terminal,
+        "r_shaping": r_shaping,
         "reward": reward,
     }
     return {

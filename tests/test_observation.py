@@ -101,3 +101,88 @@ def test_observation_size_independent_of_map(size):
     env = CoverageEnv(np.zeros((size, size), dtype=bool), batch_size=[2], obs_crop=11)
     obs = env.reset()["observation"]
     assert obs.shape == (2, 20, 11, 11) and obs.dtype == torch.uint8
+
+
+# ---- the guide channel (obs_guide) ------------------------------------------------------------
+
+def _corridor_env(batch):
+    # 5x7: column 3 is a wall except its bottom cell, so the right half is reached only via (4, 3);
+    # (1, 2) is an obstacle, which makes (0, 2) a dead end.
+    grid = np.zeros((5, 7), dtype=bool)
+    grid[:4, 3] = True
+    grid[1, 2] = True
+    return CoverageEnv(grid, batch_size=[batch], start=(0, 1), obs_crop=3, obs_scales=(1,), obs_global=False,
+                       obs_guide=True)
+
+
+def _know_all_but_right_half(env):
+    """The robot knows the whole map; every cell left of the wall and the gap (4, 3) is visited."""
+    env._known[:] = torch.where(env._obstacle, 2, 1).to(torch.int8)
+    env._visited[:] = ~env._obstacle
+    env._visited[:, :, 4:] = False
+
+
+def test_guide_channel_name_and_position():
+    names = observation_channels((1,), False, True)
+    assert names == ["s1/free", "s1/obstacle", "s1/visited", "s1/base", "s1/frontier", "guide",
+                     "battery", "step_fraction"]
+    env = _corridor_env(1)
+    td = env.reset()
+    # After reset only the base (0,1) and, ahead (up), nothing (off the map) are known: the unknown
+    # neighbours down (1,1), left (0,0) and right (0,2) are all targets at distance 1.
+    assert env.guide_moves().tolist() == [[False, True, True, True]]
+    assert _obs(env, td)["guide"] == [[0, 0, 0], [255, 0, 255], [0, 255, 0]]
+
+
+@pytest.mark.parametrize("batch", [1, 3])
+def test_guide_follows_the_shortest_known_path(batch):
+    env = _corridor_env(batch)
+    env.reset()
+    _know_all_but_right_half(env)
+    # From (0,1) the only way to the unvisited right half is down the left side to row 4, then
+    # through (4,3): down is the one shortest first move (right leads into the dead end (0,2)).
+    assert env.guide_moves().tolist() == [[False, True, False, False]] * batch
+    # At (4,2) the next move is right, into the gap.
+    env._pos[:] = torch.tensor([4, 2])
+    assert env.guide_moves().tolist() == [[False, False, False, True]] * batch
+    # From (2,2): down (3 cells to the gap); left is longer and up is the obstacle (1,2).
+    env._pos[:] = torch.tensor([2, 2])
+    assert env.guide_moves().tolist() == [[False, True, False, False]] * batch
+
+
+def test_guide_is_empty_when_nothing_is_left_and_mixes_in_a_batch():
+    env = _corridor_env(2)
+    env.reset()
+    _know_all_but_right_half(env)
+    env._visited[1] = ~env._obstacle[1]  # robot 1 has covered everything
+    assert env.guide_moves().tolist() == [[False, True, False, False], [False, False, False, False]]
+
+
+def test_guide_never_reads_the_true_map():
+    # An unknown cell is a target even if it is really an obstacle: the guide uses knowledge only.
+    env = _corridor_env(1)
+    env.reset()
+    _know_all_but_right_half(env)
+    env._known[0, 0, 2] = 0  # forget (0,2): unknown again, a target next to the robot
+    assert env.guide_moves().tolist() == [[False, False, False, True]]
+
+
+def test_guide_distance_and_shaping_reward_in_the_env():
+    from permqn.config import RewardConfig
+
+    grid = np.zeros((5, 7), dtype=bool)
+    grid[:4, 3] = True
+    grid[1, 2] = True
+    env = CoverageEnv(grid, batch_size=[1], start=(0, 1), obs_crop=3, obs_scales=(1,), obs_global=False,
+                      reward=RewardConfig(guide_shaping=0.5))
+    td = env.reset()
+    assert td["r_shaping"].item() == 0.0
+    _know_all_but_right_half(env)
+    moves, dist = env._guide()
+    # (0,1) -> (1,1) (2,1) (3,1) (4,1) (4,2) (4,3) -> (4,4), the nearest unvisited cell: 7 moves.
+    assert moves.tolist() == [[False, True, False, False]] and dist.tolist() == [7]
+    env._gdist = dist
+    td = env.step(td.set("action", torch.tensor([1])))["next"]  # down: one cell closer
+    assert td["r_shaping"].item() == pytest.approx(0.5)
+    td = env.step(td.set("action", torch.tensor([0])))["next"]  # back up: one cell further
+    assert td["r_shaping"].item() == pytest.approx(-0.5)

@@ -404,7 +404,7 @@ def test_reward_terms_batch_is_elementwise():
     steps = [{**DEFAULT_STEP, **TERMS_CASES[n][1]} for n in names]
     batch = reward_terms(BASE, **_batch(steps))
     assert set(batch) == {"r_coverage", "r_energy", "r_path", "w1", "w2", "w3",
-                          "r_penalty", "r_terminal", "reward"}
+                          "r_penalty", "r_terminal", "r_shaping", "reward"}
     for value in batch.values():
         assert value.shape == (len(names),) and value.dtype == torch.float32
     for i, step in enumerate(steps):
@@ -438,3 +438,29 @@ def test_reward_terms_rejects_wrong_number_of_constant_weights():
     cfg = dataclasses.replace(BASE, constant_weights=[1.0, 0.5])
     with pytest.raises(InputError, match="constant_weights"):
         reward_terms(cfg, **_batch([DEFAULT_STEP]))
+
+
+# ---- distance-to-target shaping (ours) ----------------------------------------------------------
+
+def test_guide_shaping_reward_hand_values():
+    from permqn.rewards import guide_shaping_reward
+
+    # scale * (d_prev - d): a step closer pays +scale, a step away -scale, no progress 0.
+    out = guide_shaping_reward(torch.tensor([5, 5, 5, 1, 0]), torch.tensor([4, 6, 5, 0, 0]), 0.1)
+    assert out.tolist() == pytest.approx([0.1, -0.1, 0.0, 0.1, 0.0])
+    # Telescoping: along any distance sequence the sum is scale * (d_0 - d_T).
+    d = torch.tensor([7, 6, 7, 6, 5, 3, 4, 0])
+    assert guide_shaping_reward(d[:-1], d[1:], 0.25).sum().item() == pytest.approx(0.25 * 7)
+
+
+def test_reward_terms_adds_guide_shaping_only_when_on():
+    step = _batch([DEFAULT_STEP, DEFAULT_STEP])
+    dists = dict(guide_dist_prev=torch.tensor([3.0, 3.0]), guide_dist=torch.tensor([2.0, 4.0]))
+    off = reward_terms(BASE, **step, **dists)
+    assert off["r_shaping"].tolist() == [0.0, 0.0]
+    on_cfg = dataclasses.replace(BASE, guide_shaping=0.5)
+    on = reward_terms(on_cfg, **step, **dists)
+    assert on["r_shaping"].tolist() == pytest.approx([0.5, -0.5])
+    assert (on["reward"] - off["reward"]).tolist() == pytest.approx([0.5, -0.5])
+    with pytest.raises(ValueError, match="guide_dist"):
+        reward_terms(on_cfg, **step)

@@ -9,6 +9,7 @@ import torch
 
 import train
 from permqn.agents import checkpoint_policy, read_checkpoint
+from permqn.config import load_config
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -31,7 +32,8 @@ def run(tmp_path_factory):
 def test_stopped_run_writes_checkpoint_and_metrics(run):
     ckpt = read_checkpoint(run / "checkpoint.pt")  # weights_only=True
     assert ckpt["kind"] == "dqn" and ckpt["frames"] == 192 and not ckpt["final"]
-    assert ckpt["env_kwargs"] == {"obs_crop": 11, "obs_scales": [1, 3, 9], "obs_global": True}
+    guide = load_config(ROOT / "configs/dqn.yaml").env.obs_guide
+    assert ckpt["env_kwargs"] == {"obs_crop": 11, "obs_scales": [1, 3, 9], "obs_global": True, "obs_guide": guide}
     # 3 batches of 64 frames; the first one already completes the 64 warm-up frames: 3 x 2 updates
     assert ckpt["updates"] == 2 * (192 // 64)
     metrics = json.loads((run / "metrics.json").read_text())

@@ -50,7 +50,7 @@ TRANSITION_KEYS = (
 #: Base priority of the ``td`` sampler's fallback (see :func:`make_replay_buffer`); ours.
 TD_FALLBACK_BASE = 0.1
 #: Reward parts summed per episode for logging.
-REWARD_PARTS = ("reward", "r_coverage", "r_energy", "r_path", "r_penalty", "r_terminal")
+REWARD_PARTS = ("reward", "r_coverage", "r_energy", "r_path", "r_penalty", "r_terminal", "r_shaping")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -125,7 +125,7 @@ def obstacle_channel(cfg: Config) -> Optional[int]:
         return None
     from permqn.envs import observation_channels
 
-    names = observation_channels(cfg.env.obs_scales, cfg.env.obs_global)
+    names = observation_channels(cfg.env.obs_scales, cfg.env.obs_global, cfg.env.obs_guide)
     if "s1/obstacle" not in names:
         raise InputError("dqn.mask_known_obstacles", "needs 1 in env.obs_scales (the full-resolution crop)")
     return names.index("s1/obstacle")
@@ -148,7 +148,7 @@ class ActionMask(TensorDictModuleBase):
 def env_obs_kwargs(cfg: Config) -> dict:
     """The observation settings a checkpoint stores, so evaluation builds a matching env."""
     return {"obs_crop": int(cfg.env.obs_crop), "obs_scales": [int(s) for s in cfg.env.obs_scales],
-            "obs_global": bool(cfg.env.obs_global)}
+            "obs_global": bool(cfg.env.obs_global), "obs_guide": bool(cfg.env.obs_guide)}
 
 
 def make_qnet(cfg: Config, n_channels: int) -> QNetwork:
@@ -475,7 +475,8 @@ def policy_from_checkpoint(ckpt: dict, path: Path) -> tuple[dict, Callable]:
     if not isinstance(env_kwargs, dict) or "qnet" not in ckpt:
         raise InputError(path, "dqn checkpoint lacks 'env_kwargs' or 'qnet'")
     env_kwargs = {"obs_crop": int(env_kwargs["obs_crop"]), "obs_scales": tuple(env_kwargs["obs_scales"]),
-                  "obs_global": bool(env_kwargs["obs_global"])}
+                  "obs_global": bool(env_kwargs["obs_global"]),
+                  "obs_guide": bool(env_kwargs.get("obs_guide", False))}
     memory_state = ckpt.get("memory")
 
     def make_policy(env):

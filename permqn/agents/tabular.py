@@ -62,7 +62,7 @@ STATES = ("position", "position_neighbours", "position_coverage", "position_neig
           "frontier_neighbours")
 #: ``frontier_neighbours`` keeps path distances 1 .. FRONTIER_DIST - 1 apart (larger ones share a value).
 FRONTIER_DIST = 4
-REWARD_KEYS = ("r_coverage", "r_energy", "r_path", "r_penalty", "r_terminal", "reward")
+REWARD_KEYS = ("r_coverage", "r_energy", "r_path", "r_penalty", "r_terminal", "r_shaping", "reward")
 
 
 # ----------------------------------------------------------------------------------------------
