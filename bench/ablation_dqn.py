@@ -10,7 +10,10 @@ Variants (everything else is configs/dqn.yaml, shrunk to the same small budget f
                        make_perm_replay_buffer);
 * ``memory_off``    -- trajectory memory / recall module switched off;
 * ``plain_reward``  -- +1 per new cell, -0.05 per action (no decay, no energy terms, no revisit
-                       penalty), instead of the paper's terms.
+                       penalty), instead of the paper's terms (the guide shaping, ours, stays on);
+* ``shaping_off``   -- no distance-to-target shaping (``reward.guide_shaping=0``), guide channel kept;
+* ``guide_off``     -- neither the guide channel nor the shaping (the observation of the first
+                       shipped model).
 
 Each run trains in-process (``permqn.agents.dqn.train``) and is evaluated greedily on shipped
 MovingAI maps never seen in training. Rewrites the "ablation" block of the ``## Neural`` section
@@ -43,6 +46,8 @@ VARIANTS = {
     "perm": ["replay.sampler=perm"],
     "memory_off": ["memory.enabled=false"],
     "plain_reward": PLAIN,
+    "shaping_off": ["reward.guide_shaping=0.0"],
+    "guide_off": ["env.obs_guide=false", "reward.guide_shaping=0.0"],
 }
 
 

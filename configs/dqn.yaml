@@ -16,6 +16,7 @@ env:
   obs_crop: 11
   obs_scales: [1, 3, 9]
   obs_global: true
+  obs_guide: true              # the guide channel: moves towards the nearest unknown/unvisited cell (ours)
 reward:
   # The paper's terms (Eqs 2-10) with penalties, in the forms that learn: literal Eq 2 (pure decay)
   # with a slow decay (0.999**s is ~0 after a few thousand steps on big maps), Eq 4 paid as its
@@ -29,6 +30,9 @@ reward:
   energy_aware: true
   revisit_penalty: 0.1
   bump_penalty: 0.3
+  guide_shaping: 0.2           # +0.2 per step closer to the nearest target, -0.2 per step away (ours,
+                               # potential-based); with obs_guide it is what makes the model finish
+                               # maps: docs/neural.md and the ablation in docs/results.md
 replay:
   # uniform for the shipped model: with the paper's Eq 11 priority (sampler: perm) transitions with a
   # negative multi-step return sit at the epsilon floor (almost never replayed, and dropped by

@@ -458,6 +458,9 @@ class TrainConfig:
         checkpoint_every: write ``checkpoint.pt`` every this many episodes/frames (0 = only at the end).
         stop_at: stop after this many episodes/frames even if more are configured (for tests and
             resume checks; 0 = off).
+        keep_best: neural: also write ``best.pt``, the weights of the periodic evaluation (held-out
+            generated maps) with the highest ``coverage - 0.05 * steps_ratio``, and ``best.json``,
+            that evaluation (ours: DQN's greedy quality is not monotone in training time).
     """
 
     episodes: int = 64
@@ -467,6 +470,7 @@ class TrainConfig:
     eval_maps: list = field(default_factory=list)
     checkpoint_every: int = 0
     stop_at: int = 0
+    keep_best: bool = False
 
 
 @dataclass

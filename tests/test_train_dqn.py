@@ -74,3 +74,28 @@ def test_bad_config_value_is_an_input_error(tmp_path):
     with pytest.raises(InputError):
         train.main(["--config", str(ROOT / "configs/dqn.yaml"), "--run-dir", str(tmp_path / "r"),
                     "dqn.frames_per_batch=63", *TINY[:2]])
+
+
+def test_keep_best_writes_the_best_evaluation(tmp_path):
+    from permqn.agents.dqn import selection_score
+
+    run_dir = tmp_path / "best"
+    train.main(["--config", str(ROOT / "configs/dqn.yaml"), "--run-dir", str(run_dir), *TINY,
+                "train.eval_every=128", "train.keep_best=true"])
+    best = json.loads((run_dir / "best.json").read_text())
+    assert best["score"] == pytest.approx(selection_score(best["aggregate"]))
+    assert best["frames"] in (128, 256, 384)
+    ckpt = read_checkpoint(run_dir / "best.pt")  # weights_only=True
+    assert ckpt["kind"] == "dqn" and "optimizer" not in ckpt and "qnet" in ckpt
+    # The checkpoint of the whole run remembers the best score (for --resume).
+    assert read_checkpoint(run_dir / "checkpoint.pt")["best_score"] == pytest.approx(best["score"])
+    env_kwargs, make_policy = checkpoint_policy(run_dir / "best.pt")
+    assert env_kwargs["obs_guide"] == load_config(ROOT / "configs/dqn.yaml").env.obs_guide
+
+
+def test_selection_score():
+    from permqn.agents.dqn import selection_score
+
+    assert selection_score({"coverage": 1.0, "steps_ratio": 2.0}) == pytest.approx(0.9)
+    assert selection_score({"coverage": 0.95, "steps_ratio": 1.0}) == pytest.approx(0.9)
+    assert selection_score({"coverage": None, "steps_ratio": None}) == float("-inf")

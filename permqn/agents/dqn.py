@@ -507,6 +507,19 @@ def _save_atomic(obj: Any, path: Path) -> None:
     os.replace(tmp, path)
 
 
+#: Weight of steps_ratio in the ``train.keep_best`` selection score ``coverage - w * steps_ratio``:
+#: coverage dominates; among equal coverage, fewer steps win (ours).
+BEST_STEPS_WEIGHT = 0.05
+
+
+def selection_score(aggregate: dict) -> float:
+    """The ``train.keep_best`` score of an evaluation: ``coverage - 0.05 * steps_ratio``."""
+    cov, sr = aggregate.get("coverage"), aggregate.get("steps_ratio")
+    if cov is None:
+        return -math.inf
+    return float(cov) - BEST_STEPS_WEIGHT * (float(sr) if sr is not None else 3.0)
+
+
 def export_checkpoint(src: str | Path, dst: str | Path) -> dict:
     """Copy a training checkpoint without its training-only state (optimizer, loss/target
     parameters): what ``checkpoints/cnn-default.pt`` ships. Returns the exported dict."""
@@ -620,6 +633,7 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
 
     ckpt = None
     frames = updates = episodes = evals = 0
+    best_score = -math.inf
     if resume:
         from permqn.agents import read_checkpoint
 
@@ -628,6 +642,7 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
             raise InputError(run_dir / "checkpoint.pt", "not a resumable dqn training checkpoint")
         frames, updates = int(ckpt["frames"]), int(ckpt["updates"])
         episodes, evals = int(ckpt["episodes"]), int(ckpt.get("evals", 0))
+        best_score = float(ckpt.get("best_score", -math.inf))
         torch.manual_seed(cfg.seed + frames)
 
     env = make_env(cfg.env, cfg.reward, seed=cfg.seed + frames, device=device)
@@ -678,7 +693,7 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
     loss_hist: list = []
     t_collect = t_update = 0.0
 
-    def save(final: bool = False) -> None:
+    def save(final: bool = False, best: Optional[dict] = None) -> None:
         state = {
             "kind": "dqn", "version": 1, "config": to_dict(cfg), "seed": int(cfg.seed),
             "env_kwargs": env_obs_kwargs(cfg), "channel_names": list(env.channel_names),
@@ -687,8 +702,14 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
             "optimizer": learner.optimizer.state_dict(),
             "frames": int(frames), "updates": int(updates), "episodes": int(episodes), "evals": int(evals),
             "memory": memory.state_dict() if cfg.memory.enabled and len(memory) else {},
-            "replay_sampler": rb_kind, "final": bool(final),
+            "replay_sampler": rb_kind, "final": bool(final), "best_score": float(best_score),
         }
+        if best is not None:
+            # Weights only (no optimizer / target network): a checkpoint for eval.py, not for --resume.
+            state = {k: v for k, v in state.items() if k not in ("optimizer", "loss")}
+            _save_atomic(state, run_dir / "best.pt")
+            _write_json_atomic(best, run_dir / "best.json")
+            return
         _save_atomic(state, run_dir / "checkpoint.pt")
 
     it = iter(collector)
@@ -760,6 +781,9 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
             res, figs = evaluate(cfg, learner.qnet, memory if cfg.memory.enabled else None, cfg.seed, plot=want_img)
             agg = res["aggregate"]
             logger.scalars({f"eval/{k}": agg[k] for k in ("coverage", "steps_ratio", "success", "t90", "revisits", "bumps")}, frames)
+            if cfg.train.keep_best and selection_score(agg) > best_score:
+                best_score = selection_score(agg)
+                save(best={"policy": str(run_dir / "best.pt"), "frames": int(frames), "score": best_score, **res})
             if figs:
                 logger.image("eval/path", _figure_rgb(next(iter(figs.values()))), frames)
             for f in list(figs.values())[1:]:
@@ -777,13 +801,17 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
         _figure_rgb(f)
     result = {"policy": str(run_dir / "checkpoint.pt"), "seed": int(cfg.seed), **result}
     logger.scalars({f"eval/final_{k}": result["aggregate"][k] for k in ("coverage", "steps_ratio", "success")}, frames)
+    _write_json_atomic(result, run_dir / "metrics.json")
+    return result
+
+
+def _write_json_atomic(obj: dict, path: Path) -> None:
     import json
 
-    fd, tmp = tempfile.mkstemp(dir=run_dir, suffix=".tmp")
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
     with os.fdopen(fd, "w") as f:
-        json.dump(result, f, indent=2)
-    os.replace(tmp, run_dir / "metrics.json")
-    return result
+        json.dump(obj, f, indent=2)
+    os.replace(tmp, path)
 
 
 # ----------------------------------------------------------------------------------------------
