@@ -53,7 +53,7 @@ memory:
 dqn:
   channels: [32, 64, 64]
   hidden: 256
-  lr: 0.0005
+  lr: 0.00025                  # 5e-4 learned as fast but its held-out quality swung more (docs/neural.md)
   gamma: 0.98
   double_dqn: true
   loss: smooth_l1
@@ -62,19 +62,21 @@ dqn:
   grad_clip: 10.0
   eps_start: 1.0
   eps_end: 0.05
-  eps_frames: 300000
+  eps_frames: 150000
   frames_per_batch: 256
   updates_per_batch: 4
   warmup_frames: 5000
-  eval_random: [[24, 24, 0.1, 2], [32, 32, 0.2, 2]]
+  eval_random: [[24, 24, 0.1, 4], [32, 32, 0.2, 4]]   # 8 held-out generated maps
   eval_epsilon: 0.2
+  eval_breaker: guide          # the loop breaker takes a guide move, not a random one (ours; docs/neural.md)
   threads: 1
   mask_known_obstacles: true   # moves into known obstacles are masked (ours; docs/neural.md)
 train:
-  total_frames: 500000
-  eval_every: 100000
-  eval_episodes: 2
-  checkpoint_every: 100000
+  total_frames: 300000
+  eval_every: 50000
+  eval_episodes: 1
+  checkpoint_every: 50000
+  keep_best: true              # best.pt = the best periodic held-out evaluation (what ships)
 logging:
   tensorboard: true
   image_every: 2

@@ -416,6 +416,9 @@ class DQNConfig:
         eval_epsilon: loop breaker of the evaluated greedy policy: while the robot stagnates
             (``memory.window`` / ``memory.repeat_limit``), a random action with this probability
             (0 = pure greedy). Part of the policy, stored with the checkpoint and used by eval.py.
+        eval_breaker: what the loop breaker does: ``random`` (a random move, not into a known
+            obstacle when masking is on) or ``guide`` (a move of the ``guide`` channel: towards the
+            nearest unknown/unvisited cell; needs ``env.obs_guide``). Ours; docs/neural.md.
         threads: torch CPU threads (0 = torch's default).
         mask_known_obstacles: ours: the Q-values of moves into a cell the robot knows is an
             obstacle (or off the map) are pushed far down inside the network and exploration never
@@ -440,6 +443,7 @@ class DQNConfig:
     warmup_frames: int = 2000
     eval_random: list = field(default_factory=lambda: [[24, 24, 0.1, 2], [40, 40, 0.2, 2]])
     eval_epsilon: float = 0.0
+    eval_breaker: Literal["random", "guide"] = "random"
     threads: int = 0
     mask_known_obstacles: bool = False
 

@@ -140,3 +140,19 @@ def test_export_drops_training_state(tmp_path):
     slim = dqn.export_checkpoint(tmp_path / "c.pt", tmp_path / "s.pt")
     assert set(slim) == {"kind", "qnet"}
     assert set(torch.load(tmp_path / "s.pt", weights_only=True)) == {"kind", "qnet"}
+
+
+def test_stagnation_epsilon_random_moves_skip_known_obstacles():
+    # 5x5 obstacle plane (channel 0): up and left of the centre are known obstacles.
+    b = 200
+    obs = torch.zeros(b, 1, 5, 5, dtype=torch.uint8)
+    obs[:, 0, 1, 2] = 255  # up
+    obs[:, 0, 2, 1] = 255  # left
+    td = TensorDict({"action": torch.zeros(b, dtype=torch.long), "state": torch.zeros(b, dtype=torch.long),
+                     "new_cell": torch.zeros(b, 1, dtype=torch.bool),
+                     "step_count": torch.ones(b, 1, dtype=torch.long), "observation": obs}, [b])
+    mod = dqn.StagnationEpsilon(b, 1.0, window=1, repeat_limit=10, obstacle_channel=0)
+    seen = set()
+    for _ in range(3):
+        seen |= set(mod(td.clone())["action"].tolist())
+    assert seen == {1, 3}  # only down and right are ever drawn

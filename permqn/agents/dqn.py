@@ -119,6 +119,25 @@ def blocked_moves(observation: torch.Tensor, obstacle_channel: int) -> torch.Ten
     return observation[..., obstacle_channel, rows, cols] == 255
 
 
+def guide_moves_of(observation: torch.Tensor, guide_channel: int) -> torch.Tensor:
+    """Bool ``[*, 4]``: the moves (up, down, left, right) the ``guide`` channel marks."""
+    h = observation.shape[-1] // 2
+    rows = torch.tensor([h - 1, h + 1, h, h], device=observation.device)
+    cols = torch.tensor([h, h, h - 1, h + 1], device=observation.device)
+    return observation[..., guide_channel, rows, cols] == 255
+
+
+def guide_channel(cfg: Config) -> Optional[int]:
+    """The ``guide`` channel index when ``dqn.eval_breaker`` is ``guide``, else ``None``."""
+    if cfg.dqn.eval_breaker != "guide":
+        return None
+    if not cfg.env.obs_guide:
+        raise InputError("dqn.eval_breaker", "'guide' needs env.obs_guide: true")
+    from permqn.envs import observation_channels
+
+    return observation_channels(cfg.env.obs_scales, cfg.env.obs_global, True).index("guide")
+
+
 def obstacle_channel(cfg: Config) -> Optional[int]:
     """The ``s1/obstacle`` channel index when ``dqn.mask_known_obstacles`` is on, else ``None``."""
     if not cfg.dqn.mask_known_obstacles:
@@ -346,9 +365,16 @@ class StagnationEpsilon(TensorDictModuleBase):
         window: stagnation window (``memory.window``).
         repeat_limit: allowed repeats of one transition (``memory.repeat_limit``).
         seed: seed of the generator.
+        obstacle_channel: the ``s1/obstacle`` channel when known-obstacle masking is on: the random
+            action is then drawn among the moves not into a known obstacle (as the masked
+            exploration of training), so breaking a loop does not cost bumps.
+        guide_channel: the ``guide`` channel for ``dqn.eval_breaker: guide``: the replacement
+            action is then drawn among the guide's moves (towards the nearest unknown or unvisited
+            cell) instead of at random. Counted in ``overrides``.
     """
 
-    def __init__(self, batch: int, eps: float, window: int = 10, repeat_limit: int = 3, seed: int = 0):
+    def __init__(self, batch: int, eps: float, window: int = 10, repeat_limit: int = 3, seed: int = 0,
+                 obstacle_channel: Optional[int] = None, guide_channel: Optional[int] = None):
         super().__init__()
         from permqn.memory import StagnationDetector
 
@@ -356,7 +382,12 @@ class StagnationEpsilon(TensorDictModuleBase):
         self.detector = StagnationDetector(batch, window, repeat_limit)
         self.prev_key = torch.full((batch,), -1, dtype=torch.long)
         self.gen = torch.Generator().manual_seed(int(seed))
+        self.obstacle_channel = obstacle_channel
+        self.guide_channel = guide_channel
+        self.overrides = 0  # actions replaced so far (for reporting)
         self.in_keys, self.out_keys = ["action", "state", "new_cell", "step_count"], ["action"]
+        if obstacle_channel is not None or guide_channel is not None:
+            self.in_keys = self.in_keys + ["observation"]
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         if self.eps <= 0:
@@ -370,7 +401,15 @@ class StagnationEpsilon(TensorDictModuleBase):
         new_cell = td.get("new_cell").reshape(-1).bool().cpu() | init
         stag = self.detector.update(new_cell, prev)
         rand = torch.rand(b, generator=self.gen) < self.eps
-        rnd_action = torch.randint(0, 4, (b,), generator=self.gen)
+        if self.guide_channel is not None:
+            allowed = guide_moves_of(td.get("observation"), self.guide_channel).reshape(b, 4).cpu()
+        elif self.obstacle_channel is not None:
+            allowed = ~blocked_moves(td.get("observation"), self.obstacle_channel).reshape(b, 4).cpu()
+        else:
+            allowed = torch.ones(b, 4, dtype=torch.bool)
+        allowed = allowed | ~allowed.any(-1, keepdim=True)
+        rnd_action = torch.multinomial(allowed.float(), 1, generator=self.gen).reshape(b)
+        self.overrides += int((stag & rand & (rnd_action != flat)).sum())
         final = torch.where(stag & rand, rnd_action, flat)
         self.prev_key = td.get("state").reshape(-1).long().cpu() * 4 + final
         td.set("action", final.to(action.device, action.dtype).reshape(action.shape))
@@ -451,7 +490,8 @@ def _greedy_policy(cfg: Config, qnet: QNetwork, env, memory=None, seed: int = 0)
         modules += [_InitFlag(), make_memory_module(cfg, env.B, env.channel_names, memory)]
     if cfg.dqn.eval_epsilon > 0:
         modules.append(StagnationEpsilon(env.B, cfg.dqn.eval_epsilon, cfg.memory.window,
-                                         cfg.memory.repeat_limit, seed=seed))
+                                         cfg.memory.repeat_limit, seed=seed, obstacle_channel=obstacle_channel(cfg),
+                                         guide_channel=guide_channel(cfg)))
     return TensorDictSequential(*modules) if len(modules) > 1 else modules[0]
 
 
@@ -835,8 +875,9 @@ def read_scalars(run_dir: str | Path) -> dict:
 
 
 def plot_learning_curve(run_dir: str | Path, out_png: str | Path) -> None:
-    """Plot a run's learning curve (training episodes' coverage and steps_ratio, smoothed, and the
-    greedy evaluations) from its TensorBoard events to ``out_png``."""
+    """Plot a run's learning curve (training episodes' coverage and steps_ratio, smoothed, the
+    greedy evaluations and, with ``train.keep_best``, the kept one) from its TensorBoard events
+    (and ``best.json``) to ``out_png``."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -856,6 +897,14 @@ def plot_learning_curve(run_dir: str | Path, out_png: str | Path) -> None:
         if f"eval/{key}" in s:
             x, y = s[f"eval/{key}"]
             ax.plot(x, y, "o-", color="tab:red", label="greedy eval (held-out maps)")
+        best = Path(run_dir, "best.json")
+        if best.is_file():
+            import json
+
+            b = json.loads(best.read_text())
+            if b["aggregate"].get(key) is not None:
+                ax.plot([b["frames"]], [b["aggregate"][key]], "*", ms=14, color="gold", mec="k",
+                        label="best.pt (keep_best)")
         ax.set_xlabel("env frames")
         ax.set_title(key)
         ax.grid(alpha=0.3)
