@@ -75,6 +75,14 @@ def main() -> None:
                     if MODEL.is_file() else "."))
     lines.append("")
     if MODEL.is_file():
+        cnn = policies[1][1]["aggregate"]
+        met = cnn["coverage"] >= 0.95 and cnn["steps_ratio"] <= 2.0
+        lines += [f"Neural targets of issue 4 (mean coverage >= 0.95 and mean steps_ratio <= 2.0 on these maps, "
+                  f"energy budget 3 × n_free): cnn-default mean coverage {fmt(cnn['coverage'])}, mean steps_ratio "
+                  f"{fmt(cnn['steps_ratio'])}: **{'met' if met else 'not met'}**. The evaluated policy is the "
+                  "Q-network plus its loop breaker (a guide move with probability 0.2 while stagnating); "
+                  "`bench/loop_breaker.py` measures the share of steps the breaker takes and the network "
+                  "alone ([docs/results.md](docs/results.md)).", ""]
         # 256x256 with a reduced budget (0.5 x n_free): a full 3 x n_free episode is ~140k steps.
         extra = ("--budget-factor", "0.5")
         big = run_eval(str(MODEL.relative_to(ROOT)), [BIG], 1, extra)["per_map"][0]
