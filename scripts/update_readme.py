@@ -44,6 +44,20 @@ def run_eval(policy: str, maps: list[str], episodes: int, extra: tuple = ()) -> 
     return {"per_map": per_map, "aggregate": agg}
 
 
+def env_state_mb(map_path: Path) -> float:
+    """Bytes of one robot's env state on a map (the env's tensors: masks, codes, costs, pools), in MB."""
+    import torch
+
+    from permqn.agents import read_checkpoint
+    from permqn.envs import CoverageEnv
+
+    kw = read_checkpoint(MODEL)["env_kwargs"]
+    env = CoverageEnv(map_path, batch_size=(1,), obs_crop=kw["obs_crop"], obs_scales=tuple(kw["obs_scales"]),
+                      obs_global=kw["obs_global"], obs_guide=kw.get("obs_guide", False))
+    tensors = list(env.buffers()) + list(env._pools.values()) + [env._fixed, env._cost]
+    return sum(t.numel() * t.element_size() for t in tensors if isinstance(t, torch.Tensor)) / 1e6
+
+
 def fmt(v, digits=3):
     return "-" if v is None else f"{v:.{digits}f}"
 
@@ -77,19 +91,21 @@ def main() -> None:
     if MODEL.is_file():
         cnn = policies[1][1]["aggregate"]
         met = cnn["coverage"] >= 0.95 and cnn["steps_ratio"] <= 2.0
-        lines += [f"Neural targets of issue 4 (mean coverage >= 0.95 and mean steps_ratio <= 2.0 on these maps, "
+        lines += [f"Neural targets (mean coverage >= 0.95 and mean steps_ratio <= 2.0 on these real maps, none seen in training, "
                   f"energy budget 3 × n_free): cnn-default mean coverage {fmt(cnn['coverage'])}, mean steps_ratio "
                   f"{fmt(cnn['steps_ratio'])}: **{'met' if met else 'not met'}**. The evaluated policy is the "
                   "Q-network plus its loop breaker (a guide move with probability 0.2 while stagnating); "
                   "`bench/loop_breaker.py` measures the share of steps the breaker takes and the network "
                   "alone ([docs/results.md](docs/results.md)).", ""]
-        # 256x256 with a reduced budget (0.5 x n_free): a full 3 x n_free episode is ~140k steps.
-        extra = ("--budget-factor", "0.5")
-        big = run_eval(str(MODEL.relative_to(ROOT)), [BIG], 1, extra)["per_map"][0]
-        fbig = run_eval("frontier", [BIG], 1, extra)["per_map"][0]
-        lines += [f"On {BIG} (256×256, {int(big['n_free'])} coverable cells), one episode with energy budget "
-                  f"0.5 × n_free (`--budget-factor 0.5`): cnn-default coverage {fmt(big['coverage'])} "
-                  f"({big['wall_s']:.0f} s); frontier coverage {fmt(fbig['coverage'])} ({fbig['wall_s']:.0f} s).", ""]
+        # 256x256, full budget (3 x n_free), one episode each.
+        big = run_eval(str(MODEL.relative_to(ROOT)), [BIG], 1)["per_map"][0]
+        fbig = run_eval("frontier", [BIG], 1)["per_map"][0]
+        mb = env_state_mb(ROOT / "permqn" / "data" / "maps" / f"{BIG}.map")
+        lines += [f"On {BIG} (256×256, {int(big['n_free'])} coverable cells; never seen in training), one episode, "
+                  f"energy budget 3 × n_free: cnn-default coverage {fmt(big['coverage'])}, steps_ratio "
+                  f"{fmt(big['steps_ratio'])} ({big['wall_s']:.0f} s wall); frontier coverage {fmt(fbig['coverage'])}, "
+                  f"steps_ratio {fmt(fbig['steps_ratio'])} ({fbig['wall_s']:.0f} s). One env (one robot) on this map "
+                  f"holds {mb:.2f} MB of state; the network input stays [21, 11, 11].", ""]
     tab = EVAL_DIR / "tabular-plus__metrics.json"
     if RERUN or not tab.is_file():
         import shutil
