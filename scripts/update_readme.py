@@ -54,7 +54,7 @@ def env_state_mb(map_path: Path) -> float:
     kw = read_checkpoint(MODEL)["env_kwargs"]
     env = CoverageEnv(map_path, batch_size=(1,), obs_crop=kw["obs_crop"], obs_scales=tuple(kw["obs_scales"]),
                       obs_global=kw["obs_global"], obs_guide=kw.get("obs_guide", False))
-    tensors = list(env.buffers()) + list(env._pools.values()) + [env._fixed, env._cost]
+    tensors = list(env.buffers()) + list(env._pools.values()) + [env._fixed]
     return sum(t.numel() * t.element_size() for t in tensors if isinstance(t, torch.Tensor)) / 1e6
 
 
