@@ -1,0 +1,33 @@
+"""Smoke runs of the benchmark scripts (they print tables; nothing here asserts a timing)."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run(*args, timeout=300):
+    out = subprocess.run([sys.executable, *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+    assert out.returncode == 0, out.stderr[-2000:]
+    return out.stdout
+
+
+def test_env_throughput_quick_with_guide():
+    text = _run("bench/env_throughput.py", "--quick", "--guide")
+    header = next(line for line in text.splitlines() if line.startswith("device"))
+    assert "steps/s +guide" in header and "guide/plain" in header
+    rows = [line.split() for line in text.splitlines()
+            if line.strip().startswith("cpu") and "16x16" in line and "|" not in line]
+    assert [r[2] for r in rows] == ["1", "8"]  # the two quick batch sizes
+    assert all(len(r) == 14 for r in rows)
+
+
+def test_loop_breaker_table_on_one_map():
+    text = _run("bench/loop_breaker.py", "--maps", "empty-32-32", "--episodes", "1", "--no-write")
+    row = next(line for line in text.splitlines() if line.startswith("| empty-32-32"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert len(cells) == 1 + 3 * 3
+    greedy_override = cells[3]
+    assert greedy_override == "0.0%"  # eval_epsilon 0: the breaker never acts
+    assert all(0.0 <= float(c) <= 1.0 for c in (cells[1], cells[4], cells[7]))  # coverages
