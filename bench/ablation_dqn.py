@@ -13,7 +13,7 @@ Variants (everything else is configs/dqn.yaml, shrunk to the same small budget f
                        penalty), instead of the paper's terms (the guide shaping, ours, stays on);
 * ``shaping_off``   -- no distance-to-target shaping (``reward.guide_shaping=0``), guide channel kept;
 * ``guide_off``     -- neither the guide channel nor the shaping (the observation of the first
-                       shipped model).
+                       shipped model); its loop breaker draws random moves (no guide to follow).
 
 Each run trains in-process (``permqn.agents.dqn.train``) and is evaluated greedily on shipped
 MovingAI maps never seen in training. Rewrites the "ablation" block of the ``## Neural`` section
@@ -47,7 +47,7 @@ VARIANTS = {
     "memory_off": ["memory.enabled=false"],
     "plain_reward": PLAIN,
     "shaping_off": ["reward.guide_shaping=0.0"],
-    "guide_off": ["env.obs_guide=false", "reward.guide_shaping=0.0"],
+    "guide_off": ["env.obs_guide=false", "reward.guide_shaping=0.0", "dqn.eval_breaker=random"],
 }
 
 
@@ -148,9 +148,18 @@ def main(argv=None) -> None:
     t0 = time.perf_counter()
     if args.jobs > 1:
         with get_context("spawn").Pool(args.jobs) as pool:
-            rows = pool.map(run_one, jobs, chunksize=1)
+            rows = []
+            for r in pool.imap(run_one, jobs, chunksize=1):
+                rows.append(r)
+                print(f"{r['variant']} seed {r['seed']}: coverage {r['coverage']:.3f}, steps_ratio "
+                      f"{r['steps_ratio']:.3f} ({r['wall_s']:.0f} s)", file=sys.stderr, flush=True)
     else:
-        rows = [run_one(j) for j in jobs]
+        rows = []
+        for j in jobs:
+            rows.append(run_one(j))
+            r = rows[-1]
+            print(f"{r['variant']} seed {r['seed']}: coverage {r['coverage']:.3f}, steps_ratio "
+                  f"{r['steps_ratio']:.3f} ({r['wall_s']:.0f} s)", file=sys.stderr, flush=True)
     wall = time.perf_counter() - t0
     (ROOT / "bench" / "ablation_dqn.json").write_text(json.dumps(rows, indent=2))
     lines = [

@@ -25,6 +25,11 @@ class InputError(Exception):
         self.problem = problem
         super().__init__(f"{self.source}: {problem}")
 
+    def __reduce__(self):
+        # Picklable with both arguments, so an error raised in a worker process (e.g. the
+        # ablation's multiprocessing pool) reaches the parent intact.
+        return (type(self), (self.source, self.problem))
+
 
 @contextmanager
 def cli_errors() -> Iterator[None]:

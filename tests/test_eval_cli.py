@@ -169,3 +169,14 @@ def test_bad_input_exits_2_with_one_line(runs, case, named, problem):
     assert not (run["dir"] / "out.json").exists()
     plots = run["dir"] / "plots"
     assert not plots.exists() or not any(plots.iterdir())
+
+
+def test_input_error_survives_pickling():
+    # Raised inside a worker process (bench/ablation_dqn.py --jobs 2), it must reach the parent.
+    import pickle
+
+    from permqn.errors import InputError
+
+    err = pickle.loads(pickle.dumps(InputError("configs/x.yaml", "bad value")))
+    assert isinstance(err, InputError) and str(err) == "configs/x.yaml: bad value"
+    assert (err.source, err.problem) == ("configs/x.yaml", "bad value")
