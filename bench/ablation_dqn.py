@@ -135,7 +135,15 @@ def main(argv=None) -> None:
     p.add_argument("--jobs", type=int, default=1, help="runs in parallel (processes)")
     p.add_argument("--maps", nargs="+", default=MAPS, help="shipped map files (names) to evaluate on")
     p.add_argument("--no-write", action="store_true")
+    p.add_argument("--from-json", type=Path, default=None,
+                   help="only re-render the table from a saved bench/ablation_dqn.json (same other flags)")
     args = p.parse_args(argv)
+    if args.from_json:
+        data = json.loads(args.from_json.read_text())
+        rows = data["rows"] if isinstance(data, dict) else data
+        wall = data["wall_s"] if isinstance(data, dict) else sum(r["wall_s"] for r in rows) / max(1, args.jobs)
+        write_table(rows, wall, args)
+        return
     if args.model_table:
         text = model_table(*args.model_table, note=args.note)
         print(text)
@@ -161,7 +169,22 @@ def main(argv=None) -> None:
             print(f"{r['variant']} seed {r['seed']}: coverage {r['coverage']:.3f}, steps_ratio "
                   f"{r['steps_ratio']:.3f} ({r['wall_s']:.0f} s)", file=sys.stderr, flush=True)
     wall = time.perf_counter() - t0
-    (ROOT / "bench" / "ablation_dqn.json").write_text(json.dumps(rows, indent=2))
+    (ROOT / "bench" / "ablation_dqn.json").write_text(json.dumps({"rows": rows, "wall_s": wall}, indent=2))
+    write_table(rows, wall, args)
+
+
+def separated(rows: list, variant: str, base: str, key: str) -> bool:
+    """Whether ``variant``'s mean ``key`` differs from ``base``'s by more than their two stds together."""
+    a = [r[key] for r in rows if r["variant"] == variant and r[key] is not None]
+    b = [r[key] for r in rows if r["variant"] == base and r[key] is not None]
+    if not a or not b:
+        return False
+    sd = (statistics.pstdev(a) if len(a) > 1 else 0.0) + (statistics.pstdev(b) if len(b) > 1 else 0.0)
+    return abs(statistics.mean(a) - statistics.mean(b)) > sd
+
+
+def write_table(rows: list, wall: float, args) -> None:
+    """Render the ablation block of docs/results.md from the run rows (also used by --from-json)."""
     lines = [
         "### Ablations (equal small budget, 3 seeds, real maps)",
         "",
@@ -181,10 +204,13 @@ def main(argv=None) -> None:
     from permqn.config import load_config
 
     full = load_config(ROOT / "configs/dqn.yaml").train.total_frames
-    lines += ["", f"This budget is {100 * args.frames / full:.1f}% of the shipped model's ({full:,} frames), "
-              "reduced because the 2 shared CPU cores allowed no more in the time we had: it compares the "
-              "variants at the very start of learning only, and the differences are within the seed-to-seed "
-              "spread (see docs/neural.md)."]
+    base = "uniform"
+    sep = [f"{v} ({', '.join(k for k in ('coverage', 'steps_ratio') if separated(rows, v, base, k))})"
+           for v in args.variants if v != base and any(separated(rows, v, base, k) for k in ("coverage", "steps_ratio"))]
+    lines += ["", f"This budget is {100 * args.frames / full:.1f}% of the shipped run's ({full:,} frames). "
+              f"Variants whose mean differs from `{base}` (the shipped setting) by more than the two standard "
+              "deviations together: " + (", ".join(sep) if sep else "none") + "; the other differences are "
+              "within the seed-to-seed spread."]
     text = "\n".join(lines)
     print(text)
     if not args.no_write:
