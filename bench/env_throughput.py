@@ -198,8 +198,9 @@ def run(args) -> None:
     print("steps/s numpy: one robot at a time (rate independent of B); 'numpy robots x steps' is what "
           "was timed. ratio = torch / numpy. The numpy reference computes no reward.")
     if args.guide:
-        print("steps/s +guide: the same env with obs_guide=True; with random actions the nearest target is "
-              "usually a few cells away, so this is the cost while sweeping, not when crossing a covered map.")
+        print("steps/s +guide: the same env with obs_guide=True (random actions). The wavefront runs until the robot "
+              "of the batch with the farthest nearest-target is decided, over the whole [B, H, W] grid, so its cost "
+              "grows with B x map area x that distance.")
     print(f"total wall {time.perf_counter() - t_start:.0f} s")
 
 
