@@ -58,6 +58,27 @@ def env_state_mb(map_path: Path) -> float:
     return sum(t.numel() * t.element_size() for t in tensors if isinstance(t, torch.Tensor)) / 1e6
 
 
+def bench_summary(text: str) -> str:
+    """One paragraph on what bounds the env's throughput, with the numbers read off the bench table."""
+    rows = {}
+    for line in text.splitlines():
+        f = line.split()
+        if len(f) >= 12 and f[0] == "cpu" and "x" in f[1] and f[2].isdigit():
+            rows[(f[1], int(f[2]))] = f
+    obs = next((line.split("observation ")[1].split(" B")[0] for line in text.splitlines()
+                if line.startswith("32x32: observation")), "?")
+    r = lambda m, b, i: rows[(m, b)][i] if (m, b) in rows else "?"  # noqa: E731
+    return (f"At B = 1024 on 32×32 the torch env makes {r('32x32', 1024, 6)}× the robot-steps/s of the one-env numpy "
+            f"implementation (target: at least 5×); at B = 1 it is {r('32x32', 1, 6)}× (slower: a step is a few "
+            "hundred small torch ops whose fixed overhead one robot cannot amortise). At large B the rate is set "
+            f"by the per-robot work of building the observation: gathers of the views' cells into a {obs}-byte uint8 "
+            f"observation per robot-step ({r('32x32', 1024, 11)} MB/s written at the B = 1024 rate), which does not "
+            f"depend on the map size, which is why 128×128 runs as fast as 32×32 there "
+            f"({r('128x128', 1024, 3)} vs {r('32x32', 1024, 3)} robot-steps/s) while the numpy step slows with the "
+            "map. The `+guide` columns add the guide channel's wavefront, whose cost grows with the batch, the map "
+            "area and the distance to the farthest robot's nearest target.")
+
+
 def fmt(v, digits=3):
     return "-" if v is None else f"{v:.{digits}f}"
 
@@ -135,10 +156,13 @@ def main() -> None:
               "are in [docs/results.md](docs/results.md).", ""]
     bench = ROOT / "docs" / "bench-env.txt"
     if bench.is_file():
+        text = bench.read_text()
         lines += ["### Env throughput", "",
-                  "`python bench/env_throughput.py --out docs/bench-env.txt` (robot-steps per second, random actions,"
-                  " torch `CoverageEnv` vs a one-env-at-a-time numpy implementation of the same step):", "",
-                  "```", bench.read_text().rstrip(), "```", ""]
+                  "`python bench/env_throughput.py --threads 1 --guide --out docs/bench-env.txt` (robot-steps per "
+                  "second, random actions, torch `CoverageEnv` vs a one-env-at-a-time numpy implementation of the "
+                  "same step, on the machine printed in the header):", "",
+                  "```", text.rstrip(), "```", ""]
+        lines += [bench_summary(text), ""]
     lines += ["Ablations (tabular and neural) and the energy study: [docs/results.md](docs/results.md).", ""]
     readme = (ROOT / "README.md").read_text()
     begin, end = "<!-- results:begin -->", "<!-- results:end -->"
