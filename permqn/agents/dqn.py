@@ -110,21 +110,24 @@ class QNetwork(nn.Module):
 MASK_PENALTY = 1.0e4
 
 
-def blocked_moves(observation: torch.Tensor, obstacle_channel: int) -> torch.Tensor:
-    """Bool ``[*, 4]``: the neighbour in each action's direction (up, down, left, right) is a
-    known obstacle or off the map, read off the full-resolution crop's obstacle channel."""
+def neighbour_values(observation: torch.Tensor, channel: int) -> torch.Tensor:
+    """``[*, 4]``: one channel of the full-resolution crop at the robot's 4-neighbours, in action
+    order (up, down, left, right)."""
     h = observation.shape[-1] // 2
     rows = torch.tensor([h - 1, h + 1, h, h], device=observation.device)
     cols = torch.tensor([h, h, h - 1, h + 1], device=observation.device)
-    return observation[..., obstacle_channel, rows, cols] == 255
+    return observation[..., channel, rows, cols]
+
+
+def blocked_moves(observation: torch.Tensor, obstacle_channel: int) -> torch.Tensor:
+    """Bool ``[*, 4]``: the neighbour in each action's direction (up, down, left, right) is a
+    known obstacle or off the map, read off the full-resolution crop's obstacle channel."""
+    return neighbour_values(observation, obstacle_channel) == 255
 
 
 def guide_moves_of(observation: torch.Tensor, guide_channel: int) -> torch.Tensor:
     """Bool ``[*, 4]``: the moves (up, down, left, right) the ``guide`` channel marks."""
-    h = observation.shape[-1] // 2
-    rows = torch.tensor([h - 1, h + 1, h, h], device=observation.device)
-    cols = torch.tensor([h, h, h - 1, h + 1], device=observation.device)
-    return observation[..., guide_channel, rows, cols] == 255
+    return neighbour_values(observation, guide_channel) == 255
 
 
 def guide_channel(cfg: Config) -> Optional[int]:
