@@ -590,10 +590,10 @@ class CoverageEnv(EnvBase):
         return self._guide()[0]
 
     def _guide(self, check_every: int = 4) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(moves, dist)``: bool ``[B, 4]``, the moves (up, down, left, right) that start a shortest path, over cells not
-        known to be obstacles, from the robot to its nearest *target*: an unknown cell or a known-free
-        cell not yet visited, and long ``[B]``, the length of that path (1 = a neighbour is a
-        target). All False and 0 when no target is reachable (the map is covered).
+        """``(moves, dist)``: bool ``[B, 4]``, the moves (up, down, left, right) that start a shortest
+        path, over cells not known to be obstacles, from the robot to its nearest *target* (an unknown
+        cell or a known-free cell not yet visited), and long ``[B]``, the length of that path (1 = a
+        neighbour is a target). All False and 0 when no target is reachable (the map is covered).
 
         A breadth-first wavefront grown from all targets at once, batched over the robots: each
         iteration dilates the reached set by one cell (4-neighbourhood) within the passable cells,
