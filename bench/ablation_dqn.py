@@ -145,12 +145,9 @@ def main(argv=None) -> None:
         write_table(rows, wall, args)
         return
     if args.model_table:
-        text = model_table(*args.model_table, note=args.note)
-        print(text)
-        if not args.no_write:
-            from train_throughput import write_block
+        from train_throughput import publish
 
-            write_block("model", text)
+        publish("model", model_table(*args.model_table, note=args.note), write=not args.no_write)
         return
     jobs = [(v, s, args.frames, args.maps) for v in args.variants for s in args.seeds]
     t0 = time.perf_counter()
@@ -211,12 +208,9 @@ def write_table(rows: list, wall: float, args) -> None:
               f"Variants whose mean differs from `{base}` (the shipped setting) by more than the two standard "
               "deviations together: " + (", ".join(sep) if sep else "none") + "; the other differences are "
               "within the seed-to-seed spread."]
-    text = "\n".join(lines)
-    print(text)
-    if not args.no_write:
-        from train_throughput import write_block
+    from train_throughput import publish
 
-        write_block("ablation", text)
+    publish("ablation", "\n".join(lines), write=not args.no_write)
 
 
 if __name__ == "__main__":

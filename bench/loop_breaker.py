@@ -109,12 +109,9 @@ def main(argv=None) -> None:
                   f"**{statistics.mean(r['steps_ratio'] for r in rs):.3f}**",
                   f"{100 * statistics.mean(r['override_share'] for r in rs):.1f}%"]
     lines.append("| **mean** | " + " | ".join(cells) + " |")
-    text = "\n".join(lines)
-    print(text)
-    if not args.no_write:
-        from train_throughput import write_block
+    from train_throughput import publish
 
-        write_block("loop_breaker", text)
+    publish("loop_breaker", "\n".join(lines), write=not args.no_write)
 
 
 if __name__ == "__main__":

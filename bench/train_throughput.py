@@ -30,6 +30,13 @@ import torch  # noqa: E402
 RESULTS = ROOT / "docs" / "results.md"
 
 
+def publish(name: str, text: str, write: bool = True) -> None:
+    """Print a results block and, unless ``write`` is False (``--no-write``), put it in docs/results.md."""
+    print(text)
+    if write:
+        write_block(name, text)
+
+
 def write_block(name: str, text: str, path: Path = RESULTS) -> None:
     """Replace (or append) the block ``<!-- neural:NAME -->...<!-- /neural:NAME -->`` inside the
     ``## Neural`` section of docs/results.md, creating the section at the end if needed (other
@@ -120,9 +127,7 @@ CNN {cfg.dqn.channels} + {cfg.dqn.hidden}, {upd} updates of {cfg.replay.batch_si
 More than one torch thread is slower on this shared 2-core machine (thread contention); the
 default config sets `dqn.threads: 1`. The numbers depend heavily on what else runs on the
 machine (load average at the end of this measurement: {os.getloadavg()[0]:.1f})."""
-    print(text)
-    if not args.no_write:
-        write_block("throughput", text)
+    publish("throughput", text, write=not args.no_write)
 
 
 if __name__ == "__main__":
