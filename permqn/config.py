@@ -478,6 +478,24 @@ class TrainConfig:
 
 
 @dataclass
+class CollectorConfig:
+    """Where the training env steps run (``permqn.collectors``; docs/scaling.md).
+
+    Args:
+        backend: ``direct`` (torchrl's ``Collector`` in the learner's process), ``multi`` (torchrl's
+            multi-process collector on this machine) or ``ray`` (torchrl's ``RayCollector``: on this
+            machine, or on the Ray cluster of ``RAY_ADDRESS``; needs ``pip install 'permqn[ray]'``).
+        workers: collector workers for ``multi`` / ``ray``, each stepping its own env of
+            ``env.batch_size`` robots (``direct`` runs exactly one).
+        worker_cpus: ``ray``: CPUs reserved per worker actor.
+    """
+
+    backend: Literal["direct", "multi", "ray"] = "direct"
+    workers: int = 1
+    worker_cpus: float = 1.0
+
+
+@dataclass
 class LoggingConfig:
     """TensorBoard and console output.
 
@@ -514,6 +532,7 @@ class Config:
     tabular: TabularConfig = field(default_factory=TabularConfig)
     dqn: DQNConfig = field(default_factory=DQNConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    collector: CollectorConfig = field(default_factory=CollectorConfig)
     logging: LoggingConfig = field(default_factory=LoggingConfig)
 
 
@@ -533,4 +552,10 @@ def load_config(path: Optional[str | Path] = None, overrides: Optional[list[str]
     cfg = from_dict(Config, data, source)
     if abs(sum(cfg.memory.mu) - 1.0) > 1e-6 or len(cfg.memory.mu) != 3:
         raise InputError(source, f"memory.mu must be three numbers summing to 1, got {cfg.memory.mu}")
+    if cfg.collector.workers < 1:
+        raise InputError(source, f"collector.workers must be at least 1, got {cfg.collector.workers}")
+    if cfg.collector.backend == "direct" and cfg.collector.workers != 1:
+        raise InputError(source, f"collector.workers: backend 'direct' runs one worker, got {cfg.collector.workers}")
+    if cfg.collector.worker_cpus <= 0:
+        raise InputError(source, f"collector.worker_cpus must be positive, got {cfg.collector.worker_cpus}")
     return cfg

@@ -25,6 +25,7 @@ Every default value is ours (the paper's parameter tables are not in the text we
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import os
 import tempfile
@@ -426,13 +427,13 @@ def _signature_fn(channel_names: list) -> Callable[[TensorDictBase], torch.Tenso
     observation (no ``known_map`` needed).
     """
     name = "global/visited" if "global/visited" in channel_names else [n for n in channel_names if n.endswith("/visited")][-1]
-    idx = channel_names.index(name)
+    # a partial of a module-level function, not a closure: collector workers receive it pickled
+    return functools.partial(_channel_signature, channel_names.index(name))
 
-    def fn(td: TensorDictBase) -> torch.Tensor:
-        obs = td.get("observation")
-        return obs[..., idx, :, :].float().flatten(-2) / 255.0
 
-    return fn
+def _channel_signature(idx: int, td: TensorDictBase) -> torch.Tensor:
+    obs = td.get("observation")
+    return obs[..., idx, :, :].float().flatten(-2) / 255.0
 
 
 def make_memory_module(cfg: Config, batch: int, channel_names: list, memory=None):
@@ -629,6 +630,28 @@ def _figure_rgb(fig) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------
 
 
+#: Seed offset between collector workers: worker ``w`` seeds its env with ``seed + w * stride``
+#: (worker 0 uses the ``direct`` backend's seed).
+WORKER_SEED_STRIDE = 1_000_003
+
+
+def _worker_env(env_cfg, reward_cfg, seed: int, device, memory_key: str, memory_cfg, channel_names: list):
+    """The env of one collector worker (``multi`` / ``ray``): the training env, plus the
+    :class:`permqn.collectors.EpisodeRecorder` that feeds the worker's trajectory memory."""
+    from permqn.collectors import EpisodeRecorder, with_recorder
+    from permqn.envs import make_env
+    from permqn.memory import TrajectoryMemory
+
+    env = make_env(env_cfg, reward_cfg, seed=seed, device=device)
+    recorder = None
+    if memory_cfg is not None:
+        sig = _signature_fn(channel_names)
+        recorder = EpisodeRecorder(
+            memory_key, lambda: TrajectoryMemory(memory_cfg.capacity, memory_cfg.mu, memory_cfg.retrieve_k),
+            lambda memory: _TrajectoryRecorder(env.B, memory, sig))
+    return with_recorder(env, recorder)
+
+
 def _epsilon_at(cfg: Config, frames: int) -> float:
     d = cfg.dqn
     frac = min(1.0, frames / max(1, d.eps_frames))
@@ -658,10 +681,10 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
     Returns:
         The final evaluation (``metrics.json``'s content).
     """
-    from torchrl.collectors import Collector
     from torchrl.envs.utils import ExplorationType, set_exploration_type
     from torchrl.modules import EGreedyModule
 
+    from permqn.collectors import WorkerMemoryRecall, as_rows, make_collector
     from permqn.envs import make_env
 
     run_dir = Path(run_dir)
@@ -706,29 +729,38 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
     egreedy = egreedy.to(device)
     egreedy.eps.fill_(_epsilon_at(cfg, frames))
     modules = ([ActionMask(mask_ch)] if mask_ch is not None else []) + [greedy, egreedy]
+    backend, workers = cfg.collector.backend, cfg.collector.workers
+    memory_key = f"dqn-{os.getpid()}-{id(memory)}"
     if cfg.memory.enabled:
-        modules += [_InitFlag(), memory_module]
+        recall = memory_module if backend == "direct" else WorkerMemoryRecall(memory_module, memory_key)
+        modules += [_InitFlag(), recall]
     policy = TensorDictSequential(*modules)
 
     rb, rb_kind = make_replay_buffer(cfg.replay, seed=cfg.seed + frames)
-    recorder = _TrajectoryRecorder(env.B, memory, _signature_fn(env.channel_names)) if cfg.memory.enabled else None
+    rows = env.B * workers  # robots of one collected batch, all workers together
+    recorder = _TrajectoryRecorder(rows, memory, _signature_fn(env.channel_names)) if cfg.memory.enabled else None
 
     total = cfg.train.total_frames
     stop = min(total, cfg.train.stop_at) if cfg.train.stop_at > 0 else total
     fpb = cfg.dqn.frames_per_batch
-    if fpb % env.B:
-        raise InputError("dqn.frames_per_batch", f"must be a multiple of env.batch_size ({env.B}), got {fpb}")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", FutureWarning)
-        collector = Collector(env, policy, frames_per_batch=fpb, total_frames=-1, device=device,
-                              auto_register_policy_transforms=False)
+    if fpb % rows:
+        raise InputError("dqn.frames_per_batch", f"must be a multiple of env.batch_size x collector.workers ({rows}), got {fpb}")
+    if backend == "direct":
+        env_fns = env
+    else:
+        channels = list(env.channel_names)
+        env_fns = [functools.partial(_worker_env, cfg.env, cfg.reward, cfg.seed + frames + WORKER_SEED_STRIDE * w,
+                                     device, memory_key, cfg.memory if cfg.memory.enabled else None, channels)
+                   for w in range(workers)]
+    collector = make_collector(backend, env_fns, policy, frames_per_batch=fpb, device=device,
+                               worker_cpus=cfg.collector.worker_cpus)
 
     bar = None
     if cfg.logging.progress:
         from tqdm import tqdm
 
         bar = tqdm(total=stop, initial=min(frames, stop), unit="frames", dynamic_ncols=True, mininterval=2.0)
-    acc = {k: torch.zeros(env.B) for k in REWARD_PARTS}
+    acc = {k: torch.zeros(rows) for k in REWARD_PARTS}
     t_start, frames_start = time.perf_counter(), frames
     next_eval = (frames // cfg.train.eval_every + 1) * cfg.train.eval_every if cfg.train.eval_every > 0 else math.inf
     ce = cfg.train.checkpoint_every
@@ -758,7 +790,7 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
     it = iter(collector)
     tc = time.perf_counter()
     while frames < stop:
-        data = next(it)
+        data = as_rows(next(it))
         n = data.numel()
         frames += n
         egreedy.step(n)
@@ -784,6 +816,8 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
                         acc[k][b] = 0.0
         if recorder is not None:
             recorder.feed(data)
+            if backend != "direct":  # recalls fired in the workers come back in the batch
+                memory.recalls += int(data["recalled"].sum())
         rb.extend(_transitions(data.cpu(), cfg.replay, rb_kind))
         t_collect += time.perf_counter() - tc
         # ---- learning -------------------------------------------------------------------------
@@ -798,7 +832,8 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
                     rb.update_tensordict_priority(batch)
                 elif rb_kind == "td_fallback" or (rb_kind == "perm" and cfg.replay.td_error_mix > 0):
                     rb.update_priority(batch["index"], batch["td_error"].detach().reshape(-1).cpu())
-            collector.update_policy_weights_()
+        # the new weights and the annealed epsilon reach the workers before their next batch
+        collector.update_policy_weights_()
         t_update += time.perf_counter() - tu
         # ---- logging ----------------------------------------------------------------------------
         for row in ep_rows:
