@@ -36,6 +36,8 @@ from torchrl.envs import EnvBase, Transform, TransformedEnv
 from permqn.errors import InputError
 
 BACKENDS = ("direct", "multi", "ray")
+#: ``total_frames`` of an endless Ray collector (see :func:`make_collector`).
+ENDLESS = 2**62
 
 #: The one-line hint of a missing Ray.
 RAY_HINT = "backend 'ray' needs Ray: pip install 'permqn[ray]' (or pip install ray)"
@@ -100,12 +102,24 @@ def make_collector(
             return Collector(env_fns, policy, backend="process", num_collectors=workers, sync=True,
                              frames_per_batch=frames_per_batch, **common)
     require_ray()
-    options = {"remote_configs": {"num_cpus": float(worker_cpus), "num_gpus": None, "memory": None}}
+    from torchrl.collectors.distributed.ray import DEFAULT_RAY_INIT_CONFIG
+
+    options = {
+        "remote_configs": {"num_cpus": float(worker_cpus), "num_gpus": None, "memory": None},
+        # used only when Ray is not initialised yet: ray.init() joins RAY_ADDRESS's cluster if set,
+        # else starts a local one; the workers' logs (a print of each collector) stay in Ray's files
+        "ray_init_config": {**DEFAULT_RAY_INIT_CONFIG, "log_to_driver": False},
+    }
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", FutureWarning)
-        return Collector(env_fns, policy, backend="ray", num_collectors=workers, sync=True,
-                         backend_options=options, frames_per_batch=frames_per_batch // workers,
-                         total_frames=-1, device=device)
+        # RayCollector's loop runs while collected < total_frames, so "endless" (-1) would yield
+        # nothing there: a practically endless count instead
+        collector = Collector(env_fns, policy, backend="ray", num_collectors=workers, sync=True,
+                              backend_options=options, frames_per_batch=frames_per_batch,
+                              total_frames=ENDLESS, device=device)
+    # registers the learner's policy as the source of later update_policy_weights_() calls
+    collector.update_policy_weights_(policy)
+    return collector
 
 
 def as_rows(data: TensorDictBase) -> TensorDictBase:
