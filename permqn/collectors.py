@@ -167,9 +167,9 @@ class EpisodeRecorder(Transform):
     trajectory memory (:func:`process_memory` under ``key``).
 
     Steps are buffered and handed to ``make_recorder(memory)`` (an object with ``feed(data)`` over
-    ``[B, T]`` batches, as the learner's recorder) every ``chunk`` steps: a finished trajectory
-    becomes recallable at most ``chunk`` steps late (ours, 32: one stack per 32 steps instead of
-    per-step bookkeeping).
+    ``[B, T]`` batches, as the learner's recorder) whenever an episode ends, or after ``chunk``
+    steps (ours, 64: one stack per chunk instead of per-step bookkeeping), so a finished
+    trajectory is recallable from the next step on.
 
     Args:
         key: the memory's key.
@@ -182,7 +182,7 @@ class EpisodeRecorder(Transform):
     NEXT_KEYS = ("done", "state", "position", "coverage", "energy_used", "path_length", "observation")
 
     def __init__(self, key: str, make_memory: Callable[[], Any], make_recorder: Callable[[Any], Any],
-                 chunk: int = 32):
+                 chunk: int = 64):
         super().__init__(in_keys=[], out_keys=[])
         self.key, self.make_memory, self.make_recorder = str(key), make_memory, make_recorder
         self.chunk = int(chunk)
@@ -193,7 +193,7 @@ class EpisodeRecorder(Transform):
         step = tensordict.select(*self.STEP_KEYS).clone()
         step.set("next", next_tensordict.select(*self.NEXT_KEYS).clone())
         self._steps.append(step)
-        if len(self._steps) >= self.chunk:
+        if len(self._steps) >= self.chunk or bool(next_tensordict.get("done").any()):
             self.flush()
         return next_tensordict
 
