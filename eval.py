@@ -32,6 +32,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--json", type=Path, help="write the results here")
     p.add_argument("--plot", type=Path, help="write a PNG per map here")
     p.add_argument("--device", default="cpu")
+    p.add_argument("--workers", type=int, default=1,
+                   help="maps evaluated in parallel: processes, or Ray tasks when RAY_ADDRESS is set (same JSON)")
     return p.parse_args(argv)
 
 
@@ -62,6 +64,8 @@ def main(argv=None) -> None:
 
     if args.episodes < 1:
         raise InputError("--episodes", f"must be at least 1, got {args.episodes}")
+    if args.workers < 1:
+        raise InputError("--workers", f"must be at least 1, got {args.workers}")
     if args.budget_factor <= 0:
         raise InputError("--budget-factor", f"must be positive, got {args.budget_factor}")
     map_paths = list_maps(args.maps)
@@ -93,7 +97,7 @@ def main(argv=None) -> None:
         make_policy, map_paths, episodes=args.episodes, seed=args.seed,
         start=args.start, budget_factor=args.budget_factor, return_to_base=args.return_to_base,
         random_maps=random_maps, plot_dir=args.plot, device=args.device, env_kwargs=env_kwargs,
-        progress=lambda name: print(f"evaluated {name}", file=sys.stderr),
+        progress=lambda name: print(f"evaluated {name}", file=sys.stderr), workers=args.workers,
     )
     result = {"policy": args.policy, "seed": args.seed, "episodes": args.episodes,
               "budget_factor": args.budget_factor, "return_to_base": args.return_to_base, **result}

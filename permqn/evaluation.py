@@ -74,6 +74,8 @@ def evaluate_maps(
     device: str | torch.device = "cpu",
     env_kwargs: Optional[dict] = None,
     progress: Optional[Callable[[str], None]] = None,
+    workers: int = 1,
+    backend: Optional[str] = None,
 ) -> tuple[dict, dict]:
     """Evaluate a policy on map files (and optionally on generated maps).
 
@@ -91,6 +93,11 @@ def evaluate_maps(
         device: torch device.
         env_kwargs: extra :class:`CoverageEnv` options (e.g. observation settings of a checkpoint).
         progress: called with a line of text per map.
+        workers: maps evaluated at once (1 = one after the other in this process); the result is
+            the same for any number (see :func:`evaluate_map`).
+        backend: ``process`` (a pool of ``workers`` processes on this machine) or ``ray`` (Ray
+            tasks on the cluster of ``RAY_ADDRESS``, or a local Ray); ``None`` = ``ray`` when
+            ``RAY_ADDRESS`` is set, else ``process``.
 
     Returns:
         ``(result, figures)``: the JSON-shaped result of SPEC section 7 and ``{name: figure}``.
@@ -103,26 +110,14 @@ def evaluate_maps(
         gen = torch.Generator().manual_seed(seed)
         grids = maps_lib.RandomMaps(int(h), int(w), float(density)).sample(int(count), gen)
         sources += [(f"random-{h}-{w}-{density}-{i}", grids[i].numpy()) for i in range(int(count))]
+    task = dict(make_policy=make_policy, episodes=episodes, seed=seed, start=start, budget_factor=budget_factor,
+                return_to_base=return_to_base, reward=reward, plot=plot_dir is not None, device=device,
+                env_kwargs=env_kwargs)
     per_map, figures = [], {}
-    for i, (name, source) in enumerate(sources):
-        t0 = time.perf_counter()
-        env = CoverageEnv(
-            source, batch_size=[episodes], start=start, budget_factor=budget_factor,
-            return_to_base=return_to_base, seed=seed + i, device=device, reward=reward,
-            map_name=name, **env_kwargs,
-        )
-        policy = make_policy(env)
-        eps, paths = run_episodes(env, policy, record_paths=plot_dir is not None)
-        agg = aggregate(eps)
-        row = {"map": name, "n_free": eps[0]["n_free"], "episodes": episodes}
-        row.update({k: agg[k] for k in METRICS})
-        row.update({f"{k}_std": agg[f"{k}_std"] for k in METRICS})
-        row["wall_s"] = time.perf_counter() - t0
+    for (row, fig), (name, _) in zip(_map_results(task, sources, workers, backend), sources):
         per_map.append(row)
-        if plot_dir is not None:
-            from permqn.plotting import plot_path
-
-            figures[name] = plot_path(env, paths, episode=0, steps=int(eps[0]["steps"]), title=f"{name}: coverage {eps[0]['coverage']:.3f}")
+        if fig is not None:
+            figures[name] = fig
         if progress is not None:
             progress(name)
     overall = aggregate(per_map)
@@ -131,3 +126,104 @@ def evaluate_maps(
         "aggregate": {k: overall[k] for k in METRICS},
     }
     return result, figures
+
+
+def evaluate_map(task: dict, i: int, name: str, source) -> tuple[dict, Optional[object]]:
+    """Evaluate map ``i`` of a run: the unit of work, serial or parallel.
+
+    All ``episodes`` of the map run as the batch of one env seeded ``seed + i``, and the policy is
+    built afresh for that env, so a map's row depends only on ``(seed, i)``: any number of workers,
+    in any order, gives the serial run's rows (``wall_s`` aside, a time). Episodes are not split
+    across workers: the batched env runs them together faster than separate processes would, and
+    splitting would change the seeded base cells of today's runs.
+
+    Returns:
+        ``(row, figure or None)``.
+    """
+    t0 = time.perf_counter()
+    env = CoverageEnv(
+        source, batch_size=[task["episodes"]], start=task["start"], budget_factor=task["budget_factor"],
+        return_to_base=task["return_to_base"], seed=task["seed"] + i, device=task["device"], reward=task["reward"],
+        map_name=name, **task["env_kwargs"],
+    )
+    policy = task["make_policy"](env)
+    eps, paths = run_episodes(env, policy, record_paths=task["plot"])
+    agg = aggregate(eps)
+    row = {"map": name, "n_free": eps[0]["n_free"], "episodes": task["episodes"]}
+    row.update({k: agg[k] for k in METRICS})
+    row.update({f"{k}_std": agg[f"{k}_std"] for k in METRICS})
+    row["wall_s"] = time.perf_counter() - t0
+    fig = None
+    if task["plot"]:
+        from permqn.plotting import plot_path
+
+        fig = plot_path(env, paths, episode=0, steps=int(eps[0]["steps"]), title=f"{name}: coverage {eps[0]['coverage']:.3f}")
+    return row, fig
+
+
+# ----------------------------------------------------------------------------------------------
+# Parallel evaluation
+# ----------------------------------------------------------------------------------------------
+
+#: The task of this worker process (set once by :func:`_init_worker`).
+_WORKER_TASK: Optional[dict] = None
+
+
+def _init_worker(payload: bytes) -> None:
+    global _WORKER_TASK
+    import cloudpickle  # a dependency of torchrl and tensordict
+
+    torch.set_num_threads(1)
+    _WORKER_TASK = cloudpickle.loads(payload)
+
+
+def _worker_map(i: int, name: str, source):
+    return evaluate_map(_WORKER_TASK, i, name, source)
+
+
+def _map_results(task: dict, sources: list, workers: int, backend: Optional[str]):
+    """Yield ``(row, figure)`` per source, in order: in this process, a process pool or Ray tasks."""
+    import os
+
+    if workers < 1:
+        raise ValueError(f"workers must be at least 1, got {workers}")
+    if backend is None:
+        backend = "ray" if os.environ.get("RAY_ADDRESS") else "process"
+    if backend not in ("process", "ray"):
+        raise ValueError(f"backend must be 'process' or 'ray', got {backend!r}")
+    workers = min(workers, len(sources))
+    if workers <= 1:
+        for i, (name, source) in enumerate(sources):
+            yield evaluate_map(task, i, name, source)
+        return
+    import cloudpickle
+
+    # the policy factory may be a closure (eval.py's): cloudpickle carries it to the workers
+    payload = cloudpickle.dumps(task)
+    if backend == "ray":
+        from permqn.collectors import require_ray
+
+        ray = require_ray()
+        if not ray.is_initialized():
+            ray.init(log_to_driver=False)
+        remote = ray.remote(num_cpus=1)(_ray_map)
+        payload_ref = ray.put(payload)
+        refs = [remote.remote(payload_ref, i, name, source) for i, (name, source) in enumerate(sources)]
+        for ref in refs:
+            yield ray.get(ref)
+        return
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
+                             initargs=(payload,)) as pool:
+        futures = [pool.submit(_worker_map, i, name, source) for i, (name, source) in enumerate(sources)]
+        for fut in futures:
+            yield fut.result()
+
+
+def _ray_map(payload: bytes, i: int, name: str, source):
+    import cloudpickle
+
+    torch.set_num_threads(1)
+    return evaluate_map(cloudpickle.loads(payload), i, name, source)
