@@ -13,7 +13,8 @@ from permqn import config as C
 
 GROUPS = [("(top level)", C.Config), ("env", C.EnvConfig), ("reward", C.RewardConfig),
           ("replay", C.ReplayConfig), ("memory", C.MemoryConfig), ("tabular", C.TabularConfig),
-          ("dqn", C.DQNConfig), ("train", C.TrainConfig), ("logging", C.LoggingConfig)]
+          ("dqn", C.DQNConfig), ("train", C.TrainConfig), ("collector", C.CollectorConfig),
+          ("logging", C.LoggingConfig)]
 
 
 def arg_docs(cls) -> dict:
