@@ -137,3 +137,30 @@ def test_missing_ray_is_a_one_line_error(monkeypatch):
     with pytest.raises(InputError, match=r"pip install 'permqn\[ray\]'") as err:
         require_ray()
     assert "\n" not in str(err.value)
+
+
+def test_train_with_multi_backend(tmp_path):
+    """train.py end to end on 2 worker processes: batches of both workers' robots, learning, counts."""
+    import train
+    from permqn.agents import read_checkpoint
+
+    tiny = ["env.random_height=[6, 9]", "env.random_width=[6, 9]", "env.batch_size=4", "env.budget_factor=1.5",
+            "dqn.channels=[8, 16]", "dqn.hidden=32", "dqn.frames_per_batch=64", "dqn.warmup_frames=64",
+            "dqn.updates_per_batch=2", "dqn.eps_frames=256", "dqn.eval_random=[[7, 7, 0.1, 1]]",
+            "replay.capacity=2000", "replay.batch_size=16", "train.total_frames=256", "train.eval_every=0",
+            "train.eval_episodes=1", "logging.progress=false", "logging.tensorboard=false", "memory.window=4",
+            "collector.backend=multi", "collector.workers=2"]
+    train.main(["--config", "configs/dqn.yaml", "--run-dir", str(tmp_path / "run"), *tiny])
+    ckpt = read_checkpoint(tmp_path / "run" / "checkpoint.pt")
+    assert ckpt["frames"] == 256 and ckpt["updates"] == 2 * 4 and ckpt["final"]
+    # 8 robots on 6-9 maps with a 1.5 x n_free budget finish episodes within 32 steps each
+    assert ckpt["episodes"] > 0 and ckpt["memory"]
+
+
+def test_frames_per_batch_must_cover_all_workers(tmp_path):
+    import train
+
+    with pytest.raises(InputError, match="env.batch_size x collector.workers"):
+        train.main(["--config", "configs/dqn.yaml", "--run-dir", str(tmp_path / "run"), "env.batch_size=4",
+                    "dqn.frames_per_batch=36", "collector.backend=multi", "collector.workers=2",
+                    "logging.progress=false", "logging.tensorboard=false"])
