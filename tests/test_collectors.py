@@ -144,7 +144,7 @@ def test_train_with_multi_backend(tmp_path):
     import train
     from permqn.agents import read_checkpoint
 
-    tiny = ["env.random_height=[6, 9]", "env.random_width=[6, 9]", "env.batch_size=4", "env.budget_factor=1.5",
+    tiny = ["env.random_height=[6, 9]", "env.random_width=[6, 9]", "env.batch_size=4", "env.budget_factor=0.5",
             "dqn.channels=[8, 16]", "dqn.hidden=32", "dqn.frames_per_batch=64", "dqn.warmup_frames=64",
             "dqn.updates_per_batch=2", "dqn.eps_frames=256", "dqn.eval_random=[[7, 7, 0.1, 1]]",
             "replay.capacity=2000", "replay.batch_size=16", "train.total_frames=256", "train.eval_every=0",
@@ -153,7 +153,7 @@ def test_train_with_multi_backend(tmp_path):
     train.main(["--config", "configs/dqn.yaml", "--run-dir", str(tmp_path / "run"), *tiny])
     ckpt = read_checkpoint(tmp_path / "run" / "checkpoint.pt")
     assert ckpt["frames"] == 256 and ckpt["updates"] == 2 * 4 and ckpt["final"]
-    # 8 robots on 6-9 maps with a 1.5 x n_free budget finish episodes within 32 steps each
+    # 8 robots on 6-9 maps with a 0.5 x n_free budget (at most 41 steps) finish episodes in 32 steps
     assert ckpt["episodes"] > 0 and ckpt["memory"]
 
 
