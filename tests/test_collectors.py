@@ -9,7 +9,7 @@ import torch
 from tensordict.nn import TensorDictSequential
 
 from permqn.agents.dqn import (
-    WORKER_SEED_STRIDE, _InitFlag, _signature_fn, _worker_env, make_actor, make_memory_module, make_qnet,
+    WORKER_SEED_STRIDE, _InitFlag, _worker_env, make_actor, make_memory_module, make_qnet,
 )
 from permqn.collectors import WorkerMemoryRecall, as_rows, make_collector
 from permqn.config import load_config
