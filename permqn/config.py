@@ -12,6 +12,8 @@ default is documented in ``docs/configuration.md`` with its reason.
 from __future__ import annotations
 
 import dataclasses
+import math
+import re
 import types
 import typing
 from dataclasses import dataclass, field
@@ -53,6 +55,12 @@ class EnvConfig:
         obs_global: add a pooled view of the whole map.
         obs_guide: add the ``guide`` channel: the moves that start a shortest known path to the
             nearest unknown or unvisited cell (ours, off by default; docs/neural.md).
+        cell_size: coarsen a map file to robot-sized cells: metres for a ROS ``.yaml`` map (read
+            against its ``resolution``), else a whole number of pixels per side; a coarse cell is
+            free only if all its pixels are (:func:`permqn.maps.coarsen`). ``None`` = as stored.
+        memory_limit_gb: stop before allocating when the estimated memory of the map and batch
+            exceeds this many GiB (:func:`permqn.maps.check_memory`); ``None`` = half the
+            machine's memory (ours).
     """
 
     map: str = "random"
@@ -74,6 +82,8 @@ class EnvConfig:
     obs_scales: list = field(default_factory=lambda: [1, 3, 9])
     obs_global: bool = True
     obs_guide: bool = False
+    cell_size: Optional[float] = None
+    memory_limit_gb: Optional[float] = None
 
 
 @dataclass
@@ -187,6 +197,8 @@ def _coerce(value: Any, tp: Any, where: str, source: str) -> Any:
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise InputError(source, f"{where}: expected a number, got {value!r}")
+        if not math.isfinite(value):
+            raise InputError(source, f"{where}: expected a finite number, got {value!r}")
         return float(value)
     if tp is str:
         if not isinstance(value, str):
@@ -214,7 +226,7 @@ def from_dict(cls: type, data: Any, source: str = "<config>", prefix: str = "") 
     if unknown:
         where = f"{prefix}." if prefix else ""
         raise InputError(
-            source, f"unknown key {where}{unknown[0]} (known keys: {', '.join(sorted(names))})"
+            source, f"unknown key {where}{unknown[0]}: (known keys: {', '.join(sorted(names))})"
         )
     kwargs = {}
     for key, value in data.items():
@@ -316,6 +328,9 @@ class MemoryConfig:
         retrieve_k: trajectories retrieved by Eq 15 distance.
         window: stagnation when no new cell for this many steps.
         repeat_limit: stagnation when one transition repeats more than this within the window.
+        replace: full-capacity rule: ``lowest`` (SPEC section 4: the lowest-weight trajectory is
+            replaced, the fidelity default) or ``lighter`` (ours: only by a heavier one, as
+            Algorithm 2 does for the replay buffer; the memory then keeps its best trajectories).
     """
 
     enabled: bool = True
@@ -324,6 +339,7 @@ class MemoryConfig:
     retrieve_k: int = 3
     window: int = 10
     repeat_limit: int = 3
+    replace: Literal["lowest", "lighter"] = "lowest"
 
 
 @dataclass
@@ -517,9 +533,215 @@ class Config:
     logging: LoggingConfig = field(default_factory=LoggingConfig)
 
 
+# ----------------------------------------------------------------------------------------------
+# Ranges: every field's allowed values, checked when a config is loaded
+# ----------------------------------------------------------------------------------------------
+# A rule returns ``None`` for a good value, else the problem in words. Types are checked before
+# (``_coerce``, which also rejects NaN and infinities); these are the ranges. Every field has a
+# rule, ``ANY`` where every value of the type is allowed (tests/test_config.py walks them all).
+
+
+def ANY(v):  # noqa: N802 - a rule name, like the others
+    return None
+
+
+def at_least(lo):
+    return lambda v: None if v >= lo else f"must be >= {lo}, got {v!r}"
+
+
+def above(lo):
+    return lambda v: None if v > lo else f"must be > {lo}, got {v!r}"
+
+
+def within(lo, hi, lo_open=False, hi_open=False):
+    def rule(v):
+        ok = (v > lo if lo_open else v >= lo) and (v < hi if hi_open else v <= hi)
+        return None if ok else f"must lie in {'(' if lo_open else '['}{lo}, {hi}{')' if hi_open else ']'}, got {v!r}"
+    return rule
+
+
+def optional(rule):
+    return lambda v: None if v is None else rule(v)
+
+
+def _is_int(v):
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_num(v):
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def int_or_range(lo):
+    """An int >= lo or an inclusive ``[a, b]`` pair of ints with lo <= a <= b."""
+    def rule(v):
+        pair = v if isinstance(v, list) else [v, v]
+        if len(pair) != 2 or not all(_is_int(x) for x in pair):
+            return f"must be an integer or a [lo, hi] pair of integers, got {v!r}"
+        return None if lo <= pair[0] <= pair[1] else f"must be >= {lo} (and lo <= hi), got {v!r}"
+    return rule
+
+
+def density_or_range(v):
+    pair = v if isinstance(v, list) else [v, v]
+    if len(pair) != 2 or not all(_is_num(x) for x in pair):
+        return f"must be a number or a [lo, hi] pair of numbers, got {v!r}"
+    return None if 0 <= pair[0] <= pair[1] < 1 else f"must lie in [0, 1) (and lo <= hi), got {v!r}"
+
+
+def numbers(count=None, lo=None, positive_int=False, min_len=0):
+    """A list of numbers (``count`` of them, each >= lo; whole numbers with ``positive_int``)."""
+    def rule(v):
+        if count is not None and len(v) != count:
+            return f"must be a list of {count} numbers, got {v!r}"
+        if len(v) < min_len:
+            return f"must have at least {min_len} entries, got {v!r}"
+        if positive_int and not all(_is_int(x) and x >= 1 for x in v):
+            return f"must be a list of integers >= 1, got {v!r}"
+        if not all(_is_num(x) for x in v):
+            return f"must be a list of numbers, got {v!r}"
+        if lo is not None and not all(x >= lo for x in v):
+            return f"entries must be >= {lo}, got {v!r}"
+        return None
+    return rule
+
+
+def cell(v):
+    if len(v) != 2 or not all(_is_int(x) and x >= 0 for x in v):
+        return f"must be [row, col], two integers >= 0, got {v!r}"
+    return None
+
+
+def map_source(v):
+    return None if v.strip() else "must be a map file or 'random', got ''"
+
+
+def device_name(v):
+    return None if re.fullmatch(r"cpu|cuda(:\d+)?", v) else f"must be 'cpu', 'cuda' or 'cuda:N', got {v!r}"
+
+
+def run_name(v):
+    ok = bool(v) and not re.search(r"[/\\\s]", v) and v not in (".", "..")
+    return None if ok else f"must be a non-empty name without slashes or spaces, got {v!r}"
+
+
+def eval_maps_list(v):
+    return None if all(isinstance(x, str) and x.strip() for x in v) else f"must be a list of map files, got {v!r}"
+
+
+def eval_random_list(v):
+    for item in v:
+        ok = (isinstance(item, list) and len(item) == 4 and _is_int(item[0]) and _is_int(item[1])
+              and _is_num(item[2]) and _is_int(item[3]))
+        if not ok or item[0] < 2 or item[1] < 2 or not 0 <= item[2] < 1 or item[3] < 1:
+            return f"must be a list of [H >= 2, W >= 2, density in [0, 1), count >= 1], got {item!r}"
+    return None
+
+
+def odd_at_least_3(v):
+    return None if v >= 3 and v % 2 == 1 else f"must be an odd number >= 3, got {v!r}"
+
+
+UNIT = within(0.0, 1.0)
+RATE = within(0.0, 1.0, lo_open=True)  # (0, 1]: a decay or learning rate of 0 would do nothing
+
+#: ``{"group.key": rule}`` for every field (top-level fields without a group).
+RULES: dict = {
+    "name": run_name, "seed": within(0, 2**63 - 1), "device": device_name, "mode": ANY,
+    # env
+    "env.map": map_source, "env.random_height": int_or_range(2), "env.random_width": int_or_range(2),
+    "env.obstacle_density": density_or_range, "env.batch_size": at_least(0), "env.start": optional(cell),
+    "env.budget_factor": above(0), "env.energy_budget": optional(above(0)), "env.sensor_range": at_least(1),
+    "env.return_to_base": ANY, "env.max_steps": optional(at_least(1)),
+    "env.high_cost_density": within(0.0, 1.0, hi_open=True), "env.high_cost": above(0),
+    "env.dynamic_obstacles": at_least(0), "env.state_encoding": ANY, "env.obs_crop": odd_at_least_3,
+    "env.obs_scales": numbers(positive_int=True, min_len=1), "env.obs_global": ANY, "env.obs_guide": ANY,
+    "env.cell_size": optional(above(0)), "env.memory_limit_gb": optional(above(0)),
+    # reward
+    "reward.coverage_modulation": ANY, "reward.decay_factor": RATE, "reward.period": above(0),
+    "reward.path_length_mode": ANY, "reward.path_sign": ANY, "reward.path_k": above(0),
+    "reward.energy_mode": ANY, "reward.a1": at_least(0), "reward.b1": at_least(0), "reward.c2": at_least(0),
+    "reward.energy_k": above(0), "reward.n": within(0.0, 1.0, lo_open=True, hi_open=True),
+    "reward.energy_aware": ANY, "reward.k1": at_least(0), "reward.k2": at_least(0),
+    "reward.weight_gamma": at_least(0), "reward.weight_epsilon": at_least(0), "reward.eta1": at_least(0),
+    "reward.eta2": at_least(0), "reward.eta3": at_least(0), "reward.constant_weights": numbers(3),
+    "reward.revisit_penalty": at_least(0), "reward.bump_penalty": at_least(0),
+    "reward.guide_shaping": at_least(0), "reward.coverage_bonus": at_least(0),
+    "reward.return_bonus": at_least(0), "reward.empty_battery_penalty": at_least(0),
+    # replay
+    "replay.enabled": ANY, "replay.capacity": at_least(1), "replay.n_step": at_least(1),
+    "replay.gamma": UNIT, "replay.time_decay": RATE, "replay.epsilon": above(0),
+    "replay.batch_size": at_least(1), "replay.update_weight": ANY, "replay.replay_every": at_least(1),
+    "replay.sampler": ANY, "replay.td_error_mix": at_least(0), "replay.importance_weights": ANY,
+    # memory
+    "memory.enabled": ANY, "memory.capacity": at_least(1), "memory.mu": numbers(3, lo=0.0),
+    "memory.retrieve_k": at_least(1), "memory.window": at_least(1), "memory.repeat_limit": at_least(1),
+    "memory.replace": ANY,
+    # tabular
+    "tabular.state": ANY, "tabular.battery_bins": at_least(0), "tabular.frontier_dist": at_least(1),
+    "tabular.robots": at_least(1), "tabular.alpha": RATE, "tabular.gamma": UNIT,
+    "tabular.epsilon_start": UNIT, "tabular.epsilon_end": UNIT, "tabular.epsilon_decay": RATE,
+    "tabular.q_init": ANY, "tabular.recall_match": ANY, "tabular.eval_stuck": at_least(0),
+    "tabular.distance_shaping": at_least(0), "tabular.loop_guard": ANY,
+    # dqn
+    "dqn.channels": numbers(positive_int=True, min_len=1), "dqn.hidden": at_least(1), "dqn.lr": above(0),
+    "dqn.gamma": UNIT, "dqn.double_dqn": ANY, "dqn.loss": ANY, "dqn.target_update": ANY, "dqn.tau": RATE,
+    "dqn.target_update_interval": at_least(1), "dqn.grad_clip": above(0), "dqn.eps_start": UNIT,
+    "dqn.eps_end": UNIT, "dqn.eps_frames": at_least(1), "dqn.frames_per_batch": at_least(1),
+    "dqn.updates_per_batch": at_least(1), "dqn.warmup_frames": at_least(0),
+    "dqn.eval_random": eval_random_list, "dqn.eval_epsilon": UNIT, "dqn.eval_breaker": ANY,
+    "dqn.threads": at_least(0), "dqn.mask_known_obstacles": ANY,
+    # train
+    "train.episodes": at_least(1), "train.total_frames": at_least(1), "train.eval_every": at_least(0),
+    "train.eval_episodes": at_least(1), "train.eval_maps": eval_maps_list,
+    "train.checkpoint_every": at_least(0), "train.stop_at": at_least(0), "train.keep_best": ANY,
+    # logging
+    "logging.tensorboard": ANY, "logging.image_every": at_least(0), "logging.progress": ANY,
+}
+
+
+def _cross_checks(cfg: "Config") -> list[tuple[str, str]]:
+    """Checks that involve two fields: ``[(key, problem)]``."""
+    out = []
+    if abs(sum(cfg.memory.mu) - 1.0) > 1e-6:
+        out.append(("memory.mu", f"must be three numbers summing to 1, got {cfg.memory.mu}"))
+    if cfg.tabular.epsilon_end > cfg.tabular.epsilon_start:
+        out.append(("tabular.epsilon_end", f"must not exceed tabular.epsilon_start ({cfg.tabular.epsilon_start}), "
+                                           f"got {cfg.tabular.epsilon_end}"))
+    if cfg.dqn.eps_end > cfg.dqn.eps_start:
+        out.append(("dqn.eps_end", f"must not exceed dqn.eps_start ({cfg.dqn.eps_start}), got {cfg.dqn.eps_end}"))
+    if cfg.dqn.eval_breaker == "guide" and not cfg.env.obs_guide and cfg.mode == "dqn":
+        out.append(("dqn.eval_breaker", "'guide' needs env.obs_guide: true"))
+    return out
+
+
+def check_config(cfg: "Config", source: str = "<config>", overridden: frozenset = frozenset()) -> None:
+    """Check every field of ``cfg`` against :data:`RULES` and the cross-field checks.
+
+    Raises:
+        InputError: the first bad value, as ``key: PROBLEM`` when the key came from a command-line
+            override (in ``overridden``), else ``FILE: key: PROBLEM``.
+    """
+    problems = []
+    for key, rule in RULES.items():
+        group, _, name = key.rpartition(".")
+        value = getattr(getattr(cfg, group) if group else cfg, name)
+        problem = rule(value)
+        if problem:
+            problems.append((key, problem))
+    problems += _cross_checks(cfg)
+    if problems:
+        key, problem = problems[0]
+        raise InputError(key, problem) if key in overridden else InputError(source, f"{key}: {problem}")
+
+
 def load_config(path: Optional[str | Path] = None, overrides: Optional[list[str]] = None,
                 data: Optional[dict] = None) -> Config:
     """Load a :class:`Config` from a YAML file (or ``data``) plus ``group.key=value`` overrides.
+
+    Every value is checked for its type and range (:data:`RULES`) before anything is built. A
+    problem is an :class:`InputError` naming the file and the key (``FILE: key: PROBLEM``), or only
+    the key (``key: PROBLEM``) when the value came from an override.
 
     Args:
         path: YAML file; ``None`` = all defaults.
@@ -529,8 +751,17 @@ def load_config(path: Optional[str | Path] = None, overrides: Optional[list[str]
     source = str(path) if path is not None else "<defaults>"
     if data is None:
         data = read_yaml(path) if path is not None else {}
-    data = apply_overrides(dict(data), overrides or [], source="command line")
-    cfg = from_dict(Config, data, source)
-    if abs(sum(cfg.memory.mu) - 1.0) > 1e-6 or len(cfg.memory.mu) != 3:
-        raise InputError(source, f"memory.mu must be three numbers summing to 1, got {cfg.memory.mu}")
+    data = {k: (dict(v) if isinstance(v, dict) else v) for k, v in data.items()}
+    overridden = frozenset(item.split("=", 1)[0] for item in overrides or [] if "=" in item)
+    apply_overrides(data, overrides or [], source="command line")
+    try:
+        cfg = from_dict(Config, data, source)
+    except InputError as err:
+        head, _, rest = err.problem.partition(":")
+        if err.source == source and head in overridden:
+            raise InputError(head, rest.strip()) from None
+        if err.source == source and head.startswith("unknown key ") and head[12:] in overridden:
+            raise InputError(head[12:], f"unknown key{rest[rest.index(' ('):] if ' (' in rest else ''}") from None
+        raise
+    check_config(cfg, source, overridden)
     return cfg

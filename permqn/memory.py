@@ -197,12 +197,17 @@ class Trajectory:
     distance: float = math.nan
 
 
+#: Full-capacity rules of :class:`TrajectoryMemory` (``lowest`` is SPEC section 4's).
+REPLACE_RULES = ("lowest", "lighter")
+
+
 class TrajectoryMemory:
     """The paper's memory network M: finished episodes' trajectories weighted by Eq 16.
 
-    When the memory is full a new trajectory replaces the lowest-weight stored one, but only if the
-    new one weighs strictly more (as Algorithm 2 does for the replay buffer); otherwise it is
-    dropped.
+    When the memory is full a new trajectory replaces the lowest-weight stored one (SPEC section 4,
+    ``replace="lowest"``, the default). ``replace="lighter"`` (ours) replaces it only if the new one
+    weighs strictly more, as Algorithm 2 does for the replay buffer, and drops it otherwise: a
+    memory that keeps its heaviest trajectories instead of its latest.
     Retrieval returns the ``retrieve_k`` trajectories whose signature is nearest to the query by
     Eq 15 (ties: the older slot first).
 
@@ -214,6 +219,8 @@ class TrajectoryMemory:
             ties between short episodes.
         retrieve_k: how many nearest trajectories one retrieval returns (ours: 3, as in the paper's
             Fig. 4, which shows three retrieved trajectories).
+        replace: the full-capacity rule, ``lowest`` (SPEC: the lowest-weight trajectory is
+            replaced) or ``lighter`` (only when the new one weighs more).
         device: where the stored tensors live.
 
     Attributes:
@@ -226,7 +233,11 @@ class TrajectoryMemory:
         mu: Sequence[float] = (0.5, 0.3, 0.2),
         retrieve_k: int = 3,
         device: Union[str, torch.device, None] = None,
+        replace: str = "lowest",
     ):
+        if replace not in REPLACE_RULES:
+            raise ValueError(f"TrajectoryMemory: replace must be one of {REPLACE_RULES}, got {replace!r}")
+        self.replace = replace
         if int(capacity) < 1:
             raise ValueError(f"TrajectoryMemory: capacity must be >= 1, got {capacity}")
         if int(retrieve_k) < 1:
@@ -291,8 +302,8 @@ class TrajectoryMemory:
                 must match the stored ones.
 
         Returns:
-            True if the trajectory was stored, False if the memory was full and it weighed no more
-            than the lowest stored weight.
+            True if the trajectory was stored, False if the memory was full, ``replace`` is
+            ``lighter`` and it weighed no more than the lowest stored weight.
         """
         states = torch.as_tensor(states).reshape(-1).long()
         positions = torch.as_tensor(positions).long()
@@ -336,7 +347,7 @@ class TrajectoryMemory:
             self._stats = torch.cat([self._stats, stats[None]])
         else:
             slot = int(torch.argmin(self._stats[:, 3]))  # first of the lowest weights
-            if not weight > float(self._stats[slot, 3]):
+            if self.replace == "lighter" and not weight > float(self._stats[slot, 3]):
                 return False
             self._states[slot], self._positions[slot], self._actions[slot] = item[:3]
             self._signatures[slot] = item[3]
@@ -432,6 +443,7 @@ class TrajectoryMemory:
             "mu2": self.mu[1],
             "mu3": self.mu[2],
             "retrieve_k": self.retrieve_k,
+            "replace": REPLACE_RULES.index(self.replace),  # an index: the state holds numbers only
             "recalls": int(self.recalls),
             "size": n,
             "lengths": lengths,
@@ -452,7 +464,9 @@ class TrajectoryMemory:
             states, positions, actions = state["states"], state["positions"], state["actions"]
             signatures, stats = state["signatures"], state["stats"]
             recalls = int(state["recalls"])
-        except (KeyError, TypeError, AttributeError) as err:
+            # checkpoints from before the option kept the heavier trajectory ("lighter" rule)
+            replace = REPLACE_RULES[int(state.get("replace", 1))]
+        except (KeyError, TypeError, AttributeError, IndexError) as err:
             raise ValueError(
                 f"TrajectoryMemory.load_state_dict: malformed state ({err!r})"
             ) from None
@@ -468,7 +482,7 @@ class TrajectoryMemory:
         ):
             raise ValueError("TrajectoryMemory.load_state_dict: inconsistent sizes in the state")
         path_weight(0.0, 0.0, 1.0, *mu)
-        self.capacity, self.mu, self.retrieve_k = capacity, mu, retrieve_k
+        self.capacity, self.mu, self.retrieve_k, self.replace = capacity, mu, retrieve_k, replace
         self._clear()
         self.recalls = recalls
         dev = self.device

@@ -163,9 +163,24 @@ def test_memory_rejects_bad_mu_and_shapes():
         mem.add(s, p, a, 1.0, 0.0, 1.0, torch.zeros(3))
 
 
+def test_memory_full_replaces_lowest_by_default():
+    # SPEC section 4: when full, the lowest-weight trajectory is replaced (even by a lighter one)
+    mem = TrajectoryMemory(capacity=2, mu=(0.5, 0.3, 0.2))
+    assert mem.replace == "lowest"
+    assert add(mem, [1], [-1], success=0.4, sig=(1.0, 0.0))  # 0.4
+    assert add(mem, [2], [-1], success=0.8, sig=(2.0, 0.0))  # 0.6
+    assert add(mem, [3], [-1], success=0.2, sig=(3.0, 0.0))  # 0.3 replaces the 0.4 in slot 0
+    torch.testing.assert_close(mem.weights, torch.tensor([0.3, 0.6], dtype=torch.float64))
+    torch.testing.assert_close(mem.signatures[:, 0], torch.tensor([3.0, 2.0]))
+    assert add(mem, [4], [-1], success=0.0, sig=(4.0, 0.0))  # 0.2 replaces the 0.3
+    torch.testing.assert_close(mem.weights, torch.tensor([0.2, 0.6], dtype=torch.float64))
+    with pytest.raises(ValueError, match="replace"):
+        TrajectoryMemory(2, replace="heaviest")
+
+
 def test_memory_capacity_and_replacement_by_weight():
     # mu = (0.5, 0.3, 0.2), efficiency 0, path length 1: weight = 0.5*success + 0.2
-    mem = TrajectoryMemory(capacity=2, mu=(0.5, 0.3, 0.2))
+    mem = TrajectoryMemory(capacity=2, mu=(0.5, 0.3, 0.2), replace="lighter")
     assert add(mem, [1], [-1], success=0.4, sig=(1.0, 0.0))  # 0.4
     assert add(mem, [2], [-1], success=0.8, sig=(2.0, 0.0))  # 0.6
     assert len(mem) == 2
@@ -207,7 +222,7 @@ def test_memory_retrieval_ties_keep_slot_order():
 
 
 def test_memory_state_dict_roundtrip():
-    mem = TrajectoryMemory(capacity=3, mu=(0.6, 0.2, 0.2), retrieve_k=2)
+    mem = TrajectoryMemory(capacity=3, mu=(0.6, 0.2, 0.2), retrieve_k=2, replace="lighter")
     add(mem, [10, 11, 12], [RIGHT, RIGHT, -1], success=1.0, sig=(0.0, 1.0), eff=0.5, length=2.0)
     add(mem, [20, 21], [DOWN, -1], success=0.0, sig=(1.0, 1.0), cols=[0, 1])
     mem.recalls = 7
@@ -217,6 +232,7 @@ def test_memory_state_dict_roundtrip():
     other = TrajectoryMemory(capacity=1)
     other.load_state_dict(state)
     assert len(other) == 2 and other.capacity == 3 and other.retrieve_k == 2 and other.recalls == 7
+    assert other.replace == "lighter"
     assert other.mu == pytest.approx((0.6, 0.2, 0.2))
     torch.testing.assert_close(other.weights, mem.weights)
     q = torch.tensor([0.0, 1.0])
