@@ -110,3 +110,26 @@ def test_frontier_dist_sets_table_size(fd, n):
 
     # 256 near states + 16 first-move patterns x fd distances x 16 blocked patterns
     assert StateEncoder("frontier_neighbours", 8, 8, 10, frontier_dist=fd).n_states == n
+
+
+@pytest.mark.parametrize("robots", [2, 4])
+def test_finished_robots_stop_marking_visited(robots):
+    """A robot that ended its episode keeps stepping with the batch; its later cells must not enter
+    ``visited`` (the Eq 15 signature stored in memory and the logged image)."""
+    from permqn.agents.tabular import TabularTrainer
+    from permqn.config import load_config
+
+    # random moves on an open 5x5 map: the robots reach full coverage after different numbers of steps
+    cfg = load_config(None, ["env.random_height=5", "env.random_width=5", "env.obstacle_density=0.0",
+                             "env.budget_factor=20.0",
+                             f"tabular.robots={robots}", "tabular.epsilon_start=1.0", "replay.enabled=false",
+                             "tabular.state=position", "seed=3"])
+    trainer = TabularTrainer(cfg)
+    stats = trainer.run_round()
+    lengths = [m["steps"] for m in stats]
+    assert len(set(lengths)) > 1  # some robots finished while others still ran
+    for m in stats:
+        # every visited cell is one the episode's robot stood on: exactly n_visited of them
+        assert int(m["visited"].sum()) == round(m["coverage"] * m["n_free"])
+    sig = trainer.memory.signatures
+    assert sig.shape[0] == robots

@@ -6,22 +6,15 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Callable
 
-import torch
-
 from permqn.errors import InputError
 
 
 def read_checkpoint(path: str | Path) -> dict:
     """Load a permqn checkpoint with ``weights_only=True``; problems become :class:`InputError`."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "checkpoint not found")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # torch raises many types for corrupt files
-        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        raise InputError(path, f"not a readable checkpoint ({first[:120]})") from None
-    if not isinstance(ckpt, dict) or ckpt.get("kind") not in ("tabular", "dqn"):
+    from permqn import checkpoint
+
+    ckpt = checkpoint.load(path)
+    if ckpt.get("kind") not in ("tabular", "dqn"):
         raise InputError(path, "not a permqn checkpoint (no 'kind' of tabular or dqn)")
     return ckpt
 

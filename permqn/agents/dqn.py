@@ -26,8 +26,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
-import tempfile
 import time
 import warnings
 from pathlib import Path
@@ -39,6 +37,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torch import nn
 
+from permqn import checkpoint
 from permqn.config import Config, from_dict, to_dict
 from permqn.errors import InputError
 
@@ -441,7 +440,7 @@ def make_memory_module(cfg: Config, batch: int, channel_names: list, memory=None
 
     m = cfg.memory
     if memory is None:
-        memory = TrajectoryMemory(m.capacity, m.mu, m.retrieve_k)
+        memory = TrajectoryMemory(m.capacity, m.mu, m.retrieve_k, replace=m.replace)
     detector = StagnationDetector(batch, m.window, m.repeat_limit)
     return MemoryRecallModule(memory, detector, enabled=m.enabled, signature_fn=_signature_fn(channel_names))
 
@@ -542,14 +541,6 @@ def policy_from_checkpoint(ckpt: dict, path: Path) -> tuple[dict, Callable]:
     return env_kwargs, make_policy
 
 
-def _save_atomic(obj: Any, path: Path) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    os.close(fd)
-    torch.save(obj, tmp)
-    os.chmod(tmp, 0o644)  # mkstemp makes 0600 files; checkpoints are meant to be shared
-    os.replace(tmp, path)
-
-
 #: Weight of steps_ratio in the ``train.keep_best`` selection score ``coverage - w * steps_ratio``:
 #: coverage dominates; among equal coverage, fewer steps win (ours).
 BEST_STEPS_WEIGHT = 0.05
@@ -569,7 +560,7 @@ def export_checkpoint(src: str | Path, dst: str | Path) -> dict:
     ckpt = torch.load(Path(src), map_location="cpu", weights_only=True)
     slim = {k: v for k, v in ckpt.items() if k not in ("optimizer", "loss")}
     Path(dst).parent.mkdir(parents=True, exist_ok=True)
-    _save_atomic(slim, Path(dst))
+    checkpoint.save(slim, Path(dst))
     return slim
 
 
@@ -585,7 +576,9 @@ def evaluate(cfg: Config, qnet: QNetwork, memory, seed: int, plot: bool = False)
     draws its maps from its own generator seeded with ``cfg.seed``).
 
     Returns:
-        ``(result, figures)`` shaped like :func:`permqn.evaluation.evaluate_maps`'s.
+        ``(result, figures)`` shaped like :func:`permqn.evaluation.evaluate_maps`'s, plus
+        ``"recalls"``: the recalls the evaluation fired (they are not added to ``memory.recalls``,
+        which counts training recalls for ``train/recalls``).
     """
     from permqn.evaluation import evaluate_maps
     from permqn.metrics import METRICS, aggregate
@@ -595,6 +588,7 @@ def evaluate(cfg: Config, qnet: QNetwork, memory, seed: int, plot: bool = False)
     make = lambda env: _greedy_policy(cfg, qnet, env, memory, seed=seed)  # noqa: E731
     was_training = qnet.training
     qnet.eval()
+    recalls_before = memory.recalls if memory is not None else 0
     per_map, figures = [], {}
     files, randoms = _eval_sources(cfg)
     common = dict(episodes=cfg.train.eval_episodes, budget_factor=cfg.env.budget_factor,
@@ -611,8 +605,12 @@ def evaluate(cfg: Config, qnet: QNetwork, memory, seed: int, plot: bool = False)
         per_map += res["per_map"]
         figures.update(figs)
     qnet.train(was_training)
+    eval_recalls = 0
+    if memory is not None:
+        eval_recalls, memory.recalls = memory.recalls - recalls_before, recalls_before
     overall = aggregate(per_map)
-    return {"per_map": per_map, "aggregate": {k: overall.get(k) for k in METRICS}}, figures
+    return {"per_map": per_map, "aggregate": {k: overall.get(k) for k in METRICS},
+            "recalls": eval_recalls}, figures
 
 
 def _figure_rgb(fig) -> np.ndarray:
@@ -750,10 +748,9 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
         if best is not None:
             # Weights only (no optimizer / target network): a checkpoint for eval.py, not for --resume.
             state = {k: v for k, v in state.items() if k not in ("optimizer", "loss")}
-            _save_atomic(state, run_dir / "best.pt")
-            _write_json_atomic(best, run_dir / "best.json")
+            checkpoint.save_with_json(state, run_dir / "best.pt", run_dir / "best.json", best)
             return
-        _save_atomic(state, run_dir / "checkpoint.pt")
+        checkpoint.save(state, run_dir / "checkpoint.pt")
 
     it = iter(collector)
     tc = time.perf_counter()
@@ -844,17 +841,8 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
         _figure_rgb(f)
     result = {"policy": str(run_dir / "checkpoint.pt"), "seed": int(cfg.seed), **result}
     logger.scalars({f"eval/final_{k}": result["aggregate"][k] for k in ("coverage", "steps_ratio", "success")}, frames)
-    _write_json_atomic(result, run_dir / "metrics.json")
+    checkpoint.write_json(run_dir / "metrics.json", result)
     return result
-
-
-def _write_json_atomic(obj: dict, path: Path) -> None:
-    import json
-
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(obj, f, indent=2)
-    os.replace(tmp, path)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -36,10 +36,7 @@ Every default value is ours (the paper's parameter tables are not in the text we
 
 from __future__ import annotations
 
-import json
 import math
-import os
-import tempfile
 import time
 from pathlib import Path
 from typing import Callable, Optional
@@ -48,6 +45,7 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 
+from permqn import checkpoint
 from permqn import maps as maps_lib
 from permqn.config import Config, RewardConfig, from_dict, to_dict
 from permqn.envs import CoverageEnv
@@ -489,20 +487,6 @@ def epsilon_at(cfg: Config, round_index: int) -> float:
     return max(t.epsilon_end, t.epsilon_start * t.epsilon_decay ** round_index)
 
 
-def _write_json_atomic(path: Path, data: dict) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(data, f, indent=2)
-    os.replace(tmp, path)
-
-
-def _save_atomic(obj: dict, path: Path) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    os.close(fd)
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
 class TabularTrainer:
     """The training state of one run (Q-table, buffer, memory, generator, counters, history).
 
@@ -526,7 +510,7 @@ class TabularTrainer:
         rp = cfg.replay
         self.buffer = PERMReplayBuffer(rp.capacity, self.gen, epsilon=rp.epsilon) if rp.enabled else None
         m = cfg.memory
-        self.memory = TrajectoryMemory(m.capacity, tuple(m.mu), m.retrieve_k) if m.enabled else None
+        self.memory = TrajectoryMemory(m.capacity, tuple(m.mu), m.retrieve_k, replace=m.replace) if m.enabled else None
         self.B = t.robots
         self.env = CoverageEnv(self.grid, batch_size=[self.B], seed=cfg.seed,
                                **_env_kwargs(cfg, self.encoder, self.start))
@@ -645,7 +629,9 @@ class TabularTrainer:
             q_update(q, s[idx], a[idx], r[idx], s2[idx], term[idx], t.alpha, t.gamma, encoder=enc)
             sums[idx] += torch.stack([nxt.get(k).reshape(B) for k in REWARD_KEYS], -1)[idx]
             pos = nxt.get("position")
-            visited[ar, pos[:, 0], pos[:, 1]] = True
+            # only robots still in their episode: a finished one keeps stepping with the batch, and
+            # its later cells must not enter its Eq 15 signature or the logged image
+            visited[idx, pos[idx, 0], pos[idx, 1]] = True
             if prios is not None:
                 self._push(prios, idx, s, a, r, s2, term, done, nxt)
                 if step % rp.replay_every == 0 and len(self.buffer) >= rp.batch_size:
@@ -823,10 +809,10 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
             bar.update(B)
             bar.set_postfix(cov=f"{sum(m['coverage'] for m in stats) / B:.3f}", eps=f"{eps:.3f}")
         if ckpt_r and r % ckpt_r == 0:
-            _save_atomic(trainer.state_dict(), ckpt_path)
+            checkpoint.save(trainer.state_dict(), ckpt_path)
     if bar is not None:
         bar.close()
-    _save_atomic(trainer.state_dict(), ckpt_path)
+    checkpoint.save(trainer.state_dict(), ckpt_path)
     result = trainer.final_evaluation(run_dir)
     agg = result["aggregate"]
     logger.scalars({f"eval/final_{k}": agg[k] for k in ("coverage", "steps_ratio", "t99", "success", "returned")},
@@ -840,5 +826,5 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
         "start": list(trainer.start), "train_map": str(trainer.map_path or run_dir / "train_map.npy"),
         "eval_history": trainer.history["eval"], "episode_coverage": trainer.history["episode_coverage"],
     }}
-    _write_json_atomic(run_dir / "metrics.json", metrics)
+    checkpoint.write_json(run_dir / "metrics.json", metrics)
     return metrics
