@@ -119,15 +119,17 @@ def test_finished_robots_stop_marking_visited(robots):
     from permqn.agents.tabular import TabularTrainer
     from permqn.config import load_config
 
-    # random moves on an open 5x5 map: the robots reach full coverage after different numbers of steps
-    cfg = load_config(None, ["env.random_height=5", "env.random_width=5", "env.obstacle_density=0.0",
-                             "env.budget_factor=20.0",
+    # random moves with high-cost terrain: batteries run empty after different numbers of steps,
+    # with cells left to cover
+    cfg = load_config(None, ["env.random_height=8", "env.random_width=8", "env.obstacle_density=0.0",
+                             "env.budget_factor=1.0", "env.high_cost_density=0.4", "env.high_cost=4.0",
                              f"tabular.robots={robots}", "tabular.epsilon_start=1.0", "replay.enabled=false",
                              "tabular.state=position", "seed=3"])
     trainer = TabularTrainer(cfg)
     stats = trainer.run_round()
     lengths = [m["steps"] for m in stats]
     assert len(set(lengths)) > 1  # some robots finished while others still ran
+    assert min(m["coverage"] for m in stats) < 1.0
     for m in stats:
         # every visited cell is one the episode's robot stood on: exactly n_visited of them
         assert int(m["visited"].sum()) == round(m["coverage"] * m["n_free"])
