@@ -1,16 +1,16 @@
 """Evaluate a policy (a classical baseline or a trained checkpoint) on maps (SPEC section 7).
 
     python eval.py --policy frontier --maps permqn/data/maps/random-32-32-20.map --episodes 3 \
-        --seed 0 --json out.json --plot plots/
+        --seed 0 --json out.json --plot plots/ --animate plots/
+
+Every argument is checked before anything runs; outputs (JSON, PNGs, GIFs) are written only once
+every map has been evaluated, so a failed run leaves nothing half-written.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import sys
-import tempfile
 from pathlib import Path
 
 from permqn.errors import InputError, cli_errors
@@ -30,7 +30,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--episodes", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", type=Path, help="write the results here")
-    p.add_argument("--plot", type=Path, help="write a PNG per map here")
+    p.add_argument("--plot", type=Path, help="write a PNG per map here (cropped to the coverable area)")
+    p.add_argument("--animate", type=Path, metavar="DIR", help="write a GIF of each map's first episode here")
+    p.add_argument("--cell-size", type=float, help="coarsen map files: metres for a ROS .yaml map, "
+                                                   "else a whole number of pixels per cell")
+    p.add_argument("--memory-limit-gb", type=float, help="refuse maps whose estimated memory exceeds this "
+                                                         "(default: half of this machine's memory)")
     p.add_argument("--device", default="cpu")
     return p.parse_args(argv)
 
@@ -43,35 +48,53 @@ def print_table(result: dict) -> None:
         print(f"{row['map'][:27]:<28}" + "".join(f"{'-':>12}" if v is None else f"{v:>12.3f}" for v in cells))
 
 
-def write_json_atomic(path: Path, data: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(data, f, indent=2)
-    os.replace(tmp, path)
+def parse_random(values: list) -> tuple:
+    """``--random H W DENSITY COUNT`` checked: H, W >= 2, DENSITY in [0, 1), COUNT >= 1."""
+    try:
+        h, w, density, count = int(values[0]), int(values[1]), float(values[2]), int(values[3])
+    except ValueError:
+        raise InputError("--random", f"expected H W DENSITY COUNT, got {' '.join(values)}") from None
+    if h < 2 or w < 2:
+        raise InputError("--random", f"H and W must be at least 2, got {h} {w}")
+    if not 0.0 <= density < 1.0:
+        raise InputError("--random", f"DENSITY must lie in [0, 1), got {density}")
+    if count < 1:
+        raise InputError("--random", f"COUNT must be at least 1, got {count}")
+    return h, w, density, count
+
+
+def check_args(args: argparse.Namespace) -> None:
+    """The checks of the plain number options."""
+    if args.episodes < 1:
+        raise InputError("--episodes", f"must be at least 1, got {args.episodes}")
+    if not args.budget_factor > 0:
+        raise InputError("--budget-factor", f"must be positive, got {args.budget_factor}")
+    if args.seed < 0:
+        raise InputError("--seed", f"must be >= 0, got {args.seed}")
+    if args.start is not None and min(args.start) < 0:
+        raise InputError("--start", f"must be two integers >= 0, got {args.start}")
+    if args.cell_size is not None and not args.cell_size > 0:
+        raise InputError("--cell-size", f"must be positive, got {args.cell_size}")
+    if args.memory_limit_gb is not None and not args.memory_limit_gb > 0:
+        raise InputError("--memory-limit-gb", f"must be positive, got {args.memory_limit_gb}")
+    for opt in ("json", "plot", "animate"):
+        path = getattr(args, opt)
+        if path is not None and path.exists() and (path.is_dir() if opt == "json" else not path.is_dir()):
+            raise InputError(f"--{opt}", f"{path} exists and is {'a directory' if opt == 'json' else 'not a directory'}")
 
 
 def main(argv=None) -> None:
     args = parse_args(argv)
     import torch
 
-    from permqn import baselines
+    from permqn import baselines, checkpoint
     from permqn.agents import checkpoint_policy
     from permqn.evaluation import evaluate_maps
     from permqn.maps import list_maps
 
-    if args.episodes < 1:
-        raise InputError("--episodes", f"must be at least 1, got {args.episodes}")
-    if args.budget_factor <= 0:
-        raise InputError("--budget-factor", f"must be positive, got {args.budget_factor}")
+    check_args(args)
     map_paths = list_maps(args.maps)
-    random_maps = None
-    if args.random:
-        try:
-            h, w, density, count = int(args.random[0]), int(args.random[1]), float(args.random[2]), int(args.random[3])
-        except ValueError:
-            raise InputError("--random", f"expected H W DENSITY COUNT, got {' '.join(args.random)}") from None
-        random_maps = (h, w, density, count)
+    random_maps = parse_random(args.random) if args.random else None
     if not map_paths and random_maps is None:
         raise InputError("--maps", "no maps given (use --maps FILE_OR_DIR or --random H W DENSITY COUNT)")
     if args.device.startswith("cuda") and not torch.cuda.is_available():
@@ -94,17 +117,26 @@ def main(argv=None) -> None:
         start=args.start, budget_factor=args.budget_factor, return_to_base=args.return_to_base,
         random_maps=random_maps, plot_dir=args.plot, device=args.device, env_kwargs=env_kwargs,
         progress=lambda name: print(f"evaluated {name}", file=sys.stderr),
+        animate=args.animate is not None, cell_size=args.cell_size, memory_limit_gb=args.memory_limit_gb,
     )
     result = {"policy": args.policy, "seed": args.seed, "episodes": args.episodes,
               "budget_factor": args.budget_factor, "return_to_base": args.return_to_base, **result}
     print_table(result)
     # Outputs are written only once everything has been computed: no half-written results.
     if args.json:
-        write_json_atomic(args.json, result)
+        checkpoint.write_json(args.json, result)
     if args.plot:
         args.plot.mkdir(parents=True, exist_ok=True)
         for name, fig in figures.items():
-            fig.savefig(args.plot / f"{name}.png")
+            if not name.endswith(".gif"):
+                fig.savefig(args.plot / f"{name}.png")
+    if args.animate:
+        from permqn.plotting import save_gif
+
+        for name, frames in figures.items():
+            if name.endswith(".gif"):
+                save_gif(frames, args.animate / name)
+                print(f"wrote {args.animate / name}", file=sys.stderr)
 
 
 if __name__ == "__main__":

@@ -792,8 +792,13 @@ def make_env(
         size = lambda v: tuple(v) if isinstance(v, (list, tuple)) else v  # noqa: E731
         source = maps_lib.RandomMaps(size(env_cfg.random_height), size(env_cfg.random_width),
                                      size(env_cfg.obstacle_density))
+        shape, name = source.max_shape, "env.random_height"
     else:
-        source = env_cfg.map
+        # loaded here (not by the env) so that cell_size applies and the size is checked first
+        source = maps_lib.load_map(env_cfg.map, getattr(env_cfg, "cell_size", None))
+        shape, name = source.shape, env_cfg.map
+        overrides.setdefault("map_name", str(env_cfg.map))
+    maps_lib.check_memory(shape[0], shape[1], bs, getattr(env_cfg, "memory_limit_gb", None), name)
     kwargs = dict(
         batch_size=(bs,) if bs else (),
         start=env_cfg.start,

@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 from typing import Callable, Optional, Sequence
 
+import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
@@ -18,18 +19,21 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from permqn import maps as maps_lib
 from permqn.config import RewardConfig
 from permqn.envs import CoverageEnv
-from permqn.metrics import METRICS, aggregate, episode_metrics
+from permqn.metrics import METRICS, aggregate, combine, episode_metrics
 
 Policy = Callable[[TensorDictBase], TensorDictBase]
 
 
-def run_episodes(env: CoverageEnv, policy: Policy, record_paths: bool = False) -> tuple[list, Optional[torch.Tensor]]:
+def run_episodes(env: CoverageEnv, policy: Policy, record_paths: bool = False,
+                 on_step: Optional[Callable[[CoverageEnv], None]] = None) -> tuple[list, Optional[torch.Tensor]]:
     """Run one episode per env of the batch with ``policy`` (deterministic exploration).
 
     Args:
         env: a batched env (``batch_size = [B]``).
         policy: maps a TensorDict holding the env's observation keys to one with ``"action"``.
         record_paths: also return the positions ``[T + 1, B, 2]`` (for plots).
+        on_step: called with the env after the reset and after every step (e.g. to record the
+            known map for an animation).
 
     Returns:
         The list of B metric dicts and the recorded positions (or ``None``).
@@ -39,6 +43,8 @@ def run_episodes(env: CoverageEnv, policy: Policy, record_paths: bool = False) -
     done_before = torch.zeros(B, dtype=torch.bool, device=env.device)
     finals: list = [None] * B
     paths = [td["position"].clone()] if record_paths else None
+    if on_step is not None:
+        on_step(env)
     limit = int(env._max_steps.max()) + 1
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
         for _ in range(limit):
@@ -51,6 +57,8 @@ def run_episodes(env: CoverageEnv, policy: Policy, record_paths: bool = False) -
             done_before |= done
             if record_paths:
                 paths.append(nxt["position"].clone())
+            if on_step is not None:
+                on_step(env)
             if bool(done_before.all()):
                 break
             td = nxt.exclude("reward", "done", "terminated", "truncated")
@@ -74,6 +82,9 @@ def evaluate_maps(
     device: str | torch.device = "cpu",
     env_kwargs: Optional[dict] = None,
     progress: Optional[Callable[[str], None]] = None,
+    animate: bool = False,
+    cell_size: Optional[float] = None,
+    memory_limit_gb: Optional[float] = None,
 ) -> tuple[dict, dict]:
     """Evaluate a policy on map files (and optionally on generated maps).
 
@@ -91,13 +102,22 @@ def evaluate_maps(
         device: torch device.
         env_kwargs: extra :class:`CoverageEnv` options (e.g. observation settings of a checkpoint).
         progress: called with a line of text per map.
+        animate: also record episode 0 of each map as GIF frames (``figures[name + ".gif"]``, a
+            list of RGB arrays; :func:`permqn.plotting.save_gif` writes them).
+        cell_size: coarsen map files (:func:`permqn.maps.load_map`).
+        memory_limit_gb: limit of the memory guard (:func:`permqn.maps.check_memory`).
 
     Returns:
         ``(result, figures)``: the JSON-shaped result of SPEC section 7 and ``{name: figure}``.
+        Each map row and the aggregate hold ``METRIC``, ``METRIC_std`` and ``METRIC_count`` for
+        every metric (a null-able metric, ``t90``/``t99``, counts only the episodes where it is
+        defined). The aggregate's ``METRIC`` is the mean over maps of the per-map means (maps
+        where it is defined), as SPEC section 7 asks; its ``METRIC_std`` and ``METRIC_count`` are
+        over all episodes of all maps.
     """
     env_kwargs = dict(env_kwargs or {})
     env_kwargs.setdefault("include_known_map", True)
-    sources: list = [(maps_lib.map_name(p), str(p)) for p in map_paths]
+    sources: list = [(maps_lib.map_name(p), p) for p in map_paths]
     if random_maps is not None:
         h, w, density, count = random_maps
         gen = torch.Generator().manual_seed(seed)
@@ -106,28 +126,46 @@ def evaluate_maps(
     per_map, figures = [], {}
     for i, (name, source) in enumerate(sources):
         t0 = time.perf_counter()
+        if not isinstance(source, np.ndarray):  # a file: loaded (and coarsened) here
+            label = str(source)
+            source = maps_lib.load_map(source, cell_size)
+        else:
+            label = name
+        maps_lib.check_memory(*source.shape, episodes, memory_limit_gb, label)
         env = CoverageEnv(
             source, batch_size=[episodes], start=start, budget_factor=budget_factor,
             return_to_base=return_to_base, seed=seed + i, device=device, reward=reward,
-            map_name=name, **env_kwargs,
+            map_name=label, **env_kwargs,
         )
         policy = make_policy(env)
-        eps, paths = run_episodes(env, policy, record_paths=plot_dir is not None)
+        known: list = []
+        record = (lambda e: known.append(_known_map(e)[0].cpu().numpy().copy())) if animate else None
+        eps, paths = run_episodes(env, policy, record_paths=plot_dir is not None or animate, on_step=record)
         agg = aggregate(eps)
         row = {"map": name, "n_free": eps[0]["n_free"], "episodes": episodes}
-        row.update({k: agg[k] for k in METRICS})
-        row.update({f"{k}_std": agg[f"{k}_std"] for k in METRICS})
+        for suffix in ("", "_std", "_count"):
+            row.update({f"{k}{suffix}": agg[f"{k}{suffix}"] for k in METRICS})
         row["wall_s"] = time.perf_counter() - t0
         per_map.append(row)
+        steps0 = int(eps[0]["steps"])
         if plot_dir is not None:
             from permqn.plotting import plot_path
 
-            figures[name] = plot_path(env, paths, episode=0, steps=int(eps[0]["steps"]), title=f"{name}: coverage {eps[0]['coverage']:.3f}")
+            figures[name] = plot_path(env, paths, episode=0, steps=steps0, title=f"{name}: coverage {eps[0]['coverage']:.3f}")
+        if animate:
+            from permqn.plotting import animation_frames
+
+            figures[f"{name}.gif"] = animation_frames(known[: steps0 + 1], paths[: steps0 + 1, 0].cpu().numpy(),
+                                                      env.coverable[0].cpu().numpy())
         if progress is not None:
             progress(name)
-    overall = aggregate(per_map)
     result = {
         "per_map": per_map,
-        "aggregate": {k: overall[k] for k in METRICS},
+        "aggregate": combine(per_map),
     }
     return result, figures
+
+
+def _known_map(env) -> torch.Tensor:
+    known = env.known_map
+    return known() if callable(known) else known

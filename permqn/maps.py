@@ -8,18 +8,21 @@ File formats understood by :func:`load_map`, chosen by the file extension (case-
 
 ``.map``
     The MovingAI pathfinding benchmark format (Sturtevant, "Benchmarks for Grid-Based
-    Pathfinding", 2012): a header ``type octile`` / ``height H`` / ``width W`` / ``map`` (``height``
-    and ``width`` may come in either order) followed by exactly ``H`` rows of exactly ``W``
-    characters. ``.`` and ``G`` are free; ``@ O T S W`` are obstacles. MovingAI itself lets some
-    agents cross swamp ``S`` and water ``W``; this project follows SPEC and treats both as
-    obstacles. Any other character (a space included) is an error. Blank lines after the last row
-    are ignored; Windows line endings are accepted.
+    Pathfinding", 2012): a header ``type octile`` / ``height H`` / ``width W`` / ``map`` (the
+    ``type``, ``height`` and ``width`` lines in any order; a missing ``type`` line is read as
+    ``octile``, since published copies of the maps often drop it) followed by exactly ``H`` rows
+    of exactly ``W`` characters. ``.`` and ``G`` are free; ``@ O T S W`` are obstacles. MovingAI
+    itself lets some agents cross swamp ``S`` and water ``W``; this project follows SPEC and
+    treats both as obstacles. Any other character inside a row is an error. Trailing spaces and
+    tabs at the end of a line, blank lines after the last row, a last line without a newline and
+    Windows (CRLF) line endings are accepted.
 
 ``.yaml`` / ``.yml``
     A ROS ``map_server`` map: a YAML mapping with ``image`` (the image file, relative to the YAML
     file unless absolute), ``occupied_thresh`` and ``free_thresh`` (required), and optionally
     ``negate`` (0 or 1, default 0), ``mode`` (``trinary`` or ``scale``; ``raw`` is rejected),
-    ``resolution`` and ``origin`` (accepted and ignored: this project works in cells). Any other
+    ``resolution`` (metres per pixel, read by ``cell_size``) and ``origin`` (accepted and
+    ignored: this project works in cells). Any other
     key is an error, so a misspelt key is reported instead of silently ignored. The image is a
     PGM (``P5`` binary or ``P2`` plain, 8- or 16-bit) or anything Pillow reads (``.png``, ...).
     Each pixel value ``v`` (maximum ``maxval``, 255 for 8-bit) becomes an occupancy probability as
@@ -38,6 +41,13 @@ File formats understood by :func:`load_map`, chosen by the file extension (case-
     16-bit images) is an obstacle, a light one is free. Colour images are averaged over their
     colour channels.
 
+Coarsening (``cell_size``): maps come at their scanner's resolution (the turtlebot3 example is
+384x384 pixels of 5 cm), far finer than a robot. :func:`load_map` with ``cell_size`` groups
+``k x k`` pixels into one cell, ``k = cell_size / resolution`` for a ROS map (metres against the
+YAML's ``resolution``; it must come out a whole number) and ``k = cell_size`` (a whole number of
+pixels) for every other format. A coarse cell is free only if all its pixels are; a partial block at
+the right or bottom edge counts its missing pixels as obstacles (:func:`coarsen`).
+
 Every problem with a file (missing file, unknown extension, malformed header, wrong row length,
 unknown character, bad YAML key or value, missing or unreadable image, not 2-D, empty) raises
 :class:`~permqn.errors.InputError` naming the file, so the command-line tools can print one line.
@@ -51,6 +61,7 @@ from __future__ import annotations
 
 import math
 import numbers
+import os
 from pathlib import Path
 from typing import Optional, Sequence, Union
 
@@ -63,6 +74,9 @@ from permqn.errors import InputError
 
 __all__ = [
     "load_map",
+    "coarsen",
+    "estimate_env_bytes",
+    "check_memory",
     "validate_map",
     "largest_component",
     "coverable_mask",
@@ -101,12 +115,14 @@ def _short(text: str, limit: int = 40) -> str:
 # ----------------------------------------------------------------------------------------------
 
 
-def load_map(path: PathLike) -> np.ndarray:
+def load_map(path: PathLike, cell_size: Optional[float] = None) -> np.ndarray:
     """Read a map file into a bool obstacle grid.
 
     Args:
         path: a ``.map`` (MovingAI), ``.yaml``/``.yml`` (ROS ``map_server``), ``.npy``, ``.png`` or
             ``.pgm`` file; see the module docstring for each format's conventions.
+        cell_size: coarsen to robot-sized cells: metres for a ROS map (against its
+            ``resolution``), else a whole number of pixels; ``None`` = as stored.
 
     Returns:
         A C-contiguous ``np.ndarray`` of dtype bool and shape ``[H, W]``, ``True`` = obstacle.
@@ -120,10 +136,11 @@ def load_map(path: PathLike) -> np.ndarray:
     if path.is_dir():
         raise InputError(path, "is a directory, expected a map file")
     ext = path.suffix.lower()
+    resolution = None
     if ext == ".map":
         grid = _load_movingai(path)
     elif ext in (".yaml", ".yml"):
-        grid = _load_ros(path)
+        grid, resolution = _load_ros(path)
     elif ext == ".npy":
         grid = _load_npy(path)
     elif ext in _IMAGE_EXTENSIONS_ALONE:
@@ -142,7 +159,44 @@ def load_map(path: PathLike) -> np.ndarray:
         )
     if grid.size == 0:
         raise InputError(path, "the map is empty")
+    if cell_size is not None:
+        grid = coarsen(grid, _factor(path, cell_size, resolution))
     return np.ascontiguousarray(grid, dtype=bool)
+
+
+def _factor(path: Path, cell_size: float, resolution: Optional[float]) -> int:
+    """Pixels per coarse cell side for ``cell_size`` (see the module docstring)."""
+    if isinstance(cell_size, bool) or not isinstance(cell_size, numbers.Real) or not cell_size > 0:
+        raise InputError(path, f"cell_size must be a positive number, got {cell_size!r}")
+    if resolution is not None:
+        k = cell_size / resolution
+        what = f"cell_size {cell_size} m is {k:g} pixels of {resolution} m"
+    else:
+        k = cell_size
+        what = f"cell_size {cell_size} (pixels, this format has no resolution)"
+    if abs(k - round(k)) > 1e-6 * max(1.0, k) or round(k) < 1:
+        raise InputError(path, f"{what}: it must be a whole number of pixels >= 1")
+    return int(round(k))
+
+
+def coarsen(obstacle: np.ndarray, factor: int) -> np.ndarray:
+    """Group ``factor x factor`` pixels into one cell, free only if all its pixels are free.
+
+    Args:
+        obstacle: bool ``[H, W]``, ``True`` = obstacle.
+        factor: pixels per cell side (>= 1); partial blocks at the bottom/right edge are padded
+            with obstacle pixels, so such a cell is an obstacle.
+
+    Returns:
+        bool ``[ceil(H / factor), ceil(W / factor)]``.
+    """
+    if factor == 1:
+        return np.asarray(obstacle, dtype=bool)
+    H, W = obstacle.shape
+    h, w = -(-H // factor), -(-W // factor)
+    padded = np.ones((h * factor, w * factor), dtype=bool)
+    padded[:H, :W] = obstacle
+    return padded.reshape(h, factor, w, factor).any(axis=(1, 3))
 
 
 def _read_text(path: Path) -> str:
@@ -158,7 +212,8 @@ def _read_text(path: Path) -> str:
 
 def _load_movingai(path: Path) -> np.ndarray:
     """Parse a MovingAI ``.map`` file (header, then ``height`` rows of ``width`` characters)."""
-    lines = _read_text(path).splitlines()
+    # trailing blanks (and the CR of CRLF files) are not part of a row
+    lines = [line.rstrip(" \t\r") for line in _read_text(path).splitlines()]
     if not any(line.strip() for line in lines):
         raise InputError(path, "empty file")
 
@@ -181,7 +236,8 @@ def _load_movingai(path: Path) -> np.ndarray:
         header[key] = words[1]
     if map_line is None:
         raise InputError(path, "header has no 'map' line")
-    for key in ("type", "height", "width"):
+    header.setdefault("type", "octile")  # published copies often drop it (module docstring)
+    for key in ("height", "width"):
         if key not in header:
             raise InputError(path, f"header has no {key!r} line")
     if header["type"].lower() != "octile":
@@ -227,9 +283,12 @@ def _load_movingai(path: Path) -> np.ndarray:
 
 
 def _load_npy(path: Path) -> np.ndarray:
-    """Read a 2-D bool or numeric ``.npy`` array; nonzero = obstacle."""
+    """Read a 2-D bool or numeric ``.npy`` array; nonzero = obstacle.
+
+    The array is memory-mapped first, so its shape is checked before anything is read.
+    """
     try:
-        arr = np.load(path, allow_pickle=False)
+        arr = np.load(path, allow_pickle=False, mmap_mode="r")
     except (ValueError, OSError, EOFError) as err:
         raise InputError(path, f"not a readable .npy array ({err})") from None
     if not isinstance(arr, np.ndarray):
@@ -242,6 +301,12 @@ def _load_npy(path: Path) -> np.ndarray:
         raise InputError(path, f"expected a 2-D array, got shape {tuple(arr.shape)}")
     if arr.size == 0:
         raise InputError(path, f"the array is empty (shape {tuple(arr.shape)})")
+    if max(arr.shape) > _MAX_SIDE:
+        raise InputError(path, f"array of shape {tuple(arr.shape)} exceeds {_MAX_SIDE} cells per side")
+    try:
+        arr = np.array(arr)  # read it now (from the memory map)
+    except (ValueError, OSError) as err:
+        raise InputError(path, f"not a readable .npy array ({err})") from None
     if arr.dtype == bool:
         return arr.astype(bool, copy=True)
     if np.issubdtype(arr.dtype, np.integer):
@@ -253,7 +318,7 @@ def _load_npy(path: Path) -> np.ndarray:
     raise InputError(path, f"unsupported array dtype {arr.dtype} (expected bool or numeric)")
 
 
-def _load_ros(path: Path) -> np.ndarray:
+def _load_ros(path: Path) -> tuple[np.ndarray, Optional[float]]:
     """Read a ROS ``map_server`` YAML file and the image it names (ROS occupancy semantics)."""
     try:
         meta = yaml.safe_load(_read_text(path))
@@ -292,6 +357,10 @@ def _load_ros(path: Path) -> np.ndarray:
     negate = meta.get("negate", 0)
     if negate not in (0, 1) or not isinstance(negate, (int, bool)):
         raise InputError(path, f"'negate' must be 0 or 1, got {negate!r}")
+    resolution = meta.get("resolution")
+    if resolution is not None and (isinstance(resolution, bool) or not isinstance(resolution, numbers.Real)
+                                   or not 0 < resolution < math.inf):
+        raise InputError(path, f"'resolution' must be a positive number (metres per pixel), got {resolution!r}")
     mode = meta.get("mode", "trinary")
     if mode not in ("trinary", "scale"):
         raise InputError(
@@ -315,7 +384,7 @@ def _load_ros(path: Path) -> np.ndarray:
     obstacle = p > occupied
     is_free = (p < free) & ~obstacle
     # Neither free nor occupied = ROS "unknown": an obstacle here (module docstring).
-    return ~is_free
+    return ~is_free, resolution
 
 
 class _ImageProblem(Exception):
@@ -410,6 +479,67 @@ def _read_pgm(path: Path) -> tuple[np.ndarray, int]:
     if values.max(initial=0) > maxval:
         raise _ImageProblem(f"PGM sample above maxval {maxval}")
     return values.reshape(height, width), maxval
+
+
+# ----------------------------------------------------------------------------------------------
+# Memory guard
+# ----------------------------------------------------------------------------------------------
+
+#: Bytes one env of a batch takes per map cell (its state grids, observation pooling and guide).
+#: Measured: 22 bytes/cell/env for a 1024x1024 map, batch 4, after reset and 3 steps (RSS delta,
+#: with and without the guide); rounded up to cover the peaks of a step.
+BYTES_PER_CELL = 32
+#: Share of the machine's memory a run may plan to use when no limit is given (ours).
+DEFAULT_MEMORY_SHARE = 0.5
+
+
+def estimate_env_bytes(height: int, width: int, batch: int) -> int:
+    """Estimated memory of a :class:`~permqn.envs.CoverageEnv` of ``batch`` envs on an
+    ``height x width`` map: ``BYTES_PER_CELL * height * width * max(batch, 1)``."""
+    return BYTES_PER_CELL * int(height) * int(width) * max(int(batch), 1)
+
+
+def machine_memory_bytes() -> Optional[int]:
+    """Physical memory of this machine, or ``None`` where it cannot be told."""
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_memory(height: int, width: int, batch: int, limit_gb: Optional[float] = None,
+                 source: object = "map") -> int:
+    """Stop before allocating an env whose estimated memory exceeds the limit.
+
+    Args:
+        height, width: the map's size in cells (after coarsening).
+        batch: envs stepped together.
+        limit_gb: the limit in GiB; ``None`` = :data:`DEFAULT_MEMORY_SHARE` of the machine's memory
+            (no check where that cannot be told).
+        source: what the error names (the map file, or the config key).
+
+    Returns:
+        The estimate in bytes.
+
+    Raises:
+        InputError: ``needs about X GiB for a HxW map x B envs, above the limit of Y GiB``.
+    """
+    need = estimate_env_bytes(height, width, batch)
+    if limit_gb is None:
+        total = machine_memory_bytes()
+        limit = None if total is None else DEFAULT_MEMORY_SHARE * total
+        how = f"{DEFAULT_MEMORY_SHARE:.0%} of this machine's memory; set env.memory_limit_gb or --memory-limit-gb"
+    else:
+        limit = float(limit_gb) * 2**30
+        how = "env.memory_limit_gb / --memory-limit-gb"
+    if limit is not None and need > limit:
+        raise InputError(
+            source,
+            f"needs about {need / 2**30:.1f} GiB for a {height}x{width} map x {max(batch, 1)} envs, "
+            f"above the limit of {limit / 2**30:.1f} GiB ({how}); use a smaller map, batch or a "
+            "coarser cell_size",
+        )
+    return need
 
 
 # ----------------------------------------------------------------------------------------------

@@ -80,6 +80,30 @@ def aggregate(episodes: Iterable[Mapping[str, Optional[float]]]) -> dict:
     return out
 
 
+def combine(per_map: Iterable[Mapping[str, Optional[float]]]) -> dict:
+    """The aggregate over maps of per-map rows holding ``METRIC``, ``METRIC_std``, ``METRIC_count``.
+
+    ``METRIC`` is the mean over maps of the per-map means (maps where the metric is defined; SPEC
+    section 7: "mean over maps"), so every map weighs the same; ``METRIC_std`` is the standard
+    deviation over all episodes of all maps (pooled from the per-map means, stds and counts) and
+    ``METRIC_count`` the number of episodes where the metric is defined.
+    """
+    rows = list(per_map)
+    out: dict = {}
+    for key in METRICS:
+        parts = [(float(r[key]), float(r.get(f"{key}_std") or 0.0), int(r.get(f"{key}_count", 1)))
+                 for r in rows if key in r and r[key] is not None and r.get(f"{key}_count", 1) > 0]
+        n = sum(c for _, _, c in parts)
+        if not parts:
+            out.update({key: None, f"{key}_std": None, f"{key}_count": 0})
+            continue
+        pooled = sum(c * m for m, _, c in parts) / n
+        var = sum(c * (sd ** 2 + (m - pooled) ** 2) for m, sd, c in parts) / n
+        out.update({key: sum(m for m, _, _ in parts) / len(parts), f"{key}_std": math.sqrt(var),
+                    f"{key}_count": n})
+    return out
+
+
 def finished_mask(done: torch.Tensor, already: torch.Tensor) -> torch.Tensor:
     """Envs whose episode ends at this step for the first time (``done`` and not ``already``)."""
     return done.reshape(-1) & ~already

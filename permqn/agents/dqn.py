@@ -581,7 +581,7 @@ def evaluate(cfg: Config, qnet: QNetwork, memory, seed: int, plot: bool = False)
         which counts training recalls for ``train/recalls``).
     """
     from permqn.evaluation import evaluate_maps
-    from permqn.metrics import METRICS, aggregate
+    from permqn.metrics import combine
 
     kwargs = env_obs_kwargs(cfg)
     kwargs["obs_scales"] = tuple(kwargs["obs_scales"])
@@ -608,9 +608,7 @@ def evaluate(cfg: Config, qnet: QNetwork, memory, seed: int, plot: bool = False)
     eval_recalls = 0
     if memory is not None:
         eval_recalls, memory.recalls = memory.recalls - recalls_before, recalls_before
-    overall = aggregate(per_map)
-    return {"per_map": per_map, "aggregate": {k: overall.get(k) for k in METRICS},
-            "recalls": eval_recalls}, figures
+    return {"per_map": per_map, "aggregate": combine(per_map), "recalls": eval_recalls}, figures
 
 
 def _figure_rgb(fig) -> np.ndarray:

@@ -463,12 +463,13 @@ def training_map(cfg: Config) -> tuple[np.ndarray, tuple[int, int], Optional[Pat
         path = None
     else:
         path = Path(cfg.env.map)
-        grid = np.asarray(maps_lib.load_map(path), dtype=bool)
+        grid = np.asarray(maps_lib.load_map(path, cfg.env.cell_size), dtype=bool)
     if cfg.env.start is not None:
         start = (int(cfg.env.start[0]), int(cfg.env.start[1]))
     else:
         start = maps_lib.pick_start(grid, np.random.default_rng(cfg.seed))
     maps_lib.validate_map(grid, str(path or "random map"), start)
+    maps_lib.check_memory(*grid.shape, cfg.tabular.robots, cfg.env.memory_limit_gb, str(path or "env.random_height"))
     return grid, start, path
 
 
