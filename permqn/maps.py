@@ -289,7 +289,7 @@ def _load_npy(path: Path) -> np.ndarray:
     """
     try:
         arr = np.load(path, allow_pickle=False, mmap_mode="r")
-    except (ValueError, OSError, EOFError) as err:
+    except Exception as err:  # numpy's header parser raises many types (ValueError, TokenError, ...)
         raise InputError(path, f"not a readable .npy array ({err})") from None
     if not isinstance(arr, np.ndarray):
         # np.load returns an NpzFile for a zip archive saved under a .npy name.
@@ -305,7 +305,7 @@ def _load_npy(path: Path) -> np.ndarray:
         raise InputError(path, f"array of shape {tuple(arr.shape)} exceeds {_MAX_SIDE} cells per side")
     try:
         arr = np.array(arr)  # read it now (from the memory map)
-    except (ValueError, OSError) as err:
+    except Exception as err:
         raise InputError(path, f"not a readable .npy array ({err})") from None
     if arr.dtype == bool:
         return arr.astype(bool, copy=True)
