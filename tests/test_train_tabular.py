@@ -57,3 +57,40 @@ def test_bad_config_key_exits_2_with_one_line(tmp_path):
     assert r.returncode == 2
     assert len(r.stderr.strip().splitlines()) == 1 and "no_such_key" in r.stderr
     assert not (tmp_path / "x").exists()
+
+
+def test_kill_mid_run_then_resume_finishes(tmp_path):
+    """SIGKILL at an arbitrary moment leaves a loadable checkpoint (old or new, never half-written);
+    ``--resume`` finishes the run; an incompatible override on resume is a one-line error."""
+    import os
+    import signal
+    import time
+
+    run = tmp_path / "run"
+    args = [sys.executable, str(ROOT / "train.py"), "--run-dir", str(run), *TINY,
+            "train.episodes=60", "train.checkpoint_every=2", "train.eval_every=0", "logging.image_every=0"]
+    proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 180
+        while not (run / "checkpoint.pt").exists() and time.time() < deadline and proc.poll() is None:
+            time.sleep(0.05)
+        time.sleep(0.5)  # mid-run, somewhere between two checkpoint writes (or inside one)
+        assert proc.poll() is None, "the run ended before it could be killed"
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait(timeout=30)
+    ck = torch.load(run / "checkpoint.pt", weights_only=True)
+    assert 0 < ck["episodes"] < 60
+    assert not (run / "metrics.json").exists()
+
+    r = _train("--resume", str(run), "env.sensor_range=2")
+    assert r.returncode == 2
+    assert r.stderr.strip().startswith("error: env.sensor_range: cannot change on --resume")
+    assert torch.equal(torch.load(run / "checkpoint.pt", weights_only=True)["q"], ck["q"])  # untouched
+
+    r = _train("--resume", str(run), "logging.progress=false")
+    assert r.returncode == 0, r.stderr
+    assert torch.load(run / "checkpoint.pt", weights_only=True)["episodes"] == 60
+    m = json.loads((run / "metrics.json").read_text())
+    assert m["training"]["episodes"] == 60
+    assert "next:" in r.stdout and "eval.py --policy" in r.stdout
