@@ -682,6 +682,7 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
         frames, updates = int(ckpt["frames"]), int(ckpt["updates"])
         episodes, evals = int(ckpt["episodes"]), int(ckpt.get("evals", 0))
         best_score = float(ckpt.get("best_score", -math.inf))
+        checkpoint.repair_json(run_dir / "best.pt", run_dir / "best.json")  # a kill between the two writes
         torch.manual_seed(cfg.seed + frames)
 
     env = make_env(cfg.env, cfg.reward, seed=cfg.seed + frames, device=device)
