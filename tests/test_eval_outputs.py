@@ -1,0 +1,64 @@
+"""eval.py: argument checks (one-line errors, exit 2, nothing written), the GIF of --animate, the
+cropped --plot, --cell-size and the complete aggregate."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from permqn.errors import InputError
+from permqn.metrics import METRICS
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+import eval as eval_cli  # noqa: E402
+
+
+@pytest.mark.parametrize("random_args,expected", [
+    (["8", "8", "1.5", "4"], "error: --random: DENSITY must lie in [0, 1), got 1.5"),
+    (["8", "8", "0.2", "0"], "error: --random: COUNT must be at least 1, got 0"),
+])
+def test_cli_bad_random_exit_2(tmp_path, random_args, expected):
+    out = tmp_path / "out.json"
+    r = subprocess.run([sys.executable, str(ROOT / "eval.py"), "--policy", "frontier", "--random", *random_args,
+                        "--json", str(out)], capture_output=True, text=True, cwd=tmp_path, timeout=120)
+    assert r.returncode == 2 and r.stderr.strip() == expected and not out.exists()
+
+
+@pytest.mark.parametrize("argv,fragment", [
+    (["--random", "1", "8", "0.2", "1"], "--random: H and W must be at least 2"),
+    (["--random", "8", "8", "0.2", "1", "--episodes", "0"], "--episodes: must be at least 1"),
+    (["--random", "8", "8", "0.2", "1", "--cell-size", "0"], "--cell-size: must be positive"),
+    (["--random", "8", "8", "0.2", "1", "--memory-limit-gb", "1e-9"], "needs about"),
+    (["--random", "8", "8", "0.2", "1", "--start", "-1", "0"], "--start: must be two integers >= 0"),
+])
+def test_bad_arguments_are_one_line_errors(tmp_path, argv, fragment):
+    out = tmp_path / "out.json"
+    with pytest.raises(InputError) as info:
+        eval_cli.main(["--policy", "frontier", *argv, "--json", str(out)])
+    assert fragment in str(info.value) and "\n" not in str(info.value)
+    assert not out.exists()
+
+
+def test_animate_plot_and_cell_size(tmp_path):
+    grid = np.zeros((16, 20), bool)  # an open room inside unknown/obstacle border
+    grid[:4], grid[-4:], grid[:, :4], grid[:, -4:] = True, True, True, True
+    np.save(tmp_path / "room.npy", grid)
+    out, plots, gifs = tmp_path / "o.json", tmp_path / "plots", tmp_path / "gifs"
+    eval_cli.main(["--policy", "frontier", "--maps", str(tmp_path / "room.npy"), "--episodes", "2",
+                   "--cell-size", "2", "--json", str(out), "--plot", str(plots), "--animate", str(gifs)])
+    res = json.loads(out.read_text())
+    assert res["per_map"][0]["n_free"] == 4 * 6  # 8x12 free pixels -> 4x6 cells of 2x2
+    for k in METRICS:
+        assert {k, f"{k}_std", f"{k}_count"} <= set(res["aggregate"]) and f"{k}_count" in res["per_map"][0]
+    assert res["aggregate"]["coverage_count"] == 2
+    gif = Image.open(gifs / "room.gif")
+    assert gif.n_frames == int(res["per_map"][0]["steps"]) + 1  # one frame per step (< 300 steps)
+    # cropped to the coverable 4x6 cells + a margin of 1: 6 x 8 cells, aspect 6:8
+    w, h = gif.size
+    assert w / h == pytest.approx(8 / 6)
+    assert (plots / "room.png").is_file()
