@@ -57,7 +57,13 @@ def test_animate_plot_and_cell_size(tmp_path):
         assert {k, f"{k}_std", f"{k}_count"} <= set(res["aggregate"]) and f"{k}_count" in res["per_map"][0]
     assert res["aggregate"]["coverage_count"] == 2
     gif = Image.open(gifs / "room.gif")
-    assert gif.n_frames == int(res["per_map"][0]["steps"]) + 1  # one frame per step (< 300 steps)
+    # one frame per step (Pillow merges identical consecutive frames, e.g. of a bump)
+    assert 10 <= gif.n_frames <= 300
+    first = np.asarray(gif.convert("RGB"))
+    gif.seek(gif.n_frames - 1)
+    last = np.asarray(gif.convert("RGB"))
+    grey = lambda img: int((img == (150, 150, 150)).all(-1).sum())  # noqa: E731  unknown cells
+    assert grey(last) < grey(first)  # the known map grew
     # cropped to the coverable 4x6 cells + a margin of 1: 6 x 8 cells, aspect 6:8
     w, h = gif.size
     assert w / h == pytest.approx(8 / 6)
