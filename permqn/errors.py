@@ -12,8 +12,11 @@ from contextlib import contextmanager
 from typing import Iterator
 
 
-class InputError(Exception):
+class InputError(ValueError):
     """Bad user input, reported as one line naming the file and the problem.
+
+    A :class:`ValueError` too, so a constructor's argument check can raise it and code that
+    catches ``ValueError`` from the constructor keeps working.
 
     Args:
         source: the file (or option) the problem is in.

@@ -669,10 +669,10 @@ def _int_range(name: str, value: object) -> tuple[int, int]:
     if len(pair) != 2 or not all(
         isinstance(v, numbers.Integral) and not isinstance(v, bool) for v in pair
     ):
-        raise ValueError(f"{name} must be an int or a (lo, hi) pair of ints, got {value!r}")
+        raise InputError(name, f"must be an int or a (lo, hi) pair of ints, got {value!r}")
     lo, hi = int(pair[0]), int(pair[1])
     if lo < 2 or hi < lo:
-        raise ValueError(f"{name} must be >= 2 (and lo <= hi for a range), got {value!r}")
+        raise InputError(name, f"must be >= 2 (and lo <= hi for a range), got {value!r}")
     return lo, hi
 
 
@@ -682,12 +682,10 @@ def _density_range(value: object) -> tuple[float, float]:
     if len(pair) != 2 or not all(
         isinstance(v, numbers.Real) and not isinstance(v, bool) for v in pair
     ):
-        raise ValueError(
-            f"obstacle_density must be a number or a (lo, hi) pair, got {value!r}"
-        )
+        raise InputError("obstacle_density", f"must be a number or a (lo, hi) pair, got {value!r}")
     lo, hi = float(pair[0]), float(pair[1])
     if not (0.0 <= lo < 1.0 and 0.0 <= hi < 1.0 and lo <= hi) or math.isnan(lo + hi):
-        raise ValueError(f"obstacle_density must lie in [0, 1) (and lo <= hi), got {value!r}")
+        raise InputError("obstacle_density", f"must lie in [0, 1) (and lo <= hi), got {value!r}")
     return lo, hi
 
 
@@ -708,7 +706,8 @@ class RandomMaps:
             range.
 
     Raises:
-        ValueError: on a size below 2, a density outside ``[0, 1)``, or a reversed range.
+        InputError: (a ``ValueError``) on a size below 2, a density outside ``[0, 1)``, or a
+            reversed range.
     """
 
     def __init__(

@@ -44,6 +44,8 @@ import torch.nn.functional as F
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
+from permqn.errors import InputError
+
 Number = Union[int, float]
 TensorOrNumber = Union[torch.Tensor, int, float]
 
@@ -236,12 +238,12 @@ class TrajectoryMemory:
         replace: str = "lowest",
     ):
         if replace not in REPLACE_RULES:
-            raise ValueError(f"TrajectoryMemory: replace must be one of {REPLACE_RULES}, got {replace!r}")
+            raise InputError("TrajectoryMemory", f"replace must be one of {REPLACE_RULES}, got {replace!r}")
         self.replace = replace
         if int(capacity) < 1:
-            raise ValueError(f"TrajectoryMemory: capacity must be >= 1, got {capacity}")
+            raise InputError("TrajectoryMemory", f"capacity must be >= 1, got {capacity}")
         if int(retrieve_k) < 1:
-            raise ValueError(f"TrajectoryMemory: retrieve_k must be >= 1, got {retrieve_k}")
+            raise InputError("TrajectoryMemory", f"retrieve_k must be >= 1, got {retrieve_k}")
         mu = tuple(float(m) for m in mu)
         if len(mu) != 3:
             raise ValueError(f"TrajectoryMemory: mu must be (mu1, mu2, mu3), got {mu}")

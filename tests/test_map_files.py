@@ -159,3 +159,23 @@ def test_fuzz_only_input_error(tmp_path, name, good, target):
             assert "\n" not in str(err)
             continue
         assert grid.dtype == bool and grid.ndim == 2 and grid.size > 0
+
+
+def test_cell_size_reaches_training_and_make_env(tmp_path):
+    from permqn.agents.tabular import training_map
+    from permqn.config import load_config
+    from permqn.envs import make_env
+
+    img = np.full((40, 48), 254, np.uint8)  # 2 m x 2.4 m free at 5 cm, one obstacle pixel
+    img[0, 0] = 0
+    Image.fromarray(img).save(tmp_path / "room.png")
+    (tmp_path / "room.yaml").write_text("image: room.png\nresolution: 0.05\norigin: [0, 0, 0]\n"
+                                        "occupied_thresh: 0.65\nfree_thresh: 0.196\n")
+    cfg = load_config(None, [f"env.map={tmp_path / 'room.yaml'}", "env.cell_size=0.2", "env.start=[5, 5]"])
+    grid, start, _ = training_map(cfg)
+    assert grid.shape == (10, 12) and grid[0, 0] and int(grid.sum()) == 1 and start == (5, 5)
+    env = make_env(cfg.env, cfg.reward, batch_size=2)
+    assert tuple(env.true_map.shape) == (2, 10, 12)
+    cfg = load_config(None, [f"env.map={tmp_path / 'room.yaml'}", "env.memory_limit_gb=0.000000001"])
+    with pytest.raises(InputError, match="needs about"):
+        make_env(cfg.env, cfg.reward, batch_size=2)

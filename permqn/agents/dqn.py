@@ -593,7 +593,7 @@ def evaluate(cfg: Config, qnet: QNetwork, memory, seed: int, plot: bool = False)
     files, randoms = _eval_sources(cfg)
     common = dict(episodes=cfg.train.eval_episodes, budget_factor=cfg.env.budget_factor,
                   return_to_base=cfg.env.return_to_base, reward=cfg.reward, device=cfg.device,
-                  env_kwargs=kwargs)
+                  env_kwargs=kwargs, cell_size=cfg.env.cell_size, memory_limit_gb=cfg.env.memory_limit_gb)
     plot_dir = Path(".") if plot else None
     if files:
         res, figs = evaluate_maps(make, files, seed=seed, plot_dir=plot_dir, **common)

@@ -732,7 +732,9 @@ class TabularTrainer:
 
         result, _ = evaluate_maps(make_policy, [map_path], episodes=cfg.train.eval_episodes, seed=cfg.seed,
                                   start=self.start, budget_factor=e.budget_factor,
-                                  return_to_base=e.return_to_base, reward=cfg.reward, env_kwargs=extra)
+                                  return_to_base=e.return_to_base, reward=cfg.reward, env_kwargs=extra,
+                                  cell_size=e.cell_size if self.map_path is not None else None,
+                                  memory_limit_gb=e.memory_limit_gb)
         if self.memory is not None:
             self.memory.recalls = saved
         return result
