@@ -172,7 +172,7 @@ def _coerce(value: Any, tp: Any, where: str, source: str) -> Any:
             try:
                 return _coerce(value, arg, where, source)
             except InputError as err:
-                errors.append(err.problem)
+                errors.append(err.problem.removeprefix(f"{where}: "))
         raise InputError(source, f"{where}: {value!r} is not a valid value ({'; '.join(errors)})")
     if origin is Literal:
         if value not in args:
