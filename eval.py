@@ -85,6 +85,8 @@ def check_args(args: argparse.Namespace) -> None:
 
 def main(argv=None) -> None:
     args = parse_args(argv)
+    check_args(args)  # before the heavy imports: a typo is reported at once
+    random_maps = parse_random(args.random) if args.random else None
     import torch
 
     from permqn import baselines, checkpoint
@@ -92,9 +94,7 @@ def main(argv=None) -> None:
     from permqn.evaluation import evaluate_maps
     from permqn.maps import list_maps
 
-    check_args(args)
     map_paths = list_maps(args.maps)
-    random_maps = parse_random(args.random) if args.random else None
     if not map_paths and random_maps is None:
         raise InputError("--maps", "no maps given (use --maps FILE_OR_DIR or --random H W DENSITY COUNT)")
     if args.device.startswith("cuda") and not torch.cuda.is_available():

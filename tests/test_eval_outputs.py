@@ -68,3 +68,21 @@ def test_animate_plot_and_cell_size(tmp_path):
     w, h = gif.size
     assert w / h == pytest.approx(8 / 6)
     assert (plots / "room.png").is_file()
+
+
+def test_plot_is_cropped_to_the_coverable_area():
+    from permqn import baselines
+    from permqn.evaluation import evaluate_maps
+
+    grid = np.ones((30, 40), bool)  # mostly unknown border (obstacle), a free 5x7 room at (10, 20)
+    grid[10:15, 20:27] = False
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        np.save(Path(tmp) / "ros_like.npy", grid)
+        _, figures = evaluate_maps(lambda env: baselines.make_baseline("frontier", env, seed=0),
+                                   [Path(tmp) / "ros_like.npy"], episodes=1, seed=0, plot_dir=Path(tmp),
+                                   env_kwargs=dict(obs_crop=3, obs_scales=(1,), obs_global=False))
+    ax = figures["ros_like"].axes[0]
+    assert ax.get_xlim() == pytest.approx((19 - 0.5, 28 - 0.5))  # columns 19..27: room +- 1
+    assert ax.get_ylim() == pytest.approx((16 - 0.5, 9 - 0.5))   # rows 9..15, drawn top-down
