@@ -107,12 +107,16 @@ def preflight(cfg: Config) -> None:
 
 def next_steps(run_dir: Path, cfg: Config, metrics: dict) -> str:
     """The lines printed after a run: where its outputs are and what to try next."""
-    train_map = metrics.get("training", {}).get("train_map")
-    maps_arg = f"--maps {train_map}" if train_map else "--random 24 24 0.1 3"
+    training = metrics.get("training", {})
+    if "train_map" in training:  # a Q-table: its own map, from its base
+        start = " ".join(str(v) for v in training["start"])
+        maps_arg = f"--maps {training['train_map']} --start {start} --episodes 1"
+    else:
+        maps_arg = "--random 24 24 0.1 3 --episodes 1"
     return (f"  TensorBoard: tensorboard --logdir {run_dir / 'tensorboard'}\n"
             f"  checkpoint:  {run_dir / 'checkpoint.pt'}   metrics: {run_dir / 'metrics.json'}\n"
             f"  next:        python eval.py --policy {run_dir / 'checkpoint.pt'} {maps_arg} "
-            f"--episodes 3 --seed 0 --plot plots/ --animate plots/")
+            f"--seed 0 --plot plots/ --animate plots/")
 
 
 def main(argv=None) -> None:
