@@ -205,7 +205,7 @@ def main() -> None:
               f"| `configs/tabular.yaml` (paper fidelity: position state) | {fmt(fid_train)} | "
               f"{fmt(fid['aggregate']['coverage'])} | {fmt(fid['aggregate']['steps_ratio'])} |",
               f"| frontier, same map and base | | {fmt(f['coverage'])} | {fmt(f['steps_ratio'])} |", ""]
-    if fid_train - fid["aggregate"]["coverage"] > 0.2:
+    if fid_train >= 0.9 and fid_train - fid["aggregate"]["coverage"] > 0.2:
         lines += ["The fidelity config reaches high coverage while exploring, but its greedy policy over the position "
                   "state (one action per cell, whatever has been covered so far) falls into a loop early.", ""]
     lines += ["The ablations are in [docs/results.md](docs/results.md).", ""]
