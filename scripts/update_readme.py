@@ -107,19 +107,21 @@ def model_parts(ckpt_path: Path) -> str:
     return ", ".join(parts)
 
 
-def tabular_run(config: str) -> dict:
-    """``metrics.json`` of ``train.py --config configs/{config}.yaml`` (seed 0), cached in docs/eval/."""
-    out = EVAL_DIR / f"{config}__metrics.json"
+def tabular_run(config: str, overrides: tuple = (), tag: str = "") -> dict:
+    """``metrics.json`` of ``train.py --config configs/{config}.yaml [overrides]`` (seed 0), cached in
+    docs/eval/ as ``{config}{tag}__metrics.json``."""
+    out = EVAL_DIR / f"{config}{tag}__metrics.json"
     if RERUN or not out.is_file():
         import shutil
         import tempfile
 
         with tempfile.TemporaryDirectory() as tmp:
             subprocess.run([sys.executable, "train.py", "--config", f"configs/{config}.yaml", "--run-dir",
-                            tmp + "/run", "logging.progress=false"], cwd=ROOT, check=True, stdout=subprocess.DEVNULL)
+                            tmp + "/run", "logging.progress=false", *overrides], cwd=ROOT, check=True,
+                           stdout=subprocess.DEVNULL)
             EVAL_DIR.mkdir(parents=True, exist_ok=True)
             shutil.copy(tmp + "/run/metrics.json", out)
-            shutil.copy(tmp + "/run/train_map.npy", EVAL_DIR / f"{config}__train_map.npy")
+            shutil.copy(tmp + "/run/train_map.npy", EVAL_DIR / f"{config}{tag}__train_map.npy")
     return json.loads(out.read_text())
 
 
@@ -193,6 +195,8 @@ def main() -> None:
     plus_train, n_plus = training_coverage(plus)
     fid = tabular_run("tabular")
     fid_train, n_fid = training_coverage(fid)
+    lighter = tabular_run("tabular", ("memory.replace=lighter",), "__memory-lighter")
+    lighter_train, _ = training_coverage(lighter)
     lines += ["### Tabular PERM-QN", "",
               "A Q-table is tied to the map it was trained on (seed 0: its 16×16 random training map and base). "
               "Two numbers per run, since the paper does not say which its figures show: the coverage of the last "
@@ -204,7 +208,11 @@ def main() -> None:
               f"{fmt(t['steps_ratio'])} |",
               f"| `configs/tabular.yaml` (paper fidelity: position state) | {fmt(fid_train)} | "
               f"{fmt(fid['aggregate']['coverage'])} | {fmt(fid['aggregate']['steps_ratio'])} |",
-              f"| frontier, same map and base | | {fmt(f['coverage'])} | {fmt(f['steps_ratio'])} |", ""]
+              f"| `configs/tabular.yaml` `memory.replace=lighter` (the memory keeps its heaviest trajectories) | "
+              f"{fmt(lighter_train)} | {fmt(lighter['aggregate']['coverage'])} | {fmt(lighter['aggregate']['steps_ratio'])} |",
+              f"| frontier, same map and base | | {fmt(f['coverage'])} | {fmt(f['steps_ratio'])} |", "",
+              "`memory.replace` is the memory's full-capacity rule: `lowest` (SPEC section 4, the default: the "
+              "lowest-weight trajectory is replaced) or `lighter` (only by a heavier trajectory).", ""]
     if fid_train >= 0.9 and fid_train - fid["aggregate"]["coverage"] > 0.2:
         lines += ["The fidelity config reaches high coverage while exploring, but its greedy policy over the position "
                   "state (one action per cell, whatever has been covered so far) falls into a loop early.", ""]
