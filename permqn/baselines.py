@@ -23,7 +23,7 @@ The policies:
 * :class:`SafeReturn` -- wraps any policy and walks home when the remaining energy only just covers
   the known shortest path to the base plus a margin.
 
-All planning is one breadth-first search, :func:`shortest_path`, over the flattened known map
+All planning is one breadth-first search, :func:`permqn.planning.shortest_path`, over the flattened known map
 (Python over ``bytes``, stopping at the first target, so a 256x256 map plans in milliseconds). A
 policy keeps the planned path per robot and replans only when it is no longer valid: the robot is
 not where the plan expects, the next cell became a known obstacle (a bump), or the target got
@@ -44,10 +44,11 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from permqn.envs import FREE, OBSTACLE, UNKNOWN, VISITED
+from permqn.planning import shortest_path
+from permqn.world.cells import FREE, NEIGHBOUR_OFFSETS, OBSTACLE, UNKNOWN, VISITED
 
 #: Action -> (row, col) offset, in the paper's order 0 up, 1 down, 2 left, 3 right.
-DELTAS = ((-1, 0), (1, 0), (0, -1), (0, 1))
+DELTAS = NEIGHBOUR_OFFSETS
 UP, DOWN, LEFT, RIGHT = 0, 1, 2, 3
 
 #: Per cell code (index): may a path pass through it / end on it.
@@ -59,74 +60,8 @@ BASELINES = ("random", "frontier", "boustrophedon")
 
 
 # ----------------------------------------------------------------------------------------------
-# The planner
+# Moves on the flat known map (the planner is permqn.planning.shortest_path)
 # ----------------------------------------------------------------------------------------------
-
-
-def shortest_path(
-    codes: bytes | Sequence[int],
-    height: int,
-    width: int,
-    start: int,
-    passable: Sequence[bool],
-    target: Optional[Sequence[bool]] = None,
-    goal: Optional[int] = None,
-) -> Optional[list[int]]:
-    """Shortest 4-connected path on a known map by breadth-first search (the one planner).
-
-    The search stops at the first target it reaches, so its cost is the number of cells closer
-    than the nearest target, not the map size. Neighbours are expanded in action order (up,
-    down, left, right), which fixes the tie-break between equally short paths.
-
-    Args:
-        codes: cell codes, row-major, ``height * width`` long (``known_map[b].numpy().tobytes()``).
-        height: map rows.
-        width: map columns.
-        start: flat index ``row * width + col`` of the robot.
-        passable: indexed by cell code: may the path pass through such a cell.
-        target: indexed by cell code: is such a cell a target (reached even if not passable).
-        goal: a flat cell index that is the target (e.g. the base); with ``target`` both count.
-
-    Returns:
-        The flat cells of the path after ``start``, ending at the nearest target (``[]`` if
-        ``start`` is the goal), or ``None`` if no target is reachable.
-    """
-    if goal is not None and start == goal:
-        return []
-    parent = {start: -1}
-    layer = [start]
-    last = height * width - width  # first cell of the bottom row
-    while layer:
-        nxt = []
-        for cell in layer:
-            col = cell % width
-            # Unrolled neighbour expansion (this loop is the hot path of every baseline).
-            for nb, inside in (
-                (cell - width, cell >= width),
-                (cell + width, cell < last),
-                (cell - 1, col > 0),
-                (cell + 1, col < width - 1),
-            ):
-                if not inside or nb in parent:
-                    continue
-                code = codes[nb]
-                if nb == goal or (target is not None and target[code]):
-                    parent[nb] = cell
-                    return _trace(parent, nb)
-                if passable[code]:
-                    parent[nb] = cell
-                    nxt.append(nb)
-        layer = nxt
-    return None
-
-
-def _trace(parent: dict, cell: int) -> list[int]:
-    path = []
-    while parent[cell] != -1:
-        path.append(cell)
-        cell = parent[cell]
-    path.reverse()
-    return path
 
 
 def step_action(cell: int, nxt: int, width: int) -> int:

@@ -188,9 +188,8 @@ def frontier_direction(known: torch.Tensor, position: torch.Tensor, return_first
     (ours, for ``frontier_neighbours``): direction 0-3 in action order, 4 = none reachable (length 1).
 
     Paths run over cells not known to be obstacles (unknown cells count as passable: the robot
-    cannot know better); targets are passable cells not visited. A breadth-first wave is grown from
-    each of the 4 neighbours at once and stops at the first distance at which one reaches a target
-    (ties: the lowest action index), so the cost is a few tensor ops per step of distance.
+    cannot know better); targets are passable cells not visited. The search is the project's batched
+    wavefront, :func:`permqn.planning.nearest_target_moves` (ties: the lowest action index).
 
     Args:
         known: int8 ``[B, H, W]`` cell codes (:data:`permqn.envs.UNKNOWN` ... ``VISITED``).
@@ -203,44 +202,22 @@ def frontier_direction(known: torch.Tensor, position: torch.Tensor, return_first
         with a new neighbour looks the same to the table. With ``return_first_moves`` also
         ``first``: bit ``a`` set when moving in direction ``a`` starts *a* shortest path (ties).
     """
-    from permqn.envs import OBSTACLE, VISITED
+    from permqn.planning import nearest_target_moves, passable_and_target
+    from permqn.world.cells import NEIGHBOUR_BITS, neighbours
 
     B, H, W = known.shape
-    passable = known != OBSTACLE
-    target = passable & (known != VISITED)
-    moves = torch.tensor([[-1, 0], [1, 0], [0, -1], [0, 1]])
-    nb = position[:, None, :] + moves[None]
-    inside = (nb[..., 0] >= 0) & (nb[..., 0] < H) & (nb[..., 1] >= 0) & (nb[..., 1] < W)
-    r, c = nb[..., 0].clamp(0, H - 1), nb[..., 1].clamp(0, W - 1)
+    bits = torch.tensor(NEIGHBOUR_BITS)
+    passable, target = passable_and_target(known)
+    r, c, inside = neighbours(position, H, W)
     ar = torch.arange(B)[:, None]
     ok = inside & passable[ar, r, c]
-    blocked = ((~ok).long() * torch.tensor([1, 2, 4, 8])).sum(-1)
-    targets = ((ok & target[ar, r, c]).long() * torch.tensor([1, 2, 4, 8])).sum(-1)
-    wave = torch.zeros(B, 4, H, W, dtype=torch.bool)
-    wave[ar.expand(B, 4), torch.arange(4).expand(B, 4), r, c] = ok
-    out = torch.full((B,), 4, dtype=torch.long)
-    first = torch.zeros(B, dtype=torch.long)
-    length = torch.ones(B, dtype=torch.long)
-    pending = torch.ones(B, dtype=torch.bool)
-    for k in range(1, H * W + 1):
-        hit = (wave & target[:, None]).flatten(2).any(-1)  # [B, 4]
-        now = pending & hit.any(-1)
-        if bool(now.any()):
-            out[now] = hit[now].int().argmax(-1)
-            first[now] = (hit[now].long() * torch.tensor([1, 2, 4, 8])).sum(-1)
-            length[now] = k
-            pending &= ~now
-        if not bool(pending.any()):
-            break
-        grown = wave.clone()
-        grown[..., 1:, :] |= wave[..., :-1, :]
-        grown[..., :-1, :] |= wave[..., 1:, :]
-        grown[..., :, 1:] |= wave[..., :, :-1]
-        grown[..., :, :-1] |= wave[..., :, 1:]
-        grown &= passable[:, None]
-        if bool((grown == wave).all()):
-            break
-        wave = grown
+    blocked = ((~ok).long() * bits).sum(-1)
+    targets = ((ok & target[ar, r, c]).long() * bits).sum(-1)
+    moves, dist = nearest_target_moves(known, position)
+    found = moves.any(-1)
+    out = torch.where(found, moves.int().argmax(-1).long(), 4)
+    length = torch.where(found, dist, 1)
+    first = (moves.long() * bits).sum(-1)
     if return_first_moves:
         return out, length, blocked, targets, first
     return out, length, blocked, targets
@@ -252,7 +229,7 @@ _BITS = torch.tensor([1, 2, 4, 8])
 def neighbour_codes(known: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
     """Per 4-neighbour (action order) code ``[B, 4]``: 0 visited, 1 known free and unvisited,
     2 unknown, 3 known obstacle or off the map (ours, for ``frontier_neighbours``)."""
-    from permqn.envs import FREE, OBSTACLE, UNKNOWN
+    from permqn.world.cells import FREE, OBSTACLE, UNKNOWN
 
     B, H, W = known.shape
     nb = position[:, None, :] + torch.tensor([[-1, 0], [1, 0], [0, -1], [0, 1]])[None]

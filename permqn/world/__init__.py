@@ -1,0 +1,16 @@
+"""The coverage world: the core (:mod:`~permqn.world.core`) and the views built on it.
+
+* :mod:`permqn.world.cells` -- cell codes, actions, the move table.
+* :mod:`permqn.world.core` -- the batched state and ``step(action) -> events`` (no TensorDict).
+* :mod:`permqn.world.components` -- bases and coverable masks (batched component labelling).
+* :mod:`permqn.world.observation` -- the multi-scale uint8 observation, kept incrementally.
+* :mod:`permqn.world.guide` -- the guide moves (the nearest target's shortest known path).
+
+:class:`permqn.envs.CoverageEnv` is the torchrl glue over these.
+"""
+
+from permqn.world.cells import ACTION_NAMES, CELL_CODES, FREE, MOVES, N_ACTIONS, OBSTACLE, UNKNOWN, VISITED
+from permqn.world.core import Events, Outcome, World
+
+__all__ = ["ACTION_NAMES", "CELL_CODES", "FREE", "MOVES", "N_ACTIONS", "OBSTACLE", "UNKNOWN", "VISITED",
+           "Events", "Outcome", "World"]

@@ -1,0 +1,114 @@
+"""Bases and coverable masks for a batch of maps: connected components labelled in one call.
+
+A base is a seeded uniformly random cell of the map's largest 4-connected free component (or the
+fixed ``start``), and the coverable mask is the component holding the base (SPEC section 1; the
+single-map versions are :func:`permqn.maps.pick_start` and :func:`permqn.maps.coverable_mask`, which
+this reproduces draw for draw). All maps of a reset are labelled by one ``scipy.ndimage.label`` call
+over ``[n, H, W]`` with an in-plane structure (no connection between maps); maps that come back (a
+fixed map, reset every episode) are labelled once and cached by their content.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from typing import Optional
+
+import numpy as np
+import torch
+from scipy import ndimage
+
+from permqn.errors import InputError
+
+#: 4-connectivity within each map of a ``[n, H, W]`` stack, none across maps.
+_STRUCTURE = np.zeros((3, 3, 3), dtype=bool)
+_STRUCTURE[1] = ndimage.generate_binary_structure(2, 1)
+
+
+class _Labelled:
+    """One map's labels with its largest component (label and row-major flat cells)."""
+
+    __slots__ = ("labels", "largest", "cells")
+
+    def __init__(self, labels: np.ndarray, largest: int, cells: Optional[np.ndarray]):
+        self.labels, self.largest, self.cells = labels, largest, cells
+
+
+def label_maps(obstacle: np.ndarray) -> tuple[list[_Labelled], np.ndarray]:
+    """Label the free components of every map of ``obstacle`` ``[n, H, W]`` (bool) at once; also
+    returns the ``[n, H, W]`` label array (map ``j``'s labels are ``labels[j]``)."""
+    n = obstacle.shape[0]
+    labels, _ = ndimage.label(~obstacle, structure=_STRUCTURE)
+    flat = labels.reshape(n, -1)
+    sizes = np.bincount(labels.ravel())
+    hi = flat.max(1)
+    # Labels are numbered in scan order, so map j owns the contiguous range (max of earlier maps, hi_j].
+    lo = np.concatenate([[0], np.maximum.accumulate(hi)[:-1]]) + 1
+    out = []
+    for j in range(n):
+        if hi[j] < lo[j]:
+            out.append(_Labelled(labels[j], 0, None))
+            continue
+        # argmax takes the first maximum: on a tie the component met first in row-major order wins.
+        largest = int(lo[j] + np.argmax(sizes[lo[j]: hi[j] + 1]))
+        out.append(_Labelled(labels[j], largest, None))
+    return out, labels
+
+
+class ComponentCache:
+    """Draws bases and coverable masks; caches the labels of maps seen before (when asked to)."""
+
+    def __init__(self, max_entries: int = 64):
+        self.max_entries = max_entries
+        self._cache: dict[bytes, _Labelled] = {}
+
+    def _labelled(self, grids: np.ndarray, cache: bool) -> tuple[list[_Labelled], Optional[np.ndarray]]:
+        if not cache:
+            return label_maps(grids)
+        keys = [hashlib.blake2b(g.tobytes(), digest_size=16).digest() for g in grids]
+        missing = {}
+        for j, k in enumerate(keys):
+            if k not in self._cache and k not in missing:
+                missing[k] = j
+        if missing:
+            for k, lab in zip(missing, label_maps(grids[list(missing.values())])[0]):
+                if len(self._cache) >= self.max_entries:
+                    self._cache.pop(next(iter(self._cache)))
+                self._cache[k] = lab
+        return [self._cache[k] for k in keys], None
+
+    def bases_and_coverable(self, grids: torch.Tensor, start: Optional[tuple[int, int]],
+                            rng: np.random.Generator, map_name: str, cache: bool = False
+                            ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Bases (long ``[n, 2]``) and coverable masks (bool ``[n, H, W]``) of the maps ``grids``.
+
+        Bases are drawn with one ``rng.integers`` call per map, in order (as :func:`pick_start`)."""
+        g = grids.cpu().numpy().astype(bool, copy=False)
+        n, H, W = g.shape
+        labelled, full = self._labelled(g, cache)
+        bases = np.empty((n, 2), dtype=np.int64)
+        cover_label = np.empty(n, dtype=np.int64)
+        for j, lab in enumerate(labelled):
+            if start is not None:
+                base = start
+                if g[j][base]:
+                    raise InputError(map_name, f"start {base} is on an obstacle")
+            else:
+                if lab.largest == 0:
+                    raise ValueError("the map has no free cell")
+                if lab.cells is None or not cache:
+                    cells = np.flatnonzero(lab.labels.ravel() == lab.largest)
+                    if cache:
+                        lab.cells = cells
+                else:
+                    cells = lab.cells
+                flat = int(cells[int(rng.integers(len(cells)))])
+                base = divmod(flat, W)
+            bases[j] = base
+            cover_label[j] = lab.labels[base]
+        if full is not None:
+            cover = full == cover_label[:, None, None]
+        elif all(lab is labelled[0] for lab in labelled):
+            cover = labelled[0].labels[None] == cover_label[:, None, None]
+        else:
+            cover = np.stack([lab.labels for lab in labelled]) == cover_label[:, None, None]
+        return torch.from_numpy(bases), torch.from_numpy(np.ascontiguousarray(cover))

@@ -1,0 +1,341 @@
+"""The world core: the batched state of B robots and its dynamics, with no TensorDict and no views.
+
+:class:`World` holds, for B independent robots, the true maps, what each robot knows, where it is,
+its energy and its counters, all as tensors of leading dimension B on one device. :meth:`World.step`
+applies one action per robot as a fixed sequence of vectorized torch ops (no Python loop over robots
+or cells, no host synchronisation) and returns the step's :class:`Events`; :meth:`World.reset` starts
+new episodes for a subset of robots. The views (observation, guide, statistics) and the torchrl glue
+(:class:`permqn.envs.CoverageEnv`) are built on top and read the state and the events.
+
+Episode end is decided in one place, :meth:`World.outcome`; per-robot episode state is reset in one
+place, :meth:`World._reset_state`. A mission that adds actions or per-robot state (a dock action,
+charging) extends :data:`permqn.world.cells.ACTION_NAMES`, those two methods and :meth:`World.step`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+import torch
+
+from permqn.world.cells import FREE, MOVES, OBSTACLE, UNKNOWN, VISITED
+from permqn.world.components import ComponentCache
+
+
+@dataclass
+class Events:
+    """What one step did, per robot (``[B]`` tensors unless noted).
+
+    ``touched`` (long ``[B, K]`` flat cell indices ``row * W + col``) lists the cells whose knowledge
+    may have changed this step, with ``touched_old`` (the known-map codes before the step, int8, visited
+    = ``VISITED``) and ``touched_first`` (False on a repeated cell); the incremental views use them.
+    """
+
+    moved: torch.Tensor
+    bump: torch.Tensor
+    new_cell: torch.Tensor
+    revisit: torch.Tensor
+    cost: torch.Tensor
+    p_prev: torch.Tensor
+    touched: torch.Tensor
+    touched_old: torch.Tensor
+    touched_first: torch.Tensor
+
+
+@dataclass
+class Outcome:
+    """Episode end per robot (bool ``[B]``): ``terminated`` (success or an empty battery) and
+    ``truncated`` (the step limit, not terminated), with their parts."""
+
+    full: torch.Tensor
+    at_base: torch.Tensor
+    empty: torch.Tensor
+    success: torch.Tensor
+    terminated: torch.Tensor
+    truncated: torch.Tensor
+
+
+class World:
+    """Batched coverage world (SPEC section 1): dynamics, sensing and dynamic obstacles.
+
+    Args:
+        batch: number of robots B.
+        height, width: the (padded) grid.
+        device: torch device of every state tensor.
+        sensor_range: cells revealed ahead of the robot, stopping at the first obstacle.
+        dynamic_obstacles: number of obstacles moving by a seeded random walk (0 = off).
+        start: fixed base cell, or ``None`` for a seeded random cell of the largest free component.
+        budget_factor, energy_budget, max_steps: the energy budget (``energy_budget`` or
+            ``budget_factor * n_free``) and the truncation horizon (``max_steps`` or twice the budget).
+        high_cost_density, high_cost, terrain_cost: terrain costs (see :class:`permqn.envs.CoverageEnv`).
+        return_to_base: success also needs the robot back at its base.
+    """
+
+    def __init__(self, batch: int, height: int, width: int, *, device: torch.device, sensor_range: int = 1,
+                 dynamic_obstacles: int = 0, start: Optional[tuple[int, int]] = None, budget_factor: float = 3.0,
+                 energy_budget: Optional[float] = None, max_steps: Optional[int] = None,
+                 high_cost_density: float = 0.0, high_cost: float = 3.0,
+                 terrain_cost: Optional[torch.Tensor] = None, return_to_base: bool = False):
+        B, H, W = int(batch), int(height), int(width)
+        self.B, self.H, self.W, self.device = B, H, W, device
+        self.sensor_range = int(sensor_range)
+        self.n_dynamic = int(dynamic_obstacles)
+        self.start = start
+        self.budget_factor = float(budget_factor)
+        self.fixed_budget = None if energy_budget is None else float(energy_budget)
+        self.fixed_max_steps = max_steps
+        self.high_cost_density = float(high_cost_density)
+        self.high_cost = float(high_cost)
+        self.return_to_base = bool(return_to_base)
+        self.moves = MOVES.to(device)
+        self.components = ComponentCache()
+
+        z = lambda *shape, dtype=torch.long: torch.zeros(*shape, dtype=dtype, device=device)  # noqa: E731
+        self.obstacle = z(B, H, W, dtype=torch.bool)
+        self.inside = z(B, H, W, dtype=torch.bool)
+        self.coverable = z(B, H, W, dtype=torch.bool)
+        self.known = z(B, H, W, dtype=torch.int8)
+        self.visited = z(B, H, W, dtype=torch.bool)
+        # Terrain cost is stored only when some cell costs more than 1 (else every action costs 1).
+        self.varying_cost = terrain_cost is not None or self.high_cost_density > 0
+        self.explicit_cost = None if terrain_cost is None else terrain_cost.to(device)
+        self.cost = torch.ones(B, H, W, device=device) if self.varying_cost else None
+        self.pos = z(B, 2)
+        self.base = z(B, 2)
+        self.heading = z(B)
+        self.steps = z(B)
+        self.path = z(B)
+        self.bumps = z(B)
+        self.revisits = z(B)
+        self.n_visited = z(B)
+        self.n_free = z(B)
+        self.t90 = z(B)
+        self.t99 = z(B)
+        self.max_steps = z(B)
+        self.energy = z(B, dtype=torch.float32)
+        self.budget = torch.ones(B, device=device)
+        self.dyn = z(B, max(self.n_dynamic, 0), 2)
+        self._ar = torch.arange(B, device=device)
+        self._cell_offset = self._ar * (H * W)
+        self._ones = torch.ones(B, device=device)
+
+    # ------------------------------------------------------------------------------------------
+    # reset
+    # ------------------------------------------------------------------------------------------
+
+    def reset(self, idx: torch.Tensor, grids: torch.Tensor, inside: torch.Tensor, map_name: str,
+              np_rng: np.random.Generator, cpu_gen: torch.Generator, cache: bool = False) -> None:
+        """Start new episodes for the robots ``idx`` on obstacle maps ``grids`` ``[n, H, W]``.
+
+        Bases are drawn with ``np_rng`` (one draw per robot, in order), terrain and dynamic obstacles
+        with ``cpu_gen``. With ``cache`` the maps are ones that come back (fixed maps): their component
+        labels are computed once and cached.
+        """
+        n = idx.numel()
+        bases, cover = self.components.bases_and_coverable(grids, self.start, np_rng, map_name, cache)
+        base_t = bases.to(self.device)
+        cover_t = cover.to(self.device)
+        self.obstacle[idx] = grids
+        self.inside[idx] = inside
+        self.coverable[idx] = cover_t
+        n_free = cover_t.flatten(1).sum(1)
+        self.n_free[idx] = n_free
+        self.base[idx] = base_t
+        self.pos[idx] = base_t
+        budget = (torch.full((n,), self.fixed_budget, device=self.device) if self.fixed_budget is not None
+                  else self.budget_factor * n_free.float())
+        self._reset_state(idx, budget)
+        if self.explicit_cost is not None:
+            self.cost[idx] = self.explicit_cost
+        elif self.high_cost_density > 0:
+            high = torch.rand(n, self.H, self.W, generator=cpu_gen).to(self.device) < self.high_cost_density
+            self.cost[idx] = torch.where(high & ~grids, self.high_cost, 1.0)
+        # Knowledge: off-map (padding) is known obstacle, the base is visited.
+        known = torch.where(inside, UNKNOWN, OBSTACLE).to(torch.int8)
+        bi = torch.arange(n, device=self.device)
+        known[bi, base_t[:, 0], base_t[:, 1]] = FREE
+        self.known[idx] = known
+        self.visited[idx] = False
+        self.visited[idx, base_t[:, 0], base_t[:, 1]] = True
+        self.n_visited[idx] = 1
+        if self.n_dynamic:
+            self.dyn[idx] = self._spawn_dynamic(grids, base_t, cpu_gen)
+
+    def _reset_state(self, idx: torch.Tensor, budget: torch.Tensor) -> None:
+        """Per-robot episode state and counters of a new episode (one place, for missions to extend)."""
+        n = idx.numel()
+        self.heading[idx] = 0
+        for buf in (self.steps, self.path, self.bumps, self.revisits):
+            buf[idx] = 0
+        self.t90[idx] = -1
+        self.t99[idx] = -1
+        self.budget[idx] = budget
+        self.energy[idx] = budget
+        self.max_steps[idx] = (
+            torch.full((n,), int(self.fixed_max_steps), dtype=torch.long, device=self.device)
+            if self.fixed_max_steps is not None else (2 * budget).ceil().long()
+        )
+
+    def sense_after_reset(self, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Sense from the new bases of ``idx``; returns the touched cells as :class:`Events` lists them."""
+        cells, old = self._sense(idx, self.pos[idx], record=True)
+        self._update_t_marks(idx)
+        return cells, old, _first_occurrence(cells)
+
+    def _spawn_dynamic(self, grids: torch.Tensor, base: torch.Tensor, cpu_gen: torch.Generator) -> torch.Tensor:
+        n = grids.shape[0]
+        weights = (~grids).flatten(1).float()
+        weights[torch.arange(n), base[:, 0] * self.W + base[:, 1]] = 0
+        weights = weights + 1e-12  # maps with fewer free cells than obstacles still sample
+        flat = torch.multinomial(weights.cpu(), self.n_dynamic, replacement=True, generator=cpu_gen)
+        flat = flat.to(self.device)
+        return torch.stack([flat // self.W, flat % self.W], -1)
+
+    # ------------------------------------------------------------------------------------------
+    # step
+    # ------------------------------------------------------------------------------------------
+
+    def step(self, action: torch.Tensor, gen: Optional[torch.Generator] = None) -> Events:
+        """Apply one action per robot (long ``[B]``): move or bump, visit, drain energy, sense.
+
+        ``gen`` drives the dynamic obstacles' random walk."""
+        B, H, W = self.B, self.H, self.W
+        ar = self._ar
+        p_prev = self.energy / self.budget
+        target = self.pos + self.moves[action]
+        in_map = (target[:, 0] >= 0) & (target[:, 0] < H) & (target[:, 1] >= 0) & (target[:, 1] < W)
+        tr = target[:, 0].clamp(0, H - 1)
+        tc = target[:, 1].clamp(0, W - 1)
+        tflat = self._cell_offset + tr * W + tc
+        blocked = ~in_map | self.obstacle.view(-1)[tflat]
+        if self.n_dynamic:
+            blocked |= self._dynamic_at(self.dyn, tr, tc)
+        moved = ~blocked
+        bump = blocked
+        pos = torch.where(moved[:, None], torch.stack([tr, tc], -1), self.pos)
+        pflat = self._cell_offset + pos[:, 0] * W + pos[:, 1]
+        known_f, vis_f = self.known.view(-1), self.visited.view(-1)
+        # The touched cells' codes before the step (for the incremental views).
+        old_t = known_f[tflat]
+        old_p = known_f[pflat]
+        old_t = torch.where(vis_f[tflat], VISITED, old_t)
+        was_visited = vis_f[pflat]
+        old_p = torch.where(was_visited, VISITED, old_p)
+        # A bump reveals the blocking cell (when it is on the grid at all); a visited cell stays visited.
+        reveal = bump & in_map & ~vis_f[tflat]
+        known_f[tflat] = torch.where(reveal, OBSTACLE, known_f[tflat])
+        self.pos = pos
+        new_cell = moved & ~was_visited
+        revisit = moved & was_visited
+        vis_f[pflat] = vis_f[pflat] | new_cell
+        known_f[pflat] = torch.where(new_cell, FREE, known_f[pflat])
+        self.heading.copy_(action)  # a copy: `action` is the caller's tensor
+        if self.varying_cost:
+            cost = torch.where(moved, self.cost.view(-1)[pflat], self._ones)
+        else:
+            cost = self._ones
+        self.energy = (self.energy - cost).clamp(min=0.0)
+        self.steps += 1
+        self.path += moved.long()
+        self.bumps += bump.long()
+        self.revisits += revisit.long()
+        self.n_visited += new_cell.long()
+        if self.n_dynamic:
+            self._move_dynamic(gen)
+        cells, old = self._sense(ar, self.pos, record=True)
+        self._update_t_marks(ar)
+        touched = torch.cat([torch.stack([tflat, pflat], 1), cells], 1) - self._cell_offset[:, None]
+        touched_old = torch.cat([torch.stack([old_t, old_p], 1), old], 1)
+        return Events(moved=moved, bump=bump, new_cell=new_cell, revisit=revisit, cost=cost, p_prev=p_prev,
+                      touched=touched, touched_old=touched_old, touched_first=_first_occurrence(touched))
+
+    def outcome(self) -> Outcome:
+        """Episode end after a step, per robot: the one place termination is decided."""
+        full = self.n_visited >= self.n_free
+        at_base = (self.pos == self.base).all(-1)
+        empty = self.energy <= 0
+        success = full & at_base if self.return_to_base else full
+        terminated = success | empty
+        truncated = (self.steps >= self.max_steps) & ~terminated
+        return Outcome(full=full, at_base=at_base, empty=empty, success=success, terminated=terminated,
+                       truncated=truncated)
+
+    def _dynamic_at(self, dyn: torch.Tensor, r: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        return ((dyn[..., 0] == r[:, None]) & (dyn[..., 1] == c[:, None])).any(-1)
+
+    def _move_dynamic(self, gen: Optional[torch.Generator]) -> None:
+        """Random-walk every dynamic obstacle one cell, never onto obstacles, the robot or the base."""
+        B, K = self.B, self.n_dynamic
+        d = torch.randint(0, 5, (B, K), generator=gen, device=self.device)
+        moves = torch.cat([self.moves, torch.zeros(1, 2, dtype=torch.long, device=self.device)])
+        prop = self.dyn + moves[d]
+        ok = (prop[..., 0] >= 0) & (prop[..., 0] < self.H) & (prop[..., 1] >= 0) & (prop[..., 1] < self.W)
+        pr, pc = prop[..., 0].clamp(0, self.H - 1), prop[..., 1].clamp(0, self.W - 1)
+        ok &= ~self.obstacle[self._ar[:, None], pr, pc]
+        ok &= ~((pr == self.pos[:, None, 0]) & (pc == self.pos[:, None, 1]))
+        ok &= ~((pr == self.base[:, None, 0]) & (pc == self.base[:, None, 1]))
+        self.dyn = torch.where(ok[..., None], torch.stack([pr, pc], -1), self.dyn)
+
+    def _sense(self, idx: torch.Tensor, pos: torch.Tensor, record: bool = False):
+        """Reveal up to ``sensor_range`` cells ahead of the robots ``idx`` (at ``pos``), stopping at an
+        obstacle. Returns the flat sensed cells ``[n, R]`` (with the batch offset) and their old codes."""
+        H, W = self.H, self.W
+        step = self.moves[self.heading[idx]]
+        offset = self._cell_offset[idx]
+        alive = torch.ones(idx.numel(), dtype=torch.bool, device=self.device)
+        known_f, vis_f = self.known.view(-1), self.visited.view(-1)
+        dyn = self.dyn[idx] if self.n_dynamic else None
+        cells, olds = [], []
+        for k in range(1, self.sensor_range + 1):  # loop over the range, not over robots or cells
+            cell = pos + k * step
+            ok = (cell[:, 0] >= 0) & (cell[:, 0] < H) & (cell[:, 1] >= 0) & (cell[:, 1] < W)
+            alive &= ok
+            r, c = cell[:, 0].clamp(0, H - 1), cell[:, 1].clamp(0, W - 1)
+            flat = offset + r * W + c
+            blocked = self.obstacle.view(-1)[flat]
+            if dyn is not None:
+                blocked |= self._dynamic_at(dyn, r, c)
+            old = known_f[flat]
+            vis = vis_f[flat]
+            cells.append(flat)
+            olds.append(torch.where(vis, VISITED, old))
+            code = torch.where(blocked, OBSTACLE, FREE).to(torch.int8)
+            known_f[flat] = torch.where(alive & ~vis, code, old)
+            alive &= ~blocked
+        return torch.stack(cells, 1), torch.stack(olds, 1)
+
+    def _update_t_marks(self, idx: torch.Tensor) -> None:
+        cov = self.n_visited[idx].float() / self.n_free[idx].clamp(min=1).float()
+        steps = self.steps[idx]
+        for buf, level in ((self.t90, 0.9), (self.t99, 0.99)):
+            b = buf[idx]
+            buf[idx] = torch.where((b < 0) & (cov >= level - 1e-9), steps, b)
+
+    # ------------------------------------------------------------------------------------------
+    # read-outs
+    # ------------------------------------------------------------------------------------------
+
+    def known_map(self) -> torch.Tensor:
+        """Cell codes ``[B, H, W]`` (int8) of what the robots have sensed (never the true map)."""
+        return torch.where(self.visited, torch.full_like(self.known, VISITED), self.known)
+
+    def battery(self) -> torch.Tensor:
+        """Battery fraction ``[B]`` in ``[0, 1]``."""
+        return (self.energy / self.budget).clamp(0, 1)
+
+    def coverage(self) -> torch.Tensor:
+        return self.n_visited.float() / self.n_free.clamp(min=1).float()
+
+    def tensors(self) -> list[torch.Tensor]:
+        """Every state tensor (for memory accounting)."""
+        return [v for v in vars(self).values() if isinstance(v, torch.Tensor)]
+
+
+def _first_occurrence(cells: torch.Tensor) -> torch.Tensor:
+    """Bool ``[B, K]``: True where ``cells[:, j]`` differs from every ``cells[:, i]``, ``i < j``."""
+    first = torch.ones_like(cells, dtype=torch.bool)
+    for j in range(1, cells.shape[1]):
+        first[:, j] = ~(cells[:, :j] == cells[:, j : j + 1]).any(1)
+    return first

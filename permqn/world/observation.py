@@ -1,0 +1,373 @@
+"""The multi-scale observation (the network input): a view of the world, kept up to date incrementally.
+
+``"observation"`` is uint8 ``[C, L, L]`` (0-255 for fractions 0-1) and does not depend on the map
+size: for each scale ``s`` of ``obs_scales`` a robot-centred ``L x L`` view of ``s x s`` blocks
+(``s = 1`` is the raw local crop), plus, with ``obs_global``, the whole map pooled to ``L x L``.
+Channels, in order (see :func:`observation_channels`):
+
+* per robot-centred scale: known-free fraction, known-obstacle fraction (off-map counts as
+  obstacle), visited fraction, base-in-block;
+* scale 1 only: frontier (known free cell with an unknown 4-neighbour);
+* global view: known-free, known-obstacle, visited, robot-in-block, base-in-block;
+* with ``obs_guide``: ``guide``, 255 at the robot's 4-neighbours that start a shortest known path
+  to the nearest target (:mod:`permqn.world.guide`);
+* two constant planes: battery fraction and step fraction (steps / max_steps).
+
+How it is fast. Every view is *rendered* (already uint8) into one flat byte buffer, per robot and
+padded by ``L // 2`` cells of "off-map" (known obstacle) around the grid, and kept up to date
+incrementally: a step changes the knowledge of at most ``2 + sensor_range`` cells, so it updates the
+integer block counts of every pooled scale with one ``index_add_``, re-renders the touched blocks
+through a lookup table (count -> byte, computed by the same float ops as a from-scratch
+observation), and re-renders the full-resolution planes (free, obstacle, visited, frontier) at the
+touched cells and their neighbours. The observation of a step is then *one* row gather: each of its
+``C x L`` rows is ``L`` consecutive bytes of that buffer (a crop row of a rendered view, a row of a
+constant byte for the battery and step planes, or a zero row), read by one ``index_select`` into the
+output; the few single pixels (base, robot, guide) are set by one scatter. The cost of a step is
+independent of the map's size.
+
+Coarse views use world-aligned blocks (block ``(r // s, c // s)``).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Optional, Sequence
+
+import torch
+
+from permqn.world.cells import FREE, MOVES, OBSTACLE, UNKNOWN, VISITED
+
+
+def observation_channels(obs_scales: Sequence[int], obs_global: bool, obs_guide: bool = False) -> list[str]:
+    """Names of the observation channels, in order, for the given view settings."""
+    names = []
+    for s in obs_scales:
+        names += [f"s{s}/free", f"s{s}/obstacle", f"s{s}/visited", f"s{s}/base"]
+        if s == 1:
+            names.append("s1/frontier")
+    if obs_global:
+        names += ["global/free", "global/obstacle", "global/visited", "global/robot", "global/base"]
+    if obs_guide:
+        names.append("guide")
+    names += ["battery", "step_fraction"]
+    return names
+
+
+def pool_from_scratch(known: torch.Tensor, visited: torch.Tensor, s: int) -> torch.Tensor:
+    """Free / obstacle / visited cell counts of every ``s x s`` block, float ``[B, 3, ceil(H/s), ceil(W/s)]``.
+
+    Visited cells carry the FREE code in ``known``, so channel 0 counts them as known free."""
+    chans = torch.stack([known == FREE, known == OBSTACLE, visited], 1).float()
+    return torch.nn.functional.avg_pool2d(chans, s, s, ceil_mode=True, divisor_override=1)
+
+
+def _to_byte(fraction: torch.Tensor) -> torch.Tensor:
+    """Fractions in ``[0, 1]`` (float32) to observation bytes, exactly as the planes are quantised."""
+    return (fraction * 255).round_().to(torch.uint8)
+
+
+#: Per known-map code: (free, obstacle, visited) contributions to a block's counts.
+_CONTRIB = torch.tensor([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 0, 1]], dtype=torch.int32)
+
+
+class ObservationBuilder:
+    """Builds the observation of a :class:`permqn.world.core.World` (see the module docstring).
+
+    Args:
+        world: the world it views.
+        obs_crop: side ``L`` of each view (odd, >= 3).
+        obs_scales: block sizes of the robot-centred views.
+        obs_global: add the whole-map pooled view.
+        obs_guide: add the guide channel (its moves are passed to :meth:`observe`).
+    """
+
+    def __init__(self, world, obs_crop: int, obs_scales: Sequence[int], obs_global: bool, obs_guide: bool):
+        self.world = world
+        B, H, W, dev = world.B, world.H, world.W, world.device
+        L = int(obs_crop)
+        self.L, self.half = L, L // 2
+        self.obs_scales = tuple(int(s) for s in obs_scales)
+        self.obs_global, self.obs_guide = bool(obs_global), bool(obs_guide)
+        self.global_scale = max(1, math.ceil(max(H, W) / L)) if obs_global else None
+        self.channel_names = observation_channels(self.obs_scales, self.obs_global, self.obs_guide)
+        self.n_channels = C = len(self.channel_names)
+        self.device = dev
+        half = self.half
+
+        # ---- layout of one robot's segment: pooled scales (counts and bytes), then s1 planes ----
+        pooled = sorted({s for s in self.obs_scales if s > 1} | ({self.global_scale} if obs_global else set()))
+        self.pool_scales = pooled
+        self.geom = {}  # s -> (offset in segment, Hs, Ws, Hp, Wp)
+        off = 0
+        for s in pooled:
+            Hs, Ws = -(-H // s), -(-W // s)
+            Hp, Wp = max(Hs + 2 * half, half + L), max(Ws + 2 * half, half + L)
+            self.geom[s] = (off, Hs, Ws, Hp, Wp)
+            off += 3 * Hp * Wp
+        self.Rc = off  # count cells per robot
+        self.Hp1, self.Wp1 = H + 2 * half, W + 2 * half
+        self.R = off + 4 * self.Hp1 * self.Wp1  # bytes per robot
+        self.const_base = B * self.R
+        self.src = torch.zeros(self.const_base + 256 * L, dtype=torch.uint8, device=dev)
+        self.src[self.const_base:] = torch.arange(256, dtype=torch.uint8, device=dev).repeat_interleave(L)
+        self.rows = self.src.unfold(0, L, 1)  # every L consecutive bytes of the buffer, as a row
+        self.counts = torch.zeros(B * max(self.Rc, 1), dtype=torch.int32, device=dev)
+
+        # Templates of a fresh episode's segment when every cell is inside the map: obstacle counts
+        # of the padding and of partial blocks (which count as obstacle), and their bytes.
+        tmpl_counts = torch.zeros(max(self.Rc, 1), dtype=torch.int32)
+        tmpl_bytes = torch.zeros(self.R, dtype=torch.uint8)
+        luts, lut_off = [], []
+        n_lut = 0
+        for s in pooled:
+            o, Hs, Ws, Hp, Wp = self.geom[s]
+            rows = torch.clamp(H - torch.arange(0, H, s), max=s)
+            cols = torch.clamp(W - torch.arange(0, W, s), max=s)
+            area = rows[:, None] * cols[None, :]
+            obst = torch.full((Hp, Wp), s * s, dtype=torch.int32)
+            obst[half: half + Hs, half: half + Ws] = (s * s - area).int()
+            tmpl_counts[o + Hp * Wp: o + 2 * Hp * Wp] = obst.flatten()
+            lut = _to_byte(torch.arange(s * s + 1, dtype=torch.float32) / float(s * s))
+            tmpl_bytes[o + Hp * Wp: o + 2 * Hp * Wp] = lut[obst.flatten().long()]
+            luts.append(lut)
+            lut_off.append(n_lut)
+            n_lut += s * s + 1
+        obst1 = torch.full((self.Hp1, self.Wp1), 255, dtype=torch.uint8)
+        obst1[half: half + H, half: half + W] = 0
+        P1 = self.Hp1 * self.Wp1
+        tmpl_bytes[self.Rc + P1: self.Rc + 2 * P1] = obst1.flatten()
+        self.tmpl_counts = tmpl_counts.to(dev)
+        self.tmpl_bytes = tmpl_bytes.to(dev)
+        self.lut = torch.cat(luts).to(dev) if luts else torch.zeros(1, dtype=torch.uint8, device=dev)
+        self.lut_off = torch.tensor(lut_off, dtype=torch.long, device=dev)
+        self.lut_max = torch.tensor([s * s for s in pooled], dtype=torch.long, device=dev)
+        self.contrib = _CONTRIB.to(dev)
+        # Per scale: (offset, Hp*Wp, Wp, s, pad) as tensors for the update.
+        self._scale_s = torch.tensor(pooled, dtype=torch.long, device=dev)
+        self._scale_off = torch.tensor([self.geom[s][0] for s in pooled], dtype=torch.long, device=dev)
+        self._scale_wp = torch.tensor([self.geom[s][4] for s in pooled], dtype=torch.long, device=dev)
+        self._scale_plane = torch.tensor([self.geom[s][3] * self.geom[s][4] for s in pooled], dtype=torch.long,
+                                         device=dev)
+        # s1 planes per known-map code (+4 when a frontier): free, obstacle, visited, frontier bytes.
+        key_lut = torch.zeros(8, 4, dtype=torch.uint8)
+        for key in range(8):
+            code, frontier = key % 4, key // 4
+            key_lut[key] = torch.tensor([code in (FREE, VISITED), code == OBSTACLE, code == VISITED,
+                                         frontier and code in (FREE, VISITED)], dtype=torch.uint8) * 255
+        self.key_lut = key_lut.to(dev)
+        self._plane1 = torch.arange(4, device=dev) * P1
+        nb5 = torch.cat([torch.zeros(1, 2, dtype=torch.long), MOVES])
+        self._nb5 = nb5.to(dev)  # a cell and its 4-neighbours
+        self._moves = MOVES.to(dev)
+
+        # ---- the row gather: per channel a source group and a constant offset ----------------
+        # groups: 0 zero row, 1 battery, 2 step fraction, 3 s1, 4 global, 5+ pooled centred scales
+        group, const, roff, overlays = [], [], [], []
+        zero_row = self.const_base
+        ar_L = torch.arange(L)
+
+        def add(g, c0, wp):
+            group.append(g)
+            const.append(c0)
+            roff.append(ar_L * wp)
+
+        ch = 0
+        self._centred = []
+        for s in self.obs_scales:
+            if s == 1:
+                for p in (0, 1, 2):
+                    add(3, self.Rc + p * P1, self.Wp1)
+                add(0, zero_row, 0)
+                overlays.append(("base", 1, ch + 3))
+                add(3, self.Rc + 3 * P1, self.Wp1)
+                ch += 5
+            else:
+                o, Hs, Ws, Hp, Wp = self.geom[s]
+                g = 5 + len(self._centred)
+                self._centred.append(s)
+                for p in (0, 1, 2):
+                    add(g, o + p * Hp * Wp, Wp)
+                add(0, zero_row, 0)
+                overlays.append(("base", s, ch + 3))
+                ch += 4
+        if obs_global:
+            gs = self.global_scale
+            o, Hs, Ws, Hp, Wp = self.geom[gs]
+            for p in (0, 1, 2):
+                add(4, o + p * Hp * Wp + half * Wp + half, Wp)
+            add(0, zero_row, 0)
+            add(0, zero_row, 0)
+            overlays.append(("grobot", gs, ch + 3))
+            overlays.append(("gbase", gs, ch + 4))
+            ch += 5
+        self.guide_channel = None
+        if obs_guide:
+            self.guide_channel = ch
+            add(0, zero_row, 0)
+            ch += 1
+        add(1, self.const_base, 0)
+        add(2, self.const_base, 0)
+        assert ch + 2 == C
+        self._group = torch.tensor(group, dtype=torch.long, device=dev)
+        self._const = torch.tensor(const, dtype=torch.long, device=dev)
+        self._roff = torch.stack(roff).to(dev)  # [C, L]
+        self._overlays = overlays
+        self._chan_px = torch.tensor([c for _, _, c in overlays], dtype=torch.long, device=dev) * (L * L)
+        self._robot_base = torch.arange(B, device=dev) * self.R
+        self._robot_count = torch.arange(B, device=dev) * self.Rc
+        self._obs_stride = C * L * L
+        if obs_guide:
+            self._guide_px = torch.tensor([(half - 1) * L + half, (half + 1) * L + half,
+                                           half * L + half - 1, half * L + half + 1], device=dev)
+
+    # ------------------------------------------------------------------------------------------
+    # keeping the rendered views up to date
+    # ------------------------------------------------------------------------------------------
+
+    def reset(self, idx: torch.Tensor) -> None:
+        """Fresh-episode segments for the robots ``idx`` (before any cell is known; see :meth:`update`)."""
+        seg = self.src[: self.const_base].view(-1, self.R)
+        seg[idx] = self.tmpl_bytes
+        if self.Rc:
+            self.counts.view(-1, self.Rc)[idx] = self.tmpl_counts
+
+    def update(self, idx: Optional[torch.Tensor], cells: torch.Tensor, old: torch.Tensor, first: torch.Tensor) -> None:
+        """Re-render after the knowledge of ``cells`` (long ``[n, K]``, flat ``row * W + col``) changed.
+
+        ``old`` holds their known-map codes before the change and ``first`` is False on repeats;
+        ``idx`` (``None`` = all robots) names the robots of the rows."""
+        w = self.world
+        H, W = w.H, w.W
+        n, K = cells.shape
+        rb_all = torch.arange(w.B, device=self.device) if idx is None else idx
+        cell_off = (rb_all * (H * W))[:, None]
+        new = w.known.view(-1)[cells + cell_off]
+        new = torch.where(w.visited.view(-1)[cells + cell_off], VISITED, new).long()
+        r, c = cells // W, cells % W
+        if self.pool_scales:
+            delta = (self.contrib[new] - self.contrib[old.long()]) * first[..., None]  # [n, K, 3]
+            s = self._scale_s
+            blk = (r[..., None] // s + self.half) * self._scale_wp + (c[..., None] // s + self.half)  # [n, K, S]
+            blk = blk + self._scale_off
+            chan = torch.arange(3, device=self.device)[:, None] * self._scale_plane  # [3, S]
+            at = blk[:, :, None, :] + chan  # [n, K, 3, S]
+            cnt_idx = (at + self._robot_count[rb_all][:, None, None, None]).reshape(-1)
+            self.counts.index_add_(0, cnt_idx, delta[..., None].expand(n, K, 3, len(self.pool_scales)).reshape(-1))
+            cnt = self.counts[cnt_idx].view(n, K, 3, -1).long()
+            lut_i = torch.minimum(cnt.clamp(min=0), self.lut_max) + self.lut_off
+            src_idx = (at + self._robot_base[rb_all][:, None, None, None]).reshape(-1)
+            self.src[src_idx] = self.lut[lut_i.reshape(-1)]
+        # Full resolution: the touched cells and their neighbours (frontier depends on neighbours).
+        xr = r[..., None] + self._nb5[:, 0]  # [n, K, 5]
+        xc = c[..., None] + self._nb5[:, 1]
+        key = self._codes_at(rb_all, xr, xc)
+        nr = xr[..., None] + self._moves[:, 0]  # [n, K, 5, 4]
+        nc = xc[..., None] + self._moves[:, 1]
+        unknown_nb = (self._codes_at(rb_all, nr, nc) == UNKNOWN).any(-1)
+        key = key + 4 * unknown_nb.long()
+        px = self._robot_base[rb_all][:, None, None] + self.Rc + (xr + self.half) * self.Wp1 + (xc + self.half)
+        self.src[(px[..., None] + self._plane1).reshape(-1)] = self.key_lut[key].reshape(-1)
+
+    def _codes_at(self, rb: torch.Tensor, r: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        """Known-map codes (long) at rows/cols of any shape ``[n, ...]``; off-map cells are OBSTACLE."""
+        w = self.world
+        H, W = w.H, w.W
+        inside = (r >= 0) & (r < H) & (c >= 0) & (c < W)
+        shape = (-1,) + (1,) * (r.dim() - 1)
+        flat = rb.view(shape) * (H * W) + r.clamp(0, H - 1) * W + c.clamp(0, W - 1)
+        code = w.known.view(-1)[flat]
+        code = torch.where(w.visited.view(-1)[flat], VISITED, code)
+        return torch.where(inside, code, OBSTACLE).long()
+
+    def rebuild(self, idx: torch.Tensor) -> None:
+        """Render the robots ``idx`` from scratch from the world's known map (after direct edits of
+        the state, or maps with off-map cells inside the grid)."""
+        w = self.world
+        H, W, half = w.H, w.W, self.half
+        n = idx.numel()
+        if n == 0:
+            return
+        known, visited = w.known[idx], w.visited[idx]
+        seg = self.src[: self.const_base].view(-1, self.R)
+        cnts = self.counts.view(-1, self.Rc) if self.Rc else None
+        rows = torch.zeros(n, self.R, dtype=torch.uint8, device=self.device)
+        crow = torch.zeros(n, max(self.Rc, 1), dtype=torch.int32, device=self.device)
+        for k, s in enumerate(self.pool_scales):
+            o, Hs, Ws, Hp, Wp = self.geom[s]
+            pool = pool_from_scratch(known, visited, s).round().int()
+            full = self.tmpl_counts[o: o + 3 * Hp * Wp].view(3, Hp, Wp).expand(n, 3, Hp, Wp).clone()
+            full[:, :, half: half + Hs, half: half + Ws] += pool
+            crow[:, o: o + 3 * Hp * Wp] = full.reshape(n, -1)
+            lut_i = torch.minimum(full.long().clamp(min=0), self.lut_max[k]) + self.lut_off[k]
+            rows[:, o: o + 3 * Hp * Wp] = self.lut[lut_i].reshape(n, -1)
+        code = torch.where(visited, VISITED, known.long())
+        pad = torch.full((n, H + 2, W + 2), OBSTACLE, dtype=torch.long, device=self.device)
+        pad[:, 1:-1, 1:-1] = code
+        unk = pad == UNKNOWN
+        nb_unk = unk[:, :-2, 1:-1] | unk[:, 2:, 1:-1] | unk[:, 1:-1, :-2] | unk[:, 1:-1, 2:]
+        planes = self.key_lut[code + 4 * nb_unk.long()]  # [n, H, W, 4]
+        P1 = self.Hp1 * self.Wp1
+        p1 = self.tmpl_bytes[self.Rc:].view(4, self.Hp1, self.Wp1).expand(n, 4, self.Hp1, self.Wp1).clone()
+        p1[:, :, half: half + H, half: half + W] = planes.permute(0, 3, 1, 2)
+        rows[:, self.Rc:] = p1.reshape(n, 4 * P1)
+        seg[idx] = rows
+        if cnts is not None:
+            cnts[idx] = crow
+
+    def pools(self) -> dict:
+        """The pooled block counts ``{s: float [B, 3, ceil(H/s), ceil(W/s)]}`` (scales > 1), as
+        :func:`pool_from_scratch` computes them (for tests)."""
+        out = {}
+        B, half = self.world.B, self.half
+        for s in self.pool_scales:
+            if s == 1:
+                continue
+            o, Hs, Ws, Hp, Wp = self.geom[s]
+            full = self.counts.view(B, self.Rc)[:, o: o + 3 * Hp * Wp].view(B, 3, Hp, Wp)
+            tmpl = self.tmpl_counts[o: o + 3 * Hp * Wp].view(3, Hp, Wp)
+            out[s] = (full - tmpl)[:, :, half: half + Hs, half: half + Ws].float()
+        return out
+
+    # ------------------------------------------------------------------------------------------
+    # the observation
+    # ------------------------------------------------------------------------------------------
+
+    def observe(self, guide_moves: Optional[torch.Tensor] = None, out: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """The uint8 observation ``[B, C, L, L]`` of the current state (written into ``out`` if given)."""
+        w = self.world
+        B, L, C, half = w.B, self.L, self.n_channels, self.half
+        r, c = w.pos[:, 0], w.pos[:, 1]
+        rb = self._robot_base
+        battery = _to_byte(w.battery()).long()
+        frac = _to_byte((w.steps.float() / w.max_steps.clamp(min=1).float()).clamp(0, 1)).long()
+        groups = [torch.zeros_like(r), battery * L, frac * L, rb + r * self.Wp1 + c, rb]
+        for s in self._centred:
+            Wp = self.geom[s][4]
+            groups.append(rb + (r // s) * Wp + c // s)
+        T = torch.stack(groups, 1)  # [B, G]
+        starts = (T.index_select(1, self._group) + self._const)[:, :, None] + self._roff  # [B, C, L]
+        if out is None:
+            out = torch.empty(B, C, L, L, dtype=torch.uint8, device=self.device)
+        torch.index_select(self.rows, 0, starts.view(-1), out=out.view(B * C * L, L))
+        # Single pixels: base (every view), robot (global view), guide.
+        px, val = [], []
+        br, bc = w.base[:, 0], w.base[:, 1]
+        for kind, s, _ in self._overlays:
+            if kind == "base":
+                i, j = br // s - r // s + half, bc // s - c // s + half
+            elif kind == "gbase":
+                i, j = br // s, bc // s
+            else:
+                i, j = r // s, c // s
+            ok = (i >= 0) & (i < L) & (j >= 0) & (j < L)
+            px.append(i.clamp(0, L - 1) * L + j.clamp(0, L - 1))
+            val.append(ok)
+        flat = out.view(-1)
+        obase = torch.arange(B, device=self.device) * self._obs_stride
+        if px:
+            at = torch.stack(px, 1) + self._chan_px + obase[:, None]
+            flat[at.reshape(-1)] = torch.stack(val, 1).reshape(-1).to(torch.uint8) * 255
+        if self.guide_channel is not None and guide_moves is not None:
+            at = obase[:, None] + self.guide_channel * L * L + self._guide_px
+            flat[at.reshape(-1)] = guide_moves.reshape(-1).to(torch.uint8) * 255
+        return out
