@@ -112,6 +112,12 @@ class ObservationBuilder:
         self.src[self.const_base:] = torch.arange(256, dtype=torch.uint8, device=dev).repeat_interleave(L)
         self.rows = self.src.unfold(0, L, 1)  # every L consecutive bytes of the buffer, as a row
         self.counts = torch.zeros(B * max(self.Rc, 1), dtype=torch.int32, device=dev)
+        # Known-map codes with a two-cell OBSTACLE border, [B, H + 4, W + 4] flat: the full-resolution
+        # renderer reads the neighbours of a cell's neighbours with constant offsets (no clamps, no masks).
+        self.Wk = W + 4
+        self.Pk = (H + 4) * (W + 4)
+        self.kpad = torch.full((B * self.Pk,), OBSTACLE, dtype=torch.int8, device=dev)
+        self._robot_k = torch.arange(B, device=dev) * self.Pk
 
         # Templates of a fresh episode's segment when every cell is inside the map: obstacle counts
         # of the padding and of partial blocks (which count as obstacle), and their bytes.
@@ -158,6 +164,10 @@ class ObservationBuilder:
         self._plane1 = torch.arange(4, device=dev) * P1
         nb5 = torch.cat([torch.zeros(1, 2, dtype=torch.long), MOVES])
         self._nb5 = nb5.to(dev)  # a cell and its 4-neighbours
+        k5 = nb5[:, 0] * (W + 4) + nb5[:, 1]
+        self._k5 = k5.to(dev)  # [5] offsets in kpad
+        self._k54 = (k5[:, None] + k5[None, 1:]).to(dev)  # [5, 4]: the 4-neighbours of each of them
+        self._p5 = (nb5[:, 0] * self.Wp1 + nb5[:, 1]).to(dev)  # [5] offsets in an s1 plane
         self._moves = MOVES.to(dev)
 
         # ---- the row gather: per channel a source group and a constant offset ----------------
@@ -228,6 +238,8 @@ class ObservationBuilder:
         """Fresh-episode segments for the robots ``idx`` (before any cell is known; see :meth:`update`)."""
         seg = self.src[: self.const_base].view(-1, self.R)
         seg[idx] = self.tmpl_bytes
+        kp = self.kpad.view(-1, self.world.H + 4, self.Wk)
+        kp[idx, 2:-2, 2:-2] = torch.where(self.world.inside[idx], UNKNOWN, OBSTACLE).to(torch.int8)
         if self.Rc:
             self.counts.view(-1, self.Rc)[idx] = self.tmpl_counts
 
@@ -258,26 +270,14 @@ class ObservationBuilder:
             src_idx = (at + self._robot_base[rb_all][:, None, None, None]).reshape(-1)
             self.src[src_idx] = self.lut[lut_i.reshape(-1)]
         # Full resolution: the touched cells and their neighbours (frontier depends on neighbours).
-        xr = r[..., None] + self._nb5[:, 0]  # [n, K, 5]
-        xc = c[..., None] + self._nb5[:, 1]
-        key = self._codes_at(rb_all, xr, xc)
-        nr = xr[..., None] + self._moves[:, 0]  # [n, K, 5, 4]
-        nc = xc[..., None] + self._moves[:, 1]
-        unknown_nb = (self._codes_at(rb_all, nr, nc) == UNKNOWN).any(-1)
+        kat = self._robot_k[rb_all][:, None] + (r + 2) * self.Wk + (c + 2)  # [n, K]
+        self.kpad[kat] = new.to(torch.int8)
+        key = self.kpad[kat[..., None] + self._k5].long()  # [n, K, 5]
+        unknown_nb = (self.kpad[kat[..., None, None] + self._k54] == UNKNOWN).any(-1)
         key = key + 4 * unknown_nb.long()
-        px = self._robot_base[rb_all][:, None, None] + self.Rc + (xr + self.half) * self.Wp1 + (xc + self.half)
-        self.src[(px[..., None] + self._plane1).reshape(-1)] = self.key_lut[key].reshape(-1)
-
-    def _codes_at(self, rb: torch.Tensor, r: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
-        """Known-map codes (long) at rows/cols of any shape ``[n, ...]``; off-map cells are OBSTACLE."""
-        w = self.world
-        H, W = w.H, w.W
-        inside = (r >= 0) & (r < H) & (c >= 0) & (c < W)
-        shape = (-1,) + (1,) * (r.dim() - 1)
-        flat = rb.view(shape) * (H * W) + r.clamp(0, H - 1) * W + c.clamp(0, W - 1)
-        code = w.known.view(-1)[flat]
-        code = torch.where(w.visited.view(-1)[flat], VISITED, code)
-        return torch.where(inside, code, OBSTACLE).long()
+        px = (self._robot_base[rb_all] + self.Rc)[:, None] + (r + self.half) * self.Wp1 + (c + self.half)
+        at = px[..., None, None] + self._p5[:, None] + self._plane1  # [n, K, 5, 4]
+        self.src[at.reshape(-1)] = self.key_lut[key].reshape(-1)
 
     def rebuild(self, idx: torch.Tensor) -> None:
         """Render the robots ``idx`` from scratch from the world's known map (after direct edits of
@@ -303,6 +303,9 @@ class ObservationBuilder:
         code = torch.where(visited, VISITED, known.long())
         pad = torch.full((n, H + 2, W + 2), OBSTACLE, dtype=torch.long, device=self.device)
         pad[:, 1:-1, 1:-1] = code
+        kp = self.kpad.view(-1, H + 4, W + 4)
+        kp[idx] = OBSTACLE
+        kp[idx, 1:-1, 1:-1] = pad.to(torch.int8)
         unk = pad == UNKNOWN
         nb_unk = unk[:, :-2, 1:-1] | unk[:, 2:, 1:-1] | unk[:, 1:-1, :-2] | unk[:, 1:-1, 2:]
         planes = self.key_lut[code + 4 * nb_unk.long()]  # [n, H, W, 4]
