@@ -219,10 +219,8 @@ class World:
         known_f, vis_f = self.known.view(-1), self.visited.view(-1)
         # The touched cells' codes before the step (for the incremental views).
         old_t = known_f[tflat]
-        old_p = known_f[pflat]
         old_t = torch.where(vis_f[tflat], VISITED, old_t)
         was_visited = vis_f[pflat]
-        old_p = torch.where(was_visited, VISITED, old_p)
         # A bump reveals the blocking cell (when it is on the grid at all); a visited cell stays visited.
         reveal = bump & in_map & ~vis_f[tflat]
         known_f[tflat] = torch.where(reveal, OBSTACLE, known_f[tflat])
@@ -246,8 +244,10 @@ class World:
             self._move_dynamic(gen)
         cells, old = self._sense(ar, self.pos, record=True)
         self._update_t_marks(ar)
-        touched = torch.cat([torch.stack([tflat, pflat], 1), cells], 1) - self._cell_offset[:, None]
-        touched_old = torch.cat([torch.stack([old_t, old_p], 1), old], 1)
+        # The robot's cell needs no entry: after a move it is the target cell, after a bump it was
+        # already visited (unchanged).
+        touched = torch.cat([tflat[:, None], cells], 1) - self._cell_offset[:, None]
+        touched_old = torch.cat([old_t[:, None], old], 1)
         return Events(moved=moved, bump=bump, new_cell=new_cell, revisit=revisit, cost=cost, p_prev=p_prev,
                       touched=touched, touched_old=touched_old, touched_first=_first_occurrence(touched))
 

@@ -106,7 +106,7 @@ class ObservationBuilder:
             off += 3 * Hp * Wp
         self.Rc = off  # count cells per robot
         self.Hp1, self.Wp1 = H + 2 * half, W + 2 * half
-        self.R = off + 4 * self.Hp1 * self.Wp1  # bytes per robot
+        self.R = off + self.Hp1 * self.Wp1  # bytes per robot
         self.const_base = B * self.R
         self.src = torch.zeros(self.const_base + 256 * L, dtype=torch.uint8, device=dev)
         self.src[self.const_base:] = torch.arange(256, dtype=torch.uint8, device=dev).repeat_interleave(L)
@@ -138,10 +138,11 @@ class ObservationBuilder:
             luts.append(lut)
             lut_off.append(n_lut)
             n_lut += s * s + 1
-        obst1 = torch.full((self.Hp1, self.Wp1), 255, dtype=torch.uint8)
-        obst1[half: half + H, half: half + W] = 0
+        # Full resolution: one byte per cell, its known-map code + 4 if it has an unknown 4-neighbour.
+        key1 = torch.full((self.Hp1, self.Wp1), OBSTACLE, dtype=torch.uint8)
+        key1[half: half + H, half: half + W] = UNKNOWN
         P1 = self.Hp1 * self.Wp1
-        tmpl_bytes[self.Rc + P1: self.Rc + 2 * P1] = obst1.flatten()
+        tmpl_bytes[self.Rc:] = key1.flatten()
         self.tmpl_counts = tmpl_counts.to(dev)
         self.tmpl_bytes = tmpl_bytes.to(dev)
         self.lut = torch.cat(luts).to(dev) if luts else torch.zeros(1, dtype=torch.uint8, device=dev)
@@ -161,13 +162,13 @@ class ObservationBuilder:
             key_lut[key] = torch.tensor([code in (FREE, VISITED), code == OBSTACLE, code == VISITED,
                                          frontier and code in (FREE, VISITED)], dtype=torch.uint8) * 255
         self.key_lut = key_lut.to(dev)
-        self._plane1 = torch.arange(4, device=dev) * P1
+        self._key_planes = [key_lut[:, p].contiguous().to(dev) for p in range(4)]
         nb5 = torch.cat([torch.zeros(1, 2, dtype=torch.long), MOVES])
         self._nb5 = nb5.to(dev)  # a cell and its 4-neighbours
         k5 = nb5[:, 0] * (W + 4) + nb5[:, 1]
         self._k5 = k5.to(dev)  # [5] offsets in kpad
         self._k54 = (k5[:, None] + k5[None, 1:]).to(dev)  # [5, 4]: the 4-neighbours of each of them
-        self._p5 = (nb5[:, 0] * self.Wp1 + nb5[:, 1]).to(dev)  # [5] offsets in an s1 plane
+        self._p5 = (nb5[:, 0] * self.Wp1 + nb5[:, 1]).to(dev)  # [5] offsets in the full-resolution plane
         self._moves = MOVES.to(dev)
 
         # ---- the row gather: per channel a source group and a constant offset ----------------
@@ -183,13 +184,15 @@ class ObservationBuilder:
 
         ch = 0
         self._centred = []
+        self._s1_channel = None
         for s in self.obs_scales:
             if s == 1:
-                for p in (0, 1, 2):
-                    add(3, self.Rc + p * P1, self.Wp1)
-                add(0, zero_row, 0)
+                # The key rows land in the free channel and are expanded to the 4 planes in place.
+                self._s1_channel = ch
+                add(3, self.Rc, self.Wp1)
+                for _ in range(4):
+                    add(0, zero_row, 0)
                 overlays.append(("base", 1, ch + 3))
-                add(3, self.Rc + 3 * P1, self.Wp1)
                 ch += 5
             else:
                 o, Hs, Ws, Hp, Wp = self.geom[s]
@@ -276,8 +279,7 @@ class ObservationBuilder:
         unknown_nb = (self.kpad[kat[..., None, None] + self._k54] == UNKNOWN).any(-1)
         key = key + 4 * unknown_nb.long()
         px = (self._robot_base[rb_all] + self.Rc)[:, None] + (r + self.half) * self.Wp1 + (c + self.half)
-        at = px[..., None, None] + self._p5[:, None] + self._plane1  # [n, K, 5, 4]
-        self.src[at.reshape(-1)] = self.key_lut[key].reshape(-1)
+        self.src[(px[..., None] + self._p5).reshape(-1)] = key.reshape(-1).to(torch.uint8)
 
     def rebuild(self, idx: torch.Tensor) -> None:
         """Render the robots ``idx`` from scratch from the world's known map (after direct edits of
@@ -308,11 +310,9 @@ class ObservationBuilder:
         kp[idx, 1:-1, 1:-1] = pad.to(torch.int8)
         unk = pad == UNKNOWN
         nb_unk = unk[:, :-2, 1:-1] | unk[:, 2:, 1:-1] | unk[:, 1:-1, :-2] | unk[:, 1:-1, 2:]
-        planes = self.key_lut[code + 4 * nb_unk.long()]  # [n, H, W, 4]
-        P1 = self.Hp1 * self.Wp1
-        p1 = self.tmpl_bytes[self.Rc:].view(4, self.Hp1, self.Wp1).expand(n, 4, self.Hp1, self.Wp1).clone()
-        p1[:, :, half: half + H, half: half + W] = planes.permute(0, 3, 1, 2)
-        rows[:, self.Rc:] = p1.reshape(n, 4 * P1)
+        p1 = self.tmpl_bytes[self.Rc:].view(self.Hp1, self.Wp1).expand(n, self.Hp1, self.Wp1).clone()
+        p1[:, half: half + H, half: half + W] = (code + 4 * nb_unk.long()).to(torch.uint8)
+        rows[:, self.Rc:] = p1.reshape(n, -1)
         seg[idx] = rows
         if cnts is not None:
             cnts[idx] = crow
@@ -352,6 +352,11 @@ class ObservationBuilder:
         if out is None:
             out = torch.empty(B, C, L, L, dtype=torch.uint8, device=self.device)
         torch.index_select(self.rows, 0, starts.view(-1), out=out.view(B * C * L, L))
+        if self._s1_channel is not None:
+            c1 = self._s1_channel
+            key = out[:, c1].int().view(-1)
+            for p, ch in zip((1, 2, 3, 0), (c1 + 1, c1 + 2, c1 + 4, c1)):
+                out[:, ch].copy_(torch.index_select(self._key_planes[p], 0, key).view(B, L, L))
         # Single pixels: base (every view), robot (global view), guide.
         px, val = [], []
         br, bc = w.base[:, 0], w.base[:, 1]
