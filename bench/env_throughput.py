@@ -1,15 +1,22 @@
-"""Robot-steps per second of the batched ``CoverageEnv`` against the one-env-at-a-time numpy reference.
+"""Robot-steps per second of the batched ``CoverageEnv`` against one-robot numpy loops; reset and B = 1 times.
 
-    python bench/env_throughput.py                 # full run (a few minutes on 2 CPU cores)
-    python bench/env_throughput.py --quick         # CI smoke: small maps/batches, a few steps
+    python bench/env_throughput.py --guide --threads 1   # full run (several minutes on 2 CPU cores)
+    python bench/env_throughput.py --quick --guide       # CI smoke: small maps/batches, a few steps
     python bench/env_throughput.py --maps 32 --batch 1024 --device cpu --steps 50 --threads 1
+
+Besides the step table it prints the reset time at ``--reset-batch`` robots on ``--reset-map`` maps and,
+with ``--big-map``, one full single-robot episode of ``eval.py``'s path (frontier, and the CNN of
+``--cnn`` when given) against the plain-Python frontier loop of ``bench/frontier_loop.py`` (a
+breadth-first search at every step) on the same map and start.
 
 A robot-step is one robot taking one action, so the torch rate is ``B * env.step calls / s``. For
 every (device, map size, batch) the env gets random maps (``RandomMaps``, obstacle density 0.2),
 is reset (reset time is reported but not counted), and is stepped with pre-generated random
 actions, first through the public ``env.step`` (torchrl's spec checks and ``"next"`` nesting are real
 cost) and then through the raw ``env._step``. The numpy reference (``bench/numpy_reference.py``,
-one robot per object, Python loop over robots) steps copies of a few of the same maps; its rate
+one robot per object, Python loop over robots) and the lean numpy loop (``bench/lean_numpy.py``: move,
+bump, sensor, visited, a 5-channel full-map observation; the strongest simple alternative) step copies
+of a few of the same maps; their rate
 does not depend on B (one robot at a time), so for large B only a subset of robots is timed and
 the rate is the measured robot-steps / s (the table says how many robots and steps were timed).
 The numpy reference computes no reward; the torch env does (so the ratio slightly favours numpy).
@@ -32,6 +39,8 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict
 
+from bench.frontier_loop import run_frontier
+from bench.lean_numpy import LeanRobot
 from bench.numpy_reference import from_env
 from permqn.envs import CoverageEnv
 from permqn.maps import RandomMaps
@@ -55,6 +64,12 @@ def parse_args(argv=None):
     p.add_argument("--out", type=str, default=None, help="also write the report to this file")
     p.add_argument("--guide", action="store_true",
                    help="also time the env with obs_guide=True (the guide channel) side by side")
+    p.add_argument("--reset-batch", type=int, default=None, help="robots of the reset timing (default 4096)")
+    p.add_argument("--reset-map", type=int, default=None, help="map side of the reset timing (default 128)")
+    p.add_argument("--big-map", type=str, default=None,
+                   help="map file of the single-robot episode timing (default: none; e.g. "
+                        "permqn/data/maps/Berlin_1_256.map)")
+    p.add_argument("--cnn", type=str, default=None, help="checkpoint for the single-robot CNN timing")
     args = p.parse_args(argv)
     if args.quick:
         args.maps = args.maps or [16]
@@ -62,6 +77,10 @@ def parse_args(argv=None):
         args.steps = args.steps or 5
         args.seconds = args.seconds or 0.5
         args.numpy_envs = min(args.numpy_envs, 2)
+        args.reset_batch = args.reset_batch or 64
+        args.reset_map = args.reset_map or 32
+    args.reset_batch = args.reset_batch or 4096
+    args.reset_map = args.reset_map or 128
     args.maps = args.maps or [32, 128]
     args.batch = args.batch or [1, 64, 1024, 4096]
     args.steps = args.steps or 40
@@ -121,6 +140,79 @@ def bench_numpy(env: CoverageEnv, args) -> dict:
     return dict(rate=n_envs * n / t, n_envs=n_envs, n_steps=n)
 
 
+def bench_lean(env: CoverageEnv, args) -> dict:
+    """The lean one-robot numpy loop (bench/lean_numpy.py) on copies of the first robots' maps."""
+    n_envs = min(env.B, args.numpy_envs)
+    robots = [LeanRobot(env.true_map[b].cpu().numpy(), tuple(env.base[b].tolist()), env.sensor_range)
+              for b in range(n_envs)]
+    g = torch.Generator().manual_seed(args.seed + 2)
+    n_act = max(args.steps, 200)
+    actions = torch.randint(0, 4, (n_act, n_envs), generator=g).tolist()
+
+    def step_all(i):
+        for robot, a in zip(robots, actions[i % n_act]):
+            robot.step(a)
+
+    n, t = timed_loop(step_all, n_act, args.seconds, lambda: None)
+    return dict(rate=n_envs * n / t, n_envs=n_envs, n_steps=n)
+
+
+def bench_reset(args, dev: str, sync) -> dict:
+    """Seconds of ``env.reset()`` (new maps, bases, components, views) at the reset batch and map size."""
+    hw, B = args.reset_map, args.reset_batch
+    env = CoverageEnv(RandomMaps(hw, hw, args.density), batch_size=(B,), seed=args.seed, device=dev)
+    times = []
+    for _ in range(2):
+        sync()
+        t0 = time.perf_counter()
+        env.reset()
+        sync()
+        times.append(time.perf_counter() - t0)
+    from permqn.maps import RandomMaps as RM
+
+    t0 = time.perf_counter()
+    RM(hw, hw, args.density).sample_with_inside(B, torch.Generator().manual_seed(0))
+    t_maps = time.perf_counter() - t0
+    return dict(first=times[0], second=times[1], maps=t_maps)
+
+
+def bench_big_map(args) -> list:
+    """One single-robot episode on ``--big-map``: the plain frontier loop, eval's frontier, the CNN."""
+    import numpy as np
+
+    from permqn import baselines
+    from permqn.evaluation import evaluate_maps
+    from permqn.maps import coverable_mask, load_map, pick_start
+
+    path = args.big_map
+    grid = load_map(path)
+    # eval.py's env draws the base with numpy's default_rng(seed) (map 0 of the run: seed + 0).
+    base = pick_start(grid, np.random.default_rng(args.seed))
+    n_free = int(coverable_mask(grid, base).sum())
+    t0 = time.perf_counter()
+    loop = run_frontier(grid.tolist(), base, n_free)
+    t_loop = time.perf_counter() - t0
+    rows = [["plain-Python frontier loop (BFS every step)", loop["steps"], f"{loop['visited'] / n_free:.3f}",
+             f"{t_loop:.1f}", "1.00"]]
+
+    def timed_eval(make_policy, env_kwargs=None):
+        t0 = time.perf_counter()
+        res, _ = evaluate_maps(make_policy, [path], episodes=1, seed=args.seed, env_kwargs=env_kwargs)
+        return res["per_map"][0], time.perf_counter() - t0
+
+    row, t = timed_eval(lambda env: baselines.make_baseline("frontier", env))
+    rows.append(["eval.py --policy frontier", int(row["steps"]), f"{row['coverage']:.3f}", f"{t:.1f}",
+                 f"{t / t_loop:.2f}"])
+    if args.cnn:
+        from permqn.agents import checkpoint_policy
+
+        env_kwargs, make_policy = checkpoint_policy(args.cnn)
+        row, t = timed_eval(make_policy, env_kwargs)
+        rows.append([f"eval.py --policy {args.cnn}", int(row["steps"]), f"{row['coverage']:.3f}", f"{t:.1f}",
+                     f"{t / t_loop:.2f}"])
+    return rows
+
+
 def main(argv=None) -> None:
     args = parse_args(argv)
     if args.out:
@@ -149,7 +241,7 @@ def run(args) -> None:
     print(format_info(machine_info()))
     print(f"settings      : maps {args.maps} (RandomMaps, density {args.density}), batch {args.batch}, "
           f"devices {args.device}, <= {args.steps} steps or {args.seconds:g} s per timed loop, "
-          f"numpy reference on <= {args.numpy_envs} robots, seed {args.seed}")
+          f"numpy loops on <= {args.numpy_envs} robots, seed {args.seed}")
     print("env options   : CoverageEnv defaults (obs_crop 11, obs_scales (1, 3, 9), global view, "
           "sensor_range 1, reward on)\n")
     rows = []
@@ -165,8 +257,9 @@ def run(args) -> None:
                 sync()
                 t_reset = time.perf_counter() - t0
                 res = bench_torch(env, args, sync)
-                # The numpy rate is per robot (independent of B), but it is measured again next to
-                # every torch measurement so that both see the same machine load.
+                # The numpy rates are per robot (independent of B), but they are measured again next
+                # to every torch measurement so that both see the same machine load.
+                lean = bench_lean(env, args)
                 npr = bench_numpy(env, args)
                 obs_line[hw] = (res["obs_bytes"], res["td_bytes"])
                 extra = []
@@ -179,28 +272,39 @@ def run(args) -> None:
                     del genv
                 rows.append([
                     dev, f"{hw}x{hw}", B, f"{res['step_rate']:,.0f}", f"{res['raw_rate']:,.0f}",
-                    f"{npr['rate']:,.0f}", f"{res['step_rate'] / npr['rate']:.2f}",
-                    f"{res['raw_rate'] / npr['rate']:.2f}", res["n_steps"],
+                    f"{lean['rate']:,.0f}", f"{res['step_rate'] / lean['rate']:.2f}",
+                    f"{npr['rate']:,.0f}", f"{res['step_rate'] / npr['rate']:.2f}", res["n_steps"],
                     f"{npr['n_envs']}x{npr['n_steps']}", f"{t_reset:.2f}",
                     f"{res['obs_bytes'] * res['step_rate'] / 1e6:,.1f}", *extra,
                 ])
                 print(" | ".join(str(c) for c in rows[-1]), flush=True)
                 del env
     print()
-    print(table(rows, ["device", "map", "B", "steps/s torch", "steps/s _step", "steps/s numpy",
-                       "ratio", "ratio _step", "torch steps", "numpy robots x steps", "reset s",
+    print(table(rows, ["device", "map", "B", "steps/s torch", "steps/s _step", "steps/s lean", "ratio lean",
+                       "steps/s numpy", "ratio numpy", "torch steps", "numpy robots x steps", "reset s",
                        "obs MB/s"] + (["steps/s +guide", "guide/plain"] if args.guide else [])))
     print()
     for hw, (ob, tb) in obs_line.items():
         print(f"{hw}x{hw}: observation {ob:,.0f} B per robot-step (uint8 [C, L, L]); the whole step "
               f"TensorDict of _step {tb:,.0f} B per robot-step")
     print("obs MB/s = observation bytes per robot-step x torch env.step rate (implied write bandwidth)")
-    print("steps/s numpy: one robot at a time (rate independent of B); 'numpy robots x steps' is what "
-          "was timed. ratio = torch / numpy. The numpy reference computes no reward.")
+    print("steps/s lean: bench/lean_numpy.py, one robot at a time (move, bump, sensor, visited, 5-channel "
+          "full-map observation); ratio lean = torch / lean. steps/s numpy: bench/numpy_reference.py (the "
+          "full observation recomputed each step); ratio numpy = torch / numpy. Neither computes a reward.")
     if args.guide:
-        print("steps/s +guide: the same env with obs_guide=True (random actions). The wavefront runs until the robot "
-              "of the batch with the farthest nearest-target is decided, over the whole [B, H, W] grid, so its cost "
-              "grows with B x map area x that distance.")
+        print("steps/s +guide: the same env with obs_guide=True (random actions). The guide's wavefront grows in "
+              "a window around each robot and widens only for robots whose nearest target is farther.")
+    print()
+    for dev in args.device:
+        sync = (lambda: torch.cuda.synchronize()) if dev.startswith("cuda") else (lambda: None)
+        r = bench_reset(args, dev, sync)
+        print(f"reset {dev}: B = {args.reset_batch}, {args.reset_map}x{args.reset_map} RandomMaps: "
+              f"first reset {r['first']:.2f} s, second {r['second']:.2f} s "
+              f"(of which drawing the maps alone, RandomMaps.sample_with_inside: {r['maps']:.2f} s)")
+    if args.big_map:
+        print()
+        print(f"single robot, one episode (budget 3 x n_free), {args.big_map}, seed {args.seed}, cpu:")
+        print(table(bench_big_map(args), ["run", "steps", "coverage", "wall s", "x loop"]))
     print(f"total wall {time.perf_counter() - t_start:.0f} s")
 
 

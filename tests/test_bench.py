@@ -20,7 +20,7 @@ def test_env_throughput_quick_with_guide():
     rows = [line.split() for line in text.splitlines()
             if line.strip().startswith("cpu") and "16x16" in line and "|" not in line]
     assert [r[2] for r in rows] == ["1", "8"]  # the two quick batch sizes
-    assert all(len(r) == 14 for r in rows)
+    assert all(len(r) == 15 for r in rows)
 
 
 def test_loop_breaker_table_on_one_map():

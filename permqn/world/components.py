@@ -86,29 +86,30 @@ class ComponentCache:
         n, H, W = g.shape
         labelled, full = self._labelled(g, cache)
         bases = np.empty((n, 2), dtype=np.int64)
-        cover_label = np.empty(n, dtype=np.int64)
-        for j, lab in enumerate(labelled):
-            if start is not None:
-                base = start
-                if g[j][base]:
-                    raise InputError(map_name, f"start {base} is on an obstacle")
-            else:
-                if lab.largest == 0:
-                    raise ValueError("the map has no free cell")
-                if lab.cells is None or not cache:
-                    cells = np.flatnonzero(lab.labels.ravel() == lab.largest)
-                    if cache:
-                        lab.cells = cells
-                else:
-                    cells = lab.cells
-                flat = int(cells[int(rng.integers(len(cells)))])
-                base = divmod(flat, W)
-            bases[j] = base
-            cover_label[j] = lab.labels[base]
+        if start is not None:
+            if g[:, start[0], start[1]].any():
+                raise InputError(map_name, f"start {start} is on an obstacle")
+            bases[:] = start
+            cover_label = np.array([lab.labels[start] for lab in labelled], dtype=np.int64)
+        else:
+            if any(lab.largest == 0 for lab in labelled):
+                raise ValueError("the map has no free cell")
+            cover_label = np.array([lab.largest for lab in labelled], dtype=np.int64)
         if full is not None:
             cover = full == cover_label[:, None, None]
         elif all(lab is labelled[0] for lab in labelled):
             cover = labelled[0].labels[None] == cover_label[:, None, None]
         else:
             cover = np.stack([lab.labels for lab in labelled]) == cover_label[:, None, None]
+        if start is None:
+            # One draw per map, in order, among the largest component's cells in row-major order.
+            flat_cover = cover.reshape(n, -1)
+            for j, lab in enumerate(labelled):
+                if cache:
+                    if lab.cells is None:
+                        lab.cells = np.flatnonzero(flat_cover[j])
+                    cells = lab.cells
+                else:
+                    cells = np.flatnonzero(flat_cover[j])
+                bases[j] = divmod(int(cells[int(rng.integers(len(cells)))]), W)
         return torch.from_numpy(bases), torch.from_numpy(np.ascontiguousarray(cover))
