@@ -185,6 +185,7 @@ class CoverageEnv(EnvBase):
         self._fixed_same = fixed is not None and _all_same(fixed)
         self._gdist = torch.zeros(self.B, dtype=torch.long, device=device)  # distance to the nearest target
         self._guide_now: Optional[torch.Tensor] = None
+        self._views_stale = False  # set by fast_step(observation=False)
         self._bits = torch.tensor(NEIGHBOUR_BITS, device=device)
 
         self._cpu_gen = torch.Generator()
@@ -288,10 +289,21 @@ class CoverageEnv(EnvBase):
     # ------------------------------------------------------------------------------------------
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self.fast_step(tensordict.get("action"))
+
+    def fast_step(self, action: torch.Tensor, observation: bool = True) -> TensorDictBase:
+        """One step from an action tensor, returning what ``env.step(td)["next"]`` holds, without
+        torchrl's wrapping (spec checks, ``"next"`` nesting). With ``observation=False`` the
+        ``"observation"`` key is left out and the views are not kept up to date (they are rebuilt from
+        the world state the next time an observation is asked for): the single-robot evaluation of the
+        classical baselines, which never read it, uses this."""
         B, w = self.B, self.world
-        action = tensordict.get("action").reshape(B).to(self.device).long()
+        action = action.reshape(B).to(self.device).long()
         ev = w.step(action, self._gen)
-        self.views.update(None, ev.touched, ev.touched_old, ev.touched_first)
+        if observation and not self._views_stale:
+            self.views.update(None, ev.touched, ev.touched_old, ev.touched_first)
+        else:
+            self._views_stale = True
         gdist_prev = self._gdist
         if self._needs_guide:
             self._guide_now, self._gdist = self.guide()
@@ -302,7 +314,7 @@ class CoverageEnv(EnvBase):
             full_coverage=end.full, at_base=end.at_base, battery_empty=end.empty, guide_dist_prev=gdist_prev,
             guide_dist=self._gdist,
         )
-        out = self._observe(new_cell=ev.new_cell, bump=ev.bump, at_base=end.at_base)
+        out = self._observe(new_cell=ev.new_cell, bump=ev.bump, at_base=end.at_base, observation=observation)
         for key in REWARD_PART_KEYS:
             out[key] = parts[key].reshape(B, 1).float()
         out["reward"] = parts["reward"].reshape(B, 1).float()
@@ -316,7 +328,8 @@ class CoverageEnv(EnvBase):
     # what a step returns
     # ------------------------------------------------------------------------------------------
 
-    def _observe(self, new_cell: torch.Tensor, bump: torch.Tensor, at_base: Optional[torch.Tensor] = None) -> dict:
+    def _observe(self, new_cell: torch.Tensor, bump: torch.Tensor, at_base: Optional[torch.Tensor] = None,
+                 observation: bool = True) -> dict:
         B, w = self.B, self.world
         pos = w.pos
         p = w.battery()
@@ -336,8 +349,12 @@ class CoverageEnv(EnvBase):
             guide_moves = self._guide_now if self._guide_now is not None else self.guide_moves()
             self._guide_now = None
         one = lambda t: t.reshape(B, 1).clone()  # noqa: E731
-        out = {
-            "observation": self.views.observe(guide_moves),
+        out = {}
+        if observation:
+            if self._views_stale:
+                self.refresh_views()
+            out["observation"] = self.views.observe(guide_moves)
+        out.update({
             "position": pos.clone(),
             "state": state,
             "battery": p.reshape(B, 1),
@@ -357,7 +374,7 @@ class CoverageEnv(EnvBase):
             "n_free": one(w.n_free),
             "t90": one(w.t90),
             "t99": one(w.t99),
-        }
+        })
         if self.include_known_map:
             out["known_map"] = self.known_map()
         return out
@@ -388,6 +405,7 @@ class CoverageEnv(EnvBase):
     def refresh_views(self) -> None:
         """Re-render the views from the world state (after editing the state tensors directly)."""
         self.views.rebuild(torch.arange(self.B, device=self.device))
+        self._views_stale = False
 
     @property
     def true_map(self) -> torch.Tensor:

@@ -40,10 +40,11 @@ def run_episodes(env: CoverageEnv, policy: Policy, record_paths: bool = False) -
     finals: list = [None] * B
     paths = [td["position"].clone()] if record_paths else None
     limit = int(env._max_steps.max()) + 1
+    observe = _reads_observation(policy)
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
         for _ in range(limit):
-            td = env.step(policy(td))
-            nxt = td["next"]
+            # env.fast_step returns what env.step(td)["next"] would, without torchrl's wrapping.
+            nxt = env.fast_step(policy(td).get("action"), observation=observe)
             done = nxt["done"].reshape(B)
             first = (done & ~done_before).nonzero().reshape(-1).tolist()
             for b in first:
@@ -57,6 +58,15 @@ def run_episodes(env: CoverageEnv, policy: Policy, record_paths: bool = False) -
     if any(f is None for f in finals):  # cannot happen: max_steps truncates every episode
         raise RuntimeError("an episode did not end within max_steps")
     return finals, (torch.stack(paths) if record_paths else None)
+
+
+def _reads_observation(policy) -> bool:
+    """False only for the classical baselines (and wrappers of them), which never read ``"observation"``."""
+    from permqn import baselines
+
+    while isinstance(policy, baselines.SafeReturn):
+        policy = policy.policy
+    return not isinstance(policy, (baselines.RandomPolicy, baselines._PlannerPolicy))
 
 
 def evaluate_maps(
