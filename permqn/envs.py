@@ -291,12 +291,13 @@ class CoverageEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         return self.fast_step(tensordict.get("action"))
 
-    def fast_step(self, action: torch.Tensor, observation: bool = True) -> TensorDictBase:
+    def fast_step(self, action: torch.Tensor, observation: bool = True, reward: bool = True) -> TensorDictBase:
         """One step from an action tensor, returning what ``env.step(td)["next"]`` holds, without
         torchrl's wrapping (spec checks, ``"next"`` nesting). With ``observation=False`` the
         ``"observation"`` key is left out and the views are not kept up to date (they are rebuilt from
         the world state the next time an observation is asked for): the single-robot evaluation of the
-        classical baselines, which never read it, uses this."""
+        classical baselines, which never read it, uses this. With ``reward=False`` the reward keys are
+        left out (evaluation reads none)."""
         B, w = self.B, self.world
         action = action.reshape(B).to(self.device).long()
         ev = w.step(action, self._gen)
@@ -305,23 +306,25 @@ class CoverageEnv(EnvBase):
         else:
             self._views_stale = True
         gdist_prev = self._gdist
-        if self._needs_guide:
+        if self._needs_guide and (reward or (observation and self.obs_guide)):
             self._guide_now, self._gdist = self.guide()
         end = w.outcome()
+        out = self._observe(new_cell=ev.new_cell, bump=ev.bump, at_base=end.at_base, observation=observation)
+        out.update(
+            terminated=end.terminated.reshape(B, 1), truncated=end.truncated.reshape(B, 1),
+            done=(end.terminated | end.truncated).reshape(B, 1),
+        )
+        if not reward:
+            return self._wrap(out)
         parts = reward_terms(
             self.reward_cfg, new_cell=ev.new_cell, revisit=ev.revisit, bump=ev.bump, step_count=w.steps.float(),
             path_length=w.path, p_battery=w.energy / w.budget, p_battery_prev=ev.p_prev,
             full_coverage=end.full, at_base=end.at_base, battery_empty=end.empty, guide_dist_prev=gdist_prev,
             guide_dist=self._gdist,
         )
-        out = self._observe(new_cell=ev.new_cell, bump=ev.bump, at_base=end.at_base, observation=observation)
         for key in REWARD_PART_KEYS:
             out[key] = parts[key].reshape(B, 1).float()
         out["reward"] = parts["reward"].reshape(B, 1).float()
-        out.update(
-            terminated=end.terminated.reshape(B, 1), truncated=end.truncated.reshape(B, 1),
-            done=(end.terminated | end.truncated).reshape(B, 1),
-        )
         return self._wrap(out)
 
     # ------------------------------------------------------------------------------------------
@@ -380,7 +383,8 @@ class CoverageEnv(EnvBase):
         return out
 
     def _wrap(self, out: dict) -> TensorDict:
-        td = TensorDict(out, batch_size=[self.B], device=self.device)
+        # Every value is built here with the right batch shape and device: skip the validation.
+        td = TensorDict._new_unsafe(out, batch_size=torch.Size([self.B]), device=self.device)
         if len(self.batch_size) == 0:
             td = td.squeeze(0)
         return td

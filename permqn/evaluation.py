@@ -44,7 +44,7 @@ def run_episodes(env: CoverageEnv, policy: Policy, record_paths: bool = False) -
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
         for _ in range(limit):
             # env.fast_step returns what env.step(td)["next"] would, without torchrl's wrapping.
-            nxt = env.fast_step(policy(td).get("action"), observation=observe)
+            nxt = env.fast_step(policy(td).get("action"), observation=observe, reward=False)
             done = nxt["done"].reshape(B)
             first = (done & ~done_before).nonzero().reshape(-1).tolist()
             for b in first:
