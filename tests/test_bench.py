@@ -31,3 +31,10 @@ def test_loop_breaker_table_on_one_map():
     greedy_override = cells[3]
     assert greedy_override == "0.0%"  # eval_epsilon 0: the breaker never acts
     assert all(0.0 <= float(c) <= 1.0 for c in (cells[1], cells[4], cells[7]))  # coverages
+
+
+def test_gpu_check_runs_on_cpu_quick():
+    text = _run("bench/gpu_check.py", "--quick", "--device", "cpu")
+    assert "CPU and device trajectories equal" in text
+    rows = [line.split() for line in text.splitlines() if line.strip().startswith("cpu") and "|" not in line]
+    assert [r[2] for r in rows] == ["8", "64"]
