@@ -90,8 +90,14 @@ def parse_args(argv=None):
     return args
 
 
+#: Timed rounds per measurement, torch and numpy interleaved; each reports its best round (under
+#: load from other jobs the fastest round is the least disturbed one).
+ROUNDS = 3
+
+
 def timed_loop(step_fn, max_steps: int, seconds: float, sync) -> tuple[int, float]:
-    """Call ``step_fn(i)`` up to ``max_steps`` times, stopping after ``seconds`` (at least 3 calls)."""
+    """Call ``step_fn(i)`` up to ``max_steps`` times, stopping after ``seconds`` (at least 3 calls);
+    returns the calls and the wall seconds."""
     sync()
     t0 = time.perf_counter()
     n = 0
@@ -102,6 +108,15 @@ def timed_loop(step_fn, max_steps: int, seconds: float, sync) -> tuple[int, floa
             break
     sync()
     return n, time.perf_counter() - t0
+
+
+def best(results: list[dict]) -> dict:
+    """Per key, the highest rate over the rounds (other keys from the first round)."""
+    out = dict(results[0])
+    for key in out:
+        if key.endswith("rate"):
+            out[key] = max(r[key] for r in results)
+    return out
 
 
 def bench_torch(env: CoverageEnv, args, sync) -> dict:
@@ -161,19 +176,20 @@ def bench_reset(args, dev: str, sync) -> dict:
     """Seconds of ``env.reset()`` (new maps, bases, components, views) at the reset batch and map size."""
     hw, B = args.reset_map, args.reset_batch
     env = CoverageEnv(RandomMaps(hw, hw, args.density), batch_size=(B,), seed=args.seed, device=dev)
-    times = []
+    times, cpu = [], []
     for _ in range(2):
         sync()
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         env.reset()
         sync()
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
     from permqn.maps import RandomMaps as RM
 
     t0 = time.perf_counter()
     RM(hw, hw, args.density).sample_with_inside(B, torch.Generator().manual_seed(0))
     t_maps = time.perf_counter() - t0
-    return dict(first=times[0], second=times[1], maps=t_maps)
+    return dict(first=times[0], second=times[1], cpu=cpu[1], maps=t_maps)
 
 
 def bench_big_map(args) -> list:
@@ -189,27 +205,27 @@ def bench_big_map(args) -> list:
     # eval.py's env draws the base with numpy's default_rng(seed) (map 0 of the run: seed + 0).
     base = pick_start(grid, np.random.default_rng(args.seed))
     n_free = int(coverable_mask(grid, base).sum())
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     loop = run_frontier(grid.tolist(), base, n_free)
-    t_loop = time.perf_counter() - t0
+    t_loop, c_loop = time.perf_counter() - t0, time.process_time() - c0
     rows = [["plain-Python frontier loop (BFS every step)", loop["steps"], f"{loop['visited'] / n_free:.3f}",
-             f"{t_loop:.1f}", "1.00"]]
+             f"{t_loop:.1f}", f"{c_loop:.1f}", "1.00", "1.00"]]
 
     def timed_eval(make_policy, env_kwargs=None):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         res, _ = evaluate_maps(make_policy, [path], episodes=1, seed=args.seed, env_kwargs=env_kwargs)
-        return res["per_map"][0], time.perf_counter() - t0
+        return res["per_map"][0], time.perf_counter() - t0, time.process_time() - c0
 
-    row, t = timed_eval(lambda env: baselines.make_baseline("frontier", env))
-    rows.append(["eval.py --policy frontier", int(row["steps"]), f"{row['coverage']:.3f}", f"{t:.1f}",
-                 f"{t / t_loop:.2f}"])
+    row, t, c = timed_eval(lambda env: baselines.make_baseline("frontier", env))
+    rows.append(["eval.py --policy frontier", int(row["steps"]), f"{row['coverage']:.3f}", f"{t:.1f}", f"{c:.1f}",
+                 f"{t / t_loop:.2f}", f"{c / c_loop:.2f}"])
     if args.cnn:
         from permqn.agents import checkpoint_policy
 
         env_kwargs, make_policy = checkpoint_policy(args.cnn)
-        row, t = timed_eval(make_policy, env_kwargs)
+        row, t, c = timed_eval(make_policy, env_kwargs)
         rows.append([f"eval.py --policy {args.cnn}", int(row["steps"]), f"{row['coverage']:.3f}", f"{t:.1f}",
-                     f"{t / t_loop:.2f}"])
+                     f"{c:.1f}", f"{t / t_loop:.2f}", f"{c / c_loop:.2f}"])
     return rows
 
 
@@ -256,18 +272,18 @@ def run(args) -> None:
                 env.reset()
                 sync()
                 t_reset = time.perf_counter() - t0
-                res = bench_torch(env, args, sync)
                 # The numpy rates are per robot (independent of B), but they are measured again next
-                # to every torch measurement so that both see the same machine load.
-                lean = bench_lean(env, args)
-                npr = bench_numpy(env, args)
+                # to every torch measurement, in interleaved rounds, so that both see the same load.
+                rounds = [(bench_torch(env, args, sync), bench_lean(env, args), bench_numpy(env, args))
+                          for _ in range(ROUNDS)]
+                res, lean, npr = (best([r[i] for r in rounds]) for i in range(3))
                 obs_line[hw] = (res["obs_bytes"], res["td_bytes"])
                 extra = []
                 if args.guide:
                     genv = CoverageEnv(RandomMaps(hw, hw, args.density), batch_size=(B,), seed=args.seed,
                                        device=dev, obs_guide=True)
                     genv.reset()
-                    gres = bench_torch(genv, args, sync)
+                    gres = best([bench_torch(genv, args, sync) for _ in range(ROUNDS)])
                     extra = [f"{gres['step_rate']:,.0f}", f"{gres['step_rate'] / res['step_rate']:.2f}"]
                     del genv
                 rows.append([
@@ -288,6 +304,7 @@ def run(args) -> None:
         print(f"{hw}x{hw}: observation {ob:,.0f} B per robot-step (uint8 [C, L, L]); the whole step "
               f"TensorDict of _step {tb:,.0f} B per robot-step")
     print("obs MB/s = observation bytes per robot-step x torch env.step rate (implied write bandwidth)")
+    print(f"every rate is the best of {ROUNDS} rounds, torch and numpy interleaved (other jobs share the machine)")
     print("steps/s lean: bench/lean_numpy.py, one robot at a time (move, bump, sensor, visited, 5-channel "
           "full-map observation); ratio lean = torch / lean. steps/s numpy: bench/numpy_reference.py (the "
           "full observation recomputed each step); ratio numpy = torch / numpy. Neither computes a reward.")
@@ -299,12 +316,13 @@ def run(args) -> None:
         sync = (lambda: torch.cuda.synchronize()) if dev.startswith("cuda") else (lambda: None)
         r = bench_reset(args, dev, sync)
         print(f"reset {dev}: B = {args.reset_batch}, {args.reset_map}x{args.reset_map} RandomMaps: "
-              f"first reset {r['first']:.2f} s, second {r['second']:.2f} s "
+              f"first reset {r['first']:.2f} s, second {r['second']:.2f} s wall ({r['cpu']:.2f} s CPU time of this process) "
               f"(of which drawing the maps alone, RandomMaps.sample_with_inside: {r['maps']:.2f} s)")
     if args.big_map:
         print()
         print(f"single robot, one episode (budget 3 x n_free), {args.big_map}, seed {args.seed}, cpu:")
-        print(table(bench_big_map(args), ["run", "steps", "coverage", "wall s", "x loop"]))
+        print(table(bench_big_map(args), ["run", "steps", "coverage", "wall s", "CPU s", "x loop (wall)",
+                                          "x loop (CPU)"]))
     print(f"total wall {time.perf_counter() - t_start:.0f} s")
 
 

@@ -54,29 +54,39 @@ def env_state_mb(map_path: Path) -> float:
     kw = read_checkpoint(MODEL)["env_kwargs"]
     env = CoverageEnv(map_path, batch_size=(1,), obs_crop=kw["obs_crop"], obs_scales=tuple(kw["obs_scales"]),
                       obs_global=kw["obs_global"], obs_guide=kw.get("obs_guide", False))
-    tensors = list(env.buffers()) + list(env._pools.values()) + [env._fixed]
-    return sum(t.numel() * t.element_size() for t in tensors if isinstance(t, torch.Tensor)) / 1e6
+    return sum(t.numel() * t.element_size() for t in env.state_tensors() if isinstance(t, torch.Tensor)) / 1e6
 
 
 def bench_summary(text: str) -> str:
-    """One paragraph on what bounds the env's throughput, with the numbers read off the bench table."""
+    """One paragraph on what bounds the env's throughput, with the numbers read off the bench output."""
     rows = {}
     for line in text.splitlines():
         f = line.split()
-        if len(f) >= 12 and f[0] == "cpu" and "x" in f[1] and f[2].isdigit():
+        if len(f) >= 13 and f[0] == "cpu" and "x" in f[1] and f[2].isdigit():
             rows[(f[1], int(f[2]))] = f
-    obs = next((line.split("observation ")[1].split(" B")[0] for line in text.splitlines()
+    lines = text.splitlines()
+    obs = next((line.split("observation ")[1].split(" B")[0] for line in lines
                 if line.startswith("32x32: observation")), "?")
+    reset = next((line.split(": ", 1)[1] for line in lines if line.startswith("reset cpu")), None)
+    big = [line for line in lines if line.strip().startswith("eval.py --policy")]
     r = lambda m, b, i: rows[(m, b)][i] if (m, b) in rows else "?"  # noqa: E731
-    return (f"At B = 1024 on 32×32 the torch env makes {r('32x32', 1024, 6)}× the robot-steps/s of the one-env numpy "
-            f"implementation (target: at least 5×); at B = 1 it is {r('32x32', 1, 6)}× (slower: a step is a few "
-            "hundred small torch ops whose fixed overhead one robot cannot amortise). At large B the rate is set "
-            f"by the per-robot work of building the observation: gathers of the views' cells into a {obs}-byte uint8 "
-            f"observation per robot-step ({r('32x32', 1024, 11)} MB/s written at the B = 1024 rate), which does not "
-            f"depend on the map size, which is why 128×128 runs as fast as 32×32 there "
-            f"({r('128x128', 1024, 3)} vs {r('32x32', 1024, 3)} robot-steps/s) while the numpy step slows with the "
-            "map. The `+guide` columns add the guide channel's wavefront, whose cost grows with the batch, the map "
-            "area and the distance to the farthest robot's nearest target.")
+    out = (f"At B = 1024 the torch env makes {r('32x32', 1024, 3)} robot-steps/s on 32×32 and {r('128x128', 1024, 3)} "
+           f"on 128×128, {r('32x32', 1024, 6)}× and {r('128x128', 1024, 6)}× the lean one-robot numpy loop of the same "
+           "run (`bench/lean_numpy.py`: move, bump, sensor, visited, a 5-channel full-map observation; target: at "
+           "least 2×). What bounds it now is the observation: one row gather of its C × L rows of L bytes per robot "
+           f"({obs} bytes per robot-step) out of views kept rendered incrementally, plus a few small scatters per "
+           "step; the map size enters only through the memory the gathers touch. With the guide channel the rate is "
+           f"{r('32x32', 1024, 14)}× (32×32) and {r('128x128', 1024, 14)}× (128×128) the rate without it (target: at "
+           "least 0.5×): its wavefront grows in a window around each robot and is widened only for robots whose "
+           "nearest target is farther. At B = 1 the step is a few hundred small torch ops whose fixed overhead one "
+           "robot cannot amortise.")
+    if reset:
+        out += f" Reset: {reset}."
+    if big:
+        out += " Single robot on the 256×256 map (wall time relative to the plain-Python frontier loop with a " \
+               "breadth-first search at every step; targets ≤ 3× for frontier, ≤ 6× for the CNN): " + "; ".join(
+                   " ".join(line.split()[:3]) + f": {line.split()[-2]}× wall, {line.split()[-1]}× CPU time" for line in big) + "."
+    return out + " Timings were taken with other jobs on the machine; the ratios are measured side by side."
 
 
 def fmt(v, digits=3):
@@ -158,9 +168,10 @@ def main() -> None:
     if bench.is_file():
         text = bench.read_text()
         lines += ["### Env throughput", "",
-                  "`python bench/env_throughput.py --threads 1 --guide --out docs/bench-env.txt` (robot-steps per "
-                  "second, random actions, torch `CoverageEnv` vs a one-env-at-a-time numpy implementation of the "
-                  "same step, on the machine printed in the header):", "",
+                  "`python bench/env_throughput.py --threads 1 --guide --batch 1 64 1024 4096 --big-map "
+                  "permqn/data/maps/Berlin_1_256.map --out docs/bench-env.txt` (robot-steps per second, random "
+                  "actions, torch `CoverageEnv` vs one-robot-at-a-time numpy loops, on the machine printed in the "
+                  "header):", "",
                   "```", text.rstrip(), "```", ""]
         lines += [bench_summary(text), ""]
     lines += ["Ablations (tabular and neural) and the energy study: [docs/results.md](docs/results.md).", ""]
