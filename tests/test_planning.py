@@ -1,0 +1,61 @@
+"""Tests for permqn.planning (the batched wavefront, windowed and whole-grid) and the component labelling."""
+
+import numpy as np
+import pytest
+import torch
+
+from permqn import maps as maps_lib
+from permqn.planning import nearest_target_moves, passable_and_target, wavefront_moves
+from permqn.world.cells import FREE, OBSTACLE, UNKNOWN, VISITED
+from permqn.world.components import ComponentCache
+
+
+def _random_known(B, H, W, seed):
+    g = torch.Generator().manual_seed(seed)
+    # Mostly visited, some obstacles, a few targets (unknown / free): targets at every distance.
+    u = torch.rand(B, H, W, generator=g)
+    codes = torch.full((B, H, W), VISITED, dtype=torch.int8)
+    codes[u < 0.25] = OBSTACLE
+    codes[u > 0.995] = UNKNOWN
+    codes[(u > 0.99) & (u <= 0.995)] = FREE
+    pos = torch.stack([torch.randint(0, H, (B,), generator=g), torch.randint(0, W, (B,), generator=g)], 1)
+    codes[torch.arange(B), pos[:, 0], pos[:, 1]] = VISITED
+    return codes, pos
+
+
+@pytest.mark.parametrize("B", [1, 7, 64])
+@pytest.mark.parametrize("radii", [(), (2,), (4, 12), (1, 3, 30)])
+def test_windowed_wavefront_equals_whole_grid(B, radii):
+    codes, pos = _random_known(B, 33, 41, seed=B)
+    if B > 1:  # robot 0 gets a target next to it
+        r, c = pos[0].tolist()
+        codes[0, r - 1 if r > 0 else r + 1, c] = UNKNOWN
+    passable, target = passable_and_target(codes)
+    ref_moves, ref_dist = wavefront_moves(passable, target, pos)
+    moves, dist = nearest_target_moves(codes, pos, radii=radii)
+    assert torch.equal(moves, ref_moves) and torch.equal(dist, ref_dist)
+    assert (ref_dist > 12).any()  # targets beyond the windows: the whole-grid fallback runs
+    assert B == 1 or (ref_dist == 1).any()
+
+
+def test_wavefront_hand_values():
+    # 1 x 5 corridor: robot at 0, target at 4 behind known-free cells: 4 moves, first move right.
+    codes = torch.tensor([[[VISITED, VISITED, VISITED, VISITED, UNKNOWN]]], dtype=torch.int8)
+    moves, dist = nearest_target_moves(codes, torch.tensor([[0, 0]]))
+    assert moves.tolist() == [[False, False, False, True]] and dist.tolist() == [4]
+    codes[0, 0, 2] = OBSTACLE  # the only way is blocked: nothing reachable
+    moves, dist = nearest_target_moves(codes, torch.tensor([[0, 0]]))
+    assert not moves.any() and dist.tolist() == [0]
+
+
+@pytest.mark.parametrize("cache", [False, True])
+def test_batched_bases_and_coverable_match_the_single_map_functions(cache):
+    grids = maps_lib.RandomMaps(20, 24, 0.3).sample(6, torch.Generator().manual_seed(3))
+    if cache:
+        grids = torch.cat([grids, grids[:2]])  # repeated maps come from the cache
+    rng_a, rng_b = np.random.default_rng(5), np.random.default_rng(5)
+    bases, cover = ComponentCache().bases_and_coverable(grids, None, rng_a, "test", cache=cache)
+    for j, g in enumerate(grids.numpy()):
+        base = maps_lib.pick_start(g, rng_b)
+        assert tuple(bases[j].tolist()) == base
+        assert np.array_equal(cover[j].numpy(), maps_lib.coverable_mask(g, base))
