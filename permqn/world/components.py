@@ -38,19 +38,22 @@ def label_maps(obstacle: np.ndarray) -> tuple[list[_Labelled], np.ndarray]:
     returns the ``[n, H, W]`` label array (map ``j``'s labels are ``labels[j]``)."""
     n = obstacle.shape[0]
     labels, _ = ndimage.label(~obstacle, structure=_STRUCTURE)
-    flat = labels.reshape(n, -1)
-    sizes = np.bincount(labels.ravel())
-    hi = flat.max(1)
-    # Labels are numbered in scan order, so map j owns the contiguous range (max of earlier maps, hi_j].
-    lo = np.concatenate([[0], np.maximum.accumulate(hi)[:-1]]) + 1
+    # Labels are numbered in scan order, so map j owns the contiguous range (max of earlier maps, max_j].
+    # Per map, a bincount of its own labels stays in cache (one over the whole stack would not).
     out = []
+    lo = 1
     for j in range(n):
-        if hi[j] < lo[j]:
-            out.append(_Labelled(labels[j], 0, None))
+        lab = labels[j]
+        hi = int(lab.max())
+        if hi < lo:
+            out.append(_Labelled(lab, 0, None))
             continue
+        # Obstacles (label 0) go to bin 0 with the offset; this map has no labels in 1 .. lo - 1.
+        sizes = np.bincount(np.maximum(lab.ravel() - (lo - 1), 0))
+        sizes[0] = 0
         # argmax takes the first maximum: on a tie the component met first in row-major order wins.
-        largest = int(lo[j] + np.argmax(sizes[lo[j]: hi[j] + 1]))
-        out.append(_Labelled(labels[j], largest, None))
+        out.append(_Labelled(lab, int(lo - 1 + np.argmax(sizes)), None))
+        lo = hi + 1
     return out, labels
 
 

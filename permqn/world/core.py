@@ -137,9 +137,10 @@ class World:
         bases, cover = self.components.bases_and_coverable(grids, self.start, np_rng, map_name, cache)
         base_t = bases.to(self.device)
         cover_t = cover.to(self.device)
-        self.obstacle[idx] = grids
-        self.inside[idx] = inside
-        self.coverable[idx] = cover_t
+        rows = _row_writer(idx, self.B)
+        rows(self.obstacle, grids)
+        rows(self.inside, inside)
+        rows(self.coverable, cover_t)
         n_free = cover_t.flatten(1).sum(1)
         self.n_free[idx] = n_free
         self.base[idx] = base_t
@@ -153,11 +154,14 @@ class World:
             high = torch.rand(n, self.H, self.W, generator=cpu_gen).to(self.device) < self.high_cost_density
             self.cost[idx] = torch.where(high & ~grids, self.high_cost, 1.0)
         # Knowledge: off-map (padding) is known obstacle, the base is visited.
-        known = torch.where(inside, UNKNOWN, OBSTACLE).to(torch.int8)
+        known = (~inside).to(torch.int8) * OBSTACLE  # UNKNOWN = 0 inside
         bi = torch.arange(n, device=self.device)
         known[bi, base_t[:, 0], base_t[:, 1]] = FREE
-        self.known[idx] = known
-        self.visited[idx] = False
+        rows(self.known, known)
+        if n == self.B:
+            self.visited.zero_()
+        else:
+            self.visited[idx] = False
         self.visited[idx, base_t[:, 0], base_t[:, 1]] = True
         self.n_visited[idx] = 1
         if self.n_dynamic:
@@ -331,6 +335,17 @@ class World:
     def tensors(self) -> list[torch.Tensor]:
         """Every state tensor (for memory accounting)."""
         return [v for v in vars(self).values() if isinstance(v, torch.Tensor)]
+
+
+def _row_writer(idx: torch.Tensor, batch: int):
+    """``write(buf, value)``: ``buf[idx] = value``, as a plain copy when ``idx`` is every robot (a reset
+    of the whole batch; ``idx`` comes sorted and unique from ``arange`` or ``nonzero``)."""
+    if idx.numel() == batch:
+        return lambda buf, value: buf.copy_(value)
+
+    def write(buf, value):
+        buf[idx] = value
+    return write
 
 
 def _first_occurrence(cells: torch.Tensor) -> torch.Tensor:

@@ -240,9 +240,16 @@ class ObservationBuilder:
     def reset(self, idx: torch.Tensor) -> None:
         """Fresh-episode segments for the robots ``idx`` (before any cell is known; see :meth:`update`)."""
         seg = self.src[: self.const_base].view(-1, self.R)
-        seg[idx] = self.tmpl_bytes
         kp = self.kpad.view(-1, self.world.H + 4, self.Wk)
-        kp[idx, 2:-2, 2:-2] = torch.where(self.world.inside[idx], UNKNOWN, OBSTACLE).to(torch.int8)
+        if idx.numel() == self.world.B:  # the whole batch: plain copies
+            seg.copy_(self.tmpl_bytes.expand_as(seg))
+            kp[:, 2:-2, 2:-2] = (~self.world.inside).to(torch.int8) * OBSTACLE
+            if self.Rc:
+                cnt = self.counts.view(-1, self.Rc)
+                cnt.copy_(self.tmpl_counts.expand_as(cnt))
+            return
+        seg[idx] = self.tmpl_bytes
+        kp[idx, 2:-2, 2:-2] = (~self.world.inside[idx]).to(torch.int8) * OBSTACLE
         if self.Rc:
             self.counts.view(-1, self.Rc)[idx] = self.tmpl_counts
 
