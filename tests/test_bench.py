@@ -36,5 +36,6 @@ def test_loop_breaker_table_on_one_map():
 def test_gpu_check_runs_on_cpu_quick():
     text = _run("bench/gpu_check.py", "--quick", "--device", "cpu")
     assert "CPU and device trajectories equal" in text
-    rows = [line.split() for line in text.splitlines() if line.strip().startswith("cpu") and "|" not in line]
+    rows = [line.split() for line in text.splitlines()
+            if line.strip().startswith("cpu") and "16x16" in line and "|" not in line]
     assert [r[2] for r in rows] == ["8", "64"]
