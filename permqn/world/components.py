@@ -1,0 +1,118 @@
+"""Bases and coverable masks for a batch of maps: connected components labelled in one call.
+
+A base is a seeded uniformly random cell of the map's largest 4-connected free component (or the
+fixed ``start``), and the coverable mask is the component holding the base (SPEC section 1; the
+single-map versions are :func:`permqn.maps.pick_start` and :func:`permqn.maps.coverable_mask`, which
+this reproduces draw for draw). All maps of a reset are labelled by one ``scipy.ndimage.label`` call
+over ``[n, H, W]`` with an in-plane structure (no connection between maps); maps that come back (a
+fixed map, reset every episode) are labelled once and cached by their content.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from typing import Optional
+
+import numpy as np
+import torch
+from scipy import ndimage
+
+from permqn.errors import InputError
+
+#: 4-connectivity within each map of a ``[n, H, W]`` stack, none across maps.
+_STRUCTURE = np.zeros((3, 3, 3), dtype=bool)
+_STRUCTURE[1] = ndimage.generate_binary_structure(2, 1)
+
+
+class _Labelled:
+    """One map's labels with its largest component (label and row-major flat cells)."""
+
+    __slots__ = ("labels", "largest", "cells")
+
+    def __init__(self, labels: np.ndarray, largest: int, cells: Optional[np.ndarray]):
+        self.labels, self.largest, self.cells = labels, largest, cells
+
+
+def label_maps(obstacle: np.ndarray) -> tuple[list[_Labelled], np.ndarray]:
+    """Label the free components of every map of ``obstacle`` ``[n, H, W]`` (bool) at once; also
+    returns the ``[n, H, W]`` label array (map ``j``'s labels are ``labels[j]``)."""
+    n = obstacle.shape[0]
+    labels, _ = ndimage.label(~obstacle, structure=_STRUCTURE)
+    # Labels are numbered in scan order, so map j owns the contiguous range (max of earlier maps, max_j].
+    # Per map, a bincount of its own labels stays in cache (one over the whole stack would not).
+    out = []
+    lo = 1
+    for j in range(n):
+        lab = labels[j]
+        hi = int(lab.max())
+        if hi < lo:
+            out.append(_Labelled(lab, 0, None))
+            continue
+        # Obstacles (label 0) go to bin 0 with the offset; this map has no labels in 1 .. lo - 1.
+        sizes = np.bincount(np.maximum(lab.ravel() - (lo - 1), 0))
+        sizes[0] = 0
+        # argmax takes the first maximum: on a tie the component met first in row-major order wins.
+        out.append(_Labelled(lab, int(lo - 1 + np.argmax(sizes)), None))
+        lo = hi + 1
+    return out, labels
+
+
+class ComponentCache:
+    """Draws bases and coverable masks; caches the labels of maps seen before (when asked to)."""
+
+    def __init__(self, max_entries: int = 64):
+        self.max_entries = max_entries
+        self._cache: dict[bytes, _Labelled] = {}
+
+    def _labelled(self, grids: np.ndarray, cache: bool) -> tuple[list[_Labelled], Optional[np.ndarray]]:
+        if not cache:
+            return label_maps(grids)
+        keys = [hashlib.blake2b(g.tobytes(), digest_size=16).digest() for g in grids]
+        missing = {}
+        for j, k in enumerate(keys):
+            if k not in self._cache and k not in missing:
+                missing[k] = j
+        if missing:
+            for k, lab in zip(missing, label_maps(grids[list(missing.values())])[0]):
+                if len(self._cache) >= self.max_entries:
+                    self._cache.pop(next(iter(self._cache)))
+                self._cache[k] = lab
+        return [self._cache[k] for k in keys], None
+
+    def bases_and_coverable(self, grids: torch.Tensor, start: Optional[tuple[int, int]],
+                            rng: np.random.Generator, map_name: str, cache: bool = False
+                            ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Bases (long ``[n, 2]``) and coverable masks (bool ``[n, H, W]``) of the maps ``grids``.
+
+        Bases are drawn with one ``rng.integers`` call per map, in order (as :func:`pick_start`)."""
+        g = grids.cpu().numpy().astype(bool, copy=False)
+        n, H, W = g.shape
+        labelled, full = self._labelled(g, cache)
+        bases = np.empty((n, 2), dtype=np.int64)
+        if start is not None:
+            if g[:, start[0], start[1]].any():
+                raise InputError(map_name, f"start {start} is on an obstacle")
+            bases[:] = start
+            cover_label = np.array([lab.labels[start] for lab in labelled], dtype=np.int64)
+        else:
+            if any(lab.largest == 0 for lab in labelled):
+                raise ValueError("the map has no free cell")
+            cover_label = np.array([lab.largest for lab in labelled], dtype=np.int64)
+        if full is not None:
+            cover = full == cover_label[:, None, None]
+        elif all(lab is labelled[0] for lab in labelled):
+            cover = labelled[0].labels[None] == cover_label[:, None, None]
+        else:
+            cover = np.stack([lab.labels for lab in labelled]) == cover_label[:, None, None]
+        if start is None:
+            # One draw per map, in order, among the largest component's cells in row-major order.
+            flat_cover = cover.reshape(n, -1)
+            for j, lab in enumerate(labelled):
+                if cache:
+                    if lab.cells is None:
+                        lab.cells = np.flatnonzero(flat_cover[j])
+                    cells = lab.cells
+                else:
+                    cells = np.flatnonzero(flat_cover[j])
+                bases[j] = divmod(int(cells[int(rng.integers(len(cells)))]), W)
+        return torch.from_numpy(bases), torch.from_numpy(np.ascontiguousarray(cover))
