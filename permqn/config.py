@@ -423,6 +423,17 @@ class DQNConfig:
         mask_known_obstacles: ours: the Q-values of moves into a cell the robot knows is an
             obstacle (or off the map) are pushed far down inside the network and exploration never
             picks them, so neither the greedy policy nor the bootstrap wastes steps on known bumps.
+        replay_ratio: gradient updates per collected env frame (ours); fractions carry over from
+            batch to batch. 0 = ``updates_per_batch`` updates per batch (the first default: 4 per
+            256 frames = 1/64). Replayed transitions per frame = ``replay_ratio x replay.batch_size``.
+        n_step: n of the n-step TD target (torchrl's ``MultiStep`` on each collected batch; the
+            target is the discounted n-step reward plus ``gamma**n`` times the value n steps later,
+            cut at the episode's end and at the batch's end). 1 = one-step TD (the first default).
+        fused_forward: compute the online network's values of the observation and of the next
+            observation (double DQN's argmax) in one forward over both
+            (:class:`permqn.agents.dqn.FusedDQNLoss`) instead of torchrl's two. Same loss; which is
+            faster depends on the device (``bench/train_throughput.py``).
+        dueling: dueling Q head (value + advantage streams, Wang et al. 2016) instead of one MLP.
     """
 
     channels: list = field(default_factory=lambda: [32, 64, 64])
@@ -446,6 +457,10 @@ class DQNConfig:
     eval_breaker: Literal["random", "guide"] = "random"
     threads: int = 0
     mask_known_obstacles: bool = False
+    replay_ratio: float = 0.0
+    n_step: int = 1
+    fused_forward: bool = False
+    dueling: bool = False
 
 
 @dataclass

@@ -38,6 +38,8 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torch import nn
+from torchrl.objectives import DQNLoss
+from torchrl.objectives.utils import distance_loss
 
 from permqn.config import Config, from_dict, to_dict
 from permqn.errors import InputError
@@ -75,10 +77,12 @@ class QNetwork(nn.Module):
         mask_channel: index of the ``s1/obstacle`` channel: if given, the values of moves into a
             known obstacle (or off the map) are lowered by ``MASK_PENALTY`` (ours, see
             ``DQNConfig.mask_known_obstacles``).
+        dueling: a dueling head (Wang et al., 2016): ``Q = V + A - mean(A)`` from two MLP streams
+            of width ``hidden`` (``dqn.dueling``).
     """
 
     def __init__(self, in_channels: int, crop: int, channels=(32, 64, 64), hidden: int = 256, n_actions: int = 4,
-                 mask_channel: Optional[int] = None):
+                 mask_channel: Optional[int] = None, dueling: bool = False):
         super().__init__()
         if not channels:
             raise ValueError("QNetwork needs at least one conv layer")
@@ -90,16 +94,22 @@ class QNetwork(nn.Module):
             c_in = int(c_out)
             side = (side + 2 - 3) // stride + 1
         self.features = nn.Sequential(*layers)
-        self.head = nn.Sequential(
-            nn.Flatten(), nn.Linear(c_in * side * side, int(hidden)), nn.ReLU(), nn.Linear(int(hidden), n_actions)
-        )
+        flat = c_in * side * side
+        self.head = nn.Sequential(nn.Flatten(), nn.Linear(flat, int(hidden)), nn.ReLU(), nn.Linear(int(hidden), n_actions))
+        self.value_head = None
+        if dueling:
+            self.value_head = nn.Sequential(nn.Flatten(), nn.Linear(flat, int(hidden)), nn.ReLU(), nn.Linear(int(hidden), 1))
         self.in_channels, self.crop = int(in_channels), int(crop)
         self.mask_channel = mask_channel
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
         lead = observation.shape[:-3]
         x = observation.reshape(-1, *observation.shape[-3:]).float() / 255.0
-        q = self.head(self.features(x)).reshape(*lead, -1)
+        f = self.features(x)
+        q = self.head(f)
+        if self.value_head is not None:
+            q = self.value_head(f) + q - q.mean(-1, keepdim=True)
+        q = q.reshape(*lead, -1)
         if self.mask_channel is not None:
             q = q - MASK_PENALTY * blocked_moves(observation, self.mask_channel).to(q.dtype)
         return q
@@ -176,7 +186,7 @@ def env_obs_kwargs(cfg: Config) -> dict:
 def make_qnet(cfg: Config, n_channels: int) -> QNetwork:
     """The :class:`QNetwork` of a config for an observation with ``n_channels`` channels."""
     return QNetwork(n_channels, cfg.env.obs_crop, cfg.dqn.channels, cfg.dqn.hidden,
-                    mask_channel=obstacle_channel(cfg))
+                    mask_channel=obstacle_channel(cfg), dueling=cfg.dqn.dueling)
 
 
 def make_actor(qnet: QNetwork, env) -> TensorDictModuleBase:
@@ -206,18 +216,24 @@ class Learner:
 def build_learner(cfg: Config, env, device: torch.device | str = "cpu") -> Learner:
     """Q-network, QValueActor, DQNLoss (target network, ``dqn.double_dqn``), target updater, Adam.
 
+    ``dqn.fused_forward`` (with double DQN) uses :class:`FusedDQNLoss` instead of torchrl's
+    ``DQNLoss`` (same loss, one online forward over the observation and the next observation).
+    With ``dqn.n_step > 1`` the stored transitions carry ``steps_to_next_obs``
+    (:func:`n_step_transitions`) and the TD(0) estimator discounts the bootstrap by ``gamma ** k``.
+
     Args:
         cfg: the run config (``dqn`` group; ``replay.importance_weights`` only matters through the
             sampled ``priority_weight`` key, which DQNLoss uses when present).
         env: a :class:`~permqn.envs.CoverageEnv` (for the observation size and the action spec).
         device: where the networks live.
     """
-    from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate
+    from torchrl.objectives import HardUpdate, SoftUpdate
 
     d = cfg.dqn
     qnet = make_qnet(cfg, env.n_channels).to(device)
     actor = make_actor(qnet, env).to(device)
-    loss = DQNLoss(actor, loss_function=d.loss, delay_value=True, double_dqn=d.double_dqn)
+    loss_cls = FusedDQNLoss if (d.fused_forward and d.double_dqn) else DQNLoss
+    loss = loss_cls(actor, loss_function=d.loss, delay_value=True, double_dqn=d.double_dqn)
     loss.make_value_estimator(gamma=d.gamma)
     if d.target_update == "soft":
         updater = SoftUpdate(loss, tau=d.tau)
@@ -225,6 +241,50 @@ def build_learner(cfg: Config, env, device: torch.device | str = "cpu") -> Learn
         updater = HardUpdate(loss, value_network_update_interval=d.target_update_interval)
     optimizer = torch.optim.Adam(loss.parameters(), lr=d.lr)
     return Learner(qnet, actor, loss, optimizer, updater, float(d.grad_clip))
+
+
+class FusedDQNLoss(DQNLoss):
+    """torchrl's double-DQN loss with ONE online forward over ``cat(obs, next_obs)``.
+
+    ``DQNLoss`` runs the online network on the observation (with gradient) and again on the
+    next observation (double DQN's argmax, no gradient), then the target network on the next
+    observation. Here the two online calls are one call on the concatenated batch (the next
+    half is detached); the target call is unchanged, as are the TD(0) estimator
+    (``steps_to_next_obs`` for n-step), ``td_error`` and ``priority_weight``. Same loss value
+    (``tests/test_dqn.py``). On a CPU this is *slower* (the conv weight gradient is computed over
+    the whole doubled batch); on a GPU it saves a launch sequence; measured by
+    ``bench/train_throughput.py``. Categorical actions only (ours).
+    """
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        obs_key = "observation"
+        obs, nobs = tensordict.get(obs_key), tensordict.get(("next", obs_key))
+        n = obs.shape[0]
+        both = TensorDict({obs_key: torch.cat([obs, nobs])}, batch_size=[2 * n])
+        with self.value_network_params.to_module(self.value_network, preserve_module_state=False):
+            self.value_network(both)
+        q = both.get(self.tensor_keys.action_value)
+        action = tensordict.get(self.tensor_keys.action).reshape(n, 1).long()
+        pred_val_index = q[:n].gather(-1, action).squeeze(-1)
+        next_action = q[n:].detach().argmax(-1, keepdim=True)
+        nxt = TensorDict({obs_key: nobs}, batch_size=[n])
+        with self.target_value_network_params.to_module(self.value_network, preserve_module_state=False):
+            self.value_network(nxt)
+        next_value = nxt.get(self.tensor_keys.action_value).gather(-1, next_action)
+        target_value = self.value_estimator.value_estimate(
+            tensordict.clone(False), target_params=self.target_value_network_params, next_value=next_value,
+        ).squeeze(-1)
+        with torch.no_grad():
+            priority = (pred_val_index - target_value).pow(2).unsqueeze(-1)
+        tensordict.set(self.tensor_keys.priority, priority, inplace=True)
+        loss = distance_loss(pred_val_index, target_value, self.loss_function)
+        weights = None
+        if self.use_prioritized_weights in (True, "auto") and self.tensor_keys.priority_weight in tensordict.keys():
+            weights = tensordict.get(self.tensor_keys.priority_weight)
+        loss = self._reduce_loss(loss, tensordict=tensordict, weights=weights)
+        td_out = TensorDict(loss=loss)
+        self._clear_weakrefs(tensordict, td_out, "value_network_params", "target_value_network_params")
+        return td_out
 
 
 def learner_update(learner: Learner, batch: TensorDictBase) -> dict:
@@ -326,9 +386,59 @@ def make_replay_buffer(replay_cfg, seed: int = 0):
     return rb, "uniform"
 
 
-def _transitions(data: TensorDictBase, replay_cfg, kind: str) -> TensorDictBase:
-    """The ``[B * T]`` transitions to store (only the keys the loss needs, plus priority)."""
+def n_step_transitions(data: TensorDictBase, gamma: float, n: int) -> TensorDictBase:
+    """n-step transitions (Sutton, 1988) of a collected ``[B, T]`` batch, for the TD(0) estimator.
+
+    For step ``t`` the window is ``k = min(n, steps to the episode's end, T - t)`` steps long:
+    ``reward = sum_{i<k} gamma**i r_{t+i}``; ``next`` (observation, done, terminated) is that of
+    step ``t + k - 1``; ``steps_to_next_obs = k``, which DQNLoss's TD(0) estimator turns into the
+    bootstrap discount ``gamma**k``. Windows are cut at the batch's end (the next batch is not
+    waited for; a shorter window is still a valid target). We do not use torchrl's ``MultiStep``:
+    it keeps the *first* step's done flags, so a window that runs into a terminal step bootstraps
+    from the terminal observation.
+
+    Args:
+        data: ``[B, T]`` with ``("next", "reward" | "done" | "terminated" | "observation")``.
+        gamma: the DQN discount.
+        n: window length (1 returns ``data`` unchanged).
+
+    Returns:
+        A new ``[B, T]`` TensorDict with the same keys plus ``steps_to_next_obs`` (``[B, T, 1]``).
+    """
+    if n <= 1:
+        return data
+    B, T = data.shape
+    nxt = data["next"]
+    reward = nxt["reward"].reshape(B, T).float()
+    done = nxt["done"].reshape(B, T)
+    t = torch.arange(T)
+    summed = torch.zeros(B, T)
+    k = torch.zeros(B, T, dtype=torch.long)
+    alive = torch.ones(B, T, dtype=torch.bool)  # window still open before adding step t + i
+    for i in range(n):
+        idx = (t + i).clamp_max(T - 1)
+        ok = alive & (t + i < T)
+        summed = summed + ok * (gamma ** i) * reward[:, idx]
+        k = k + ok.long()
+        alive = ok & ~done[:, idx]
+    last = (t.expand(B, T) + k - 1)  # the step whose next state closes the window
+    out = data.clone(False)
+    out_next = out["next"]
+    for key in ("observation", "done", "terminated"):
+        v = nxt[key]
+        gather_idx = last.reshape(B, T, *([1] * (v.ndim - 2))).expand_as(v)
+        out_next.set(key, v.gather(1, gather_idx))
+    out_next.set("reward", summed.reshape(nxt["reward"].shape).to(nxt["reward"].dtype))
+    out.set("steps_to_next_obs", k.reshape(B, T, 1))
+    return out
+
+
+def _transitions(data: TensorDictBase, replay_cfg, kind: str, n_step: int = 1, gamma: float = 0.99) -> TensorDictBase:
+    """The ``[B * T]`` transitions to store (only the keys the loss needs, plus priority); with
+    ``n_step > 1`` as :func:`n_step_transitions` (``dqn.n_step``, ``dqn.gamma``)."""
     flat = data.select(*TRANSITION_KEYS)
+    if n_step > 1:
+        flat = n_step_transitions(flat, gamma, n_step)
     if kind == "perm":
         flat.set("priority", transition_priorities(data, replay_cfg))
     elif kind == "td_fallback":
@@ -673,6 +783,10 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
     torch.manual_seed(cfg.seed)
     if cfg.env.batch_size < 1:
         raise InputError("env.batch_size", "dqn training needs a batched env (env.batch_size >= 1)")
+    if cfg.dqn.n_step < 1:
+        raise InputError("dqn.n_step", f"must be >= 1, got {cfg.dqn.n_step}")
+    if not cfg.dqn.replay_ratio >= 0:
+        raise InputError("dqn.replay_ratio", f"must be >= 0, got {cfg.dqn.replay_ratio}")
 
     ckpt = None
     frames = updates = episodes = evals = 0
@@ -735,6 +849,8 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
     next_ckpt = (frames // ce + 1) * ce if ce > 0 else math.inf
     loss_hist: list = []
     t_collect = t_update = 0.0
+    update_debt = float(ckpt.get("update_debt", 0.0)) if ckpt is not None else 0.0
+    updates_start = updates
 
     def save(final: bool = False, best: Optional[dict] = None) -> None:
         state = {
@@ -746,6 +862,7 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
             "frames": int(frames), "updates": int(updates), "episodes": int(episodes), "evals": int(evals),
             "memory": memory.state_dict() if cfg.memory.enabled and len(memory) else {},
             "replay_sampler": rb_kind, "final": bool(final), "best_score": float(best_score),
+            "update_debt": float(update_debt),
         }
         if best is not None:
             # Weights only (no optimizer / target network): a checkpoint for eval.py, not for --resume.
@@ -784,12 +901,14 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
                         acc[k][b] = 0.0
         if recorder is not None:
             recorder.feed(data)
-        rb.extend(_transitions(data.cpu(), cfg.replay, rb_kind))
+        rb.extend(_transitions(data.cpu(), cfg.replay, rb_kind, cfg.dqn.n_step, cfg.dqn.gamma))
         t_collect += time.perf_counter() - tc
         # ---- learning -------------------------------------------------------------------------
         tu = time.perf_counter()
         if frames >= cfg.dqn.warmup_frames and len(rb) >= cfg.replay.batch_size:
-            for _ in range(cfg.dqn.updates_per_batch):
+            n_updates = updates_due(cfg.dqn, n, update_debt)
+            update_debt += n * cfg.dqn.replay_ratio - n_updates if cfg.dqn.replay_ratio > 0 else 0.0
+            for _ in range(n_updates):
                 batch = rb.sample().to(device)
                 out = learner_update(learner, batch)
                 loss_hist.append(out["loss"])
@@ -812,6 +931,8 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
             "train/updates": updates, "train/recall_rate": float(data["recalled"].float().mean()) if "recalled" in data.keys() else None,
             "time/env_steps_per_s": (frames - frames_start) / max(wall, 1e-9),
             "time/collect_s": t_collect, "time/update_s": t_update,
+            "time/collect_ms_per_frame": 1e3 * t_collect / max(frames - frames_start, 1),
+            "time/update_ms": 1e3 * t_update / max(updates - updates_start, 1) if updates > updates_start else None,
         }, frames)
         loss_hist = []
         if bar is not None:
@@ -846,6 +967,15 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
     logger.scalars({f"eval/final_{k}": result["aggregate"][k] for k in ("coverage", "steps_ratio", "success")}, frames)
     _write_json_atomic(result, run_dir / "metrics.json")
     return result
+
+
+def updates_due(dqn_cfg, frames: int, debt: float = 0.0) -> int:
+    """Gradient updates after a batch of ``frames`` new frames: ``dqn.updates_per_batch``, or with
+    ``dqn.replay_ratio > 0`` the whole part of ``debt + frames * replay_ratio`` (the fraction left
+    over is the next batch's ``debt``), so the ratio holds whatever ``dqn.frames_per_batch`` is."""
+    if dqn_cfg.replay_ratio > 0:
+        return int(math.floor(debt + frames * dqn_cfg.replay_ratio + 1e-9))
+    return int(dqn_cfg.updates_per_batch)
 
 
 def _write_json_atomic(obj: dict, path: Path) -> None:
