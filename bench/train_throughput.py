@@ -1,13 +1,19 @@
-"""Training throughput of the neural agent on CPU: env steps per second, learning included.
+"""Training throughput of the neural agent: env frames per second, learning included, old vs new.
 
-    python bench/train_throughput.py [--frames 20000] [--threads 1] [--no-write]
+    python bench/train_throughput.py [--frames 30000] [--threads 1] [--device cpu] [--no-write]
 
-Measures, with configs/dqn.yaml (16 robots on mixed 16-48 maps):
-  * env only: batched env steps with random actions;
-  * collection: the torchrl Collector with the full policy (CNN, epsilon-greedy, memory module);
-  * training: the whole loop of permqn.agents.dqn.train (collection + replay writes + 4 updates of
-    128 per 256 frames), i.e. env steps/s including learning.
-and rewrites the "throughput" block of the "## Neural" section of docs/results.md.
+Two settings side by side in one run (same machine, same load):
+
+* ``first default`` -- the loop as first shipped: 16 robots, 256 frames per batch, 4 updates of
+  128 per batch (replay ratio 1/64 updates per frame), one-step targets;
+* ``configs/dqn.yaml`` -- today's default (more robots per batch, the replay ratio of the config).
+
+For each: env only (batched steps, random actions), collection (torchrl Collector with the full
+policy: CNN, epsilon-greedy, memory module), the time of one gradient update (DQNLoss and
+:class:`permqn.agents.dqn.FusedDQNLoss`, the one-forward variant), and the whole training loop
+(``permqn.agents.dqn.train``: collection + replay writes + updates). The split (ms per env frame
+for collection, ms per frame for learning = update time x replay ratio) says what remains once the
+env is fast. Rewrites the "throughput" block of the "## Neural" section of docs/results.md.
 """
 
 from __future__ import annotations
@@ -57,13 +63,14 @@ def write_block(name: str, text: str, path: Path = RESULTS) -> None:
     path.write_text(doc if doc.endswith("\n") else doc + "\n")
 
 
-def main(argv=None) -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--frames", type=int, default=20000, help="frames of the training measurement")
-    p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--no-write", action="store_true", help="print only, do not touch docs/results.md")
-    args = p.parse_args(argv)
-    torch.set_num_threads(args.threads)
+OLD = ["env.batch_size=16", "dqn.frames_per_batch=256", "dqn.updates_per_batch=4", "dqn.replay_ratio=0",
+       "dqn.n_step=1", "replay.capacity=50000", "replay.batch_size=128", "dqn.fused_forward=false"]
+
+
+def measure(overrides: list, frames: int, threads: int, device: str) -> dict:
+    """Env, collection, update and whole-loop timings of configs/dqn.yaml with ``overrides``."""
+    import tempfile
+
     from tensordict.nn import TensorDictSequential
     from torchrl.collectors import Collector
     from torchrl.modules import EGreedyModule
@@ -73,61 +80,105 @@ def main(argv=None) -> None:
     from permqn.envs import make_env
     from permqn.logging import RunLogger
 
-    cfg = load_config(ROOT / "configs/dqn.yaml", [f"dqn.threads={args.threads}", "logging.progress=false"])
-    env = make_env(cfg.env, cfg.reward, seed=0)
+    common = [f"dqn.threads={threads}", "logging.progress=false", f"device={device}"]
+    cfg = load_config(ROOT / "configs/dqn.yaml", overrides + common)
+    env = make_env(cfg.env, cfg.reward, seed=0, device=device)
     td = env.reset()
-    steps = 200
+    steps = max(20, 3200 // env.B)
     t0 = time.perf_counter()
     for _ in range(steps):
-        td["action"] = torch.randint(0, 4, (env.B,))
+        td["action"] = torch.randint(0, 4, (env.B,), device=device)
         td = env.step_and_maybe_reset(td)[1]
-    env_fps = steps * env.B / (time.perf_counter() - t0)
+    env_ms = 1e3 * (time.perf_counter() - t0) / (steps * env.B)
 
-    learner = dqn.build_learner(cfg, env)
-    eg = EGreedyModule(env.full_action_spec_unbatched["action"], 0.5, 0.5, 10)
+    learner = dqn.build_learner(cfg, env, device)
+    eg = EGreedyModule(env.full_action_spec_unbatched["action"], 0.5, 0.5, 10).to(device)
     mm = dqn.make_memory_module(cfg, env.B, env.channel_names)
     policy = TensorDictSequential(dqn.make_actor(learner.qnet, env), eg, dqn._InitFlag(), mm)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        col = Collector(env, policy, frames_per_batch=cfg.dqn.frames_per_batch, total_frames=-1,
+        col = Collector(env, policy, frames_per_batch=cfg.dqn.frames_per_batch, total_frames=-1, device=device,
                         auto_register_policy_transforms=False)
     it = iter(col)
-    next(it)
-    n_batches = max(2, 5000 // cfg.dqn.frames_per_batch)
+    rb, kind = dqn.make_replay_buffer(cfg.replay, seed=0)
+    rb.extend(dqn._transitions(next(it).cpu(), cfg.replay, kind, cfg.dqn.n_step, cfg.dqn.gamma))
+    n_batches = max(2, 6000 // cfg.dqn.frames_per_batch)
     t0 = time.perf_counter()
+    t_ext = 0.0
     for _ in range(n_batches):
-        next(it)
-    collect_fps = n_batches * cfg.dqn.frames_per_batch / (time.perf_counter() - t0)
+        data = next(it)
+        te = time.perf_counter()
+        rb.extend(dqn._transitions(data.cpu(), cfg.replay, kind, cfg.dqn.n_step, cfg.dqn.gamma))
+        t_ext += time.perf_counter() - te
+    collect_ms = 1e3 * (time.perf_counter() - t0) / (n_batches * cfg.dqn.frames_per_batch)
+    extend_ms = 1e3 * t_ext / (n_batches * cfg.dqn.frames_per_batch)
     col.shutdown()
 
+    update_ms = {}
+    for fused in (False, True):
+        lcfg = load_config(ROOT / "configs/dqn.yaml", overrides + common + [f"dqn.fused_forward={str(fused).lower()}"])
+        lrn = dqn.build_learner(lcfg, env, device)
+        n_up = 12
+        for i in range(n_up + 2):
+            if i == 2:
+                t0 = time.perf_counter()
+            dqn.learner_update(lrn, rb.sample().to(device))
+        update_ms["fused" if fused else "torchrl"] = 1e3 * (time.perf_counter() - t0) / n_up
+
     warm = cfg.dqn.warmup_frames
-    over = [f"train.total_frames={args.frames + warm}", "train.eval_every=0", "dqn.eval_random=[]",
-            "train.checkpoint_every=0", f"dqn.threads={args.threads}", "logging.progress=false"]
+    over = overrides + common + [f"train.total_frames={frames + warm}", "train.eval_every=0", "dqn.eval_random=[]",
+                                 "train.checkpoint_every=0"]
     tcfg = load_config(ROOT / "configs/dqn.yaml", over)
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         dqn.train(tcfg, Path(tmp), RunLogger(Path(tmp), "bench", enabled=False))
         wall = time.perf_counter() - t0
-    train_fps = (args.frames + warm) / wall
-    upd = cfg.dqn.updates_per_batch
-    text = f"""### Training throughput (CPU)
+    d = cfg.dqn
+    ratio = d.replay_ratio if d.replay_ratio > 0 else d.updates_per_batch / d.frames_per_batch
+    return {"cfg": cfg, "env_ms": env_ms, "collect_ms": collect_ms, "extend_ms": extend_ms, "update_ms": update_ms,
+            "ratio": ratio, "train_fps": (frames + warm) / wall, "wall": wall, "frames": frames + warm}
 
-`python bench/train_throughput.py --frames {args.frames} --threads {args.threads}` on
-{platform.processor() or platform.machine()}, {os.cpu_count()} cores shared with other work, torch
-{torch.__version__}, {args.threads} torch thread(s); configs/dqn.yaml ({env.B} robots, maps 16-48,
-CNN {cfg.dqn.channels} + {cfg.dqn.hidden}, {upd} updates of {cfg.replay.batch_size} per
-{cfg.dqn.frames_per_batch} frames).
 
-| measurement | env steps/s |
-| --- | ---: |
-| env only (random actions) | {env_fps:,.0f} |
-| collection (Collector + CNN policy + epsilon-greedy + memory module) | {collect_fps:,.0f} |
-| **training: collection + replay ({cfg.replay.sampler} sampler) + learning** ({args.frames + warm:,} frames, {warm:,} warm-up, wall {wall:.0f} s) | **{train_fps:,.0f}** |
-
-More than one torch thread is slower on this shared 2-core machine (thread contention); the
-default config sets `dqn.threads: 1`. The numbers depend heavily on what else runs on the
-machine (load average at the end of this measurement: {os.getloadavg()[0]:.1f})."""
-    publish("throughput", text, write=not args.no_write)
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--frames", type=int, default=30000, help="frames after warm-up of each training measurement")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--no-write", action="store_true", help="print only, do not touch docs/results.md")
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    rows = {"first default": measure(OLD, args.frames, args.threads, args.device),
+            "configs/dqn.yaml": measure([], args.frames, args.threads, args.device)}
+    load = os.getloadavg()[0]
+    dev = args.device if args.device == "cpu" else torch.cuda.get_device_name(0)
+    lines = [f"### Training throughput ({dev})", "",
+             f"`python bench/train_throughput.py --frames {args.frames} --threads {args.threads} --device {args.device}` on "
+             f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores shared with other work (load "
+             f"average at the end: {load:.1f}), torch {torch.__version__}, {args.threads} torch thread(s). Both "
+             "settings measured in the same run. Milliseconds are per env frame unless said otherwise; "
+             "\"learning per frame\" = update time x replay ratio.", "",
+             "| setting | robots | frames/batch | replay ratio (updates/frame) | samples/frame | n-step | env only | "
+             "collection (incl. env) | replay write | one update, DQNLoss / fused (ms) | learning per frame | "
+             "**training env frames/s** |",
+             "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for name, r in rows.items():
+        c = r["cfg"]
+        u = r["update_ms"]
+        lines.append(
+            f"| {name} | {c.env.batch_size} | {c.dqn.frames_per_batch} | 1/{1 / r['ratio']:.0f} | "
+            f"{r['ratio'] * c.replay.batch_size:.2f} | {c.dqn.n_step} | {r['env_ms']:.3f} | {r['collect_ms']:.3f} | "
+            f"{r['extend_ms']:.3f} | {u['torchrl']:.1f} / {u['fused']:.1f} | {u['torchrl'] * r['ratio']:.3f} | "
+            f"**{r['train_fps']:,.0f}** ({r['frames']:,} frames in {r['wall']:.0f} s) |")
+    a, b = rows["first default"], rows["configs/dqn.yaml"]
+    rest_ms = b["collect_ms"] - b["env_ms"] + b["update_ms"]["torchrl"] * b["ratio"]
+    lines += ["", f"Speed-up of the whole training loop: **{b['train_fps'] / a['train_fps']:.1f}x**. "
+              f"What remains with a free env (today's default, collection minus env plus learning): "
+              f"{rest_ms:.3f} ms per frame, i.e. at most ~{1e3 / max(rest_ms, 1e-9):,.0f} frames/s from the learner side. "
+              "The fused forward (`dqn.fused_forward`: one online forward over observation and next observation, "
+              f"the same loss) took {b['update_ms']['fused'] / b['update_ms']['torchrl']:.2f}x the time of torchrl's "
+              "DQNLoss per update here (it saves a forward call but computes the conv weight gradient over the "
+              "doubled batch)."]
+    publish("throughput", "\n".join(lines), write=not args.no_write)
 
 
 if __name__ == "__main__":

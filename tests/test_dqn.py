@@ -156,3 +156,81 @@ def test_stagnation_epsilon_random_moves_skip_known_obstacles():
     for _ in range(3):
         seen |= set(mod(td.clone())["action"].tolist())
     assert seen == {1, 3}  # only down and right are ever drawn
+
+
+def _episode_batch():
+    # one env, five steps, rewards 1..5, the episode ends (terminated) at the third step
+    t = 5
+    done = torch.tensor([0, 0, 1, 0, 0]).bool().reshape(1, t, 1)
+    return TensorDict({
+        "observation": torch.arange(t).reshape(1, t, 1).float(), "action": torch.zeros(1, t, dtype=torch.long),
+        "next": {"observation": torch.arange(1, t + 1).reshape(1, t, 1).float(),
+                 "reward": torch.tensor([1.0, 2.0, 3.0, 4.0, 5.0]).reshape(1, t, 1),
+                 "done": done, "terminated": done.clone()},
+    }, [1, t])
+
+
+def test_n_step_transitions_by_hand():
+    out = dqn.n_step_transitions(_episode_batch(), gamma=0.5, n=3)
+    # windows: t0 = steps 0-2 (ends at the terminal step), t1 = 1-2, t2 = 2, t3 = 3-4 (batch end), t4 = 4
+    torch.testing.assert_close(out["next", "reward"].flatten(), torch.tensor([1 + 1 + 0.75, 2 + 1.5, 3.0, 4 + 2.5, 5.0]))
+    assert out["steps_to_next_obs"].flatten().tolist() == [3, 2, 1, 2, 1]
+    assert out["next", "observation"].flatten().tolist() == [3.0, 3.0, 3.0, 5.0, 5.0]
+    # a window that reaches the terminal step is terminal (no bootstrap from the terminal observation)
+    assert out["next", "terminated"].flatten().tolist() == [True, True, True, False, False]
+    assert out["next", "done"].flatten().tolist() == [True, True, True, False, False]
+    same = dqn.n_step_transitions(_episode_batch(), gamma=0.5, n=1)
+    assert same["next", "reward"].flatten().tolist() == [1.0, 2.0, 3.0, 4.0, 5.0]
+
+
+def test_n_step_target_uses_gamma_to_the_k():
+    # DQNLoss's TD(0) estimator reads steps_to_next_obs: target = R_n + gamma**k * (1 - terminated) * V(next)
+    cfg = _cfg("dqn.n_step=3", "dqn.gamma=0.5", "dqn.double_dqn=false")
+    env = _env(cfg)
+    learner = dqn.build_learner(cfg, env)
+    batch = TensorDict({"reward": torch.tensor([[2.0]]), "done": torch.tensor([[False]]),
+                        "terminated": torch.tensor([[False]])}, [1])
+    td = TensorDict({"next": batch, "steps_to_next_obs": torch.tensor([[3]])}, [1])
+    target = learner.loss.value_estimator.value_estimate(td, next_value=torch.tensor([[8.0]]))
+    torch.testing.assert_close(target, torch.tensor([[2.0 + 0.125 * 8.0]]))
+
+
+@pytest.mark.parametrize("n_step", [1, 3])
+def test_fused_loss_equals_dqnloss(n_step):
+    cfg = _cfg("dqn.double_dqn=true", f"dqn.n_step={n_step}")
+    env = _env(cfg)
+    learner, batch = _fixed_batch(cfg, env)
+    if n_step > 1:
+        batch = dqn.n_step_transitions(batch.reshape(env.B, -1), cfg.dqn.gamma, n_step).reshape(-1)
+    fused_cfg = _cfg("dqn.double_dqn=true", "dqn.fused_forward=true", f"dqn.n_step={n_step}")
+    fused = dqn.build_learner(fused_cfg, env)
+    assert type(fused.loss).__name__ == "FusedDQNLoss"
+    fused.loss.load_state_dict(learner.loss.state_dict())
+    a, b = batch.clone(), batch.clone()
+    la, lb = learner.loss(a)["loss"], fused.loss(b)["loss"]
+    torch.testing.assert_close(la, lb)
+    torch.testing.assert_close(a["td_error"], b["td_error"])
+    la.backward()
+    lb.backward()
+    for pa, pb in zip(learner.loss.value_network_params.values(True, True),
+                      fused.loss.value_network_params.values(True, True)):
+        torch.testing.assert_close(pa.grad, pb.grad, rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize("ratio,frames,debt,want", [(0.0, 256, 0.0, 4), (1 / 256, 1024, 0.0, 4),
+                                                    (0.3, 10, 0.5, 3), (0.001, 100, 0.0, 0)])
+def test_updates_due(ratio, frames, debt, want):
+    cfg = _cfg(f"dqn.replay_ratio={ratio}", "dqn.updates_per_batch=4")
+    assert dqn.updates_due(cfg.dqn, frames, debt) == want
+
+
+@pytest.mark.parametrize("batch", [1, 5])
+def test_dueling_head_is_value_plus_centred_advantage(batch):
+    cfg = _cfg("dqn.dueling=true")
+    net = dqn.make_qnet(cfg, 6)
+    x = torch.randint(0, 256, (batch, 6, 5, 5), dtype=torch.uint8)
+    q = net(x)
+    f = net.features(x.float() / 255.0)
+    v, adv = net.value_head(f), net.head(f)
+    torch.testing.assert_close(q, v + adv - adv.mean(-1, keepdim=True))
+    torch.testing.assert_close(q.mean(-1, keepdim=True), v)

@@ -99,3 +99,13 @@ def test_selection_score():
     assert selection_score({"coverage": 1.0, "steps_ratio": 2.0}) == pytest.approx(0.9)
     assert selection_score({"coverage": 0.95, "steps_ratio": 1.0}) == pytest.approx(0.9)
     assert selection_score({"coverage": None, "steps_ratio": None}) == float("-inf")
+
+
+def test_replay_ratio_and_n_step_run(tmp_path):
+    # replay ratio 0.02 updates per frame over 6 batches of 64 frames: floor(384 * 0.02) = 7 updates
+    run_dir = tmp_path / "rr"
+    train.main(["--config", str(ROOT / "configs/dqn.yaml"), "--run-dir", str(run_dir), *TINY,
+                "dqn.replay_ratio=0.02", "dqn.n_step=3", "train.eval_every=0", "env.batch_size=8"])
+    ckpt = read_checkpoint(run_dir / "checkpoint.pt")
+    assert ckpt["frames"] == 384 and ckpt["updates"] == 7
+    assert ckpt["update_debt"] == pytest.approx(384 * 0.02 - 7)
