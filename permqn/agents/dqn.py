@@ -1053,3 +1053,31 @@ def plot_learning_curve(run_dir: str | Path, out_png: str | Path) -> None:
     Path(out_png).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out_png)
     plt.close(fig)
+
+
+def plot_eval_curves(runs: dict, out_png: str | Path, title: str = "held-out greedy evaluations") -> None:
+    """Held-out ``eval/steps_ratio`` and ``eval/coverage`` over env frames of several runs
+    (``{label: run_dir}``) in one figure, for comparing training recipes."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8), dpi=110)
+    for label, run_dir in runs.items():
+        s = read_scalars(run_dir)
+        for ax, key in zip(axes, ("steps_ratio", "coverage")):
+            if f"eval/{key}" in s:
+                x, y = s[f"eval/{key}"]
+                order = np.argsort(x, kind="stable")
+                ax.plot(x[order], y[order], "o-", ms=3, label=label)
+    for ax, key in zip(axes, ("steps_ratio (lower is better)", "coverage")):
+        ax.set_xlabel("env frames")
+        ax.set_title(key)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle(title)
+    fig.tight_layout()
+    Path(out_png).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_png)
+    plt.close(fig)
