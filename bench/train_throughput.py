@@ -1,12 +1,14 @@
 """Training throughput of the neural agent: env frames per second, learning included, old vs new.
 
     python bench/train_throughput.py [--frames 30000] [--threads 1] [--device cpu] [--no-write]
+        [--configs configs/dqn.yaml configs/dqn-fast.yaml configs/dqn-fast-small.yaml]
 
-Two settings side by side in one run (same machine, same load):
+The configs side by side in one run (same machine, same load; the first is the reference):
 
-* ``first default`` -- the loop as first shipped: 16 robots, 256 frames per batch, 4 updates of
-  128 per batch (replay ratio 1/64 updates per frame), one-step targets;
-* ``configs/dqn.yaml`` -- today's default (more robots per batch, the replay ratio of the config).
+* ``configs/dqn.yaml`` -- the shipped recipe: 16 robots, 256 frames per batch, 4 updates of 128
+  per batch (replay ratio 1/64 updates per frame), one-step targets;
+* ``configs/dqn-fast.yaml`` -- 64 robots, 1024 frames per batch, replay ratio 1/256;
+* ``configs/dqn-fast-small.yaml`` -- 64 robots, replay ratio 1/64, a 4x cheaper network.
 
 For each: env only (batched steps, random actions), collection (torchrl Collector with the full
 policy: CNN, epsilon-greedy, memory module), the time of one gradient update (DQNLoss and
@@ -63,12 +65,11 @@ def write_block(name: str, text: str, path: Path = RESULTS) -> None:
     path.write_text(doc if doc.endswith("\n") else doc + "\n")
 
 
-OLD = ["env.batch_size=16", "dqn.frames_per_batch=256", "dqn.updates_per_batch=4", "dqn.replay_ratio=0",
-       "dqn.n_step=1", "replay.capacity=50000", "replay.batch_size=128", "dqn.fused_forward=false"]
+CONFIGS = ["configs/dqn.yaml", "configs/dqn-fast.yaml", "configs/dqn-fast-small.yaml"]
 
 
-def measure(overrides: list, frames: int, threads: int, device: str) -> dict:
-    """Env, collection, update and whole-loop timings of configs/dqn.yaml with ``overrides``."""
+def measure(config: str, frames: int, threads: int, device: str) -> dict:
+    """Env, collection, update and whole-loop timings of one config file."""
     import tempfile
 
     from tensordict.nn import TensorDictSequential
@@ -81,7 +82,7 @@ def measure(overrides: list, frames: int, threads: int, device: str) -> dict:
     from permqn.logging import RunLogger
 
     common = [f"dqn.threads={threads}", "logging.progress=false", f"device={device}"]
-    cfg = load_config(ROOT / "configs/dqn.yaml", overrides + common)
+    cfg = load_config(ROOT / config, common)
     env = make_env(cfg.env, cfg.reward, seed=0, device=device)
     td = env.reset()
     steps = max(20, 3200 // env.B)
@@ -116,7 +117,7 @@ def measure(overrides: list, frames: int, threads: int, device: str) -> dict:
 
     update_ms = {}
     for fused in (False, True):
-        lcfg = load_config(ROOT / "configs/dqn.yaml", overrides + common + [f"dqn.fused_forward={str(fused).lower()}"])
+        lcfg = load_config(ROOT / config, common + [f"dqn.fused_forward={str(fused).lower()}"])
         lrn = dqn.build_learner(lcfg, env, device)
         n_up = 12
         for i in range(n_up + 2):
@@ -126,9 +127,9 @@ def measure(overrides: list, frames: int, threads: int, device: str) -> dict:
         update_ms["fused" if fused else "torchrl"] = 1e3 * (time.perf_counter() - t0) / n_up
 
     warm = cfg.dqn.warmup_frames
-    over = overrides + common + [f"train.total_frames={frames + warm}", "train.eval_every=0", "dqn.eval_random=[]",
+    over = common + [f"train.total_frames={frames + warm}", "train.eval_every=0", "dqn.eval_random=[]",
                                  "train.checkpoint_every=0"]
-    tcfg = load_config(ROOT / "configs/dqn.yaml", over)
+    tcfg = load_config(ROOT / config, over)
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         dqn.train(tcfg, Path(tmp), RunLogger(Path(tmp), "bench", enabled=False))
@@ -144,38 +145,43 @@ def main(argv=None) -> None:
     p.add_argument("--frames", type=int, default=30000, help="frames after warm-up of each training measurement")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--device", default="cpu")
+    p.add_argument("--configs", nargs="+", default=CONFIGS, help="config files; the first is the reference")
     p.add_argument("--no-write", action="store_true", help="print only, do not touch docs/results.md")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
-    rows = {"first default": measure(OLD, args.frames, args.threads, args.device),
-            "configs/dqn.yaml": measure([], args.frames, args.threads, args.device)}
+    rows = {c: measure(c, args.frames, args.threads, args.device) for c in args.configs}
     load = os.getloadavg()[0]
     dev = args.device if args.device == "cpu" else torch.cuda.get_device_name(0)
     lines = [f"### Training throughput ({dev})", "",
-             f"`python bench/train_throughput.py --frames {args.frames} --threads {args.threads} --device {args.device}` on "
+             f"`python bench/train_throughput.py --frames {args.frames} --threads {args.threads} --device {args.device} "
+             f"--configs {' '.join(args.configs)}` on "
              f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores shared with other work (load "
-             f"average at the end: {load:.1f}), torch {torch.__version__}, {args.threads} torch thread(s). Both "
-             "settings measured in the same run. Milliseconds are per env frame unless said otherwise; "
+             f"average at the end: {load:.1f}), torch {torch.__version__}, {args.threads} torch thread(s). The "
+             "configs are measured in the same run, one after the other; the training figure includes the warm-up frames (no updates). Milliseconds are per env frame unless said otherwise; "
              "\"learning per frame\" = update time x replay ratio.", "",
-             "| setting | robots | frames/batch | replay ratio (updates/frame) | samples/frame | n-step | env only | "
+             "| config | robots | network | frames/batch | replay ratio (updates/frame) | samples/frame | n-step | env only | "
              "collection (incl. env) | replay write | one update, DQNLoss / fused (ms) | learning per frame | "
              "**training env frames/s** |",
-             "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+             "| --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for name, r in rows.items():
         c = r["cfg"]
         u = r["update_ms"]
         lines.append(
-            f"| {name} | {c.env.batch_size} | {c.dqn.frames_per_batch} | 1/{1 / r['ratio']:.0f} | "
+            f"| {name} | {c.env.batch_size} | {c.dqn.channels} + {c.dqn.hidden} | {c.dqn.frames_per_batch} | 1/{1 / r['ratio']:.0f} | "
             f"{r['ratio'] * c.replay.batch_size:.2f} | {c.dqn.n_step} | {r['env_ms']:.3f} | {r['collect_ms']:.3f} | "
             f"{r['extend_ms']:.3f} | {u['torchrl']:.1f} / {u['fused']:.1f} | {u['torchrl'] * r['ratio']:.3f} | "
             f"**{r['train_fps']:,.0f}** ({r['frames']:,} frames in {r['wall']:.0f} s) |")
-    a, b = rows["first default"], rows["configs/dqn.yaml"]
-    rest_ms = b["collect_ms"] - b["env_ms"] + b["update_ms"]["torchrl"] * b["ratio"]
-    lines += ["", f"Speed-up of the whole training loop: **{b['train_fps'] / a['train_fps']:.1f}x**. "
-              f"What remains with a free env (today's default, collection minus env plus learning): "
-              f"{rest_ms:.3f} ms per frame, i.e. at most ~{1e3 / max(rest_ms, 1e-9):,.0f} frames/s from the learner side. "
-              "The fused forward (`dqn.fused_forward`: one online forward over observation and next observation, "
-              f"the same loss) took {b['update_ms']['fused'] / b['update_ms']['torchrl']:.2f}x the time of torchrl's "
+    names = list(rows)
+    a = rows[names[0]]
+    lines.append("")
+    for name in names[1:]:
+        b = rows[name]
+        rest_ms = b["collect_ms"] - b["env_ms"] + b["update_ms"]["torchrl"] * b["ratio"]
+        lines.append(f"* `{name}`: **{b['train_fps'] / a['train_fps']:.1f}x** the training frames/s of `{names[0]}`; "
+                     f"with a free env (collection minus env, plus learning) {rest_ms:.3f} ms per frame remain, i.e. "
+                     f"at most ~{1e3 / max(rest_ms, 1e-9):,.0f} frames/s from the policy and learner side.")
+    lines += ["", "The fused forward (`dqn.fused_forward`: one online forward over observation and next observation, "
+              f"the same loss) took {a['update_ms']['fused'] / a['update_ms']['torchrl']:.2f}x the time of torchrl's "
               "DQNLoss per update here (it saves a forward call but computes the conv weight gradient over the "
               "doubled batch)."]
     publish("throughput", "\n".join(lines), write=not args.no_write)

@@ -19,6 +19,7 @@ TINY = [
     "dqn.updates_per_batch=2", "dqn.eps_frames=256", "dqn.eval_random=[[7, 7, 0.1, 1]]",
     "replay.capacity=2000", "replay.batch_size=16", "train.total_frames=384", "train.eval_every=192",
     "train.eval_episodes=1", "train.checkpoint_every=128", "logging.progress=false", "memory.window=4",
+    "dqn.replay_ratio=0", "dqn.n_step=1", "replay.capacity=2000",
 ]
 
 
