@@ -1,8 +1,10 @@
 # configs/dqn.yaml with the training throughput settings of issue 9 (docs/neural.md, "Training
 # throughput"): 64 robots per batch, 1024 frames per batch, replay ratio 1/256 gradient updates per
 # frame (4 updates of 128 per 1024 frames). ~3x the env frames/s of configs/dqn.yaml on 2 CPU cores
-# (bench/train_throughput.py), but a quarter of the updates per frame, so it learns more slowly PER
-# FRAME (held-out steps_ratio 2.43 at 50k frames against 1.53, seed 0): not the shipped recipe.
+# (bench/train_throughput.py), but a quarter of the updates per frame: a slower start (held-out
+# steps_ratio 2.43 at 50k frames against 1.53), then 1.49 at 100k and 1.52 at 150k, where
+# configs/dqn.yaml has begun its decline (1.59 at 150k, 1.93 at 300k). Seed 0 only; the candidate
+# for the new default, not yet the shipped recipe (docs/neural.md, issue 9 runs).
 name: dqn-fast
 seed: 0
 device: cpu
