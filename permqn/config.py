@@ -442,7 +442,7 @@ class DQNConfig:
         replay_ratio: gradient updates per collected env frame (ours); fractions carry over from
             batch to batch. 0 = ``updates_per_batch`` updates per batch (the first default: 4 per
             256 frames = 1/64). Replayed transitions per frame = ``replay_ratio x replay.batch_size``.
-        n_step: n of the n-step TD target (torchrl's ``MultiStep`` on each collected batch; the
+        n_step: n of the n-step TD target (:func:`permqn.agents.dqn.n_step_transitions` on each collected batch; the
             target is the discounted n-step reward plus ``gamma**n`` times the value n steps later,
             cut at the episode's end and at the batch's end). 1 = one-step TD (the first default).
         fused_forward: compute the online network's values of the observation and of the next
@@ -724,7 +724,8 @@ RULES: dict = {
     "dqn.eps_end": UNIT, "dqn.eps_frames": at_least(1), "dqn.frames_per_batch": at_least(1),
     "dqn.updates_per_batch": at_least(1), "dqn.warmup_frames": at_least(0),
     "dqn.eval_random": eval_random_list, "dqn.eval_epsilon": UNIT, "dqn.eval_breaker": ANY,
-    "dqn.threads": at_least(0), "dqn.mask_known_obstacles": ANY,
+    "dqn.threads": at_least(0), "dqn.mask_known_obstacles": ANY, "dqn.replay_ratio": at_least(0),
+    "dqn.n_step": at_least(1), "dqn.fused_forward": ANY, "dqn.dueling": ANY,
     # train
     "train.episodes": at_least(1), "train.total_frames": at_least(1), "train.eval_every": at_least(0),
     "train.eval_episodes": at_least(1), "train.eval_maps": eval_maps_list,
