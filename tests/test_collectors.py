@@ -112,7 +112,7 @@ def test_backend_errors():
     cfg = _cfg()
     with pytest.raises(InputError, match="collector.workers"):
         load_config(None, ["collector.workers=2"])
-    with pytest.raises(InputError, match="collector.workers must be at least 1"):
+    with pytest.raises(InputError, match="collector.workers: must be >= 1"):
         load_config(None, ["collector.backend=multi", "collector.workers=0"])
     with pytest.raises(InputError, match="not one of"):
         load_config(None, ["collector.backend=mpi"])
