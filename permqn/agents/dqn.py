@@ -749,6 +749,9 @@ def _worker_env(env_cfg, reward_cfg, seed: int, device, memory_key: str, memory_
     from permqn.envs import make_env
     from permqn.memory import TrajectoryMemory
 
+    # Built inside the worker process: seeding its global generator makes the worker's exploration
+    # (EGreedyModule draws from it) reproducible, as the learner's own process is.
+    torch.manual_seed(seed)
     env = make_env(env_cfg, reward_cfg, seed=seed, device=device)
     recorder = None
     if memory_cfg is not None:
