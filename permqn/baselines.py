@@ -56,7 +56,7 @@ NOT_OBSTACLE = tuple(code != OBSTACLE for code in range(4))  # frontier paths: u
 KNOWN_FREE = tuple(code in (FREE, VISITED) for code in range(4))  # paths home: sensed free only
 OPEN = tuple(code in (UNKNOWN, FREE) for code in range(4))  # cells still to cover
 
-BASELINES = ("random", "frontier", "boustrophedon")
+BASELINES = ("random", "frontier", "boustrophedon", "known-map")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -388,7 +388,8 @@ class SafeReturn(TensorDictModuleBase):
 
 
 def make_baseline(name: str, env: Any = None, seed: int = 0) -> TensorDictModuleBase:
-    """Build a classical baseline by name (``random``, ``frontier`` or ``boustrophedon``).
+    """Build a baseline by name (``random``, ``frontier``, ``boustrophedon``, or ``known-map``, the
+    privileged reference of :mod:`permqn.reference`).
 
     Args:
         name: the baseline.
@@ -401,4 +402,8 @@ def make_baseline(name: str, env: Any = None, seed: int = 0) -> TensorDictModule
         return FrontierPolicy(env)
     if name == "boustrophedon":
         return BoustrophedonPolicy(env)
+    if name == "known-map":  # the privileged reference (it reads env.true_map): permqn.reference
+        from permqn.reference import KnownMapPolicy
+
+        return KnownMapPolicy(env)
     raise ValueError(f"unknown baseline {name!r}; expected one of {', '.join(BASELINES)}")
