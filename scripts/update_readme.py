@@ -190,7 +190,7 @@ def main() -> None:
         lines += [f"What the shipped model `checkpoints/cnn-default.pt` uses (read off its config): "
                   f"{model_parts(MODEL)}. Its numbers are those of this combination, not of the paper's method alone.", ""]
     if MODEL.is_file():
-        cnn = policies[1][1]["aggregate"]
+        cnn = dict(policies)["cnn-default"]["aggregate"]
         met = cnn["coverage"] >= 0.95 and cnn["steps_ratio"] <= 2.0
         lines += [f"Neural targets (mean coverage >= 0.95 and mean steps_ratio <= 2.0 on these real maps, none seen in training, "
                   f"energy budget 3 × n_free): cnn-default mean coverage {fmt(cnn['coverage'])}, mean steps_ratio "
