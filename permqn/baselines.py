@@ -20,8 +20,9 @@ The policies:
   left (which traces columns up and down, shifting one column right at each end), and when no
   neighbour is open, backtrack along the shortest known path to the nearest open cell (the same
   planner as the frontier) and resume sweeping.
-* :class:`SafeReturn` -- wraps any policy and walks home when the remaining energy only just covers
-  the known shortest path to the base plus a margin.
+* ``SafeReturn`` -- wraps any policy and walks home (and docks) when the remaining energy only
+  just covers the known shortest path to the base plus a margin: :class:`permqn.safety.SafeReturn`,
+  re-exported here.
 
 All planning is one breadth-first search, :func:`shortest_path`, over the flattened known map
 (Python over ``bytes``, stopping at the first target, so a 256x256 map plans in milliseconds). A
@@ -363,93 +364,14 @@ class BoustrophedonPolicy(_PlannerPolicy):
         return None
 
 
-class SafeReturn(TensorDictModuleBase):
-    """Wrap a policy with a safe-return rule: head home when energy only just covers the way back.
+def __getattr__(name: str) -> Any:
+    """``SafeReturn`` lives in :mod:`permqn.safety` (it wraps any policy, not only these); it is
+    re-exported here, lazily, because :mod:`permqn.safety` builds on this module's planner."""
+    if name == "SafeReturn":
+        from permqn.safety import SafeReturn
 
-    Each step the wrapped policy proposes the actions of the whole batch. For each robot let
-    ``d`` be the length of the shortest known path home (BFS over known-free and visited cells to
-    ``"base"``) and ``E`` the remaining ``"energy"``. The wrapped action may take the robot one
-    cell further away (``d + 1``) at a cost of 1, so it is allowed while
-    ``E - 1 >= d + 1 + margin``; once ``E < d + 2 + margin`` the rule takes over for the rest of the
-    episode: it walks the known path home and then stays at the base (bumping the map edge or a
-    known obstacle where there is one).
-
-    The path home is not searched every step: ``d`` changes by at most one per move, so after an
-    exact search the rule carries the bound ``d + steps since`` and searches again only when the
-    bound comes within reach of the threshold.
-
-    The rule assumes every action costs 1 energy unit (the default terrain). With terrain costs
-    (``high_cost_density``/``terrain_cost``) raise ``margin``: the path home may cost more.
-
-    Args:
-        policy: any policy ``td -> td`` writing ``"action"``.
-        env: the env it acts in (unused beyond the interface).
-        margin: spare energy units kept beyond the path home (default 2: ours).
-    """
-
-    def __init__(self, policy: Any, env: Any = None, margin: float = 2.0):
-        super().__init__()
-        if margin < 0:
-            raise ValueError(f"margin must be >= 0, got {margin}")
-        self.policy = policy
-        self.margin = float(margin)
-        self.in_keys = ["known_map", "position", "base", "energy", "step_count"]
-        self.out_keys = ["action"]
-        self._bound: list[Optional[float]] = []  # upper bound on d (None = search)
-        self._active: list[bool] = []
-        self._plans: list[_Plan] = []
-
-    def forward(self, td: TensorDictBase) -> TensorDictBase:
-        td = self.policy(td)
-        known, pos, base, new = _batch_view(td)
-        n, height, width = known.shape
-        energy = td.get("energy").reshape(-1).tolist()
-        while len(self._plans) < n:
-            self._bound.append(None)
-            self._active.append(False)
-            self._plans.append(_Plan())
-        actions = td.get("action").reshape(-1).tolist()
-        for b in range(n):
-            if new[b]:
-                self._bound[b], self._active[b] = None, False
-                self._plans[b].clear()
-            codes = known[b].tobytes()
-            cell = pos[b][0] * width + pos[b][1]
-            home = base[b][0] * width + base[b][1]
-            if not self._active[b] and not self._safe(b, codes, height, width, cell, home, energy[b]):
-                self._active[b] = True
-            if self._active[b]:
-                actions[b] = self._go_home(b, codes, height, width, cell, home)
-        return _write_action(td, actions)
-
-    def _safe(self, b, codes, height, width, cell, home, energy) -> bool:
-        """Whether the wrapped policy may act this step (and update the distance bound)."""
-        need = lambda d: d + 2 + self.margin  # noqa: E731
-        bound = self._bound[b]
-        if bound is None or energy < need(bound):
-            path = shortest_path(codes, height, width, cell, KNOWN_FREE, goal=home)
-            if path is None:  # no known way home (dynamic obstacles): nothing to protect
-                self._bound[b] = None
-                return True
-            bound = len(path)
-            if energy < need(bound):
-                return False
-        self._bound[b] = bound + 1  # the coming action moves the robot at most one cell
-        return True
-
-    def _go_home(self, b, codes, height, width, cell, home) -> int:
-        if cell == home:
-            return stay_action(codes, height, width, cell)
-        plan = self._plans[b]
-        plan.home = True
-        nxt = plan.next_cell(codes, width, cell, home)
-        if nxt is None:
-            path = shortest_path(codes, height, width, cell, KNOWN_FREE, goal=home)
-            if not path:
-                return stay_action(codes, height, width, cell)
-            plan.set(path, home=True)
-            nxt = path[0]
-        return step_action(cell, nxt, width)
+        return SafeReturn
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def make_baseline(name: str, env: Any = None, seed: int = 0) -> TensorDictModuleBase:

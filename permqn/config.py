@@ -53,6 +53,10 @@ class EnvConfig:
         obs_global: add a pooled view of the whole map.
         obs_guide: add the ``guide`` channel: the moves that start a shortest known path to the
             nearest unknown or unvisited cell (ours, off by default; docs/neural.md).
+        dock: add action 4, dock (missions, docs/missions.md; off = the paper's four actions).
+        recharge: maximum number of charges at the base (0 = off; implies dock and return_to_base).
+        charge_steps: steps one charge lasts, the docking step included (>= 1).
+        obs_home: add the ``home_distance`` channel (shortest known path home / battery capacity).
     """
 
     map: str = "random"
@@ -74,6 +78,16 @@ class EnvConfig:
     obs_scales: list = field(default_factory=lambda: [1, 3, 9])
     obs_global: bool = True
     obs_guide: bool = False
+    dock: bool = False
+    recharge: int = 0
+    charge_steps: int = 1
+    obs_home: bool = False
+
+    def __post_init__(self) -> None:
+        if self.recharge < 0:
+            raise InputError("env.recharge", f"must be >= 0 (the maximum number of charges), got {self.recharge}")
+        if self.charge_steps < 1:
+            raise InputError("env.charge_steps", f"must be >= 1, got {self.charge_steps}")
 
 
 @dataclass

@@ -29,6 +29,9 @@ map pooled to ``L x L``. Channels, in order (see :func:`observation_channels`):
 * with ``obs_guide`` (off by default): ``guide``, 1 at the robot's 4-neighbours in the local crop
   that start a shortest known path to the nearest target (an unknown cell or a known-free cell not
   yet visited), see :meth:`CoverageEnv.guide_moves`;
+* with ``obs_home`` (off by default): ``home_distance``, a constant plane, the length of the shortest
+  known path home as a fraction of the battery's capacity (1 when no known path leads home), so
+  the network compares it with the battery plane (:mod:`permqn.missions`);
 * two constant planes: battery fraction and step fraction (steps / max_steps).
 
 Coarse views use world-aligned blocks (block ``(r // s, c // s)``) kept up to date incrementally,
@@ -48,6 +51,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from permqn import maps as maps_lib
+from permqn import missions
 from permqn.config import RewardConfig
 from permqn.errors import InputError
 from permqn.rewards import reward_terms
@@ -66,7 +70,8 @@ STAT_KEYS = (
 )
 
 
-def observation_channels(obs_scales: Sequence[int], obs_global: bool, obs_guide: bool = False) -> list[str]:
+def observation_channels(obs_scales: Sequence[int], obs_global: bool, obs_guide: bool = False,
+                         obs_home: bool = False) -> list[str]:
     """Names of the observation channels, in order, for the given view settings."""
     names = []
     for s in obs_scales:
@@ -77,6 +82,8 @@ def observation_channels(obs_scales: Sequence[int], obs_global: bool, obs_guide:
         names += ["global/free", "global/obstacle", "global/visited", "global/robot", "global/base"]
     if obs_guide:
         names.append("guide")
+    if obs_home:
+        names.append("home_distance")
     names += ["battery", "step_fraction"]
     return names
 
@@ -110,6 +117,11 @@ class CoverageEnv(EnvBase):
         obs_global: add the whole-map pooled view.
         obs_guide: add the ``guide`` channel (ours, off by default): the moves that start a shortest
             path over the known map to the nearest unknown or unvisited known-free cell.
+        dock: add action 4, dock (:mod:`permqn.missions`; off = the paper's four actions).
+        recharge: maximum number of charges at the base (0 = off; implies ``dock`` and
+            ``return_to_base``).
+        charge_steps: steps one charge lasts (the docking step included).
+        obs_home: add the ``home_distance`` observation channel.
         include_known_map: add ``"known_map"`` (int8 ``[H, W]`` cell codes) to every step, for the
             classical baselines and plots (off by default: it costs ``H*W`` bytes per step).
         map_name: name used in error messages when ``map_source`` is an array.
@@ -138,6 +150,10 @@ class CoverageEnv(EnvBase):
         obs_scales: Sequence[int] = (1, 3, 9),
         obs_global: bool = True,
         obs_guide: bool = False,
+        dock: bool = False,
+        recharge: int = 0,
+        charge_steps: int = 1,
+        obs_home: bool = False,
         include_known_map: bool = False,
         map_name: Optional[str] = None,
     ):
@@ -170,6 +186,11 @@ class CoverageEnv(EnvBase):
         self.obs_global = bool(obs_global)
         self.obs_guide = bool(obs_guide)
         self.include_known_map = bool(include_known_map)
+        # [missions] dock / recharge / stranding rules and the known path home (permqn.missions)
+        self.missions = missions.MissionRules(bool(dock), self.return_to_base, int(recharge), int(charge_steps))
+        self.return_to_base, self.dock = self.missions.return_to_base, self.missions.dock
+        self.obs_home = bool(obs_home)
+        self._track_home = self.obs_home or self.missions.active
         self._needs_guide = self.obs_guide or self.reward_cfg.guide_shaping > 0
         self._moves = MOVES.to(device)
 
@@ -214,7 +235,7 @@ class CoverageEnv(EnvBase):
         self._global_scale = max(1, math.ceil(max(self.H, self.W) / L)) if self.obs_global else None
         if self._global_scale is not None and self._global_scale > 1:
             self._pool_scales = sorted(set(self._pool_scales) | {self._global_scale})
-        self.channel_names = observation_channels(self.obs_scales, self.obs_global, self.obs_guide)
+        self.channel_names = observation_channels(self.obs_scales, self.obs_global, self.obs_guide, self.obs_home)
         self.n_channels = len(self.channel_names)
 
         # ---- state buffers ------------------------------------------------------------------
@@ -237,6 +258,13 @@ class CoverageEnv(EnvBase):
         self._guide_now: Optional[torch.Tensor] = None
         self.register_buffer("_budget", torch.ones(B, device=device))
         self.register_buffer("_dyn", z(B, max(self.n_dynamic, 0), 2))
+        # [missions] charges started, charging steps left, stranded flag, home distance field
+        for name in ("_charges", "_charge_left"):
+            self.register_buffer(name, z(B))
+        self.register_buffer("_stranded", z(B, dtype=torch.bool))
+        self.register_buffer("_home_dist", torch.full((B, H, W) if self._track_home else (B, 0, 0), missions.NO_PATH,
+                                                      dtype=torch.long, device=device))
+        self.register_buffer("_home_free", z(*((B, H, W) if self._track_home else (B, 0, 0)), dtype=torch.bool))
         self._pools = {s: z(B, 3, -(-H // s), -(-W // s), dtype=torch.float32) for s in self._pool_scales}
         self._areas = {s: self._block_area(s) for s in self._pool_scales}
 
@@ -273,8 +301,14 @@ class CoverageEnv(EnvBase):
             obs[key] = Unbounded(shape=one, dtype=torch.float32, device=dev)
         if self.include_known_map:
             obs["known_map"] = Bounded(0, 3, shape=(*bs, self.H, self.W), dtype=torch.int8, device=dev)
+        if self.missions.active:  # [missions]
+            obs["stranded"] = Categorical(2, shape=one, dtype=torch.bool, device=dev)
+            obs["charges"] = Unbounded(shape=one, dtype=torch.long, device=dev)
+            obs["charging"] = Unbounded(shape=one, dtype=torch.long, device=dev)
+        if self._track_home:
+            obs["home_distance"] = Unbounded(shape=one, dtype=torch.long, device=dev)
         self.observation_spec = Composite(obs, shape=bs, device=dev)
-        self.action_spec = Categorical(4, shape=bs, dtype=torch.long, device=dev)
+        self.action_spec = Categorical(self.missions.n_actions, shape=bs, dtype=torch.long, device=dev)
         self.reward_spec = Unbounded(shape=one, dtype=torch.float32, device=dev)
         self.done_spec = Composite(
             done=Categorical(2, shape=one, dtype=torch.bool, device=dev),
@@ -366,7 +400,8 @@ class CoverageEnv(EnvBase):
         self._energy[idx] = budget
         self._max_steps[idx] = (
             torch.full((n,), int(self.fixed_max_steps), dtype=torch.long, device=self.device)
-            if self.fixed_max_steps is not None else (2 * budget).ceil().long()
+            if self.fixed_max_steps is not None
+            else missions.mission_max_steps((2 * budget).ceil().long(), self.missions)  # [missions]
         )
         if self._explicit_cost is not None:
             self._cost[idx] = self._explicit_cost.to(self.device)
@@ -388,6 +423,14 @@ class CoverageEnv(EnvBase):
             self._dyn[idx] = self._spawn_dynamic(grids, base_t)
         self._sense(idx)
         self._update_t_marks(idx)
+        # [missions] a fresh episode: no charge used, not stranded, home field from the base
+        self._charges[idx] = 0
+        self._charge_left[idx] = 0
+        self._stranded[idx] = False
+        if self._track_home:
+            free = self._known[idx] == FREE
+            self._home_free[idx] = free
+            self._home_dist[idx] = missions.home_distance_field(free, base_t)
 
     def _pool_from_scratch(self, known: torch.Tensor, visited: torch.Tensor, s: int) -> torch.Tensor:
         # Visited cells carry the FREE code, so channel 0 counts them as known free.
@@ -412,14 +455,18 @@ class CoverageEnv(EnvBase):
         action = tensordict.get("action").reshape(B).to(dev).long()
         ar = torch.arange(B, device=dev)
         p_prev = self._energy / self._budget
-        delta = self._moves[action]
+        # [missions] dock and charging: which robots hold still this step (permqn.missions)
+        mp = missions.dock_phase(action, (self._pos == self._base).all(-1), self._charge_left, self._charges,
+                                 self._n_visited >= self._n_free, self.missions)
+        hold = mp["hold"]
+        delta = self._moves[action.clamp(0, 3)]
         target = self._pos + delta
         in_map = (target[:, 0] >= 0) & (target[:, 0] < self.H) & (target[:, 1] >= 0) & (target[:, 1] < self.W)
         tr = target[:, 0].clamp(0, self.H - 1)
         tc = target[:, 1].clamp(0, self.W - 1)
         blocked = ~in_map | self._obstacle[ar, tr, tc] | self._dynamic_at(tr, tc)
-        moved = ~blocked
-        bump = blocked
+        moved = ~blocked & ~hold
+        bump = blocked & ~hold
         # A bump reveals the blocking cell (when it is on the grid at all).
         self._set_known(ar, tr, tc, torch.full_like(action, OBSTACLE), bump & in_map)
         self._pos = torch.where(moved[:, None], torch.stack([tr, tc], -1), self._pos)
@@ -428,9 +475,14 @@ class CoverageEnv(EnvBase):
         new_cell = moved & ~was_visited
         revisit = moved & was_visited
         self._set_visited(ar, r, c, new_cell)
-        self._heading.copy_(action)  # a copy: `action` is the caller's tensor, and reset writes here
+        # a copy: `action` is the caller's tensor, and reset writes here; a dock keeps the heading
+        self._heading.copy_(torch.where(hold, self._heading, action))
         cost = torch.where(moved, self._cost[ar, r, c], torch.ones_like(self._energy))
+        cost = torch.where(mp["free_step"], 0.0, cost)  # [missions] charging / docking at the base
         self._energy = (self._energy - cost).clamp(min=0.0)
+        self._energy = missions.charge_energy(self._energy, self._budget, mp["charging"], mp["charge_left"],
+                                              self.missions.charge_steps)
+        self._charge_left, self._charges = mp["charge_left"], mp["charges"]
         self._steps += 1
         self._path += moved.long()
         self._bumps += bump.long()
@@ -440,6 +492,10 @@ class CoverageEnv(EnvBase):
             self._move_dynamic()
         self._sense(ar)
         self._update_t_marks(ar)
+        if self._track_home:  # [missions] relax the home field where new known-free cells appeared
+            free_now = self._known == FREE
+            self._home_dist = missions.update_home_distance(self._home_dist, self._home_free, free_now, self._base)
+            self._home_free = free_now
 
         p = self._energy / self._budget
         gdist_prev = self._gdist.clone()
@@ -453,8 +509,9 @@ class CoverageEnv(EnvBase):
             path_length=self._path, p_battery=p, p_battery_prev=p_prev, full_coverage=full,
             at_base=at_base, battery_empty=empty, guide_dist_prev=gdist_prev, guide_dist=self._gdist,
         )
-        success = full & (at_base if self.return_to_base else torch.ones_like(full))
-        terminated = success | empty
+        # [missions] success, stranding and the end of the episode (permqn.missions.mission_end)
+        terminated, _success, self._stranded = missions.mission_end(
+            full, at_base, empty, mp["end_dock"], self._charges, self._charge_left, self.missions)
         truncated = (self._steps >= self._max_steps) & ~terminated
         out = self._observe(new_cell=new_cell, bump=bump)
         for key in REWARD_PART_KEYS:
@@ -582,6 +639,12 @@ class CoverageEnv(EnvBase):
         }
         if self.include_known_map:
             out["known_map"] = self.known_map()
+        if self.missions.active:  # [missions]
+            out["stranded"] = self._stranded.reshape(B, 1).clone()
+            out["charges"] = self._charges.reshape(B, 1).clone()
+            out["charging"] = self._charge_left.reshape(B, 1).clone()
+        if self._track_home:
+            out["home_distance"] = missions.distance_at(self._home_dist, self._pos).reshape(B, 1)
         return out
 
     def guide_moves(self) -> torch.Tensor:
@@ -687,6 +750,10 @@ class CoverageEnv(EnvBase):
             self._guide_now = None
             guide[:, rows, cols] = moves.float()
             planes.append(guide)
+        if self.obs_home:  # [missions] known path home / battery capacity (1 = no known path)
+            d = missions.distance_at(self._home_dist, self._pos).float()
+            frac = torch.where(d < 0, 1.0, d / self._budget).clamp(0, 1)
+            planes.append(frac[:, None, None].expand(B, L, L))
         planes.append(p[:, None, None].expand(B, L, L))
         frac = (self._steps.float() / self._max_steps.clamp(min=1).float()).clamp(0, 1)
         planes.append(frac[:, None, None].expand(B, L, L))
@@ -813,6 +880,10 @@ def make_env(
         obs_scales=tuple(env_cfg.obs_scales),
         obs_global=env_cfg.obs_global,
         obs_guide=env_cfg.obs_guide,
+        dock=env_cfg.dock,
+        recharge=env_cfg.recharge,
+        charge_steps=env_cfg.charge_steps,
+        obs_home=env_cfg.obs_home,
     )
     kwargs.update(overrides)
     return CoverageEnv(source, **kwargs)

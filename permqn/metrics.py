@@ -18,6 +18,12 @@ METRICS = (
     "t90", "t99", "energy_used", "returned", "success",
 )
 
+#: Metrics of energy missions (docs/missions.md), present only when the episode had them:
+#: ``stranded`` (0/1), ``charges`` (recharges started), ``coverage_per_charge`` (coverage per battery,
+#: the first one included), and the shield's ``shielded`` (0/1: it took over at least once) and
+#: ``shield_steps`` (steps it overrode), recorded when a :class:`permqn.safety.SafeReturn` acts.
+MISSION_METRICS = ("stranded", "charges", "coverage_per_charge", "shielded", "shield_steps")
+
 
 def _item(td: TensorDictBase, key: str) -> float:
     return float(td.get(key).reshape(-1)[0])
@@ -35,14 +41,16 @@ def episode_metrics(final: TensorDictBase, return_to_base: bool = False) -> dict
         ``revisits``, ``steps_ratio`` (steps / (n_free - 1); 1.0 is the lower bound for covering
         every cell), ``t90``/``t99`` (steps to 90%/99% coverage, ``None`` if never reached),
         ``energy_used`` (fraction of the budget), ``returned`` (at the base at the end) and
-        ``success`` (coverage >= 0.99 and, with ``return_to_base``, returned), plus ``n_free``.
+        ``success`` (coverage >= 0.99 and, with ``return_to_base``, returned), plus ``n_free``;
+        with a mission (the step has ``"stranded"``) also ``stranded``, ``charges`` and
+        ``coverage_per_charge``. ``steps`` counts every step: trips home and charging included.
     """
     n_free = _item(final, "n_free")
     coverage = _item(final, "n_visited") / max(n_free, 1.0)
     steps = _item(final, "step_count")
     returned = bool(_item(final, "at_base"))
     t90, t99 = _item(final, "t90"), _item(final, "t99")
-    return {
+    out = {
         "coverage": coverage,
         "steps": steps,
         "path_length": _item(final, "path_length"),
@@ -56,6 +64,13 @@ def episode_metrics(final: TensorDictBase, return_to_base: bool = False) -> dict
         "success": float(coverage >= 0.99 and (returned or not return_to_base)),
         "n_free": n_free,
     }
+    if "stranded" in final.keys():  # a mission episode (permqn.missions)
+        from permqn.missions import coverage_per_charge
+
+        charges = _item(final, "charges")
+        out.update(stranded=float(bool(_item(final, "stranded"))), charges=charges,
+                   coverage_per_charge=coverage_per_charge(coverage, charges))
+    return out
 
 
 def aggregate(episodes: Iterable[Mapping[str, Optional[float]]]) -> dict:
@@ -67,7 +82,7 @@ def aggregate(episodes: Iterable[Mapping[str, Optional[float]]]) -> dict:
     """
     episodes = list(episodes)
     out: dict = {}
-    keys = [k for k in METRICS if any(k in e for e in episodes)]
+    keys = [k for k in METRICS + MISSION_METRICS if any(k in e for e in episodes)]
     for key in keys:
         vals = [float(e[key]) for e in episodes if e.get(key) is not None]
         out[key] = sum(vals) / len(vals) if vals else None

@@ -1,0 +1,268 @@
+"""Energy missions (SPEC section 1): docking, recharging, stranding, and the known path home.
+
+The rules are small, pure, batched tensor functions over the robots of a batch (leading
+dimension ``B``, no Python loop over robots or cells), so they run unchanged on CPU and CUDA and
+can be called by any world core. :class:`permqn.envs.CoverageEnv` calls them from a few marked
+hooks; :class:`MissionRules` only holds the options. Every rule below that the issue and SPEC
+leave open is ours and is written down in ``docs/missions.md``.
+
+The rules, per step:
+
+* **dock** (action ``DOCK = 4``, only with ``dock=True``): the robot does not move and nothing is
+  sensed anew. At the base it ends a ``return_to_base`` (or plain) episode there (*returned*);
+  with ``recharge`` it starts charging while charges are left, and ends the episode once they are
+  used up. Docking at the base costs no energy. Anywhere else it is a wasted action: it costs a
+  step and one energy unit, like a bump, and changes nothing.
+* **charging** (``recharge = N > 0``): a charge lasts ``charge_steps`` steps, the docking step
+  included; each refills ``budget / charge_steps`` (the last one tops it up to the budget) and
+  costs a step but no energy; the robot stays at the base and ignores its actions. ``charges``
+  counts the charges started (at most ``N``).
+* **stranded**: with ``return_to_base`` or ``recharge``, a battery at 0 away from the base. The
+  episode terminates at that step (it is counted once: nothing comes after a terminal step).
+* **termination**: ``return_to_base`` as before (covered and home, or battery empty) plus a dock at
+  the base. ``recharge``: covered and home, a dock at the base with no charge left, stranded, or an
+  empty battery at the base with no charge left; an empty battery *at* the base with charges left
+  does not end the episode (the robot can dock).
+* **home distance**: the length of the shortest path from the robot to the base over cells the
+  robot knows to be free (its own knowledge, never the true map), kept as a distance field from
+  the base, :func:`relax_home_distance`, updated only for robots whose known-free set changed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+#: The dock action's index (after the paper's four moves).
+DOCK = 4
+
+#: Distance of a cell with no known path to the base (any value above H * W works).
+NO_PATH = 1 << 30
+
+
+@dataclass(frozen=True)
+class MissionRules:
+    """Mission options of a world (all off = the paper's plain coverage task).
+
+    Args:
+        dock: add the dock action (``DOCK = 4``).
+        return_to_base: success needs the robot back at the base.
+        recharge: maximum number of charges (0 = off); implies ``dock`` and ``return_to_base``.
+        charge_steps: steps one charge lasts (>= 1), the docking step included.
+    """
+
+    dock: bool = False
+    return_to_base: bool = False
+    recharge: int = 0
+    charge_steps: int = 1
+
+    def __post_init__(self) -> None:
+        if self.recharge < 0:
+            raise ValueError(f"recharge must be >= 0 (the maximum number of charges), got {self.recharge}")
+        if self.charge_steps < 1:
+            raise ValueError(f"charge_steps must be >= 1, got {self.charge_steps}")
+        if self.recharge > 0:  # charging needs the dock, and a charging robot must come home
+            object.__setattr__(self, "dock", True)
+            object.__setattr__(self, "return_to_base", True)
+
+    @property
+    def n_actions(self) -> int:
+        return 5 if self.dock else 4
+
+    @property
+    def active(self) -> bool:
+        """Whether the mission keys (``stranded``, ``charges``, ...) are part of each step."""
+        return self.dock or self.return_to_base or self.recharge > 0
+
+
+def dock_phase(
+    action: torch.Tensor,
+    at_base: torch.Tensor,
+    charge_left: torch.Tensor,
+    charges: torch.Tensor,
+    covered: torch.Tensor,
+    rules: MissionRules,
+) -> dict:
+    """What the dock and charging rules make of this step's actions, before the robots move.
+
+    Args:
+        action: long ``[B]``, this step's actions.
+        at_base: bool ``[B]``, robots at their base (before the step).
+        charge_left: long ``[B]``, charging steps still to go (0 = not charging).
+        charges: long ``[B]``, charges started so far.
+        covered: bool ``[B]``, every coverable cell visited.
+        rules: the mission options.
+
+    Returns:
+        ``hold`` (the robot does not move: a dock or a charging step), ``end_dock`` (a dock that
+        ends the episode), ``charging`` (this step charges), ``free_step`` (this step costs no
+        energy), ``charge_left`` and ``charges`` after the step.
+    """
+    no = torch.zeros_like(at_base)
+    if not rules.dock:
+        return dict(hold=no, end_dock=no, charging=no, free_step=no, charge_left=charge_left, charges=charges)
+    busy = charge_left > 0  # charging from an earlier dock: the action is ignored
+    dock = (action == DOCK) & ~busy
+    docked = dock & at_base
+    if rules.recharge > 0:
+        start = docked & (charges < rules.recharge) & ~covered
+    else:
+        start = no
+    end_dock = docked & ~start
+    charging = busy | start
+    left = torch.where(start, torch.full_like(charge_left, rules.charge_steps), charge_left)
+    left = torch.where(charging, left - 1, left)
+    return dict(
+        hold=dock | busy, end_dock=end_dock, charging=charging, free_step=charging | end_dock,
+        charge_left=left, charges=charges + start.long(),
+    )
+
+
+def charge_energy(energy: torch.Tensor, budget: torch.Tensor, charging: torch.Tensor,
+                  charge_left: torch.Tensor, charge_steps: int) -> torch.Tensor:
+    """Battery after a charging step: ``+ budget / charge_steps``, full when the charge ends.
+
+    Args:
+        energy: float ``[B]``, energy before the step.
+        budget: float ``[B]``, the battery's capacity.
+        charging: bool ``[B]``, robots charging this step.
+        charge_left: long ``[B]``, charging steps left *after* this one (0 = the charge ends now).
+        charge_steps: steps a full charge lasts.
+    """
+    refilled = torch.minimum(energy + budget / charge_steps, budget)
+    refilled = torch.where(charge_left <= 0, budget, refilled)
+    return torch.where(charging, refilled, energy)
+
+
+def mission_end(
+    covered: torch.Tensor,
+    at_base: torch.Tensor,
+    empty: torch.Tensor,
+    end_dock: torch.Tensor,
+    charges: torch.Tensor,
+    charge_left: torch.Tensor,
+    rules: MissionRules,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(terminated, success, stranded)``, bool ``[B]`` each, after the step.
+
+    Args:
+        covered: every coverable cell visited.
+        at_base: robot at its base.
+        empty: battery at 0.
+        end_dock: a dock that ends the episode (:func:`dock_phase`).
+        charges: charges started so far.
+        charge_left: charging steps left (a charging robot is never out of energy for good).
+        rules: the mission options.
+    """
+    home_needed = rules.return_to_base or rules.recharge > 0
+    success = covered & (at_base if home_needed else torch.ones_like(covered))
+    stranded = empty & ~at_base if home_needed else torch.zeros_like(covered)
+    if rules.recharge > 0:
+        out_of_charges = charges >= rules.recharge
+        dead = stranded | (empty & at_base & out_of_charges & (charge_left <= 0))
+    else:
+        dead = empty
+    terminated = success | dead | end_dock
+    return terminated, success, stranded
+
+
+def mission_max_steps(max_steps: torch.Tensor, rules: MissionRules) -> torch.Tensor:
+    """Truncation horizon with recharging: the plain horizon per battery, plus the charging steps."""
+    if rules.recharge <= 0:
+        return max_steps
+    return max_steps * (rules.recharge + 1) + rules.recharge * rules.charge_steps
+
+
+def coverage_per_charge(coverage: float, charges: float) -> float:
+    """Coverage per battery used: ``coverage / (charges + 1)`` (the first battery counts)."""
+    return coverage / (charges + 1.0)
+
+
+# ----------------------------------------------------------------------------------------------
+# The known path home
+# ----------------------------------------------------------------------------------------------
+
+
+def relax_home_distance(dist: torch.Tensor, free: torch.Tensor, max_iters: int | None = None) -> torch.Tensor:
+    """Shortest-path distances to the base over known-free cells, by min-plus relaxation.
+
+    Each iteration sets every known-free cell to ``min(itself, 1 + min of its 4 neighbours)`` and
+    every other cell to :data:`NO_PATH`; it stops when nothing changes. Started from a valid field
+    it only has to propagate the improvements new free cells bring (usually one or two
+    iterations); started from ``NO_PATH`` everywhere but the base (0) it is a breadth-first search
+    from the base. Distances only ever decrease here: a free cell that became an obstacle (a
+    dynamic obstacle sensed) needs a field from scratch, :func:`home_distance_field`.
+
+    Args:
+        dist: long ``[n, H, W]``, a field whose values are upper bounds of the true distances.
+        free: bool ``[n, H, W]``, cells known to be free (the base included).
+        max_iters: at most this many iterations (``None`` = until it converges).
+    """
+    dist = torch.where(free, dist, NO_PATH)
+    it = 0
+    while max_iters is None or it < max_iters:
+        nb = torch.full_like(dist, NO_PATH)
+        nb[:, 1:] = torch.minimum(nb[:, 1:], dist[:, :-1])
+        nb[:, :-1] = torch.minimum(nb[:, :-1], dist[:, 1:])
+        nb[:, :, 1:] = torch.minimum(nb[:, :, 1:], dist[:, :, :-1])
+        nb[:, :, :-1] = torch.minimum(nb[:, :, :-1], dist[:, :, 1:])
+        new = torch.where(free, torch.minimum(dist, (nb + 1).clamp(max=NO_PATH)), NO_PATH)
+        it += 1
+        if torch.equal(new, dist):
+            break
+        dist = new
+    return dist
+
+
+def home_distance_field(free: torch.Tensor, base: torch.Tensor) -> torch.Tensor:
+    """Distances to the base over known-free cells, from scratch (long ``[n, H, W]``).
+
+    Args:
+        free: bool ``[n, H, W]``, cells known to be free.
+        base: long ``[n, 2]``, base cells.
+    """
+    n = free.shape[0]
+    dist = torch.full(free.shape, NO_PATH, dtype=torch.long, device=free.device)
+    ar = torch.arange(n, device=free.device)
+    dist[ar, base[:, 0], base[:, 1]] = 0
+    free = free.clone()
+    free[ar, base[:, 0], base[:, 1]] = True  # the base is where the robot starts: known free
+    return relax_home_distance(dist, free)
+
+
+def update_home_distance(
+    dist: torch.Tensor, free_before: torch.Tensor, free_now: torch.Tensor, base: torch.Tensor
+) -> torch.Tensor:
+    """The distance field after the known-free set went from ``free_before`` to ``free_now``.
+
+    Robots whose known-free set did not change keep their field untouched; those that only gained
+    free cells are relaxed from their current field (cheap); those that lost one (a dynamic
+    obstacle seen on a cell once known free) are recomputed from scratch.
+
+    Args:
+        dist: long ``[B, H, W]``, the current field.
+        free_before: bool ``[B, H, W]``, known-free cells when ``dist`` was computed.
+        free_now: bool ``[B, H, W]``, known-free cells now.
+        base: long ``[B, 2]``, base cells.
+    """
+    changed = free_before != free_now
+    if not bool(changed.any()):
+        return dist
+    lost = (free_before & ~free_now).flatten(1).any(1)
+    gained = changed.flatten(1).any(1) & ~lost
+    dist = dist.clone()
+    g = gained.nonzero().reshape(-1)
+    if g.numel():
+        dist[g] = relax_home_distance(dist[g], free_now[g])
+    lo = lost.nonzero().reshape(-1)
+    if lo.numel():
+        dist[lo] = home_distance_field(free_now[lo], base[lo])
+    return dist
+
+
+def distance_at(dist: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
+    """Long ``[B]``: the field at each robot's cell, ``-1`` where no known path leads home."""
+    ar = torch.arange(dist.shape[0], device=dist.device)
+    d = dist[ar, pos[:, 0], pos[:, 1]]
+    return torch.where(d >= NO_PATH, torch.full_like(d, -1), d)
