@@ -27,6 +27,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--budget-factor", type=float, default=3.0, help="energy budget = F x n_free (default 3)")
     p.add_argument("--return-to-base", action="store_true", help="success needs the robot back at the base")
     p.add_argument("--safe-return", action="store_true", help="wrap the policy in the safe-return rule")
+    p.add_argument("--recharge", type=int, default=0, metavar="CHARGES",
+                   help="recharge mission: at most CHARGES charges at the base (implies --return-to-base)")
+    p.add_argument("--charge-steps", type=int, default=1, help="steps one charge lasts (default 1)")
+    p.add_argument("--dynamic-obstacles", type=int, default=0, metavar="K", help="K randomly walking obstacles")
     p.add_argument("--episodes", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", type=Path, help="write the results here")
@@ -37,6 +41,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def print_table(result: dict) -> None:
     cols = ("coverage", "steps", "steps_ratio", "t99", "bumps", "revisits", "returned", "success")
+    cols += tuple(c for c in ("stranded", "charges", "shield_steps") if c in result["aggregate"])
     print(f"{'map':<28}" + "".join(f"{c:>12}" for c in cols))
     for row in result["per_map"] + [dict(result["aggregate"], map="(mean over maps)")]:
         cells = [row.get(c) for c in cols]
@@ -64,6 +69,12 @@ def main(argv=None) -> None:
         raise InputError("--episodes", f"must be at least 1, got {args.episodes}")
     if args.budget_factor <= 0:
         raise InputError("--budget-factor", f"must be positive, got {args.budget_factor}")
+    if args.recharge < 0:
+        raise InputError("--recharge", f"must be >= 0, got {args.recharge}")
+    if args.charge_steps < 1:
+        raise InputError("--charge-steps", f"must be >= 1, got {args.charge_steps}")
+    if args.dynamic_obstacles < 0:
+        raise InputError("--dynamic-obstacles", f"must be >= 0, got {args.dynamic_obstacles}")
     map_paths = list_maps(args.maps)
     random_maps = None
     if args.random:
@@ -87,6 +98,10 @@ def main(argv=None) -> None:
         make = lambda env: baselines.make_baseline(args.policy, env, seed=args.seed)  # noqa: E731
     else:
         env_kwargs, make = checkpoint_policy(args.policy)
+    # Missions (docs/missions.md): every mission has the dock action.
+    mission = args.return_to_base or args.recharge > 0
+    env_kwargs = dict(env_kwargs, dock=mission, recharge=args.recharge, charge_steps=args.charge_steps,
+                      dynamic_obstacles=args.dynamic_obstacles)
     make_policy = (lambda env: baselines.SafeReturn(make(env), env)) if args.safe_return else make
 
     result, figures = evaluate_maps(
@@ -96,7 +111,9 @@ def main(argv=None) -> None:
         progress=lambda name: print(f"evaluated {name}", file=sys.stderr),
     )
     result = {"policy": args.policy, "seed": args.seed, "episodes": args.episodes,
-              "budget_factor": args.budget_factor, "return_to_base": args.return_to_base, **result}
+              "budget_factor": args.budget_factor, "return_to_base": args.return_to_base or args.recharge > 0,
+              "recharge": args.recharge, "charge_steps": args.charge_steps, "safe_return": args.safe_return,
+              "dynamic_obstacles": args.dynamic_obstacles, **result}
     print_table(result)
     # Outputs are written only once everything has been computed: no half-written results.
     if args.json:

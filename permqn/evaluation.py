@@ -18,7 +18,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from permqn import maps as maps_lib
 from permqn.config import RewardConfig
 from permqn.envs import CoverageEnv
-from permqn.metrics import METRICS, aggregate, episode_metrics
+from permqn.metrics import METRICS, MISSION_METRICS, aggregate, episode_metrics
 
 Policy = Callable[[TensorDictBase], TensorDictBase]
 
@@ -40,14 +40,21 @@ def run_episodes(env: CoverageEnv, policy: Policy, record_paths: bool = False) -
     finals: list = [None] * B
     paths = [td["position"].clone()] if record_paths else None
     limit = int(env._max_steps.max()) + 1
+    shield_steps = torch.zeros(B, dtype=torch.long)  # steps a permqn.safety.SafeReturn chose the action
+    shielded = False
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
         for _ in range(limit):
             td = env.step(policy(td))
             nxt = td["next"]
             done = nxt["done"].reshape(B)
+            if "shield" in td.keys():
+                shielded = True
+                shield_steps += (td["shield"].reshape(B).cpu() & ~done_before.cpu()).long()
             first = (done & ~done_before).nonzero().reshape(-1).tolist()
             for b in first:
                 finals[b] = episode_metrics(nxt[b], env.return_to_base)
+                if shielded:
+                    finals[b].update(shield_steps=float(shield_steps[b]), shielded=float(shield_steps[b] > 0))
             done_before |= done
             if record_paths:
                 paths.append(nxt["position"].clone())
@@ -115,8 +122,9 @@ def evaluate_maps(
         eps, paths = run_episodes(env, policy, record_paths=plot_dir is not None)
         agg = aggregate(eps)
         row = {"map": name, "n_free": eps[0]["n_free"], "episodes": episodes}
-        row.update({k: agg[k] for k in METRICS})
-        row.update({f"{k}_std": agg[f"{k}_std"] for k in METRICS})
+        metric_keys = METRICS + tuple(k for k in MISSION_METRICS if k in agg)
+        row.update({k: agg[k] for k in metric_keys})
+        row.update({f"{k}_std": agg[f"{k}_std"] for k in metric_keys})
         row["wall_s"] = time.perf_counter() - t0
         per_map.append(row)
         if plot_dir is not None:
@@ -128,6 +136,6 @@ def evaluate_maps(
     overall = aggregate(per_map)
     result = {
         "per_map": per_map,
-        "aggregate": {k: overall[k] for k in METRICS},
+        "aggregate": {k: overall[k] for k in METRICS + MISSION_METRICS if k in overall},
     }
     return result, figures

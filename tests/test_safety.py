@@ -1,0 +1,99 @@
+"""Tests for permqn.safety: the safe-return shield over any policy, with and without recharge."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from permqn.baselines import RandomPolicy, make_baseline
+from permqn.evaluation import run_episodes
+from permqn.maps import RandomMaps
+from permqn.missions import DOCK
+from permqn.envs import CoverageEnv
+from permqn.safety import SafeReturn, must_return
+
+
+def test_must_return_by_hand():
+    e = torch.tensor([10.0, 9.0, 3.0, 1.0])
+    d = torch.tensor([6, 6, -1, 0])
+    # margin 2: 10 >= 6 + 4 is safe, 9 < 10 is not; no known path: left alone; home with 1 < 4.
+    assert must_return(e, d, 2.0).tolist() == [False, True, False, True]
+    assert must_return(e, d, 0.0).tolist() == [False, False, False, True]
+
+
+class FiveActionRandom(RandomPolicy):
+    """Uniform over all five actions (the dock included): the worst wrapped policy."""
+
+    def forward(self, td):
+        n = td.get("position").reshape(-1, 2).shape[0]
+        td.set("action", torch.randint(0, 5, (n,), generator=self.generator).reshape(td.batch_size))
+        return td
+
+
+@pytest.mark.parametrize("recharge", [0, 2])
+@pytest.mark.parametrize("five", [False, True])
+def test_the_shield_never_strands_a_random_policy_on_random_maps(recharge, five):
+    # Random maps of varied size and density, random bases, a budget too small to cover them.
+    for seed in range(3):
+        env = CoverageEnv(RandomMaps((8, 14), (8, 14), (0.0, 0.35)), batch_size=[8], budget_factor=0.6,
+                          return_to_base=True, dock=True, recharge=recharge, seed=seed, include_known_map=True,
+                          obs_crop=3, obs_scales=(1,), obs_global=False)
+        inner = (FiveActionRandom if five else RandomPolicy)(env, seed=seed)
+        metrics, _ = run_episodes(env, SafeReturn(inner, env))
+        assert all(m["stranded"] == 0.0 for m in metrics)
+        assert all(m["returned"] == 1.0 for m in metrics)
+        if not five:  # (a random docker may end its episode at the base by itself)
+            assert all(m["shielded"] == 1.0 for m in metrics)  # the random walk alone would strand
+            if recharge:
+                assert all(m["charges"] == recharge for m in metrics)
+
+
+def test_without_the_shield_a_random_policy_is_stranded():
+    # The same setting without the shield: the test above is not vacuous.
+    env = CoverageEnv(RandomMaps(12, 12, 0.2), batch_size=[8], budget_factor=0.6, return_to_base=True,
+                      dock=True, seed=0, include_known_map=True, obs_crop=3, obs_scales=(1,), obs_global=False)
+    metrics, _ = run_episodes(env, RandomPolicy(env, seed=0))
+    assert sum(m["stranded"] for m in metrics) >= 4
+
+
+def test_the_shield_docks_at_home_and_resumes_after_a_charge():
+    # A 1 x 12 corridor, budget 8, two charges: frontier walks right, the shield turns it home at
+    # E < d + 4, docks, and after the charge frontier goes on from where it was.
+    env = CoverageEnv(np.zeros((1, 12), bool), start=(0, 0), energy_budget=8, recharge=2,
+                      include_known_map=True)
+    policy = SafeReturn(make_baseline("frontier", env), env)
+    td = env.reset()
+    trace = []
+    while True:
+        td = policy(td)
+        trace.append((int(td["position"][1]), int(td["action"]), bool(td["shield"])))
+        td = env.step(td)["next"]
+        if td["done"].all():
+            break
+    actions = [a for _, a, _ in trace]
+    # Battery 1: three moves right (E = 5, d = 3: 5 < 3 + 2 + 2 -> home), three back, dock (E = 2).
+    assert actions[:7] == [3, 3, 3, 2, 2, 2, DOCK]
+    assert [s for _, _, s in trace[:7]] == [False] * 3 + [True] * 4
+    # After the charge (the docking step) frontier resumes at the base with a full battery.
+    assert trace[7] == (0, 3, False)
+    assert td["stranded"].item() is False and td["at_base"].item() and int(td["charges"]) == 2
+    assert policy.takeovers[0] == 3 and policy.steps[0] == sum(s for _, _, s in trace)
+
+
+@pytest.mark.parametrize("name", ["frontier", "boustrophedon"])
+def test_shielded_baselines_cover_a_map_over_charges(name):
+    env = CoverageEnv(RandomMaps(10, 10, 0.15), batch_size=[3], budget_factor=0.5, recharge=20,
+                      seed=1, include_known_map=True, obs_crop=3, obs_scales=(1,), obs_global=False)
+    metrics, _ = run_episodes(env, SafeReturn(make_baseline(name, env), env))
+    for m in metrics:
+        assert (m["coverage"], m["success"], m["stranded"]) == (1.0, 1.0, 0.0)
+        assert 1 <= m["charges"] <= 20
+
+
+def test_the_shield_leaves_a_safe_policy_alone():
+    env = CoverageEnv(np.zeros((4, 4), bool), batch_size=[2], start=(0, 0), energy_budget=100,
+                      return_to_base=True, dock=True, include_known_map=True)
+    inner = make_baseline("frontier", env)
+    metrics, _ = run_episodes(env, SafeReturn(inner, env))
+    assert all((m["shielded"], m["shield_steps"], m["success"]) == (0.0, 0.0, 1.0) for m in metrics)
