@@ -25,7 +25,8 @@ The rules, per step:
   does not end the episode (the robot can dock).
 * **home distance**: the length of the shortest path from the robot to the base over cells the
   robot knows to be free (its own knowledge, never the true map), kept as a distance field from
-  the base, :func:`relax_home_distance`, updated only for robots whose known-free set changed.
+  the base and updated by a local wavefront from the newly known free cells
+  (:func:`relax_home_distance`): its cost is O(cells whose distance changes), not O(map).
 """
 
 from __future__ import annotations
@@ -184,51 +185,74 @@ def coverage_per_charge(coverage: float, charges: float) -> float:
 # ----------------------------------------------------------------------------------------------
 
 
-def relax_home_distance(dist: torch.Tensor, free: torch.Tensor, max_iters: int | None = None) -> torch.Tensor:
-    """Shortest-path distances to the base over known-free cells, by min-plus relaxation.
+def _neighbours(cells: torch.Tensor, height: int, width: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """4-neighbours (up, down, left, right) ``[k, 4]`` of flat cells of an ``[n, H, W]`` grid, and
+    which of them lie on the same map (flat index = ``(b * H + r) * W + c``)."""
+    r, c = (cells // width) % height, cells % width
+    nb = torch.stack([cells - width, cells + width, cells - 1, cells + 1], -1)
+    valid = torch.stack([r > 0, r < height - 1, c > 0, c < width - 1], -1)
+    return nb, valid
 
-    Each iteration sets every known-free cell to ``min(itself, 1 + min of its 4 neighbours)`` and
-    every other cell to :data:`NO_PATH`; it stops when nothing changes. Started from a valid field
-    it only has to propagate the improvements new free cells bring (usually one or two
-    iterations); started from ``NO_PATH`` everywhere but the base (0) it is a breadth-first search
-    from the base. Distances only ever decrease here: a free cell that became an obstacle (a
-    dynamic obstacle sensed) needs a field from scratch, :func:`home_distance_field`.
+
+def relax_home_distance(dist: torch.Tensor, free: torch.Tensor, seeds: torch.Tensor) -> torch.Tensor:
+    """Update a distance field after the cells ``seeds`` became known free (a local wavefront).
+
+    Each seed first takes ``1 + min`` of its neighbours' distances; then every cell whose distance
+    dropped offers ``its distance + 1`` to its known-free neighbours, and those that improve form
+    the next wavefront, until none improves. The work is proportional to the cells whose distance
+    changes (usually the seed alone), never to the map size: that is what makes the field cheap
+    to keep up to date every step. Distances only decrease here, so a known-free cell that became
+    an obstacle needs a field from scratch (:func:`home_distance_field`).
 
     Args:
-        dist: long ``[n, H, W]``, a field whose values are upper bounds of the true distances.
-        free: bool ``[n, H, W]``, cells known to be free (the base included).
-        max_iters: at most this many iterations (``None`` = until it converges).
+        dist: long ``[n, H, W]``: exact distances over the known-free cells before ``seeds``
+            (:data:`NO_PATH` where no known path leads home).
+        free: bool ``[n, H, W]``: the known-free cells, ``seeds`` included.
+        seeds: long ``[k]``: distinct flat indices ``(b * H + r) * W + c`` of the new free cells.
+
+    Returns:
+        The updated field (a new tensor).
     """
-    dist = torch.where(free, dist, NO_PATH)
-    it = 0
-    while max_iters is None or it < max_iters:
-        nb = torch.full_like(dist, NO_PATH)
-        nb[:, 1:] = torch.minimum(nb[:, 1:], dist[:, :-1])
-        nb[:, :-1] = torch.minimum(nb[:, :-1], dist[:, 1:])
-        nb[:, :, 1:] = torch.minimum(nb[:, :, 1:], dist[:, :, :-1])
-        nb[:, :, :-1] = torch.minimum(nb[:, :, :-1], dist[:, :, 1:])
-        new = torch.where(free, torch.minimum(dist, (nb + 1).clamp(max=NO_PATH)), NO_PATH)
-        it += 1
-        if torch.equal(new, dist):
+    n, height, width = dist.shape
+    d = dist.reshape(-1).clone()
+    f = free.reshape(-1)
+    last = d.numel() - 1
+    if seeds.numel():
+        nb, valid = _neighbours(seeds, height, width)
+        pulled = torch.where(valid, d[nb.clamp(0, last)], NO_PATH).amin(-1) + 1
+        d[seeds] = torch.minimum(d[seeds], pulled).clamp(max=NO_PATH)
+        front = seeds[d[seeds] < NO_PATH]
+    else:
+        front = seeds
+    while front.numel():
+        nb, valid = _neighbours(front, height, width)
+        nb = nb.clamp(0, last)
+        offer = (d[front] + 1)[:, None].expand_as(nb)
+        better = valid & f[nb] & (offer < d[nb])
+        cells, vals = nb[better], offer[better]
+        if not cells.numel():
             break
-        dist = new
-    return dist
+        d.scatter_reduce_(0, cells, vals, reduce="amin")
+        front = torch.unique(cells)
+    return d.view(n, height, width)
 
 
 def home_distance_field(free: torch.Tensor, base: torch.Tensor) -> torch.Tensor:
-    """Distances to the base over known-free cells, from scratch (long ``[n, H, W]``).
+    """Distances to the base over known-free cells, from scratch (long ``[n, H, W]``): the same
+    wavefront as :func:`relax_home_distance`, grown from the bases (a breadth-first search).
 
     Args:
         free: bool ``[n, H, W]``, cells known to be free.
-        base: long ``[n, 2]``, base cells.
+        base: long ``[n, 2]``, base cells (known free: the robot starts there).
     """
-    n = free.shape[0]
+    n, height, width = free.shape
     dist = torch.full(free.shape, NO_PATH, dtype=torch.long, device=free.device)
     ar = torch.arange(n, device=free.device)
-    dist[ar, base[:, 0], base[:, 1]] = 0
     free = free.clone()
-    free[ar, base[:, 0], base[:, 1]] = True  # the base is where the robot starts: known free
-    return relax_home_distance(dist, free)
+    free[ar, base[:, 0], base[:, 1]] = True
+    dist[ar, base[:, 0], base[:, 1]] = 0
+    seeds = (ar * height + base[:, 0]) * width + base[:, 1]
+    return relax_home_distance(dist, free, seeds)
 
 
 def update_home_distance(
@@ -236,9 +260,9 @@ def update_home_distance(
 ) -> torch.Tensor:
     """The distance field after the known-free set went from ``free_before`` to ``free_now``.
 
-    Robots whose known-free set did not change keep their field untouched; those that only gained
-    free cells are relaxed from their current field (cheap); those that lost one (a dynamic
-    obstacle seen on a cell once known free) are recomputed from scratch.
+    Robots that only gained free cells are updated by the local wavefront from those cells
+    (cheap); robots that lost one (a dynamic obstacle seen on a cell once known free) are
+    recomputed from scratch; the others keep their field.
 
     Args:
         dist: long ``[B, H, W]``, the current field.
@@ -246,17 +270,15 @@ def update_home_distance(
         free_now: bool ``[B, H, W]``, known-free cells now.
         base: long ``[B, 2]``, base cells.
     """
-    changed = free_before != free_now
-    if not bool(changed.any()):
-        return dist
-    lost = (free_before & ~free_now).flatten(1).any(1)
-    gained = changed.flatten(1).any(1) & ~lost
-    dist = dist.clone()
-    g = gained.nonzero().reshape(-1)
-    if g.numel():
-        dist[g] = relax_home_distance(dist[g], free_now[g])
-    lo = lost.nonzero().reshape(-1)
-    if lo.numel():
+    lost_cells = free_before & ~free_now
+    lost = lost_cells.flatten(1).any(1)
+    gained = free_now & ~free_before & ~lost[:, None, None]
+    seeds = gained.reshape(-1).nonzero().reshape(-1)
+    if seeds.numel():
+        dist = relax_home_distance(dist, free_now, seeds)
+    if bool(lost.any()):
+        dist = dist.clone()
+        lo = lost.nonzero().reshape(-1)
         dist[lo] = home_distance_field(free_now[lo], base[lo])
     return dist
 

@@ -256,7 +256,15 @@ def test_home_distance_is_known_paths_only():
     assert (field[0, 1:] == NO_PATH).all() and (field[0, 0, 3:] == NO_PATH).all()
     # A new free cell next to the known ones: relaxation from the old field reaches it.
     free[0, 0, 3] = True
-    assert relax_home_distance(field, free)[0, 0, 3] == 3
+    assert relax_home_distance(field, free, torch.tensor([3]))[0, 0, 3] == 3
+    # A shortcut: cells known along the long way round, then the short one appears.
+    free = torch.zeros(1, 3, 3, dtype=torch.bool)
+    free[0, 0, :] = free[0, :, 2] = free[0, 2, :] = True  # a U from (0, 0) round to (2, 0)
+    field = home_distance_field(free, torch.tensor([[0, 0]]))
+    assert field[0, 2, 0] == 6
+    free[0, 1, 0] = True  # (1, 0) joins (0, 0) and (2, 0)
+    field = relax_home_distance(field, free, torch.tensor([3]))
+    assert field[0, 1, 0] == 1 and field[0, 2, 0] == 2 and field[0, 2, 1] == 3 and field[0, 2, 2] == 4
 
 
 @pytest.mark.parametrize("dynamic", [0, 3])
