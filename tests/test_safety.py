@@ -97,3 +97,46 @@ def test_the_shield_leaves_a_safe_policy_alone():
     inner = make_baseline("frontier", env)
     metrics, _ = run_episodes(env, SafeReturn(inner, env))
     assert all((m["shielded"], m["shield_steps"], m["success"]) == (0.0, 0.0, 1.0) for m in metrics)
+
+
+# ----------------------------------------------------------------------------------------------
+# eval.py and the config
+# ----------------------------------------------------------------------------------------------
+
+
+def test_eval_cli_recharge_with_the_shield_writes_the_mission_metrics(tmp_path):
+    import json
+
+    import eval as eval_cli
+
+    out = tmp_path / "out.json"
+    eval_cli.main(["--policy", "boustrophedon", "--safe-return", "--recharge", "5", "--charge-steps", "2",
+                   "--budget-factor", "0.5", "--dynamic-obstacles", "0", "--random", "10", "10", "0.1", "2",
+                   "--episodes", "2", "--seed", "0", "--json", str(out)])
+    data = json.loads(out.read_text())
+    assert data["recharge"] == 5 and data["return_to_base"] and data["safe_return"]
+    for row in data["per_map"]:
+        assert row["stranded"] == 0.0 and row["returned"] == 1.0 and row["charges"] >= 1
+        assert {"coverage_per_charge", "shielded", "shield_steps"} <= set(row)
+    assert data["aggregate"]["stranded"] == 0.0
+
+
+@pytest.mark.parametrize("flag, value", [("--recharge", "-1"), ("--charge-steps", "0"), ("--dynamic-obstacles", "-2")])
+def test_eval_cli_rejects_bad_mission_flags(flag, value, tmp_path):
+    import eval as eval_cli
+    from permqn.errors import InputError
+
+    with pytest.raises(InputError, match=flag):
+        eval_cli.main(["--policy", "frontier", "--random", "8", "8", "0.1", "1", flag, value,
+                       "--json", str(tmp_path / "x.json")])
+    assert not (tmp_path / "x.json").exists()
+
+
+def test_env_config_checks_the_mission_keys():
+    from permqn.config import EnvConfig, from_dict
+    from permqn.errors import InputError
+
+    cfg = from_dict(EnvConfig, {"recharge": 3, "charge_steps": 4, "dock": True, "obs_home": True})
+    assert (cfg.recharge, cfg.charge_steps, cfg.dock, cfg.obs_home) == (3, 4, True, True)
+    with pytest.raises(InputError, match="charge_steps"):
+        from_dict(EnvConfig, {"charge_steps": 0})
