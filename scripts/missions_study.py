@@ -94,7 +94,7 @@ def classical(args, maps) -> None:
             "shielded", "shield_steps")
     for label, kw in settings:
         for name in ("frontier", "boustrophedon"):
-            for shield in (False, True):
+            for shield in (False, True) if args.unshielded else (True,):
                 res = run(name, shield, maps, episodes=args.episodes, seed=args.seed, **kw)
                 rows.append((label, f"{name}{' + safe return' if shield else ''}", res))
     text = header(args, "Classical missions")
@@ -252,6 +252,7 @@ def main(argv=None) -> None:
     p.add_argument("--episodes", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--charges", type=int, default=20, help="maximum charges of the recharge missions")
+    p.add_argument("--unshielded", action="store_true", help="classical: also the policies without the shield")
     p.add_argument("--ks", nargs="*", type=int, default=[0, 5, 20], help="dynamic: obstacle counts")
     p.add_argument("--policies", nargs="*", default=["frontier", "boustrophedon", "cnn"])
     p.add_argument("--budget-factor", type=float, default=1.5, help="dynamic: budget x n_free")
