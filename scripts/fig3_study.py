@@ -55,7 +55,7 @@ def main(argv=None) -> None:
     cmd = " ".join(["python", "scripts/fig3_study.py", *(argv if argv is not None else sys.argv[1:])])
     md = ["# Fig. 3 study (tabular): energy-aware weights vs constant weights", "",
           f"Regenerate: `{cmd}`. `configs/tabular-plus.yaml` + `{' '.join(SHORT['tabular-plus'])} "
-          "env.return_to_base=true tabular.battery_bins=4` (the overrides of the budget come after), the "
+          "env.return_to_base=true tabular.battery_bins=4`, then `env.budget_factor` set to the row's budget, the "
           f"random 16x16 map of `bench/ablation_tabular.py`, {args.seeds} seeds, mean ± std over seeds of "
           f"the greedy evaluation. Wall {(time.perf_counter() - t0) / 60:.1f} min on a shared 2-core CPU.", "",
           "| budget x n_free | weights | " + " | ".join(cols) + " |", "|" + "---|" * (len(cols) + 2)]
