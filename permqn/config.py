@@ -61,6 +61,10 @@ class EnvConfig:
         memory_limit_gb: stop before allocating when the estimated memory of the map and batch
             exceeds this many GiB (:func:`permqn.maps.check_memory`); ``None`` = half the
             machine's memory (ours).
+        dock: add action 4, dock (missions, docs/missions.md; off = the paper's four actions).
+        recharge: maximum number of charges at the base (0 = off; implies dock and return_to_base).
+        charge_steps: steps one charge lasts, the docking step included (>= 1).
+        obs_home: add the ``home_distance`` channel (shortest known path home / battery capacity).
     """
 
     map: str = "random"
@@ -84,6 +88,10 @@ class EnvConfig:
     obs_guide: bool = False
     cell_size: Optional[float] = None
     memory_limit_gb: Optional[float] = None
+    dock: bool = False
+    recharge: int = 0
+    charge_steps: int = 1
+    obs_home: bool = False
 
 
 @dataclass
@@ -676,6 +684,7 @@ RULES: dict = {
     "env.dynamic_obstacles": at_least(0), "env.state_encoding": ANY, "env.obs_crop": odd_at_least_3,
     "env.obs_scales": numbers(positive_int=True, min_len=1), "env.obs_global": ANY, "env.obs_guide": ANY,
     "env.cell_size": optional(above(0)), "env.memory_limit_gb": optional(above(0)),
+    "env.dock": ANY, "env.recharge": at_least(0), "env.charge_steps": at_least(1), "env.obs_home": ANY,
     # reward
     "reward.coverage_modulation": ANY, "reward.decay_factor": RATE, "reward.period": above(0),
     "reward.path_length_mode": ANY, "reward.path_sign": ANY, "reward.path_k": above(0),

@@ -9,8 +9,10 @@
 :class:`permqn.envs.CoverageEnv` is the torchrl glue over these.
 """
 
-from permqn.world.cells import ACTION_NAMES, CELL_CODES, FREE, MOVES, N_ACTIONS, OBSTACLE, UNKNOWN, VISITED
+from permqn.world.cells import (ACTION_DELTAS, ACTION_NAMES, CELL_CODES, DOCK, FREE, MOVES, N_ACTIONS, N_MOVES,
+                                OBSTACLE, UNKNOWN, VISITED)
 from permqn.world.core import Events, Outcome, World
 
-__all__ = ["ACTION_NAMES", "CELL_CODES", "FREE", "MOVES", "N_ACTIONS", "OBSTACLE", "UNKNOWN", "VISITED",
+__all__ = ["ACTION_DELTAS", "ACTION_NAMES", "CELL_CODES", "DOCK", "FREE", "MOVES", "N_ACTIONS", "N_MOVES",
+           "OBSTACLE", "UNKNOWN", "VISITED",
            "Events", "Outcome", "World"]

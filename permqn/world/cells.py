@@ -11,8 +11,10 @@ OBSTACLE  2      known obstacle (bumped, sensed, or off-map)
 VISITED   3      visited by the robot (known free)
 ========  =====  ===========================================
 
-Actions index :data:`MOVES`; the table is sized from :data:`ACTION_NAMES`, so a new action (for
-example a ``dock`` action that does not move) is one more name and one more row (``(0, 0)``).
+Actions: the paper's four moves (:data:`MOVES`, also the 4-neighbour offsets every planner and view
+uses) and, with the missions' dock option (:mod:`permqn.missions`), ``DOCK = 4``, which does not
+move; :data:`ACTION_DELTAS` is the step's displacement table over all of them (the dock's row is
+``(0, 0)``).
 """
 
 from __future__ import annotations
@@ -22,15 +24,23 @@ import torch
 UNKNOWN, FREE, OBSTACLE, VISITED = 0, 1, 2, 3
 CELL_CODES = {"unknown": UNKNOWN, "free": FREE, "obstacle": OBSTACLE, "visited": VISITED}
 
-#: Actions in the paper's order: 0 = up (forward), 1 = down (backward), 2 = left, 3 = right.
-ACTION_NAMES = ("up", "down", "left", "right")
+#: Actions in the paper's order: 0 = up (forward), 1 = down (backward), 2 = left, 3 = right; then
+#: 4 = dock (only in a mission env with ``dock``: the action space is the first 4 or all 5).
+ACTION_NAMES = ("up", "down", "left", "right", "dock")
 N_ACTIONS = len(ACTION_NAMES)
+#: The paper's move actions (the action space without the dock).
+N_MOVES = 4
+DOCK = 4
 
 #: The 4-neighbour offsets ``(row, col)`` in action order (also the planners' expansion order).
 NEIGHBOUR_OFFSETS = ((-1, 0), (1, 0), (0, -1), (0, 1))
 
-#: Action -> ``(row, col)`` displacement, ``[N_ACTIONS, 2]`` long.
-MOVES = torch.tensor(NEIGHBOUR_OFFSETS[:N_ACTIONS], dtype=torch.long)
+#: Move action -> ``(row, col)`` displacement, ``[N_MOVES, 2]`` long (the 4-neighbour offsets).
+MOVES = torch.tensor(NEIGHBOUR_OFFSETS, dtype=torch.long)
+
+#: Every action -> ``(row, col)`` displacement, ``[N_ACTIONS, 2]`` long: the moves, and ``(0, 0)``
+#: for the dock.
+ACTION_DELTAS = torch.tensor(NEIGHBOUR_OFFSETS + ((0, 0),), dtype=torch.long)
 
 #: Bit of each 4-neighbour in a packed neighbour mask (action order).
 NEIGHBOUR_BITS = (1, 2, 4, 8)

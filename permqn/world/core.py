@@ -8,8 +8,10 @@ new episodes for a subset of robots. The views (observation, guide, statistics) 
 (:class:`permqn.envs.CoverageEnv`) are built on top and read the state and the events.
 
 Episode end is decided in one place, :meth:`World.outcome`; per-robot episode state is reset in one
-place, :meth:`World._reset_state`. A mission that adds actions or per-robot state (a dock action,
-charging) extends :data:`permqn.world.cells.ACTION_NAMES`, those two methods and :meth:`World.step`.
+place, :meth:`World._reset_state`. The energy missions (:mod:`permqn.missions`: the dock action
+``DOCK = 4`` of :data:`permqn.world.cells.ACTION_NAMES`, charging, stranding) live in those two
+methods and in :meth:`World.step`, behind ``rules``; with every mission option off the step does no
+mission work at all.
 """
 
 from __future__ import annotations
@@ -20,7 +22,8 @@ from typing import Optional
 import numpy as np
 import torch
 
-from permqn.world.cells import FREE, MOVES, OBSTACLE, UNKNOWN, VISITED
+from permqn import missions
+from permqn.world.cells import ACTION_DELTAS, FREE, MOVES, OBSTACLE, UNKNOWN, VISITED
 from permqn.world.components import ComponentCache
 
 
@@ -46,8 +49,9 @@ class Events:
 
 @dataclass
 class Outcome:
-    """Episode end per robot (bool ``[B]``): ``terminated`` (success or an empty battery) and
-    ``truncated`` (the step limit, not terminated), with their parts."""
+    """Episode end per robot (bool ``[B]``): ``terminated`` (success or an empty battery, and with a
+    mission a dock at the base or stranding: :func:`permqn.missions.mission_end`) and ``truncated``
+    (the step limit, not terminated), with their parts; ``stranded`` is all False without a mission."""
 
     full: torch.Tensor
     at_base: torch.Tensor
@@ -55,6 +59,7 @@ class Outcome:
     success: torch.Tensor
     terminated: torch.Tensor
     truncated: torch.Tensor
+    stranded: torch.Tensor
 
 
 class World:
@@ -71,13 +76,16 @@ class World:
             ``budget_factor * n_free``) and the truncation horizon (``max_steps`` or twice the budget).
         high_cost_density, high_cost, terrain_cost: terrain costs (see :class:`permqn.envs.CoverageEnv`).
         return_to_base: success also needs the robot back at its base.
+        rules: the energy-mission options (:class:`permqn.missions.MissionRules`; ``None`` = all off,
+            the paper's task). Their ``return_to_base`` is or-ed with ``return_to_base``.
     """
 
     def __init__(self, batch: int, height: int, width: int, *, device: torch.device, sensor_range: int = 1,
                  dynamic_obstacles: int = 0, start: Optional[tuple[int, int]] = None, budget_factor: float = 3.0,
                  energy_budget: Optional[float] = None, max_steps: Optional[int] = None,
                  high_cost_density: float = 0.0, high_cost: float = 3.0,
-                 terrain_cost: Optional[torch.Tensor] = None, return_to_base: bool = False):
+                 terrain_cost: Optional[torch.Tensor] = None, return_to_base: bool = False,
+                 rules: Optional["missions.MissionRules"] = None):
         B, H, W = int(batch), int(height), int(width)
         self.B, self.H, self.W, self.device = B, H, W, device
         self.sensor_range = int(sensor_range)
@@ -88,8 +96,13 @@ class World:
         self.fixed_max_steps = max_steps
         self.high_cost_density = float(high_cost_density)
         self.high_cost = float(high_cost)
-        self.return_to_base = bool(return_to_base)
+        rules = rules if rules is not None else missions.MissionRules()
+        if return_to_base and not rules.return_to_base:
+            rules = missions.MissionRules(rules.dock, True, rules.recharge, rules.charge_steps)
+        self.rules = rules
+        self.return_to_base = rules.return_to_base
         self.moves = MOVES.to(device)
+        self.action_deltas = ACTION_DELTAS.to(device)
         self.components = ComponentCache()
 
         z = lambda *shape, dtype=torch.long: torch.zeros(*shape, dtype=dtype, device=device)  # noqa: E731
@@ -117,6 +130,11 @@ class World:
         self.energy = z(B, dtype=torch.float32)
         self.budget = torch.ones(B, device=device)
         self.dyn = z(B, max(self.n_dynamic, 0), 2)
+        # Missions: charges started, charging steps left, and whether the last step was a dock
+        # that ends the episode (permqn.missions.dock_phase).
+        self.charges = z(B)
+        self.charge_left = z(B)
+        self.end_dock = z(B, dtype=torch.bool)
         self._ar = torch.arange(B, device=device)
         self._cell_offset = self._ar * (H * W)
         self._ones = torch.ones(B, device=device)
@@ -179,8 +197,13 @@ class World:
         self.energy[idx] = budget
         self.max_steps[idx] = (
             torch.full((n,), int(self.fixed_max_steps), dtype=torch.long, device=self.device)
-            if self.fixed_max_steps is not None else (2 * budget).ceil().long()
+            if self.fixed_max_steps is not None
+            else missions.mission_max_steps((2 * budget).ceil().long(), self.rules)
         )
+        # Missions: no charge used, not charging.
+        self.charges[idx] = 0
+        self.charge_left[idx] = 0
+        self.end_dock[idx] = False
 
     def sense_after_reset(self, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Sense from the new bases of ``idx``; returns the touched cells as :class:`Events` lists them."""
@@ -204,11 +227,19 @@ class World:
     def step(self, action: torch.Tensor, gen: Optional[torch.Generator] = None) -> Events:
         """Apply one action per robot (long ``[B]``): move or bump, visit, drain energy, sense.
 
-        ``gen`` drives the dynamic obstacles' random walk."""
+        With the dock option (:mod:`permqn.missions`) a dock (action 4) and every charging step hold
+        the robot still: no move, no bump, the heading kept; docking and charging at the base cost
+        no energy and a charge refills the battery. ``gen`` drives the dynamic obstacles' random walk."""
         B, H, W = self.B, self.H, self.W
         ar = self._ar
         p_prev = self.energy / self.budget
-        target = self.pos + self.moves[action]
+        dock = None
+        if self.rules.dock:  # which robots hold still this step (a dock, or charging)
+            dock = missions.dock_phase(action, (self.pos == self.base).all(-1), self.charge_left, self.charges,
+                                       self.n_visited >= self.n_free, self.rules)
+            target = self.pos + self.action_deltas[action]
+        else:
+            target = self.pos + self.moves[action]
         in_map = (target[:, 0] >= 0) & (target[:, 0] < H) & (target[:, 1] >= 0) & (target[:, 1] < W)
         tr = target[:, 0].clamp(0, H - 1)
         tc = target[:, 1].clamp(0, W - 1)
@@ -216,8 +247,12 @@ class World:
         blocked = ~in_map | self.obstacle.view(-1)[tflat]
         if self.n_dynamic:
             blocked |= self._dynamic_at(self.dyn, tr, tc)
-        moved = ~blocked
-        bump = blocked
+        if dock is not None:
+            moved = ~blocked & ~dock["hold"]
+            bump = blocked & ~dock["hold"]
+        else:
+            moved = ~blocked
+            bump = blocked
         pos = torch.where(moved[:, None], torch.stack([tr, tc], -1), self.pos)
         pflat = self._cell_offset + pos[:, 0] * W + pos[:, 1]
         known_f, vis_f = self.known.view(-1), self.visited.view(-1)
@@ -233,12 +268,22 @@ class World:
         revisit = moved & was_visited
         vis_f[pflat] = vis_f[pflat] | new_cell
         known_f[pflat] = torch.where(new_cell, FREE, known_f[pflat])
-        self.heading.copy_(action)  # a copy: `action` is the caller's tensor
+        if dock is not None:  # a dock or a charging step keeps the heading
+            self.heading.copy_(torch.where(dock["hold"], self.heading, action))
+        else:
+            self.heading.copy_(action)  # a copy: `action` is the caller's tensor
         if self.varying_cost:
             cost = torch.where(moved, self.cost.view(-1)[pflat], self._ones)
         else:
             cost = self._ones
-        self.energy = (self.energy - cost).clamp(min=0.0)
+        if dock is not None:  # docking and charging at the base are free; a charge refills
+            cost = torch.where(dock["free_step"], 0.0, cost)
+            self.energy = (self.energy - cost).clamp(min=0.0)
+            self.energy = missions.charge_energy(self.energy, self.budget, dock["charging"], dock["charge_left"],
+                                                 self.rules.charge_steps)
+            self.charge_left, self.charges, self.end_dock = dock["charge_left"], dock["charges"], dock["end_dock"]
+        else:
+            self.energy = (self.energy - cost).clamp(min=0.0)
         self.steps += 1
         self.path += moved.long()
         self.bumps += bump.long()
@@ -256,15 +301,21 @@ class World:
                       touched=touched, touched_old=touched_old, touched_first=_first_occurrence(touched))
 
     def outcome(self) -> Outcome:
-        """Episode end after a step, per robot: the one place termination is decided."""
+        """Episode end after a step, per robot: the one place termination is decided (with a
+        mission, by :func:`permqn.missions.mission_end`: success, stranding, a dock at the base)."""
         full = self.n_visited >= self.n_free
         at_base = (self.pos == self.base).all(-1)
         empty = self.energy <= 0
-        success = full & at_base if self.return_to_base else full
-        terminated = success | empty
+        if self.rules.active:
+            terminated, success, stranded = missions.mission_end(
+                full, at_base, empty, self.end_dock, self.charges, self.charge_left, self.rules)
+        else:
+            success = full
+            terminated = success | empty
+            stranded = torch.zeros_like(full)
         truncated = (self.steps >= self.max_steps) & ~terminated
         return Outcome(full=full, at_base=at_base, empty=empty, success=success, terminated=terminated,
-                       truncated=truncated)
+                       truncated=truncated, stranded=stranded)
 
     def _dynamic_at(self, dyn: torch.Tensor, r: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
         return ((dyn[..., 0] == r[:, None]) & (dyn[..., 1] == c[:, None])).any(-1)

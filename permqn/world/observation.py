@@ -11,6 +11,8 @@ Channels, in order (see :func:`observation_channels`):
 * global view: known-free, known-obstacle, visited, robot-in-block, base-in-block;
 * with ``obs_guide``: ``guide``, 255 at the robot's 4-neighbours that start a shortest known path
   to the nearest target (:mod:`permqn.world.guide`);
+* with ``obs_home``: ``home_distance``, a constant plane, the shortest known path home as a fraction
+  of the battery's capacity (1 when no known path leads home; :class:`permqn.missions.HomeDistance`);
 * two constant planes: battery fraction and step fraction (steps / max_steps).
 
 How it is fast. Every view is *rendered* (already uint8) into one flat byte buffer, per robot and
@@ -38,7 +40,8 @@ import torch
 from permqn.world.cells import FREE, MOVES, OBSTACLE, UNKNOWN, VISITED
 
 
-def observation_channels(obs_scales: Sequence[int], obs_global: bool, obs_guide: bool = False) -> list[str]:
+def observation_channels(obs_scales: Sequence[int], obs_global: bool, obs_guide: bool = False,
+                         obs_home: bool = False) -> list[str]:
     """Names of the observation channels, in order, for the given view settings."""
     names = []
     for s in obs_scales:
@@ -49,6 +52,8 @@ def observation_channels(obs_scales: Sequence[int], obs_global: bool, obs_guide:
         names += ["global/free", "global/obstacle", "global/visited", "global/robot", "global/base"]
     if obs_guide:
         names.append("guide")
+    if obs_home:
+        names.append("home_distance")
     names += ["battery", "step_fraction"]
     return names
 
@@ -79,9 +84,11 @@ class ObservationBuilder:
         obs_scales: block sizes of the robot-centred views.
         obs_global: add the whole-map pooled view.
         obs_guide: add the guide channel (its moves are passed to :meth:`observe`).
+        obs_home: add the ``home_distance`` plane (its fraction is passed to :meth:`observe`).
     """
 
-    def __init__(self, world, obs_crop: int, obs_scales: Sequence[int], obs_global: bool, obs_guide: bool):
+    def __init__(self, world, obs_crop: int, obs_scales: Sequence[int], obs_global: bool, obs_guide: bool,
+                 obs_home: bool = False):
         self.world = world
         B, H, W, dev = world.B, world.H, world.W, world.device
         L = int(obs_crop)
@@ -89,7 +96,8 @@ class ObservationBuilder:
         self.obs_scales = tuple(int(s) for s in obs_scales)
         self.obs_global, self.obs_guide = bool(obs_global), bool(obs_guide)
         self.global_scale = max(1, math.ceil(max(H, W) / L)) if obs_global else None
-        self.channel_names = observation_channels(self.obs_scales, self.obs_global, self.obs_guide)
+        self.obs_home = bool(obs_home)
+        self.channel_names = observation_channels(self.obs_scales, self.obs_global, self.obs_guide, self.obs_home)
         self.n_channels = C = len(self.channel_names)
         self.device = dev
         half = self.half
@@ -172,7 +180,8 @@ class ObservationBuilder:
         self._moves = MOVES.to(dev)
 
         # ---- the row gather: per channel a source group and a constant offset ----------------
-        # groups: 0 zero row, 1 battery, 2 step fraction, 3 s1, 4 global, 5+ pooled centred scales
+        # groups: 0 zero row, 1 battery, 2 step fraction, 3 s1, 4 global, 5+ pooled centred scales,
+        # then (with obs_home) the home-distance constant plane
         group, const, roff, overlays = [], [], [], []
         zero_row = self.const_base
         ar_L = torch.arange(L)
@@ -217,6 +226,9 @@ class ObservationBuilder:
         if obs_guide:
             self.guide_channel = ch
             add(0, zero_row, 0)
+            ch += 1
+        if self.obs_home:
+            add(5 + len(self._centred), self.const_base, 0)
             ch += 1
         add(1, self.const_base, 0)
         add(2, self.const_base, 0)
@@ -342,8 +354,10 @@ class ObservationBuilder:
     # the observation
     # ------------------------------------------------------------------------------------------
 
-    def observe(self, guide_moves: Optional[torch.Tensor] = None, out: Optional[torch.Tensor] = None) -> torch.Tensor:
-        """The uint8 observation ``[B, C, L, L]`` of the current state (written into ``out`` if given)."""
+    def observe(self, guide_moves: Optional[torch.Tensor] = None, out: Optional[torch.Tensor] = None,
+                home: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """The uint8 observation ``[B, C, L, L]`` of the current state (written into ``out`` if given);
+        ``home`` is the ``home_distance`` fraction ``[B]`` (with ``obs_home``)."""
         w = self.world
         B, L, C, half = w.B, self.L, self.n_channels, self.half
         r, c = w.pos[:, 0], w.pos[:, 1]
@@ -354,6 +368,8 @@ class ObservationBuilder:
         for s in self._centred:
             Wp = self.geom[s][4]
             groups.append(rb + (r // s) * Wp + c // s)
+        if self.obs_home:
+            groups.append(_to_byte(home).long() * L)
         T = torch.stack(groups, 1)  # [B, G]
         starts = (T.index_select(1, self._group) + self._const)[:, :, None] + self._roff  # [B, C, L]
         if out is None:
