@@ -138,6 +138,7 @@ class World:
         self._ar = torch.arange(B, device=device)
         self._cell_offset = self._ar * (H * W)
         self._ones = torch.ones(B, device=device)
+        self._nobody = torch.zeros(B, dtype=torch.bool, device=device)  # "stranded" without a mission
 
     # ------------------------------------------------------------------------------------------
     # reset
@@ -312,7 +313,7 @@ class World:
         else:
             success = full
             terminated = success | empty
-            stranded = torch.zeros_like(full)
+            stranded = self._nobody
         truncated = (self.steps >= self.max_steps) & ~terminated
         return Outcome(full=full, at_base=at_base, empty=empty, success=success, terminated=terminated,
                        truncated=truncated, stranded=stranded)
