@@ -448,8 +448,11 @@ class CoverageEnv(EnvBase):
         return self.world.known_map()
 
     def refresh_views(self) -> None:
-        """Re-render the views from the world state (after editing the state tensors directly)."""
+        """Re-render the views (and the home field) from the world state (after editing the state
+        tensors directly)."""
         self.views.rebuild(torch.arange(self.B, device=self.device))
+        if self.home is not None:
+            self.home.reset(torch.arange(self.B, device=self.device))
         self._views_stale = False
 
     @property
