@@ -3,10 +3,16 @@
 ``CoverageEnv`` steps B independent robots at once. The dynamics live in :class:`permqn.world.core.World`
 (batched tensors, ``step(action) -> events``, no TensorDict), the network input in
 :class:`permqn.world.observation.ObservationBuilder` (the module docstring there lists the channels),
-the guide in :class:`permqn.world.guide.Guide` and the rewards in :func:`permqn.rewards.reward_terms`;
+the guide in :class:`permqn.world.guide.Guide`, the known path home in
+:class:`permqn.missions.HomeDistance` and the rewards in :func:`permqn.rewards.reward_terms`;
 this module builds them from the user's arguments, writes the specs, and packs each step into a
 TensorDict. Maps of different sizes in one batch are padded (top-left aligned) to a common ``H x W``
 with out-of-map cells, which the robot knows as obstacles from the start.
+
+Energy missions (:mod:`permqn.missions`, docs/missions.md): with ``dock`` the action space gains
+action 4 (dock); with ``recharge`` the robot recharges at the base; with any mission option
+(``dock``, ``recharge``, ``return_to_base``) every step also holds ``"stranded"``, ``"charges"``,
+``"charging"`` and ``"home_distance"`` (the shortest known path home, ``-1`` for none).
 
 The cell codes (``UNKNOWN``, ``FREE``, ``OBSTACLE``, ``VISITED``), ``ACTION_NAMES``, ``MOVES`` and
 :func:`observation_channels` are re-exported here from :mod:`permqn.world`.
@@ -24,6 +30,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from permqn import maps as maps_lib
+from permqn import missions
 from permqn.config import RewardConfig
 from permqn.errors import InputError
 from permqn.rewards import reward_terms
@@ -72,6 +79,11 @@ class CoverageEnv(EnvBase):
         obs_global: add the whole-map pooled view.
         obs_guide: add the ``guide`` channel (ours, off by default): the moves that start a shortest
             path over the known map to the nearest unknown or unvisited known-free cell.
+        dock: add action 4, dock (:mod:`permqn.missions`; off = the paper's four actions).
+        recharge: maximum number of charges at the base (0 = off; implies ``dock`` and
+            ``return_to_base``).
+        charge_steps: steps one charge lasts (the docking step included).
+        obs_home: add the ``home_distance`` observation channel.
         include_known_map: add ``"known_map"`` (int8 ``[H, W]`` cell codes) to every step, for the
             classical baselines and plots (off by default: it costs ``H*W`` bytes per step).
         map_name: name used in error messages when ``map_source`` is an array.
@@ -100,6 +112,10 @@ class CoverageEnv(EnvBase):
         obs_scales: Sequence[int] = (1, 3, 9),
         obs_global: bool = True,
         obs_guide: bool = False,
+        dock: bool = False,
+        recharge: int = 0,
+        charge_steps: int = 1,
+        obs_home: bool = False,
         include_known_map: bool = False,
         map_name: Optional[str] = None,
     ):
@@ -132,6 +148,11 @@ class CoverageEnv(EnvBase):
         self.obs_global = bool(obs_global)
         self.obs_guide = bool(obs_guide)
         self.include_known_map = bool(include_known_map)
+        # the mission rules (permqn.missions): recharge implies dock and return_to_base
+        self.missions = missions.MissionRules(bool(dock), self.return_to_base, int(recharge), int(charge_steps))
+        self.return_to_base, self.dock = self.missions.return_to_base, self.missions.dock
+        self.obs_home = bool(obs_home)
+        self._track_home = self.obs_home or self.missions.active
         self._needs_guide = self.obs_guide or self.reward_cfg.guide_shaping > 0
 
         # ---- map source -------------------------------------------------------------------
@@ -175,10 +196,12 @@ class CoverageEnv(EnvBase):
             dynamic_obstacles=self.n_dynamic, start=self.start, budget_factor=self.budget_factor,
             energy_budget=self.fixed_budget, max_steps=self.fixed_max_steps,
             high_cost_density=self.high_cost_density, high_cost=self.high_cost, terrain_cost=terrain_cost,
-            return_to_base=self.return_to_base,
+            return_to_base=self.return_to_base, rules=self.missions,
         )
-        self.views = ObservationBuilder(self.world, self.obs_crop, self.obs_scales, self.obs_global, self.obs_guide)
+        self.views = ObservationBuilder(self.world, self.obs_crop, self.obs_scales, self.obs_global, self.obs_guide,
+                                        self.obs_home)
         self.guide = Guide(self.world)
+        self.home = missions.HomeDistance(self.world) if self._track_home else None
         self.channel_names = self.views.channel_names
         self.n_channels = self.views.n_channels
         self._fixed = None if fixed is None else fixed.to(device).clone()
@@ -221,8 +244,14 @@ class CoverageEnv(EnvBase):
             obs[key] = Unbounded(shape=one, dtype=torch.float32, device=dev)
         if self.include_known_map:
             obs["known_map"] = Bounded(0, 3, shape=(*bs, self.H, self.W), dtype=torch.int8, device=dev)
+        if self.missions.active:
+            obs["stranded"] = Categorical(2, shape=one, dtype=torch.bool, device=dev)
+            obs["charges"] = Unbounded(shape=one, dtype=torch.long, device=dev)
+            obs["charging"] = Unbounded(shape=one, dtype=torch.long, device=dev)
+        if self._track_home:
+            obs["home_distance"] = Unbounded(shape=one, dtype=torch.long, device=dev)
         self.observation_spec = Composite(obs, shape=bs, device=dev)
-        self.action_spec = Categorical(4, shape=bs, dtype=torch.long, device=dev)
+        self.action_spec = Categorical(self.missions.n_actions, shape=bs, dtype=torch.long, device=dev)
         self.reward_spec = Unbounded(shape=one, dtype=torch.float32, device=dev)
         self.done_spec = Composite(
             done=Categorical(2, shape=one, dtype=torch.bool, device=dev),
@@ -281,6 +310,8 @@ class CoverageEnv(EnvBase):
         self.views.update(idx, base, torch.full_like(base, UNKNOWN), torch.ones_like(base, dtype=torch.bool))
         cells, old, first = w.sense_after_reset(idx)
         self.views.update(idx, cells - (idx * (self.H * self.W))[:, None], old, first)
+        if self.home is not None:  # the home field from the base's first sensing
+            self.home.reset(idx)
         if self.random_maps is not None and not bool(inside.all()):
             self.views.rebuild(idx)
 
@@ -301,6 +332,8 @@ class CoverageEnv(EnvBase):
         B, w = self.B, self.world
         action = action.reshape(B).to(self.device).long()
         ev = w.step(action, self._gen)
+        if self.home is not None:
+            self.home.update(ev)
         if observation and not self._views_stale:
             self.views.update(None, ev.touched, ev.touched_old, ev.touched_first)
         else:
@@ -309,7 +342,8 @@ class CoverageEnv(EnvBase):
         if self._needs_guide and (reward or (observation and self.obs_guide)):
             self._guide_now, self._gdist = self.guide()
         end = w.outcome()
-        out = self._observe(new_cell=ev.new_cell, bump=ev.bump, at_base=end.at_base, observation=observation)
+        out = self._observe(new_cell=ev.new_cell, bump=ev.bump, at_base=end.at_base, observation=observation,
+                            stranded=end.stranded)
         out.update(
             terminated=end.terminated.reshape(B, 1), truncated=end.truncated.reshape(B, 1),
             done=(end.terminated | end.truncated).reshape(B, 1),
@@ -332,7 +366,7 @@ class CoverageEnv(EnvBase):
     # ------------------------------------------------------------------------------------------
 
     def _observe(self, new_cell: torch.Tensor, bump: torch.Tensor, at_base: Optional[torch.Tensor] = None,
-                 observation: bool = True) -> dict:
+                 observation: bool = True, stranded: Optional[torch.Tensor] = None) -> dict:
         B, w = self.B, self.world
         pos = w.pos
         p = w.battery()
@@ -356,7 +390,8 @@ class CoverageEnv(EnvBase):
         if observation:
             if self._views_stale:
                 self.refresh_views()
-            out["observation"] = self.views.observe(guide_moves)
+            out["observation"] = self.views.observe(
+                guide_moves, home=self.home.fraction() if self.obs_home else None)
         out.update({
             "position": pos.clone(),
             "state": state,
@@ -380,6 +415,12 @@ class CoverageEnv(EnvBase):
         })
         if self.include_known_map:
             out["known_map"] = self.known_map()
+        if self.missions.active:  # stranded only at the step it happens (a reset is never stranded)
+            out["stranded"] = (torch.zeros_like(new_cell) if stranded is None else stranded).reshape(B, 1)
+            out["charges"] = one(w.charges)
+            out["charging"] = one(w.charge_left)
+        if self.home is not None:
+            out["home_distance"] = self.home.distance().reshape(B, 1)
         return out
 
     def _wrap(self, out: dict) -> TensorDict:
@@ -407,8 +448,11 @@ class CoverageEnv(EnvBase):
         return self.world.known_map()
 
     def refresh_views(self) -> None:
-        """Re-render the views from the world state (after editing the state tensors directly)."""
+        """Re-render the views (and the home field) from the world state (after editing the state
+        tensors directly)."""
         self.views.rebuild(torch.arange(self.B, device=self.device))
+        if self.home is not None:
+            self.home.reset(torch.arange(self.B, device=self.device))
         self._views_stale = False
 
     @property
@@ -435,6 +479,7 @@ class CoverageEnv(EnvBase):
     _base = property(lambda self: self.world.base)
     _dyn = property(lambda self: self.world.dyn)
     _max_steps = property(lambda self: self.world.max_steps)
+    _home_dist = property(lambda self: self.home.dist if self.home is not None else None)
 
     @property
     def _cost(self) -> torch.Tensor:
@@ -452,7 +497,7 @@ class CoverageEnv(EnvBase):
     def state_tensors(self) -> list:
         """Every tensor of the env's state (world and rendered views), for memory accounting."""
         return self.world.tensors() + [self.views.src, self.views.counts] + (
-            [self._fixed] if self._fixed is not None else [])
+            [self._fixed] if self._fixed is not None else []) + ([self.home.dist] if self.home is not None else [])
 
 
 def _all_same(maps: torch.Tensor) -> bool:
@@ -509,6 +554,10 @@ def make_env(
         obs_scales=tuple(env_cfg.obs_scales),
         obs_global=env_cfg.obs_global,
         obs_guide=env_cfg.obs_guide,
+        dock=env_cfg.dock,
+        recharge=env_cfg.recharge,
+        charge_steps=env_cfg.charge_steps,
+        obs_home=env_cfg.obs_home,
     )
     kwargs.update(overrides)
     return CoverageEnv(source, **kwargs)

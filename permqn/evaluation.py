@@ -19,7 +19,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from permqn import maps as maps_lib
 from permqn.config import RewardConfig
 from permqn.envs import CoverageEnv
-from permqn.metrics import METRICS, aggregate, combine, episode_metrics
+from permqn.metrics import METRICS, MISSION_METRICS, aggregate, combine, episode_metrics
 
 Policy = Callable[[TensorDictBase], TensorDictBase]
 
@@ -47,14 +47,22 @@ def run_episodes(env: CoverageEnv, policy: Policy, record_paths: bool = False,
         on_step(env)
     limit = int(env._max_steps.max()) + 1
     observe = _reads_observation(policy)
+    shield_steps = torch.zeros(B, dtype=torch.long)  # steps a permqn.safety.SafeReturn chose the action
+    shielded = False
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
         for _ in range(limit):
             # env.fast_step returns what env.step(td)["next"] would, without torchrl's wrapping.
-            nxt = env.fast_step(policy(td).get("action"), observation=observe, reward=False)
+            acted = policy(td)
+            nxt = env.fast_step(acted.get("action"), observation=observe, reward=False)
             done = nxt["done"].reshape(B)
+            if "shield" in acted.keys():
+                shielded = True
+                shield_steps += (acted["shield"].reshape(B).cpu() & ~done_before.cpu()).long()
             first = (done & ~done_before).nonzero().reshape(-1).tolist()
             for b in first:
                 finals[b] = episode_metrics(nxt[b], env.return_to_base)
+                if shielded:
+                    finals[b].update(shield_steps=float(shield_steps[b]), shielded=float(shield_steps[b] > 0))
             done_before |= done
             if record_paths:
                 paths.append(nxt["position"].clone())
@@ -71,8 +79,9 @@ def run_episodes(env: CoverageEnv, policy: Policy, record_paths: bool = False,
 def _reads_observation(policy) -> bool:
     """False only for the classical baselines (and wrappers of them), which never read ``"observation"``."""
     from permqn import baselines
+    from permqn.safety import SafeReturn
 
-    while isinstance(policy, baselines.SafeReturn):
+    while isinstance(policy, SafeReturn):
         policy = policy.policy
     return not isinstance(policy, (baselines.RandomPolicy, baselines._PlannerPolicy))
 
@@ -128,7 +137,8 @@ def evaluate_maps(
         ``(result, figures)``: the JSON-shaped result of SPEC section 7 and ``{name: figure}``.
         Each map row and the aggregate hold ``METRIC``, ``METRIC_std`` and ``METRIC_count`` for
         every metric (a null-able metric, ``t90``/``t99``, counts only the episodes where it is
-        defined). The aggregate's ``METRIC`` is the mean over maps of the per-map means (maps
+        defined), and for the mission metrics (:data:`permqn.metrics.MISSION_METRICS`) the
+        episodes have. The aggregate's ``METRIC`` is the mean over maps of the per-map means (maps
         where it is defined), as SPEC section 7 asks; its ``METRIC_std`` and ``METRIC_count`` are
         over all episodes of all maps.
     """
@@ -189,8 +199,9 @@ def evaluate_map(task: dict, i: int, name: str, source) -> tuple[dict, dict]:
     eps, paths = run_episodes(env, policy, record_paths=task["plot"] or animate, on_step=record)
     agg = aggregate(eps)
     row = {"map": name, "n_free": eps[0]["n_free"], "episodes": episodes}
+    metric_keys = METRICS + tuple(k for k in MISSION_METRICS if k in agg)  # mission metrics when present
     for suffix in ("", "_std", "_count"):
-        row.update({f"{k}{suffix}": agg[f"{k}{suffix}"] for k in METRICS})
+        row.update({f"{k}{suffix}": agg[f"{k}{suffix}"] for k in metric_keys})
     row["wall_s"] = time.perf_counter() - t0
     figures: dict = {}
     steps0 = int(eps[0]["steps"])
