@@ -149,6 +149,8 @@ class ObservationBuilder:
         self.lut_off = torch.tensor(lut_off, dtype=torch.long, device=dev)
         self.lut_max = torch.tensor([s * s for s in pooled], dtype=torch.long, device=dev)
         self.contrib = _CONTRIB.to(dev)
+        # Count change per (old code, new code) pair, row old * 4 + new.
+        self._delta_lut = (_CONTRIB[None, :, :] - _CONTRIB[:, None, :]).reshape(16, 3).to(dev)
         # Per scale: (offset, Hp*Wp, Wp, s, pad) as tensors for the update.
         self._scale_s = torch.tensor(pooled, dtype=torch.long, device=dev)
         self._scale_off = torch.tensor([self.geom[s][0] for s in pooled], dtype=torch.long, device=dev)
@@ -167,7 +169,8 @@ class ObservationBuilder:
         self._nb5 = nb5.to(dev)  # a cell and its 4-neighbours
         k5 = nb5[:, 0] * (W + 4) + nb5[:, 1]
         self._k5 = k5.to(dev)  # [5] offsets in kpad
-        self._k54 = (k5[:, None] + k5[None, 1:]).to(dev)  # [5, 4]: the 4-neighbours of each of them
+        # [5 * 5]: each of the 5 cells, then its 4-neighbours (the frontier test reads them).
+        self._k25 = (k5[:, None] + torch.cat([torch.zeros(1, dtype=torch.long), k5[1:]])[None, :]).reshape(-1).to(dev)
         self._p5 = (nb5[:, 0] * self.Wp1 + nb5[:, 1]).to(dev)  # [5] offsets in the full-resolution plane
         self._moves = MOVES.to(dev)
 
@@ -229,6 +232,21 @@ class ObservationBuilder:
         self._robot_base = torch.arange(B, device=dev) * self.R
         self._robot_count = torch.arange(B, device=dev) * self.Rc
         self._obs_stride = C * L * L
+        self._obs_base = torch.arange(B, device=dev) * self._obs_stride
+        self._const_roff = self._const[:, None] + self._roff  # [C, L]
+        self._centred_s = torch.tensor(self._centred, dtype=torch.long, device=dev).view(-1, 1)
+        self._centred_wp = torch.tensor([self.geom[s][4] for s in self._centred], dtype=torch.long, device=dev)
+        # Overlay pixel (i, j) = a * (base // s) + b * (robot // s) + h, per overlay.
+        coef = {"base": (1, -1, self.half), "gbase": (1, 0, 0), "grobot": (0, 1, 0)}
+        self._ov_s = torch.tensor([s for _, s, _ in overlays], dtype=torch.long, device=dev)
+        for k, name in enumerate(("_ov_a", "_ov_b", "_ov_h")):
+            setattr(self, name, torch.tensor([coef[kind][k] for kind, _, _ in overlays], dtype=torch.long,
+                                             device=dev))
+        self._chan3 = torch.arange(3, device=dev)[:, None] * self._scale_plane  # [3, S]
+        self._all_cell_off = (torch.arange(B, device=dev) * (H * W))[:, None]
+        self._all_rcount = self._robot_count[:, None, None]
+        self._all_rbase = self._robot_base[:, None, None]
+        self._all_rk = self._robot_k[:, None]
         if obs_guide:
             self._guide_px = torch.tensor([(half - 1) * L + half, (half + 1) * L + half,
                                            half * L + half - 1, half * L + half + 1], device=dev)
@@ -257,36 +275,42 @@ class ObservationBuilder:
         """Re-render after the knowledge of ``cells`` (long ``[n, K]``, flat ``row * W + col``) changed.
 
         ``old`` holds their known-map codes before the change and ``first`` is False on repeats;
-        ``idx`` (``None`` = all robots) names the robots of the rows."""
+        ``idx`` (``None`` = all robots) names the robots of the rows. Flat ``take`` / ``put_`` only
+        (no advanced indexing: its per-call cost dominates at these sizes)."""
         w = self.world
-        H, W = w.H, w.W
+        W = w.W
         n, K = cells.shape
-        rb_all = torch.arange(w.B, device=self.device) if idx is None else idx
-        cell_off = (rb_all * (H * W))[:, None]
-        new = w.known.view(-1)[cells + cell_off]
-        new = torch.where(w.visited.view(-1)[cells + cell_off], VISITED, new).long()
+        if idx is None:
+            cell_off, rcount, rbase, rk = self._all_cell_off, self._all_rcount, self._all_rbase, self._all_rk
+        else:
+            cell_off = (idx * (w.H * W))[:, None]
+            rcount = self._robot_count[idx][:, None, None]
+            rbase = self._robot_base[idx][:, None, None]
+            rk = self._robot_k[idx][:, None]
+        at_w = cells + cell_off
+        # Known-map code with visited = VISITED (a visited cell is known FREE = 1, VISITED = 3).
+        new = w.known.view(-1).take(at_w).long() + 2 * w.visited.view(-1).take(at_w).long()
         r, c = cells // W, cells % W
         if self.pool_scales:
-            delta = (self.contrib[new] - self.contrib[old.long()]) * first[..., None]  # [n, K, 3]
-            s = self._scale_s
-            blk = (r[..., None] // s + self.half) * self._scale_wp + (c[..., None] // s + self.half)  # [n, K, S]
-            blk = blk + self._scale_off
-            chan = torch.arange(3, device=self.device)[:, None] * self._scale_plane  # [3, S]
-            at = blk[:, :, None, :] + chan  # [n, K, 3, S]
-            cnt_idx = (at + self._robot_count[rb_all][:, None, None, None]).reshape(-1)
-            self.counts.index_add_(0, cnt_idx, delta[..., None].expand(n, K, 3, len(self.pool_scales)).reshape(-1))
-            cnt = self.counts[cnt_idx].view(n, K, 3, -1).long()
-            lut_i = torch.minimum(cnt.clamp(min=0), self.lut_max) + self.lut_off
-            src_idx = (at + self._robot_base[rb_all][:, None, None, None]).reshape(-1)
-            self.src[src_idx] = self.lut[lut_i.reshape(-1)]
+            # delta[n, K, 3] of the (free, obstacle, visited) counts, zero on repeated cells.
+            delta = self._delta_lut.index_select(0, (old.long() * 4 + new).view(-1)).view(n, K, 3)
+            delta = delta * first[..., None]
+            blk = (r[..., None] // self._scale_s + self.half) * self._scale_wp + (c[..., None] // self._scale_s
+                                                                                  + self.half) + self._scale_off
+            at = (blk[:, :, None, :] + self._chan3).view(n, -1)  # [n, K * 3 * S]
+            S = len(self.pool_scales)
+            cnt_idx = (at + rcount.view(n, 1)).view(-1)
+            self.counts.index_put_((cnt_idx,), delta[..., None].expand(n, K, 3, S).reshape(-1), accumulate=True)
+            cnt = self.counts.take(cnt_idx).long().view(n, K * 3, S)
+            lut_i = torch.minimum(cnt.clamp_(min=0), self.lut_max) + self.lut_off
+            self.src.put_((at + rbase.view(n, 1)).view(-1), self.lut.take(lut_i.view(-1)))
         # Full resolution: the touched cells and their neighbours (frontier depends on neighbours).
-        kat = self._robot_k[rb_all][:, None] + (r + 2) * self.Wk + (c + 2)  # [n, K]
-        self.kpad[kat] = new.to(torch.int8)
-        key = self.kpad[kat[..., None] + self._k5].long()  # [n, K, 5]
-        unknown_nb = (self.kpad[kat[..., None, None] + self._k54] == UNKNOWN).any(-1)
-        key = key + 4 * unknown_nb.long()
-        px = (self._robot_base[rb_all] + self.Rc)[:, None] + (r + self.half) * self.Wp1 + (c + self.half)
-        self.src[(px[..., None] + self._p5).reshape(-1)] = key.reshape(-1).to(torch.uint8)
+        kat = rk + (r + 2) * self.Wk + (c + 2)  # [n, K]
+        self.kpad.put_(kat, new.to(torch.int8))
+        k25 = self.kpad.take(kat[..., None] + self._k25).view(n, K, 5, 5)  # [cell, 4-neighbours of it]
+        key = k25[..., 0].long() + 4 * (k25[..., 1:] == UNKNOWN).any(-1).long()
+        px = (rbase.view(n, 1) + self.Rc) + (r + self.half) * self.Wp1 + (c + self.half)
+        self.src.put_(px[..., None] + self._p5, key.to(torch.uint8))
 
     def rebuild(self, idx: torch.Tensor) -> None:
         """Render the robots ``idx`` from scratch from the world's known map (after direct edits of
@@ -345,17 +369,17 @@ class ObservationBuilder:
     def observe(self, guide_moves: Optional[torch.Tensor] = None, out: Optional[torch.Tensor] = None) -> torch.Tensor:
         """The uint8 observation ``[B, C, L, L]`` of the current state (written into ``out`` if given)."""
         w = self.world
-        B, L, C, half = w.B, self.L, self.n_channels, self.half
-        r, c = w.pos[:, 0], w.pos[:, 1]
-        rb = self._robot_base
+        B, L, C = w.B, self.L, self.n_channels
+        pos = w.pos
+        r, c = pos[:, 0], pos[:, 1]
         battery = _to_byte(w.battery()).long()
         frac = _to_byte((w.steps.float() / w.max_steps.clamp(min=1).float()).clamp(0, 1)).long()
-        groups = [torch.zeros_like(r), battery * L, frac * L, rb + r * self.Wp1 + c, rb]
-        for s in self._centred:
-            Wp = self.geom[s][4]
-            groups.append(rb + (r // s) * Wp + c // s)
-        T = torch.stack(groups, 1)  # [B, G]
-        starts = (T.index_select(1, self._group) + self._const)[:, :, None] + self._roff  # [B, C, L]
+        # Row start of every source group: zero row, battery, step fraction, s1, global, centred scales.
+        blocks = pos[:, None, :] // self._centred_s  # [B, S, 2]
+        cen = self._robot_base[:, None] + blocks[..., 0] * self._centred_wp + blocks[..., 1]
+        T = torch.cat([torch.zeros_like(r)[:, None], (battery * L)[:, None], (frac * L)[:, None],
+                       (self._robot_base + r * self.Wp1 + c)[:, None], self._robot_base[:, None], cen], 1)
+        starts = T.index_select(1, self._group)[:, :, None] + self._const_roff  # [B, C, L]
         if out is None:
             out = torch.empty(B, C, L, L, dtype=torch.uint8, device=self.device)
         torch.index_select(self.rows, 0, starts.view(-1), out=out.view(B * C * L, L))
@@ -364,25 +388,18 @@ class ObservationBuilder:
             key = out[:, c1].int().view(-1)
             for p, ch in zip((1, 2, 3, 0), (c1 + 1, c1 + 2, c1 + 4, c1)):
                 out[:, ch].copy_(torch.index_select(self._key_planes[p], 0, key).view(B, L, L))
-        # Single pixels: base (every view), robot (global view), guide.
-        px, val = [], []
-        br, bc = w.base[:, 0], w.base[:, 1]
-        for kind, s, _ in self._overlays:
-            if kind == "base":
-                i, j = br // s - r // s + half, bc // s - c // s + half
-            elif kind == "gbase":
-                i, j = br // s, bc // s
-            else:
-                i, j = r // s, c // s
-            ok = (i >= 0) & (i < L) & (j >= 0) & (j < L)
-            px.append(i.clamp(0, L - 1) * L + j.clamp(0, L - 1))
-            val.append(ok)
+        # Single pixels, all overlays at once: the base (every view), the robot (global view), the guide.
         flat = out.view(-1)
-        obase = torch.arange(B, device=self.device) * self._obs_stride
-        if px:
-            at = torch.stack(px, 1) + self._chan_px + obase[:, None]
-            flat[at.reshape(-1)] = torch.stack(val, 1).reshape(-1).to(torch.uint8) * 255
+        if self._overlays:
+            s = self._ov_s
+            rc = pos[:, None, :] // s[:, None]  # [B, O, 2]
+            bc = w.base[:, None, :] // s[:, None]
+            ij = self._ov_a[:, None] * bc + self._ov_b[:, None] * rc + self._ov_h[:, None]
+            ok = ((ij >= 0) & (ij < L)).all(-1)
+            ij = ij.clamp_(0, L - 1)
+            at = ij[..., 0] * L + ij[..., 1] + self._chan_px + self._obs_base[:, None]
+            flat.put_(at, ok.to(torch.uint8) * 255)
         if self.guide_channel is not None and guide_moves is not None:
-            at = obase[:, None] + self.guide_channel * L * L + self._guide_px
-            flat[at.reshape(-1)] = guide_moves.reshape(-1).to(torch.uint8) * 255
+            at = self._obs_base[:, None] + self.guide_channel * L * L + self._guide_px
+            flat.put_(at, guide_moves.to(torch.uint8) * 255)
         return out
