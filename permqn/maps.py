@@ -689,6 +689,10 @@ def _density_range(value: object) -> tuple[float, float]:
     return lo, hi
 
 
+#: Cells drawn per chunk by :meth:`RandomMaps.sample_with_inside` (bounds its float64 scratch).
+_SAMPLE_CHUNK_CELLS = 1 << 21
+
+
 class RandomMaps:
     """A seeded source of random maps with independent Bernoulli obstacles.
 
@@ -759,19 +763,34 @@ class RandomMaps:
         density = dlo + (dhi - dlo) * torch.rand(
             count, generator=generator, device=device, dtype=torch.float64
         )
-        u = torch.rand(count, hmax, wmax, generator=generator, device=device, dtype=torch.float64)
-        rows = torch.arange(hmax, device=device)
-        cols = torch.arange(wmax, device=device)
-        inside = (rows[None, :, None] < heights[:, None, None]) & (
-            cols[None, None, :] < widths[:, None, None]
-        )
-        maps = (u < density[:, None, None]) | ~inside
+        one_size = hlo == hhi == hmax and wlo == whi == wmax
+        if one_size:  # every cell is inside
+            inside = torch.ones(count, hmax, wmax, dtype=torch.bool, device=device)
+        else:
+            rows = torch.arange(hmax, device=device)
+            cols = torch.arange(wmax, device=device)
+            inside = (rows[None, :, None] < heights[:, None, None]) & (
+                cols[None, None, :] < widths[:, None, None]
+            )
+        # On the CPU the cells are drawn in chunks of maps and compared at once: the same stream as one
+        # big draw, without a float64 array of every cell (0.5 GB at 4096 maps of 128x128).
+        maps = torch.empty(count, hmax, wmax, dtype=torch.bool, device=device)
+        full = torch.empty(count, dtype=torch.bool, device=device)
+        per_map = max(1, hmax * wmax)
+        chunk = max(1, _SAMPLE_CHUNK_CELLS // per_map) if device.type == "cpu" else max(1, count)
+        for i in range(0, count, chunk):
+            j = min(count, i + chunk)
+            u = torch.rand(j - i, hmax, wmax, generator=generator, device=device, dtype=torch.float64)
+            part = maps[i:j]
+            torch.lt(u, density[i:j, None, None], out=part)
+            if not one_size:
+                part |= ~inside[i:j]
+            full[i:j] = part.view(j - i, -1).all(dim=1)
 
         # Fallback cell for each map (drawn for all, used where a map came out all obstacle).
         fallback = torch.rand(count, 2, generator=generator, device=device, dtype=torch.float64)
         fr = (fallback[:, 0] * heights).long().clamp(max=hmax - 1)
         fc = (fallback[:, 1] * widths).long().clamp(max=wmax - 1)
-        full = maps.flatten(1).all(dim=1)
         if bool(full.any()):
             idx = torch.nonzero(full).flatten()
             maps[idx, fr[idx], fc[idx]] = False
