@@ -141,7 +141,7 @@ class World:
         rows(self.obstacle, grids)
         rows(self.inside, inside)
         rows(self.coverable, cover_t)
-        n_free = cover_t.flatten(1).sum(1)
+        n_free = cover_t.view(torch.uint8).flatten(1).sum(1, dtype=torch.int32).long()  # (a bool sum is 2x slower)
         self.n_free[idx] = n_free
         self.base[idx] = base_t
         self.pos[idx] = base_t
@@ -208,12 +208,12 @@ class World:
         B, H, W = self.B, self.H, self.W
         ar = self._ar
         p_prev = self.energy / self.budget
-        target = self.pos + self.moves[action]
+        target = self.pos + self.moves.index_select(0, action)
         in_map = (target[:, 0] >= 0) & (target[:, 0] < H) & (target[:, 1] >= 0) & (target[:, 1] < W)
         tr = target[:, 0].clamp(0, H - 1)
         tc = target[:, 1].clamp(0, W - 1)
         tflat = self._cell_offset + tr * W + tc
-        blocked = ~in_map | self.obstacle.view(-1)[tflat]
+        blocked = ~in_map | self.obstacle.view(-1).take(tflat)
         if self.n_dynamic:
             blocked |= self._dynamic_at(self.dyn, tr, tc)
         moved = ~blocked
@@ -222,20 +222,20 @@ class World:
         pflat = self._cell_offset + pos[:, 0] * W + pos[:, 1]
         known_f, vis_f = self.known.view(-1), self.visited.view(-1)
         # The touched cells' codes before the step (for the incremental views).
-        old_t = known_f[tflat]
-        old_t = torch.where(vis_f[tflat], VISITED, old_t)
-        was_visited = vis_f[pflat]
+        known_t, vis_t = known_f.take(tflat), vis_f.take(tflat)
+        old_t = torch.where(vis_t, VISITED, known_t)
+        was_visited = vis_f.take(pflat)
         # A bump reveals the blocking cell (when it is on the grid at all); a visited cell stays visited.
-        reveal = bump & in_map & ~vis_f[tflat]
-        known_f[tflat] = torch.where(reveal, OBSTACLE, known_f[tflat])
+        reveal = bump & in_map & ~vis_t
+        known_f.put_(tflat, torch.where(reveal, OBSTACLE, known_t))
         self.pos = pos
         new_cell = moved & ~was_visited
         revisit = moved & was_visited
-        vis_f[pflat] = vis_f[pflat] | new_cell
-        known_f[pflat] = torch.where(new_cell, FREE, known_f[pflat])
+        vis_f.put_(pflat, was_visited | new_cell)
+        known_f.put_(pflat, torch.where(new_cell, FREE, known_f.take(pflat)))
         self.heading.copy_(action)  # a copy: `action` is the caller's tensor
         if self.varying_cost:
-            cost = torch.where(moved, self.cost.view(-1)[pflat], self._ones)
+            cost = torch.where(moved, self.cost.view(-1).take(pflat), self._ones)
         else:
             cost = self._ones
         self.energy = (self.energy - cost).clamp(min=0.0)
@@ -246,8 +246,8 @@ class World:
         self.n_visited += new_cell.long()
         if self.n_dynamic:
             self._move_dynamic(gen)
-        cells, old = self._sense(ar, self.pos, record=True)
-        self._update_t_marks(ar)
+        cells, old = self._sense(None, self.pos, record=True)
+        self._update_t_marks(None)
         # The robot's cell needs no entry: after a move it is the target cell, after a bump it was
         # already visited (unchanged).
         touched = torch.cat([tflat[:, None], cells], 1) - self._cell_offset[:, None]
@@ -282,15 +282,17 @@ class World:
         ok &= ~((pr == self.base[:, None, 0]) & (pc == self.base[:, None, 1]))
         self.dyn = torch.where(ok[..., None], torch.stack([pr, pc], -1), self.dyn)
 
-    def _sense(self, idx: torch.Tensor, pos: torch.Tensor, record: bool = False):
-        """Reveal up to ``sensor_range`` cells ahead of the robots ``idx`` (at ``pos``), stopping at an
+    def _sense(self, idx: Optional[torch.Tensor], pos: torch.Tensor, record: bool = False):
+        """Reveal up to ``sensor_range`` cells ahead of the robots ``idx`` (``None`` = all; at ``pos``), stopping at an
         obstacle. Returns the flat sensed cells ``[n, R]`` (with the batch offset) and their old codes."""
         H, W = self.H, self.W
-        step = self.moves[self.heading[idx]]
-        offset = self._cell_offset[idx]
-        alive = torch.ones(idx.numel(), dtype=torch.bool, device=self.device)
+        if idx is None:  # every robot
+            step, offset, n, dyn = self.moves[self.heading], self._cell_offset, self.B, self.dyn
+        else:
+            step, offset, n, dyn = self.moves[self.heading[idx]], self._cell_offset[idx], idx.numel(), self.dyn[idx]
+        dyn = dyn if self.n_dynamic else None
+        alive = torch.ones(n, dtype=torch.bool, device=self.device)
         known_f, vis_f = self.known.view(-1), self.visited.view(-1)
-        dyn = self.dyn[idx] if self.n_dynamic else None
         cells, olds = [], []
         for k in range(1, self.sensor_range + 1):  # loop over the range, not over robots or cells
             cell = pos + k * step
@@ -298,19 +300,25 @@ class World:
             alive &= ok
             r, c = cell[:, 0].clamp(0, H - 1), cell[:, 1].clamp(0, W - 1)
             flat = offset + r * W + c
-            blocked = self.obstacle.view(-1)[flat]
+            blocked = self.obstacle.view(-1).take(flat)
             if dyn is not None:
                 blocked |= self._dynamic_at(dyn, r, c)
-            old = known_f[flat]
-            vis = vis_f[flat]
+            old = known_f.take(flat)
+            vis = vis_f.take(flat)
             cells.append(flat)
             olds.append(torch.where(vis, VISITED, old))
             code = torch.where(blocked, OBSTACLE, FREE).to(torch.int8)
-            known_f[flat] = torch.where(alive & ~vis, code, old)
+            known_f.put_(flat, torch.where(alive & ~vis, code, old))
             alive &= ~blocked
         return torch.stack(cells, 1), torch.stack(olds, 1)
 
-    def _update_t_marks(self, idx: torch.Tensor) -> None:
+    def _update_t_marks(self, idx: Optional[torch.Tensor]) -> None:
+        """Record the step of reaching 90 % and 99 % coverage, for the robots ``idx`` (``None`` = all)."""
+        if idx is None:
+            cov = self.n_visited.float() / self.n_free.clamp(min=1).float()
+            for buf, level in ((self.t90, 0.9), (self.t99, 0.99)):
+                torch.where((buf < 0) & (cov >= level - 1e-9), self.steps, buf, out=buf)
+            return
         cov = self.n_visited[idx].float() / self.n_free[idx].clamp(min=1).float()
         steps = self.steps[idx]
         for buf, level in ((self.t90, 0.9), (self.t99, 0.99)):
