@@ -23,6 +23,8 @@ import torch
 from permqn.world.cells import FREE, MOVES, OBSTACLE, UNKNOWN, VISITED
 from permqn.world.components import ComponentCache
 
+assert OBSTACLE == FREE + 1  # World._sense writes a sensed cell's code as FREE + blocked
+
 
 @dataclass
 class Events:
@@ -120,6 +122,9 @@ class World:
         self._ar = torch.arange(B, device=device)
         self._cell_offset = self._ar * (H * W)
         self._ones = torch.ones(B, device=device)
+        self._hw = torch.tensor([H, W], device=device)
+        self._hw_max = self._hw - 1
+        self._strides = torch.tensor([W, 1], device=device)
 
     # ------------------------------------------------------------------------------------------
     # reset
@@ -205,45 +210,39 @@ class World:
         """Apply one action per robot (long ``[B]``): move or bump, visit, drain energy, sense.
 
         ``gen`` drives the dynamic obstacles' random walk."""
-        B, H, W = self.B, self.H, self.W
-        ar = self._ar
         p_prev = self.energy / self.budget
         target = self.pos + self.moves.index_select(0, action)
-        in_map = (target[:, 0] >= 0) & (target[:, 0] < H) & (target[:, 1] >= 0) & (target[:, 1] < W)
-        tr = target[:, 0].clamp(0, H - 1)
-        tc = target[:, 1].clamp(0, W - 1)
-        tflat = self._cell_offset + tr * W + tc
+        in_map = ((target >= 0) & (target < self._hw)).all(-1)
+        tcl = torch.minimum(target.clamp(min=0), self._hw_max)
+        tflat = self._cell_offset + (tcl * self._strides).sum(-1)
         blocked = ~in_map | self.obstacle.view(-1).take(tflat)
         if self.n_dynamic:
-            blocked |= self._dynamic_at(self.dyn, tr, tc)
+            blocked |= self._dynamic_at(self.dyn, tcl[:, 0], tcl[:, 1])
         moved = ~blocked
         bump = blocked
-        pos = torch.where(moved[:, None], torch.stack([tr, tc], -1), self.pos)
-        pflat = self._cell_offset + pos[:, 0] * W + pos[:, 1]
         known_f, vis_f = self.known.view(-1), self.visited.view(-1)
-        # The touched cells' codes before the step (for the incremental views).
+        # Every write of the move lands on the target cell: after a move the robot's cell is the target,
+        # after a bump its own cell is already visited (and known free), so it is unchanged.
         known_t, vis_t = known_f.take(tflat), vis_f.take(tflat)
-        old_t = torch.where(vis_t, VISITED, known_t)
-        was_visited = vis_f.take(pflat)
+        old_t = known_t.masked_fill(vis_t, VISITED)  # the touched cell's code before the step
+        new_cell = moved & ~vis_t
+        revisit = moved & vis_t
         # A bump reveals the blocking cell (when it is on the grid at all); a visited cell stays visited.
         reveal = bump & in_map & ~vis_t
-        known_f.put_(tflat, torch.where(reveal, OBSTACLE, known_t))
-        self.pos = pos
-        new_cell = moved & ~was_visited
-        revisit = moved & was_visited
-        vis_f.put_(pflat, was_visited | new_cell)
-        known_f.put_(pflat, torch.where(new_cell, FREE, known_f.take(pflat)))
+        known_f.put_(tflat, known_t.masked_fill(reveal, OBSTACLE).masked_fill(new_cell, FREE))
+        vis_f.put_(tflat, vis_t | moved)
+        self.pos = torch.where(moved[:, None], tcl, self.pos)
         self.heading.copy_(action)  # a copy: `action` is the caller's tensor
         if self.varying_cost:
-            cost = torch.where(moved, self.cost.view(-1).take(pflat), self._ones)
+            cost = torch.where(moved, self.cost.view(-1).take(tflat), self._ones)
         else:
             cost = self._ones
-        self.energy = (self.energy - cost).clamp(min=0.0)
+        self.energy = (self.energy - cost).clamp_(min=0.0)
         self.steps += 1
-        self.path += moved.long()
-        self.bumps += bump.long()
-        self.revisits += revisit.long()
-        self.n_visited += new_cell.long()
+        self.path.add_(moved)
+        self.bumps.add_(bump)
+        self.revisits.add_(revisit)
+        self.n_visited.add_(new_cell)
         if self.n_dynamic:
             self._move_dynamic(gen)
         cells, old = self._sense(None, self.pos, record=True)
@@ -285,29 +284,28 @@ class World:
     def _sense(self, idx: Optional[torch.Tensor], pos: torch.Tensor, record: bool = False):
         """Reveal up to ``sensor_range`` cells ahead of the robots ``idx`` (``None`` = all; at ``pos``), stopping at an
         obstacle. Returns the flat sensed cells ``[n, R]`` (with the batch offset) and their old codes."""
-        H, W = self.H, self.W
         if idx is None:  # every robot
-            step, offset, n, dyn = self.moves[self.heading], self._cell_offset, self.B, self.dyn
+            step, offset, n, dyn = self.moves.index_select(0, self.heading), self._cell_offset, self.B, self.dyn
         else:
             step, offset, n, dyn = self.moves[self.heading[idx]], self._cell_offset[idx], idx.numel(), self.dyn[idx]
         dyn = dyn if self.n_dynamic else None
-        alive = torch.ones(n, dtype=torch.bool, device=self.device)
+        alive = None
         known_f, vis_f = self.known.view(-1), self.visited.view(-1)
         cells, olds = [], []
         for k in range(1, self.sensor_range + 1):  # loop over the range, not over robots or cells
             cell = pos + k * step
-            ok = (cell[:, 0] >= 0) & (cell[:, 0] < H) & (cell[:, 1] >= 0) & (cell[:, 1] < W)
-            alive &= ok
-            r, c = cell[:, 0].clamp(0, H - 1), cell[:, 1].clamp(0, W - 1)
-            flat = offset + r * W + c
+            ok = ((cell >= 0) & (cell < self._hw)).all(-1)
+            alive = ok if alive is None else alive & ok
+            cell = torch.minimum(cell.clamp(min=0), self._hw_max)
+            flat = offset + (cell * self._strides).sum(-1)
             blocked = self.obstacle.view(-1).take(flat)
             if dyn is not None:
-                blocked |= self._dynamic_at(dyn, r, c)
+                blocked |= self._dynamic_at(dyn, cell[:, 0], cell[:, 1])
             old = known_f.take(flat)
             vis = vis_f.take(flat)
             cells.append(flat)
-            olds.append(torch.where(vis, VISITED, old))
-            code = torch.where(blocked, OBSTACLE, FREE).to(torch.int8)
+            olds.append(old.masked_fill(vis, VISITED))
+            code = blocked.to(torch.int8) + FREE  # OBSTACLE = FREE + 1
             known_f.put_(flat, torch.where(alive & ~vis, code, old))
             alive &= ~blocked
         return torch.stack(cells, 1), torch.stack(olds, 1)
