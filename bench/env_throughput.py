@@ -95,11 +95,11 @@ def parse_args(argv=None):
 ROUNDS = 3
 
 
-def timed_loop(step_fn, max_steps: int, seconds: float, sync) -> tuple[int, float]:
+def timed_loop(step_fn, max_steps: int, seconds: float, sync) -> tuple[int, float, float]:
     """Call ``step_fn(i)`` up to ``max_steps`` times, stopping after ``seconds`` (at least 3 calls);
-    returns the calls and the wall seconds."""
+    returns the calls, the wall seconds and the CPU seconds of this process."""
     sync()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     n = 0
     while n < max_steps:
         step_fn(n)
@@ -107,7 +107,7 @@ def timed_loop(step_fn, max_steps: int, seconds: float, sync) -> tuple[int, floa
         if n >= 3 and time.perf_counter() - t0 > seconds:
             break
     sync()
-    return n, time.perf_counter() - t0
+    return n, time.perf_counter() - t0, time.process_time() - c0
 
 
 def best(results: list[dict]) -> dict:
@@ -127,13 +127,14 @@ def bench_torch(env: CoverageEnv, args, sync) -> dict:
     tds = [TensorDict({"action": actions[i]}, batch_size=[B], device=dev) for i in range(n_pre)]
     env.step(tds[-1])  # warm-up (allocator, first-call paths)
     env.step(tds[-2])
-    n_pub, t_pub = timed_loop(lambda i: env.step(tds[i]), args.steps, args.seconds, sync)
+    n_pub, t_pub, c_pub = timed_loop(lambda i: env.step(tds[i]), args.steps, args.seconds, sync)
     out = env._step(tds[0])
-    n_raw, t_raw = timed_loop(lambda i: env._step(tds[i]), args.steps, args.seconds, sync)
+    n_raw, t_raw, _ = timed_loop(lambda i: env._step(tds[i]), args.steps, args.seconds, sync)
     td_bytes = sum(v.numel() * v.element_size() for v in out.values(True, True)) / B
     obs = out["observation"]
     return dict(
-        step_rate=B * n_pub / t_pub, raw_rate=B * n_raw / t_raw, n_steps=n_pub,
+        step_rate=B * n_pub / t_pub, raw_rate=B * n_raw / t_raw, cpu_rate=B * n_pub / max(c_pub, 1e-9),
+        n_steps=n_pub,
         obs_bytes=obs.numel() * obs.element_size() / B, td_bytes=td_bytes,
     )
 
@@ -151,7 +152,7 @@ def bench_numpy(env: CoverageEnv, args) -> dict:
         for ref, a in zip(refs, actions[i]):
             ref.step(a)
 
-    n, t = timed_loop(step_all, args.steps, args.seconds, lambda: None)
+    n, t, _ = timed_loop(step_all, args.steps, args.seconds, lambda: None)
     return dict(rate=n_envs * n / t, n_envs=n_envs, n_steps=n)
 
 
@@ -168,8 +169,8 @@ def bench_lean(env: CoverageEnv, args) -> dict:
         for robot, a in zip(robots, actions[i % n_act]):
             robot.step(a)
 
-    n, t = timed_loop(step_all, n_act, args.seconds, lambda: None)
-    return dict(rate=n_envs * n / t, n_envs=n_envs, n_steps=n)
+    n, t, c = timed_loop(step_all, n_act, args.seconds, lambda: None)
+    return dict(rate=n_envs * n / t, cpu_rate=n_envs * n / max(c, 1e-9), n_envs=n_envs, n_steps=n)
 
 
 def bench_reset(args, dev: str, sync) -> dict:
@@ -260,7 +261,7 @@ def run(args) -> None:
           f"numpy loops on <= {args.numpy_envs} robots, seed {args.seed}")
     print("env options   : CoverageEnv defaults (obs_crop 11, obs_scales (1, 3, 9), global view, "
           "sensor_range 1, reward on)\n")
-    rows = []
+    rows, cpu_rows = [], []
     obs_line = {}
     t_start = time.perf_counter()
     for dev in args.device:
@@ -293,12 +294,17 @@ def run(args) -> None:
                     f"{npr['n_envs']}x{npr['n_steps']}", f"{t_reset:.2f}",
                     f"{res['obs_bytes'] * res['step_rate'] / 1e6:,.1f}", *extra,
                 ])
+                cpu_rows.append([f"{hw}x{hw}", dev, B, f"{res['cpu_rate']:,.0f}", f"{lean['cpu_rate']:,.0f}",
+                                 f"{res['cpu_rate'] / lean['cpu_rate']:.2f}"])
                 print(" | ".join(str(c) for c in rows[-1]), flush=True)
                 del env
     print()
     print(table(rows, ["device", "map", "B", "steps/s torch", "steps/s _step", "steps/s lean", "ratio lean",
                        "steps/s numpy", "ratio numpy", "torch steps", "numpy robots x steps", "reset s",
                        "obs MB/s"] + (["steps/s +guide", "guide/plain"] if args.guide else [])))
+    print()
+    print("the same env.step and lean loops in CPU seconds of this process (less disturbed by other jobs than wall time):")
+    print(table(cpu_rows, ["map", "device", "B", "CPU steps/s torch", "CPU steps/s lean", "CPU ratio lean"]))
     print()
     for hw, (ob, tb) in obs_line.items():
         print(f"{hw}x{hw}: observation {ob:,.0f} B per robot-step (uint8 [C, L, L]); the whole step "
