@@ -300,7 +300,7 @@ class ObservationBuilder:
             at = (blk[:, :, None, :] + self._chan3).view(n, -1)  # [n, K * 3 * S]
             S = len(self.pool_scales)
             cnt_idx = (at + rcount.view(n, 1)).view(-1)
-            self.counts.index_put_((cnt_idx,), delta[..., None].expand(n, K, 3, S).reshape(-1), accumulate=True)
+            self.counts.index_add_(0, cnt_idx, delta[..., None].expand(n, K, 3, S).reshape(-1))
             cnt = self.counts.take(cnt_idx).long().view(n, K * 3, S)
             lut_i = torch.minimum(cnt.clamp_(min=0), self.lut_max) + self.lut_off
             self.src.put_((at + rbase.view(n, 1)).view(-1), self.lut.take(lut_i.view(-1)))
