@@ -243,6 +243,12 @@ class ObservationBuilder:
             setattr(self, name, torch.tensor([coef[kind][k] for kind, _, _ in overlays], dtype=torch.long,
                                              device=dev))
         self._chan3 = torch.arange(3, device=dev)[:, None] * self._scale_plane  # [3, S]
+        # Per grid cell (flat row * W + col): its block in every pooled scale's counts (with the scale's
+        # offset), its offset in kpad and in the full-resolution plane; int32 [H * W, S + 2].
+        rr, cc = torch.arange(H).repeat_interleave(W), torch.arange(W).repeat(H)
+        cols = [(rr // s + half) * self.geom[s][4] + (cc // s + half) + self.geom[s][0] for s in pooled]
+        cols += [(rr + 2) * self.Wk + (cc + 2), self.Rc + (rr + half) * self.Wp1 + (cc + half)]
+        self._cell_lut = torch.stack(cols, 1).int().to(dev)
         self._all_cell_off = (torch.arange(B, device=dev) * (H * W))[:, None]
         self._all_rcount = self._robot_count[:, None, None]
         self._all_rbase = self._robot_base[:, None, None]
@@ -290,26 +296,25 @@ class ObservationBuilder:
         at_w = cells + cell_off
         # Known-map code with visited = VISITED (a visited cell is known FREE = 1, VISITED = 3).
         new = w.known.view(-1).take(at_w).long() + 2 * w.visited.view(-1).take(at_w).long()
-        r, c = cells // W, cells % W
-        if self.pool_scales:
+        S = len(self.pool_scales)
+        # Per touched cell, from one lookup: its block at every pooled scale, its kpad and plane offsets.
+        where = self._cell_lut.index_select(0, cells.view(-1)).view(n, K, S + 2)
+        if S:
             # delta[n, K, 3] of the (free, obstacle, visited) counts, zero on repeated cells.
             delta = self._delta_lut.index_select(0, (old.long() * 4 + new).view(-1)).view(n, K, 3)
             delta = delta * first[..., None]
-            blk = (r[..., None] // self._scale_s + self.half) * self._scale_wp + (c[..., None] // self._scale_s
-                                                                                  + self.half) + self._scale_off
-            at = (blk[:, :, None, :] + self._chan3).view(n, -1)  # [n, K * 3 * S]
-            S = len(self.pool_scales)
+            at = (where[:, :, None, :S] + self._chan3).view(n, -1)  # [n, K * 3 * S]
             cnt_idx = (at + rcount.view(n, 1)).view(-1)
             self.counts.index_add_(0, cnt_idx, delta[..., None].expand(n, K, 3, S).reshape(-1))
             cnt = self.counts.take(cnt_idx).long().view(n, K * 3, S)
             lut_i = torch.minimum(cnt.clamp_(min=0), self.lut_max) + self.lut_off
             self.src.put_((at + rbase.view(n, 1)).view(-1), self.lut.take(lut_i.view(-1)))
         # Full resolution: the touched cells and their neighbours (frontier depends on neighbours).
-        kat = rk + (r + 2) * self.Wk + (c + 2)  # [n, K]
+        kat = rk + where[..., S]  # [n, K]
         self.kpad.put_(kat, new.to(torch.int8))
         k25 = self.kpad.take(kat[..., None] + self._k25).view(n, K, 5, 5)  # [cell, 4-neighbours of it]
         key = k25[..., 0].long() + 4 * (k25[..., 1:] == UNKNOWN).any(-1).long()
-        px = (rbase.view(n, 1) + self.Rc) + (r + self.half) * self.Wp1 + (c + self.half)
+        px = rbase.view(n, 1) + where[..., S + 1]
         self.src.put_(px[..., None] + self._p5, key.to(torch.uint8))
 
     def rebuild(self, idx: torch.Tensor) -> None:
