@@ -234,11 +234,15 @@ class ObservationBuilder:
         self._obs_stride = C * L * L
         self._obs_base = torch.arange(B, device=dev) * self._obs_stride
         self._const_roff = self._const[:, None] + self._roff  # [C, L]
-        self._centred_s = torch.tensor(self._centred, dtype=torch.long, device=dev).view(-1, 1)
-        self._centred_wp = torch.tensor([self.geom[s][4] for s in self._centred], dtype=torch.long, device=dev)
         # Overlay pixel (i, j) = a * (base // s) + b * (robot // s) + h, per overlay.
         coef = {"base": (1, -1, self.half), "gbase": (1, 0, 0), "grobot": (0, 1, 0)}
-        self._ov_s = torch.tensor([s for _, s, _ in overlays], dtype=torch.long, device=dev)
+        # Per grid cell: its row start in the s1 plane and in every centred scale's planes (relative to
+        # the robot's segment), then (row // s, col // s) for every overlay's s; int32 [H * W, 1 + S + 2 * O].
+        rr, cc = torch.arange(H).repeat_interleave(W), torch.arange(W).repeat(H)
+        cols = [rr * self.Wp1 + cc] + [(rr // s) * self.geom[s][4] + cc // s for s in self._centred]
+        for _, s, _ in overlays:
+            cols += [rr // s, cc // s]
+        self._pos_lut = torch.stack(cols, 1).int().to(dev)
         for k, name in enumerate(("_ov_a", "_ov_b", "_ov_h")):
             setattr(self, name, torch.tensor([coef[kind][k] for kind, _, _ in overlays], dtype=torch.long,
                                              device=dev))
@@ -379,11 +383,13 @@ class ObservationBuilder:
         r, c = pos[:, 0], pos[:, 1]
         battery = _to_byte(w.battery()).long()
         frac = _to_byte((w.steps.float() / w.max_steps.clamp(min=1).float()).clamp(0, 1)).long()
-        # Row start of every source group: zero row, battery, step fraction, s1, global, centred scales.
-        blocks = pos[:, None, :] // self._centred_s  # [B, S, 2]
-        cen = self._robot_base[:, None] + blocks[..., 0] * self._centred_wp + blocks[..., 1]
-        T = torch.cat([torch.zeros_like(r)[:, None], (battery * L)[:, None], (frac * L)[:, None],
-                       (self._robot_base + r * self.Wp1 + c)[:, None], self._robot_base[:, None], cen], 1)
+        # Row start of every source group: zero row, battery, step fraction, s1, global, centred scales;
+        # the position-dependent parts and the overlays' blocks come from one per-cell lookup.
+        rb = self._robot_base[:, None]
+        at_pos = self._pos_lut.index_select(0, r * w.W + c)  # [B, 1 + S + 2 * O]
+        nc = 1 + len(self._centred)
+        T = torch.cat([torch.zeros_like(rb), (battery * L)[:, None], (frac * L)[:, None], rb + at_pos[:, :1], rb,
+                       rb + at_pos[:, 1:nc]], 1)
         starts = T.index_select(1, self._group)[:, :, None] + self._const_roff  # [B, C, L]
         if out is None:
             out = torch.empty(B, C, L, L, dtype=torch.uint8, device=self.device)
@@ -396,9 +402,9 @@ class ObservationBuilder:
         # Single pixels, all overlays at once: the base (every view), the robot (global view), the guide.
         flat = out.view(-1)
         if self._overlays:
-            s = self._ov_s
-            rc = pos[:, None, :] // s[:, None]  # [B, O, 2]
-            bc = w.base[:, None, :] // s[:, None]
+            O = len(self._overlays)
+            rc = at_pos[:, nc:].view(B, O, 2)  # (row, col) // s of the robot, per overlay
+            bc = self._pos_lut.index_select(0, w.base[:, 0] * w.W + w.base[:, 1])[:, nc:].view(B, O, 2)
             ij = self._ov_a[:, None] * bc + self._ov_b[:, None] * rc + self._ov_h[:, None]
             ok = ((ij >= 0) & (ij < L)).all(-1)
             ij = ij.clamp_(0, L - 1)
