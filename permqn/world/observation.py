@@ -111,7 +111,9 @@ class ObservationBuilder:
         self.src = torch.zeros(self.const_base + 256 * L, dtype=torch.uint8, device=dev)
         self.src[self.const_base:] = torch.arange(256, dtype=torch.uint8, device=dev).repeat_interleave(L)
         self.rows = self.src.unfold(0, L, 1)  # every L consecutive bytes of the buffer, as a row
-        self.counts = torch.zeros(B * max(self.Rc, 1), dtype=torch.int32, device=dev)
+        # Block counts reach s * s: int16 while that fits (half the memory traffic of int32).
+        self.count_dtype = torch.int16 if max([s * s for s in pooled], default=0) <= 32767 else torch.int32
+        self.counts = torch.zeros(B * max(self.Rc, 1), dtype=self.count_dtype, device=dev)
         # Known-map codes with a two-cell OBSTACLE border, [B, H + 4, W + 4] flat: the full-resolution
         # renderer reads the neighbours of a cell's neighbours with constant offsets (no clamps, no masks).
         self.Wk = W + 4
@@ -143,14 +145,14 @@ class ObservationBuilder:
         key1[half: half + H, half: half + W] = UNKNOWN
         P1 = self.Hp1 * self.Wp1
         tmpl_bytes[self.Rc:] = key1.flatten()
-        self.tmpl_counts = tmpl_counts.to(dev)
+        self.tmpl_counts = tmpl_counts.to(dev, self.count_dtype)
         self.tmpl_bytes = tmpl_bytes.to(dev)
         self.lut = torch.cat(luts).to(dev) if luts else torch.zeros(1, dtype=torch.uint8, device=dev)
         self.lut_off = torch.tensor(lut_off, dtype=torch.long, device=dev)
         self.lut_max = torch.tensor([s * s for s in pooled], dtype=torch.long, device=dev)
         self.contrib = _CONTRIB.to(dev)
         # Count change per (old code, new code) pair, row old * 4 + new.
-        self._delta_lut = (_CONTRIB[None, :, :] - _CONTRIB[:, None, :]).reshape(16, 3).to(dev)
+        self._delta_lut = (_CONTRIB[None, :, :] - _CONTRIB[:, None, :]).reshape(16, 3).to(dev, self.count_dtype)
         # Per scale: (offset, Hp*Wp, Wp, s, pad) as tensors for the update.
         self._scale_s = torch.tensor(pooled, dtype=torch.long, device=dev)
         self._scale_off = torch.tensor([self.geom[s][0] for s in pooled], dtype=torch.long, device=dev)
@@ -333,7 +335,7 @@ class ObservationBuilder:
         seg = self.src[: self.const_base].view(-1, self.R)
         cnts = self.counts.view(-1, self.Rc) if self.Rc else None
         rows = torch.zeros(n, self.R, dtype=torch.uint8, device=self.device)
-        crow = torch.zeros(n, max(self.Rc, 1), dtype=torch.int32, device=self.device)
+        crow = torch.zeros(n, max(self.Rc, 1), dtype=self.count_dtype, device=self.device)
         for k, s in enumerate(self.pool_scales):
             o, Hs, Ws, Hp, Wp = self.geom[s]
             pool = pool_from_scratch(known, visited, s).round().int()
