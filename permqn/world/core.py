@@ -26,6 +26,8 @@ from permqn import missions
 from permqn.world.cells import ACTION_DELTAS, FREE, MOVES, OBSTACLE, UNKNOWN, VISITED
 from permqn.world.components import ComponentCache
 
+assert OBSTACLE == FREE + 1  # World._sense writes a sensed cell's code as FREE + blocked
+
 
 @dataclass
 class Events:
@@ -139,6 +141,9 @@ class World:
         self._cell_offset = self._ar * (H * W)
         self._ones = torch.ones(B, device=device)
         self._nobody = torch.zeros(B, dtype=torch.bool, device=device)  # "stranded" without a mission
+        self._hw = torch.tensor([H, W], device=device)
+        self._hw_max = self._hw - 1
+        self._strides = torch.tensor([W, 1], device=device)
 
     # ------------------------------------------------------------------------------------------
     # reset
@@ -160,7 +165,7 @@ class World:
         rows(self.obstacle, grids)
         rows(self.inside, inside)
         rows(self.coverable, cover_t)
-        n_free = cover_t.flatten(1).sum(1)
+        n_free = cover_t.view(torch.uint8).flatten(1).sum(1, dtype=torch.int32).long()  # (a bool sum is 2x slower)
         self.n_free[idx] = n_free
         self.base[idx] = base_t
         self.pos[idx] = base_t
@@ -231,69 +236,63 @@ class World:
         With the dock option (:mod:`permqn.missions`) a dock (action 4) and every charging step hold
         the robot still: no move, no bump, the heading kept; docking and charging at the base cost
         no energy and a charge refills the battery. ``gen`` drives the dynamic obstacles' random walk."""
-        B, H, W = self.B, self.H, self.W
-        ar = self._ar
         p_prev = self.energy / self.budget
         dock = None
         if self.rules.dock:  # which robots hold still this step (a dock, or charging)
             dock = missions.dock_phase(action, (self.pos == self.base).all(-1), self.charge_left, self.charges,
                                        self.n_visited >= self.n_free, self.rules)
-            target = self.pos + self.action_deltas[action]
+            target = self.pos + self.action_deltas.index_select(0, action)
         else:
-            target = self.pos + self.moves[action]
-        in_map = (target[:, 0] >= 0) & (target[:, 0] < H) & (target[:, 1] >= 0) & (target[:, 1] < W)
-        tr = target[:, 0].clamp(0, H - 1)
-        tc = target[:, 1].clamp(0, W - 1)
-        tflat = self._cell_offset + tr * W + tc
-        blocked = ~in_map | self.obstacle.view(-1)[tflat]
+            target = self.pos + self.moves.index_select(0, action)
+        in_map = ((target >= 0) & (target < self._hw)).all(-1)
+        tcl = torch.minimum(target.clamp(min=0), self._hw_max)
+        tflat = self._cell_offset + (tcl * self._strides).sum(-1)
+        blocked = ~in_map | self.obstacle.view(-1).take(tflat)
         if self.n_dynamic:
-            blocked |= self._dynamic_at(self.dyn, tr, tc)
-        if dock is not None:
+            blocked |= self._dynamic_at(self.dyn, tcl[:, 0], tcl[:, 1])
+        if dock is not None:  # a held robot's target is its own cell: neither a move nor a bump
             moved = ~blocked & ~dock["hold"]
             bump = blocked & ~dock["hold"]
         else:
             moved = ~blocked
             bump = blocked
-        pos = torch.where(moved[:, None], torch.stack([tr, tc], -1), self.pos)
-        pflat = self._cell_offset + pos[:, 0] * W + pos[:, 1]
         known_f, vis_f = self.known.view(-1), self.visited.view(-1)
-        # The touched cells' codes before the step (for the incremental views).
-        old_t = known_f[tflat]
-        old_t = torch.where(vis_f[tflat], VISITED, old_t)
-        was_visited = vis_f[pflat]
+        # Every write of the move lands on the target cell: after a move the robot's cell is the target,
+        # after a bump its own cell is already visited (and known free), so it is unchanged.
+        known_t, vis_t = known_f.take(tflat), vis_f.take(tflat)
+        old_t = known_t.masked_fill(vis_t, VISITED)  # the touched cell's code before the step
+        new_cell = moved & ~vis_t
+        revisit = moved & vis_t
         # A bump reveals the blocking cell (when it is on the grid at all); a visited cell stays visited.
-        reveal = bump & in_map & ~vis_f[tflat]
-        known_f[tflat] = torch.where(reveal, OBSTACLE, known_f[tflat])
-        self.pos = pos
-        new_cell = moved & ~was_visited
-        revisit = moved & was_visited
-        vis_f[pflat] = vis_f[pflat] | new_cell
-        known_f[pflat] = torch.where(new_cell, FREE, known_f[pflat])
+        reveal = bump & in_map & ~vis_t
+        known_f.put_(tflat, known_t.masked_fill(reveal, OBSTACLE).masked_fill(new_cell, FREE))
+        vis_f.put_(tflat, vis_t | moved)
+        self.pos = torch.where(moved[:, None], tcl, self.pos)
         if dock is not None:  # a dock or a charging step keeps the heading
             self.heading.copy_(torch.where(dock["hold"], self.heading, action))
         else:
             self.heading.copy_(action)  # a copy: `action` is the caller's tensor
         if self.varying_cost:
-            cost = torch.where(moved, self.cost.view(-1)[pflat], self._ones)
+            cost = torch.where(moved, self.cost.view(-1).take(tflat), self._ones)
         else:
             cost = self._ones
         if dock is not None:  # docking and charging at the base are free; a charge refills
             cost = torch.where(dock["free_step"], 0.0, cost)
-            self.energy = (self.energy - cost).clamp(min=0.0)
+            self.energy = (self.energy - cost).clamp_(min=0.0)
             self.energy = missions.charge_energy(self.energy, self.budget, dock["charging"], dock["charge_left"],
                                                  self.rules.charge_steps)
             self.charge_left, self.charges, self.end_dock = dock["charge_left"], dock["charges"], dock["end_dock"]
         else:
-            self.energy = (self.energy - cost).clamp(min=0.0)
+            self.energy = (self.energy - cost).clamp_(min=0.0)
         self.steps += 1
-        self.path += moved.long()
-        self.bumps += bump.long()
-        self.revisits += revisit.long()
-        self.n_visited += new_cell.long()
+        self.path.add_(moved)
+        self.bumps.add_(bump)
+        self.revisits.add_(revisit)
+        self.n_visited.add_(new_cell)
         if self.n_dynamic:
             self._move_dynamic(gen)
-        cells, old = self._sense(ar, self.pos, record=True)
-        self._update_t_marks(ar)
+        cells, old = self._sense(None, self.pos, record=True)
+        self._update_t_marks(None)
         # The robot's cell needs no entry: after a move it is the target cell, after a bump it was
         # already visited (unchanged).
         touched = torch.cat([tflat[:, None], cells], 1) - self._cell_offset[:, None]
@@ -334,35 +333,42 @@ class World:
         ok &= ~((pr == self.base[:, None, 0]) & (pc == self.base[:, None, 1]))
         self.dyn = torch.where(ok[..., None], torch.stack([pr, pc], -1), self.dyn)
 
-    def _sense(self, idx: torch.Tensor, pos: torch.Tensor, record: bool = False):
-        """Reveal up to ``sensor_range`` cells ahead of the robots ``idx`` (at ``pos``), stopping at an
+    def _sense(self, idx: Optional[torch.Tensor], pos: torch.Tensor, record: bool = False):
+        """Reveal up to ``sensor_range`` cells ahead of the robots ``idx`` (``None`` = all; at ``pos``), stopping at an
         obstacle. Returns the flat sensed cells ``[n, R]`` (with the batch offset) and their old codes."""
-        H, W = self.H, self.W
-        step = self.moves[self.heading[idx]]
-        offset = self._cell_offset[idx]
-        alive = torch.ones(idx.numel(), dtype=torch.bool, device=self.device)
+        if idx is None:  # every robot
+            step, offset, n, dyn = self.moves.index_select(0, self.heading), self._cell_offset, self.B, self.dyn
+        else:
+            step, offset, n, dyn = self.moves[self.heading[idx]], self._cell_offset[idx], idx.numel(), self.dyn[idx]
+        dyn = dyn if self.n_dynamic else None
+        alive = None
         known_f, vis_f = self.known.view(-1), self.visited.view(-1)
-        dyn = self.dyn[idx] if self.n_dynamic else None
         cells, olds = [], []
         for k in range(1, self.sensor_range + 1):  # loop over the range, not over robots or cells
             cell = pos + k * step
-            ok = (cell[:, 0] >= 0) & (cell[:, 0] < H) & (cell[:, 1] >= 0) & (cell[:, 1] < W)
-            alive &= ok
-            r, c = cell[:, 0].clamp(0, H - 1), cell[:, 1].clamp(0, W - 1)
-            flat = offset + r * W + c
-            blocked = self.obstacle.view(-1)[flat]
+            ok = ((cell >= 0) & (cell < self._hw)).all(-1)
+            alive = ok if alive is None else alive & ok
+            cell = torch.minimum(cell.clamp(min=0), self._hw_max)
+            flat = offset + (cell * self._strides).sum(-1)
+            blocked = self.obstacle.view(-1).take(flat)
             if dyn is not None:
-                blocked |= self._dynamic_at(dyn, r, c)
-            old = known_f[flat]
-            vis = vis_f[flat]
+                blocked |= self._dynamic_at(dyn, cell[:, 0], cell[:, 1])
+            old = known_f.take(flat)
+            vis = vis_f.take(flat)
             cells.append(flat)
-            olds.append(torch.where(vis, VISITED, old))
-            code = torch.where(blocked, OBSTACLE, FREE).to(torch.int8)
-            known_f[flat] = torch.where(alive & ~vis, code, old)
+            olds.append(old.masked_fill(vis, VISITED))
+            code = blocked.to(torch.int8) + FREE  # OBSTACLE = FREE + 1
+            known_f.put_(flat, torch.where(alive & ~vis, code, old))
             alive &= ~blocked
         return torch.stack(cells, 1), torch.stack(olds, 1)
 
-    def _update_t_marks(self, idx: torch.Tensor) -> None:
+    def _update_t_marks(self, idx: Optional[torch.Tensor]) -> None:
+        """Record the step of reaching 90 % and 99 % coverage, for the robots ``idx`` (``None`` = all)."""
+        if idx is None:
+            cov = self.n_visited.float() / self.n_free.clamp(min=1).float()
+            for buf, level in ((self.t90, 0.9), (self.t99, 0.99)):
+                torch.where((buf < 0) & (cov >= level - 1e-9), self.steps, buf, out=buf)
+            return
         cov = self.n_visited[idx].float() / self.n_free[idx].clamp(min=1).float()
         steps = self.steps[idx]
         for buf, level in ((self.t90, 0.9), (self.t99, 0.99)):
