@@ -1,20 +1,22 @@
 """Throughput scaling of DQN collection over the backends of permqn.collectors (learner excluded).
 
-    python bench/scaling.py [--batches 12] [--workers 2] [--no-ray] [--no-write]
+    python bench/scaling.py [--batches 12] [--workers 2] [--no-ray] [--no-eval] [--no-write]
 
 With configs/dqn.yaml's policy (CNN, epsilon-greedy, trajectory memory and recall) and env (16
 robots per worker on mixed 16-48 maps), measures frames/s of collection alone, in one run:
 
   * ``direct``: torchrl's Collector in this process (the baseline a user has today);
   * ``multi`` with 1 and ``--workers`` worker processes (torchrl's multi-process collector);
-  * ``ray`` with ``--workers`` workers on a local Ray cluster started here (``num_cpus`` =
+  * ``ray`` with 1 and ``--workers`` workers on a local Ray cluster started here (``num_cpus`` =
     ``--workers``), torchrl's RayCollector.
 
 Every worker steps its own env of ``env.batch_size`` robots and collects ``dqn.frames_per_batch``
 frames per batch, so N workers yield N times the frames of one per batch. A batch is collected,
 the weights are sent to the workers (``update_policy_weights_()``, as the trainer does after
 each update) and the next batch follows; the first two batches (start-up) are not timed.
-Prints the table and rewrites the ``scaling`` block of docs/scaling.md.
+Then (unless ``--no-eval``) times ``eval.py --workers 1`` against ``--workers N`` on the shipped
+maps (``--eval-policy``, 3 episodes, seed 0) and checks that both JSONs are equal but for ``wall_s``.
+Prints the tables and rewrites the ``scaling`` block of docs/scaling.md.
 """
 
 from __future__ import annotations
@@ -78,6 +80,30 @@ def measure(backend: str, workers: int, batches: int, cfg) -> float:
         collector.shutdown()
 
 
+def eval_scaling(workers: int, policy: str, tmp: Path) -> list:
+    """Rows ``[workers, wall s, ratio, same JSON]`` of eval.py on the shipped maps, serial vs parallel."""
+    import json
+    import subprocess
+
+    def strip(d):
+        if isinstance(d, dict):
+            return {k: strip(v) for k, v in d.items() if not k.startswith("wall_s")}
+        return [strip(x) for x in d] if isinstance(d, list) else d
+
+    out, rows = {}, []
+    for w in (1, workers):
+        path = tmp / f"eval-{w}.json"
+        cmd = [sys.executable, "eval.py", "--policy", policy, "--maps", "permqn/data/maps", "--episodes", "3",
+               "--seed", "0", "--workers", str(w), "--json", str(path)]
+        t0 = time.perf_counter()
+        subprocess.run(cmd, cwd=ROOT, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        wall = time.perf_counter() - t0
+        out[w] = strip(json.loads(path.read_text()))
+        rows.append([w, f"{wall:.1f}", f"{wall / float(rows[0][1]):.2f}x" if rows else "1.00x",
+                     "yes" if out[w] == out[1] else "NO"])
+    return rows
+
+
 def write_block(text: str, path: Path = DOC) -> None:
     """Replace the ``<!-- scaling -->...<!-- /scaling -->`` block of docs/scaling.md."""
     doc = path.read_text()
@@ -92,6 +118,8 @@ def main(argv=None) -> None:
     p.add_argument("--batches", type=int, default=12, help="timed batches per measurement")
     p.add_argument("--workers", type=int, default=2, help="workers of the parallel measurements")
     p.add_argument("--no-ray", action="store_true", help="skip the Ray measurement")
+    p.add_argument("--no-eval", action="store_true", help="skip the parallel-evaluation timing")
+    p.add_argument("--eval-policy", default="frontier", help="policy of the parallel-evaluation timing")
     p.add_argument("--no-write", action="store_true", help="print only, do not touch docs/scaling.md")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
@@ -107,13 +135,15 @@ def main(argv=None) -> None:
             print("Ray is not installed (pip install 'permqn[ray]'): skipping the ray row", file=sys.stderr)
     if ray is not None:
         ray.init(num_cpus=args.workers, include_dashboard=False, log_to_driver=False)
-        runs += [("ray", args.workers)]
-    rows, base = [], None
+        runs += [("ray", 1), ("ray", args.workers)]
+    rows, base, one = [], None, {}
     try:
         for backend, workers in runs:
             fps = measure(backend, workers, args.batches, cfg)
             base = fps if base is None else base
-            rows.append([backend, workers, workers * cfg.env.batch_size, f"{fps:,.0f}", f"{fps / base:.2f}x"])
+            one.setdefault(backend, fps)  # the backend's own one-worker rate (runs list it first)
+            rows.append([backend, workers, workers * cfg.env.batch_size, f"{fps:,.0f}", f"{fps / base:.2f}x",
+                         f"{fps / one[backend]:.2f}x"])
             print(f"{backend} x{workers}: {fps:,.0f} frames/s", file=sys.stderr)
     finally:
         if ray is not None:
@@ -130,7 +160,20 @@ load average at the end : {load:.1f}
 ```
 
 ```
-{table(rows, ["backend", "workers", "robots", "frames/s", "vs direct"])}
+{table(rows, ["backend", "workers", "robots", "frames/s", "vs direct", "vs 1 worker"])}
+```"""
+    if not args.no_eval:
+        import tempfile
+
+        with tempfile.TemporaryDirectory() as tmp:
+            erows = eval_scaling(args.workers, args.eval_policy, Path(tmp))
+        text += f"""
+
+Parallel evaluation: `python eval.py --policy {args.eval_policy} --maps permqn/data/maps --episodes 3 --seed 0
+--workers W` (whole command, start-up included; maps are the unit of work, Berlin_1_256 the largest):
+
+```
+{table(erows, ["workers", "wall s", "vs 1 worker", "same JSON"])}
 ```"""
     print(text)
     if not args.no_write:

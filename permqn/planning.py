@@ -97,15 +97,6 @@ def _trace(parent: dict, cell: int) -> list[int]:
     return path
 
 
-def _trace(parent: dict, cell: int) -> list[int]:
-    path = []
-    while parent[cell] != -1:
-        path.append(cell)
-        cell = parent[cell]
-    path.reverse()
-    return path
-
-
 # ----------------------------------------------------------------------------------------------
 # Batched: first moves towards the nearest target
 # ----------------------------------------------------------------------------------------------

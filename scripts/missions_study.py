@@ -90,18 +90,21 @@ def classical(args, maps) -> None:
     settings = [("return_to_base, 1.0 x n_free", dict(budget_factor=1.0)),
                 (f"recharge (max {args.charges}), 0.5 x n_free per charge",
                  dict(budget_factor=0.5, recharge=args.charges))]
-    cols = ("coverage", "returned", "success", "stranded", "charges", "coverage_per_charge", "steps_ratio",
+    cols = ("coverage", "returned", "success", "stranded", "charges", "coverage_per_charge", "steps", "steps_ratio",
             "shielded", "shield_steps")
     for label, kw in settings:
-        for name in ("frontier", "boustrophedon"):
-            for shield in (False, True) if args.unshielded else (True,):
+        for name in args.policies:
+            # The learned agent runs with and without the shield (the targets are about the agent
+            # alone); the planners need the shield to come home at all (without: --unshielded).
+            for shield in (False, True) if args.unshielded or name == "cnn" else (True,):
                 res = run(name, shield, maps, episodes=args.episodes, seed=args.seed, **kw)
                 rows.append((label, f"{name}{' + safe return' if shield else ''}", res))
-    text = header(args, "Classical missions")
+    text = header(args, "Missions")
     text += "| mission | policy | " + " | ".join(cols) + " |\n|" + "---|" * (len(cols) + 2) + "\n"
     for label, pol, res in rows:
         agg = res["aggregate"]
         text += f"| {label} | {pol} | " + " | ".join(fmt(agg.get(c)) for c in cols) + " |\n"
+    text += "\n" + mission_targets(rows, settings) + "\n"
     text += "\nPer map (coverage / returned / stranded / charges / steps_ratio):\n\n"
     names = [r["map"] for r in rows[0][2]["per_map"]]
     text += "| mission | policy | " + " | ".join(names) + " |\n|" + "---|" * (len(names) + 2) + "\n"
@@ -112,6 +115,26 @@ def classical(args, maps) -> None:
     write_atomic(ROOT / "docs" / "missions-classical.md", text)
     bar_plot(rows, ROOT / "docs" / "missions-classical.png", ("coverage", "returned", "stranded"))
     print(text)
+
+
+def mission_targets(rows, settings) -> str:
+    """Issue 10's targets for the learned agent, read off the table's rows (not typed in)."""
+    agg = {(label, pol): res["aggregate"] for label, pol, res in rows}
+    rtb, rch = settings[0][0], settings[1][0]
+    cnn, ref = "cnn", "frontier + safe return"
+    if (rtb, cnn) not in agg or (rtb, ref) not in agg:
+        return ""
+    a, f = agg[(rtb, cnn)], agg[(rtb, ref)]
+    met1 = a["returned"] >= 1.0 and a["coverage"] >= f["coverage"]
+    b, g = agg[(rch, cnn)], agg[(rch, ref)]
+    met2 = b["coverage"] >= 1.0 and (b.get("stranded") or 0) == 0 and b["steps"] <= g["steps"]
+    return (f"Targets (issue 10) for the learned agent alone, without the shield: at {rtb}, returned "
+            f"{fmt(a['returned'])} (target 1.000) with coverage {fmt(a['coverage'])} against frontier + safe "
+            f"return's {fmt(f['coverage'])}: **{'met' if met1 else 'not met'}**; with {rch}: coverage "
+            f"{fmt(b['coverage'])} (target 1.000), stranded {fmt(b.get('stranded'))} (target 0), steps "
+            f"{fmt(b['steps'], 0)} against frontier + safe return's {fmt(g['steps'], 0)}: "
+            f"**{'met' if met2 else 'not met'}**. The shipped CNN was trained without missions (3 x n_free, no "
+            "dock); its rows with the shield show what the shield makes of it.")
 
 
 def bar_plot(rows, path: Path, metrics) -> None:

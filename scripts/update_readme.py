@@ -251,13 +251,61 @@ def main() -> None:
                   "header):", "",
                   "```", text.rstrip(), "```", ""]
         lines += [bench_summary(text), ""]
+    lines += missions_section()
     lines += ["Ablations (tabular and neural) and the energy study: [docs/results.md](docs/results.md).", ""]
     readme = (ROOT / "README.md").read_text()
-    begin, end = "<!-- results:begin -->", "<!-- results:end -->"
-    head, rest = readme.split(begin)
-    _, tail = rest.split(end)
-    (ROOT / "README.md").write_text(head + begin + "\n" + "\n".join(lines) + end + tail)
+    readme = replace_block(readme, "<!-- results:begin -->", "<!-- results:end -->", "\n".join(lines))
+    readme = replace_block(readme, "<!-- scaling-table -->", "<!-- /scaling-table -->", scaling_block())
+    (ROOT / "README.md").write_text(readme)
     print("README.md results updated")
+
+
+def replace_block(text: str, begin: str, end: str, body: str) -> str:
+    head, rest = text.split(begin)
+    _, tail = rest.split(end)
+    return head + begin + "\n" + body.rstrip("\n") + "\n" + end + tail
+
+
+def missions_section() -> list:
+    """The mission table of ``scripts/missions_study.py classical`` (docs/missions-classical.md) and its
+    pictures (``pictures``): copied from the files that script writes, never typed in."""
+    doc = ROOT / "docs" / "missions-classical.md"
+    if not doc.is_file():
+        return []
+    text = doc.read_text().splitlines()
+    regen = next((ln for ln in text if ln.startswith("Regenerate:")), "")
+    table = []
+    for ln in text[text.index(next(ln for ln in text if ln.startswith("| mission"))):]:
+        if not ln.startswith("|"):
+            break
+        table.append(ln)
+    targets = next((ln for ln in text if ln.startswith("Targets (issue 10)")), "")
+    out = ["### Energy missions", "",
+           "A `dock` action (4) ends a `return_to_base` episode at the base or starts a charge with `recharge`; "
+           "`permqn.safety.SafeReturn` wraps any policy and walks it home (and docks) when the energy left only "
+           "just covers the known path home plus a margin. Rules, decisions, the dynamic-obstacle table and the "
+           "paper's Fig. 3 study redone: [docs/missions.md](docs/missions.md). " + regen.replace("Regenerate:", "Table:"),
+           "", *table, ""]
+    if targets:
+        out += [targets, ""]
+    if (ROOT / "docs" / "missions-paths.png").is_file():
+        out += ["![missions](docs/missions-paths.png)", "",
+                "Left: `random-32-32-20`, `return_to_base` at 1.0 × n_free, frontier + safe return, the path coloured "
+                "by the battery, X where the shield turned the robot home. Right: `lak307d`, `recharge` at 0.5 × "
+                "n_free per charge, the path coloured by the charge it was driven on "
+                "(`python scripts/missions_study.py pictures`).", ""]
+    return out
+
+
+def scaling_block() -> str:
+    """README's scaling table: the block ``bench/scaling.py`` writes into docs/scaling.md."""
+    import re
+
+    doc = (ROOT / "docs" / "scaling.md").read_text()
+    m = re.search(r"<!-- scaling -->\n(.*?)<!-- /scaling -->", doc, re.S)
+    block = m.group(1).strip() if m else "(run `python bench/scaling.py`)"
+    return ("Collection frames/s (learner excluded) and parallel evaluation, from `bench/scaling.py`'s block in "
+            "[docs/scaling.md](docs/scaling.md) (which also says what to expect on more cores):\n\n" + block)
 
 
 if __name__ == "__main__":
