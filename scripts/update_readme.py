@@ -78,9 +78,11 @@ def bench_summary(text: str) -> str:
     out = (f"At B = 1024 the torch env makes {r('32x32', 1024, 3)} robot-steps/s on 32×32 and {r('128x128', 1024, 3)} "
            f"on 128×128, {r('32x32', 1024, 6)}× and {r('128x128', 1024, 6)}× the lean one-robot numpy loop of the same "
            "run (`bench/lean_numpy.py`: move, bump, sensor, visited, a 5-channel full-map observation; target: at "
-           "least 2×). What bounds it now is the observation: keeping its views rendered (a few dozen small "
-           "gathers and scatters per step over the cells the step touched) and one row gather of its C × L rows of "
-           f"L bytes per robot ({obs} bytes per robot-step); the map size enters only through the memory these "
+           "least 2×). What bounds it now is per-op overhead: a step is about 660 small torch calls (about half "
+           "of them the reward terms, the outcome and the TensorDict packing of the env glue, the rest the world's "
+           "writes and the views' incremental gathers and scatters over the cells the step touched), plus one row "
+           f"gather of the observation's C × L rows of L bytes per robot ({obs} bytes per robot-step); the map size "
+           "enters only through the memory these "
            "touch. With the guide channel the rate is "
            f"{r('32x32', 1024, 14)}× (32×32) and {r('128x128', 1024, 14)}× (128×128) the rate without it (target: at "
            "least 0.5×): its wavefront grows in a window around each robot and is widened only for robots whose "
@@ -92,7 +94,7 @@ def bench_summary(text: str) -> str:
         out += " Single robot on the 256×256 map (wall time relative to the plain-Python frontier loop with a " \
                "breadth-first search at every step; targets ≤ 3× for frontier, ≤ 6× for the CNN): " + "; ".join(
                    " ".join(line.split()[:3]) + f": {line.split()[-2]}× wall, {line.split()[-1]}× CPU time" for line in big) + "."
-    return out + " Timings were taken with other jobs on the machine; the ratios are measured side by side."
+    return out + " Every rate is the best of 3 rounds, torch and numpy interleaved, measured side by side."
 
 
 def model_parts(ckpt_path: Path) -> str:
