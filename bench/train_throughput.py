@@ -70,8 +70,6 @@ CONFIGS = ["configs/dqn.yaml", "configs/dqn-fast.yaml", "configs/dqn-fast-small.
 
 def measure(config: str, frames: int, threads: int, device: str) -> dict:
     """Env, collection, update and whole-loop timings of one config file."""
-    import tempfile
-
     from tensordict.nn import TensorDictSequential
     from torchrl.collectors import Collector
     from torchrl.modules import EGreedyModule

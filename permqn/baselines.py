@@ -39,7 +39,7 @@ baselines only by name).
 
 from __future__ import annotations
 
-from typing import Any, Optional, Sequence
+from typing import Any, Optional
 
 import torch
 from tensordict import TensorDictBase

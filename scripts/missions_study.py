@@ -14,9 +14,7 @@ planner takes minutes on a CPU); ``--maps`` takes any list.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -25,7 +23,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from permqn import baselines  # noqa: E402
+from permqn import baselines, checkpoint  # noqa: E402
 from permqn.evaluation import evaluate_maps  # noqa: E402
 from permqn.safety import SafeReturn  # noqa: E402
 
@@ -66,11 +64,7 @@ def fmt(v, digits=3) -> str:
 
 
 def write_atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
+    checkpoint.atomic_write(path, lambda f: f.write(text))
 
 
 def header(args, title: str) -> str:

@@ -36,7 +36,7 @@ from typing import Any, Callable, Optional
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torch import nn
 from torchrl.objectives import DQNLoss
 from torchrl.objectives.utils import distance_loss
@@ -791,7 +791,6 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
     Returns:
         The final evaluation (``metrics.json``'s content).
     """
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
     from torchrl.modules import EGreedyModule
 
     from permqn.collectors import WorkerMemoryRecall, as_rows, make_collector

@@ -47,7 +47,7 @@ from tensordict import TensorDictBase
 
 from permqn import checkpoint
 from permqn import maps as maps_lib
-from permqn.config import Config, RewardConfig, from_dict, to_dict
+from permqn.config import Config, from_dict, to_dict
 from permqn.envs import CoverageEnv
 from permqn.errors import InputError
 from permqn.memory import StagnationDetector, TrajectoryMemory, occupancy_signature, recall_actions

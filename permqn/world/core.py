@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from permqn import missions
-from permqn.world.cells import ACTION_DELTAS, FREE, MOVES, OBSTACLE, UNKNOWN, VISITED
+from permqn.world.cells import ACTION_DELTAS, FREE, MOVES, OBSTACLE, VISITED
 from permqn.world.components import ComponentCache
 
 assert OBSTACLE == FREE + 1  # World._sense writes a sensed cell's code as FREE + blocked
@@ -337,9 +337,9 @@ class World:
         """Reveal up to ``sensor_range`` cells ahead of the robots ``idx`` (``None`` = all; at ``pos``), stopping at an
         obstacle. Returns the flat sensed cells ``[n, R]`` (with the batch offset) and their old codes."""
         if idx is None:  # every robot
-            step, offset, n, dyn = self.moves.index_select(0, self.heading), self._cell_offset, self.B, self.dyn
+            step, offset, dyn = self.moves.index_select(0, self.heading), self._cell_offset, self.dyn
         else:
-            step, offset, n, dyn = self.moves[self.heading[idx]], self._cell_offset[idx], idx.numel(), self.dyn[idx]
+            step, offset, dyn = self.moves[self.heading[idx]], self._cell_offset[idx], self.dyn[idx]
         dyn = dyn if self.n_dynamic else None
         alive = None
         known_f, vis_f = self.known.view(-1), self.visited.view(-1)

@@ -151,7 +151,6 @@ class ObservationBuilder:
         # Full resolution: one byte per cell, its known-map code + 4 if it has an unknown 4-neighbour.
         key1 = torch.full((self.Hp1, self.Wp1), OBSTACLE, dtype=torch.uint8)
         key1[half: half + H, half: half + W] = UNKNOWN
-        P1 = self.Hp1 * self.Wp1
         tmpl_bytes[self.Rc:] = key1.flatten()
         self.tmpl_counts = tmpl_counts.to(dev, self.count_dtype)
         self.tmpl_bytes = tmpl_bytes.to(dev)
