@@ -105,6 +105,7 @@ def main(argv=None) -> None:
     import torch
 
     from permqn import baselines, checkpoint
+    from permqn.safety import SafeReturn
     from permqn.agents import checkpoint_policy
     from permqn.evaluation import evaluate_maps
     from permqn.maps import list_maps
@@ -129,7 +130,7 @@ def main(argv=None) -> None:
     mission = args.return_to_base or args.recharge > 0
     env_kwargs = dict(env_kwargs, dock=mission, recharge=args.recharge, charge_steps=args.charge_steps,
                       dynamic_obstacles=args.dynamic_obstacles)
-    make_policy = (lambda env: baselines.SafeReturn(make(env), env)) if args.safe_return else make
+    make_policy = (lambda env: SafeReturn(make(env), env)) if args.safe_return else make
 
     result, figures = evaluate_maps(
         make_policy, map_paths, episodes=args.episodes, seed=args.seed,
