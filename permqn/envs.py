@@ -372,14 +372,13 @@ class CoverageEnv(EnvBase):
         p = w.battery()
         nr, nc, nin = neighbours(pos, self.H, self.W)
         flat = w._cell_offset[:, None] + nr * self.W + nc
-        ncode = w.known.view(-1)[flat]
-        nvis = w.visited.view(-1)[flat]
-        free_unvisited = nin & (ncode == FREE) & ~nvis
+        ncode = w.codes.view(-1).take(flat)  # VISITED for visited cells
+        free_unvisited = nin & (ncode == FREE)
         cell = pos[:, 0] * self.W + pos[:, 1]
         if self.state_encoding == "position":
             state = cell
         else:
-            closed = ~nin | nvis | (ncode == OBSTACLE)
+            closed = ~nin | (ncode >= OBSTACLE)  # an obstacle or visited (OBSTACLE = 2, VISITED = 3)
             state = cell * 16 + (closed.long() * self._bits).sum(-1)
         guide_moves = None
         if self.obs_guide:
@@ -450,6 +449,7 @@ class CoverageEnv(EnvBase):
     def refresh_views(self) -> None:
         """Re-render the views (and the home field) from the world state (after editing the state
         tensors directly)."""
+        self.world.sync_codes()
         self.views.rebuild(torch.arange(self.B, device=self.device))
         if self.home is not None:
             self.home.reset(torch.arange(self.B, device=self.device))

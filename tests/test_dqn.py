@@ -234,3 +234,29 @@ def test_dueling_head_is_value_plus_centred_advantage(batch):
     v, adv = net.value_head(f), net.head(f)
     torch.testing.assert_close(q, v + adv - adv.mean(-1, keepdim=True))
     torch.testing.assert_close(q.mean(-1, keepdim=True), v)
+
+
+@pytest.mark.parametrize("batch", [1, 3])
+def test_eval_policy_chain_matches_the_torchrl_actor(batch):
+    """GreedyQ + PolicyChain (the evaluated policy) act exactly as QValueActor in a
+    TensorDictSequential: the same actions, step for step, with memory and loop breaker."""
+    from tensordict.nn import TensorDictSequential
+
+    from permqn.agents import checkpoint_policy
+    from permqn.evaluation import run_episodes
+    from permqn.maps import RandomMaps
+
+    grid = RandomMaps(20, 20, 0.2).sample(1, torch.Generator().manual_seed(4))[0].numpy()
+    env_kwargs, make = checkpoint_policy("checkpoints/cnn-default.pt")
+
+    def run(torchrl_actor):
+        env = CoverageEnv(grid, batch_size=[batch], seed=7, max_steps=300, **env_kwargs)
+        policy = make(env)
+        assert isinstance(policy, dqn.PolicyChain) and isinstance(policy.steps[0], dqn.GreedyQ)
+        if torchrl_actor:
+            policy = TensorDictSequential(dqn.make_actor(policy.steps[0].qnet, env), *policy.steps[1:])
+        return run_episodes(env, policy, record_paths=True)
+
+    (eps_new, paths_new), (eps_old, paths_old) = run(False), run(True)
+    assert torch.equal(paths_new, paths_old)
+    assert eps_new == eps_old

@@ -124,10 +124,14 @@ MASK_PENALTY = 1.0e4
 def neighbour_values(observation: torch.Tensor, channel: int) -> torch.Tensor:
     """``[*, 4]``: one channel of the full-resolution crop at the robot's 4-neighbours, in action
     order (up, down, left, right)."""
-    h = observation.shape[-1] // 2
-    rows = torch.tensor([h - 1, h + 1, h, h], device=observation.device)
-    cols = torch.tensor([h, h, h - 1, h + 1], device=observation.device)
+    rows, cols = _neighbour_index(observation.shape[-1] // 2, observation.device)
     return observation[..., channel, rows, cols]
+
+
+@functools.lru_cache(maxsize=16)
+def _neighbour_index(h: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rows and columns of the crop centre's 4-neighbours (built once per crop size and device)."""
+    return (torch.tensor([h - 1, h + 1, h, h], device=device), torch.tensor([h, h, h - 1, h + 1], device=device))
 
 
 def blocked_moves(observation: torch.Tensor, obstacle_channel: int) -> torch.Tensor:
@@ -597,16 +601,51 @@ class _TrajectoryRecorder:
 # ----------------------------------------------------------------------------------------------
 
 
+class GreedyQ(TensorDictModuleBase):
+    """The greedy action of ``qnet``: what :func:`make_actor`'s ``QValueActor`` writes
+    (``action_value``, ``action`` = the first argmax, ``chosen_action_value``), without the
+    TensorDict plumbing that costs more than the network itself on one robot (evaluation only)."""
+
+    def __init__(self, qnet: QNetwork):
+        super().__init__()
+        self.qnet = qnet
+        self.in_keys = ["observation"]
+        self.out_keys = ["action", "action_value", "chosen_action_value"]
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        values = self.qnet(td.get("observation"))
+        action = torch.argmax(values, dim=-1)
+        td.update({"action": action, "action_value": values,
+                   "chosen_action_value": values.gather(-1, action.unsqueeze(-1))})
+        return td
+
+
+class PolicyChain(TensorDictModuleBase):
+    """Runs TensorDict modules one after the other on the same TensorDict: a
+    ``TensorDictSequential`` without its per-call key selection (evaluation only)."""
+
+    def __init__(self, *modules: TensorDictModuleBase):
+        super().__init__()
+        self.steps = nn.ModuleList(modules)
+        self.in_keys = sorted({k for m in modules for k in m.in_keys})
+        self.out_keys = list(dict.fromkeys(k for m in modules for k in m.out_keys))
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        for module in self.steps:
+            td = module(td)
+        return td
+
+
 def _greedy_policy(cfg: Config, qnet: QNetwork, env, memory=None, seed: int = 0):
     """The evaluated policy: greedy Q, then the memory module (if enabled), then the loop breaker."""
-    modules = [make_actor(qnet, env)]
+    modules = [GreedyQ(qnet)]
     if cfg.memory.enabled and memory is not None:
         modules += [_InitFlag(), make_memory_module(cfg, env.B, env.channel_names, memory)]
     if cfg.dqn.eval_epsilon > 0:
         modules.append(StagnationEpsilon(env.B, cfg.dqn.eval_epsilon, cfg.memory.window,
                                          cfg.memory.repeat_limit, seed=seed, obstacle_channel=obstacle_channel(cfg),
                                          guide_channel=guide_channel(cfg)))
-    return TensorDictSequential(*modules) if len(modules) > 1 else modules[0]
+    return PolicyChain(*modules) if len(modules) > 1 else modules[0]
 
 
 def _checkpoint_config(ckpt: dict, path: Path) -> Config:

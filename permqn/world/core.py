@@ -113,6 +113,9 @@ class World:
         self.coverable = z(B, H, W, dtype=torch.bool)
         self.known = z(B, H, W, dtype=torch.int8)
         self.visited = z(B, H, W, dtype=torch.bool)
+        # The known map's cell codes with VISITED (what known_map() returns), kept up to date by every
+        # write to ``known`` / ``visited`` here; after editing those directly call sync_codes().
+        self.codes = z(B, H, W, dtype=torch.int8)
         # Terrain cost is stored only when some cell costs more than 1 (else every action costs 1).
         self.varying_cost = terrain_cost is not None or self.high_cost_density > 0
         self.explicit_cost = None if terrain_cost is None else terrain_cost.to(device)
@@ -182,6 +185,9 @@ class World:
         bi = torch.arange(n, device=self.device)
         known[bi, base_t[:, 0], base_t[:, 1]] = FREE
         rows(self.known, known)
+        codes = known.clone()
+        codes[bi, base_t[:, 0], base_t[:, 1]] = VISITED
+        rows(self.codes, codes)
         if n == self.B:
             self.visited.zero_()
         else:
@@ -265,8 +271,11 @@ class World:
         revisit = moved & vis_t
         # A bump reveals the blocking cell (when it is on the grid at all); a visited cell stays visited.
         reveal = bump & in_map & ~vis_t
-        known_f.put_(tflat, known_t.masked_fill(reveal, OBSTACLE).masked_fill(new_cell, FREE))
-        vis_f.put_(tflat, vis_t | moved)
+        known_new = known_t.masked_fill(reveal, OBSTACLE).masked_fill(new_cell, FREE)
+        known_f.put_(tflat, known_new)
+        vis_new = vis_t | moved
+        vis_f.put_(tflat, vis_new)
+        self.codes.view(-1).put_(tflat, known_new.masked_fill(vis_new, VISITED))
         self.pos = torch.where(moved[:, None], tcl, self.pos)
         if dock is not None:  # a dock or a charging step keeps the heading
             self.heading.copy_(torch.where(dock["hold"], self.heading, action))
@@ -342,7 +351,7 @@ class World:
             step, offset, dyn = self.moves[self.heading[idx]], self._cell_offset[idx], self.dyn[idx]
         dyn = dyn if self.n_dynamic else None
         alive = None
-        known_f, vis_f = self.known.view(-1), self.visited.view(-1)
+        known_f, vis_f, codes_f = self.known.view(-1), self.visited.view(-1), self.codes.view(-1)
         cells, olds = [], []
         for k in range(1, self.sensor_range + 1):  # loop over the range, not over robots or cells
             cell = pos + k * step
@@ -355,10 +364,13 @@ class World:
                 blocked |= self._dynamic_at(dyn, cell[:, 0], cell[:, 1])
             old = known_f.take(flat)
             vis = vis_f.take(flat)
+            old_code = old.masked_fill(vis, VISITED)
             cells.append(flat)
-            olds.append(old.masked_fill(vis, VISITED))
+            olds.append(old_code)
             code = blocked.to(torch.int8) + FREE  # OBSTACLE = FREE + 1
-            known_f.put_(flat, torch.where(alive & ~vis, code, old))
+            write = alive & ~vis
+            known_f.put_(flat, torch.where(write, code, old))
+            codes_f.put_(flat, torch.where(write, code, old_code))
             alive &= ~blocked
         return torch.stack(cells, 1), torch.stack(olds, 1)
 
@@ -380,8 +392,12 @@ class World:
     # ------------------------------------------------------------------------------------------
 
     def known_map(self) -> torch.Tensor:
-        """Cell codes ``[B, H, W]`` (int8) of what the robots have sensed (never the true map)."""
-        return torch.where(self.visited, torch.full_like(self.known, VISITED), self.known)
+        """Cell codes ``[B, H, W]`` (int8) of what the robots have sensed (never the true map): a copy."""
+        return self.codes.clone()
+
+    def sync_codes(self) -> None:
+        """Recompute :attr:`codes` from ``known`` and ``visited`` (after editing those directly)."""
+        torch.where(self.visited, torch.full_like(self.known, VISITED), self.known, out=self.codes)
 
     def battery(self) -> torch.Tensor:
         """Battery fraction ``[B]`` in ``[0, 1]``."""
