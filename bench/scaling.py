@@ -81,7 +81,7 @@ def measure(backend: str, workers: int, batches: int, cfg) -> float:
 
 
 def eval_scaling(workers: int, policy: str, tmp: Path) -> list:
-    """Rows ``[workers, wall s, ratio, same JSON]`` of eval.py on the shipped maps, serial vs parallel."""
+    """Rows ``[policy, workers, wall s, ratio, same JSON]`` of eval.py on the shipped maps, serial vs parallel."""
     import json
     import subprocess
 
@@ -99,7 +99,7 @@ def eval_scaling(workers: int, policy: str, tmp: Path) -> list:
         subprocess.run(cmd, cwd=ROOT, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         wall = time.perf_counter() - t0
         out[w] = strip(json.loads(path.read_text()))
-        rows.append([w, f"{wall:.1f}", f"{wall / float(rows[0][1]):.2f}x" if rows else "1.00x",
+        rows.append([policy, w, f"{wall:.1f}", f"{wall / float(rows[0][2]):.2f}x" if rows else "1.00x",
                      "yes" if out[w] == out[1] else "NO"])
     return rows
 
@@ -119,7 +119,8 @@ def main(argv=None) -> None:
     p.add_argument("--workers", type=int, default=2, help="workers of the parallel measurements")
     p.add_argument("--no-ray", action="store_true", help="skip the Ray measurement")
     p.add_argument("--no-eval", action="store_true", help="skip the parallel-evaluation timing")
-    p.add_argument("--eval-policy", default="frontier", help="policy of the parallel-evaluation timing")
+    p.add_argument("--eval-policy", nargs="+", default=["frontier", "checkpoints/cnn-default.pt"],
+                   help="policies of the parallel-evaluation timing (each serial, then parallel)")
     p.add_argument("--no-write", action="store_true", help="print only, do not touch docs/scaling.md")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
@@ -166,14 +167,14 @@ load average at the end : {load:.1f}
         import tempfile
 
         with tempfile.TemporaryDirectory() as tmp:
-            erows = eval_scaling(args.workers, args.eval_policy, Path(tmp))
+            erows = [row for policy in args.eval_policy for row in eval_scaling(args.workers, policy, Path(tmp))]
         text += f"""
 
-Parallel evaluation: `python eval.py --policy {args.eval_policy} --maps permqn/data/maps --episodes 3 --seed 0
+Parallel evaluation: `python eval.py --policy POLICY --maps permqn/data/maps --episodes 3 --seed 0
 --workers W` (whole command, start-up included; maps are the unit of work, Berlin_1_256 the largest):
 
 ```
-{table(erows, ["workers", "wall s", "vs 1 worker", "same JSON"])}
+{table(erows, ["policy", "workers", "wall s", "vs 1 worker", "same JSON"])}
 ```"""
     print(text)
     if not args.no_write:

@@ -269,18 +269,31 @@ def _map_results(task: dict, sources: list, workers: int, backend: Optional[str]
             ray.init(log_to_driver=False)
         remote = ray.remote(num_cpus=1)(_ray_map)
         payload_ref = ray.put(payload)
-        refs = [remote.remote(payload_ref, i, name, source) for i, (name, source) in enumerate(sources)]
-        for ref in refs:
-            yield ray.get(ref)
+        refs = {i: remote.remote(payload_ref, i, *sources[i]) for i in _largest_first(sources)}
+        for i in range(len(sources)):
+            yield ray.get(refs[i])
         return
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
     with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
                              initargs=(payload,)) as pool:
-        futures = [pool.submit(_worker_map, i, name, source) for i, (name, source) in enumerate(sources)]
-        for fut in futures:
-            yield fut.result()
+        futures = {i: pool.submit(_worker_map, i, *sources[i]) for i in _largest_first(sources)}
+        for i in range(len(sources)):
+            yield futures[i].result()
+
+
+def _largest_first(sources: list) -> list[int]:
+    """Source indices, biggest map first (file size or cell count as its cost): a pool that starts
+    the long maps first finishes sooner (longest-processing-time order); results keep map order."""
+    def size(source) -> int:
+        if isinstance(source, np.ndarray):
+            return int(source.size)
+        try:
+            return Path(source).stat().st_size
+        except OSError:
+            return 0
+    return sorted(range(len(sources)), key=lambda i: -size(sources[i][1]))
 
 
 def _ray_map(payload: bytes, i: int, name: str, source):
