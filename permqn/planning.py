@@ -25,7 +25,7 @@ from typing import Optional, Sequence
 
 import torch
 
-from permqn.world.cells import FREE, MOVES, OBSTACLE, UNKNOWN
+from permqn.world.cells import FREE, MOVES, NEIGHBOUR_OFFSETS, OBSTACLE, UNKNOWN
 
 #: Window radii of :func:`nearest_target_moves` before the whole-grid wavefront (ours).
 DEFAULT_RADII = (4, 12)
@@ -86,6 +86,65 @@ def shortest_path(
                     nxt.append(nb)
         layer = nxt
     return None
+
+
+#: Cell codes (index) that are targets of the guide: unknown, or known free and not visited (the
+#: known map's ``VISITED`` code marks visited cells).
+_GUIDE_TARGET = tuple(code in (UNKNOWN, FREE) for code in range(4))
+
+
+def first_moves(codes: bytes, height: int, width: int, start: int,
+                max_cells: int = 4096) -> Optional[tuple[int, int]]:
+    """One robot's :func:`nearest_target_moves`, by a breadth-first search in plain Python.
+
+    ``codes`` is the known map with ``VISITED`` codes (``World.codes[b].numpy().tobytes()``). The
+    search runs layer by layer from the robot; each reached cell carries the set of first moves
+    (a bit mask in action order) of the shortest paths that reach it, so the first layer holding a
+    target gives the answer: the union of its targets' masks and the layer's depth. Paths through
+    the robot's own cell are never shorter, so the robot's cell is not entered again.
+
+    Returns:
+        ``(mask, dist)`` (bit ``a`` set = action ``a`` starts a shortest path; ``(0, 0)`` when no
+        target is reachable), or ``None`` once more than ``max_cells`` cells were reached (the
+        caller then uses the batched search): a near target costs a few cells, a far one is left
+        to the torch wavefront.
+    """
+    r, c = divmod(start, width)
+    layer: dict[int, int] = {}
+    for a, (dr, dc) in enumerate(NEIGHBOUR_OFFSETS):
+        rr, cc = r + dr, c + dc
+        if 0 <= rr < height and 0 <= cc < width:
+            q = rr * width + cc
+            if codes[q] != OBSTACLE:
+                layer[q] = 1 << a
+    seen = set(layer)
+    seen.add(start)
+    last = height * width - width
+    dist = 1
+    while layer:
+        mask = 0
+        for q, m in layer.items():
+            if _GUIDE_TARGET[codes[q]]:
+                mask |= m
+        if mask:
+            return mask, dist
+        if len(seen) > max_cells:
+            return None
+        nxt: dict[int, int] = {}
+        for q, m in layer.items():
+            col = q % width
+            for nb, inside in ((q - width, q >= width), (q + width, q < last), (q - 1, col > 0),
+                               (q + 1, col < width - 1)):
+                if not inside:
+                    continue
+                if nb in nxt:
+                    nxt[nb] |= m
+                elif nb not in seen and codes[nb] != OBSTACLE:
+                    nxt[nb] = m
+        seen.update(nxt)
+        layer = nxt
+        dist += 1
+    return 0, 0
 
 
 def _trace(parent: dict, cell: int) -> list[int]:

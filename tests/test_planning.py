@@ -59,3 +59,36 @@ def test_batched_bases_and_coverable_match_the_single_map_functions(cache):
         base = maps_lib.pick_start(g, rng_b)
         assert tuple(bases[j].tolist()) == base
         assert np.array_equal(cover[j].numpy(), maps_lib.coverable_mask(g, base))
+
+
+@pytest.mark.parametrize("shape", [(3, 4), (9, 9), (33, 41)])
+def test_python_first_moves_equal_the_batched_wavefront(shape):
+    from permqn.planning import first_moves
+
+    H, W = shape
+    codes, pos = _random_known(32, H, W, seed=H * W)
+    moves, dist = nearest_target_moves(codes, pos)
+    for b in range(32):
+        flat = codes[b].numpy().tobytes()
+        start = int(pos[b, 0]) * W + int(pos[b, 1])
+        got = first_moves(flat, H, W, start, max_cells=10**9)
+        assert got == (sum(1 << a for a in range(4) if moves[b, a]), int(dist[b]))
+        if got[1] > 2:  # past max_cells the search gives up (the caller falls back to the wavefront)
+            assert first_moves(flat, H, W, start, max_cells=1) is None
+    assert (dist == 0).any() or (dist > 2).any()
+
+
+@pytest.mark.parametrize("batch", [1, 3, 8])
+def test_guide_small_batch_path_equals_the_wavefront(batch):
+    """The env's guide gives the same moves and distances with and without the Python search
+    (batch 8 is above PYTHON_MAX_BATCH: the wavefront either way), far targets included."""
+    from permqn.envs import CoverageEnv
+
+    env = CoverageEnv(maps_lib.RandomMaps(30, 30, 0.2), batch_size=[batch], seed=3, obs_guide=True)
+    env.reset()
+    gen = torch.Generator().manual_seed(1)
+    for step in range(120):
+        got = env.guide()
+        want = nearest_target_moves(env.world.known, env.world.pos, env.world.visited)
+        assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
+        env.fast_step(torch.randint(0, 4, (batch,), generator=gen))

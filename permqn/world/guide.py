@@ -13,7 +13,7 @@ from typing import Sequence
 
 import torch
 
-from permqn.planning import DEFAULT_RADII, nearest_target_moves
+from permqn.planning import DEFAULT_RADII, first_moves, nearest_target_moves
 
 
 class Guide:
@@ -24,6 +24,11 @@ class Guide:
         radii: window radii tried before the whole grid (see :func:`nearest_target_moves`).
     """
 
+    #: Batches up to this size on the CPU search each robot in plain Python first
+    #: (:func:`permqn.planning.first_moves`): a few cells for a near target instead of ~100 small
+    #: torch ops; robots whose target is far fall back to the batched wavefront. Same answer.
+    PYTHON_MAX_BATCH = 4
+
     def __init__(self, world, radii: Sequence[int] = DEFAULT_RADII):
         self.world = world
         self.radii = tuple(radii)
@@ -31,4 +36,25 @@ class Guide:
     def __call__(self) -> tuple[torch.Tensor, torch.Tensor]:
         """``(moves, dist)``: bool ``[B, 4]`` in action order and long ``[B]`` (0 when nothing is left)."""
         w = self.world
+        if w.B <= self.PYTHON_MAX_BATCH and w.device.type == "cpu":
+            return self._small_batch()
         return nearest_target_moves(w.known, w.pos, w.visited, radii=self.radii)
+
+    def _small_batch(self) -> tuple[torch.Tensor, torch.Tensor]:
+        w = self.world
+        H, W = w.H, w.W
+        codes = w.codes.numpy()
+        masks, dists, far = [], [], []
+        for b, (r, c) in enumerate(w.pos.tolist()):
+            found = first_moves(codes[b].tobytes(), H, W, r * W + c)
+            if found is None:
+                far.append(b)
+                found = (0, 0)
+            masks.append(found[0])
+            dists.append(found[1])
+        moves = torch.tensor([[bool(m >> a & 1) for a in range(4)] for m in masks], dtype=torch.bool)
+        dist = torch.tensor(dists, dtype=torch.long)
+        if far:
+            idx = torch.tensor(far)
+            moves[idx], dist[idx] = nearest_target_moves(w.known[idx], w.pos[idx], w.visited[idx], radii=self.radii)
+        return moves, dist
