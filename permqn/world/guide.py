@@ -14,6 +14,7 @@ from typing import Sequence
 import torch
 
 from permqn.planning import DEFAULT_RADII, first_moves, nearest_target_moves
+from permqn.world.cells import FREE, VISITED
 
 
 class Guide:
@@ -43,7 +44,9 @@ class Guide:
     def _small_batch(self) -> tuple[torch.Tensor, torch.Tensor]:
         w = self.world
         H, W = w.H, w.W
-        codes = w.codes.numpy()
+        # From known and visited (not the World.codes mirror): the guide reads the world's tensors
+        # directly, with passable_and_target's rule (a visited cell is no target unless unknown).
+        codes = torch.where(w.visited & (w.known == FREE), VISITED, w.known).to(torch.int8).numpy()
         masks, dists, far = [], [], []
         for b, (r, c) in enumerate(w.pos.tolist()):
             found = first_moves(codes[b].tobytes(), H, W, r * W + c)

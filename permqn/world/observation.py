@@ -114,10 +114,7 @@ class ObservationBuilder:
             off += 3 * Hp * Wp
         self.Rc = off  # count cells per robot
         self.Hp1, self.Wp1 = H + 2 * half, W + 2 * half
-        self.P1 = self.Hp1 * self.Wp1
-        # Full resolution: four planes (free, obstacle, visited, frontier), so the row gather reads them
-        # like any other view.
-        self.R = off + 4 * self.P1  # bytes per robot
+        self.R = off + self.Hp1 * self.Wp1  # bytes per robot
         self.const_base = B * self.R
         self.src = torch.zeros(self.const_base + 256 * L, dtype=torch.uint8, device=dev)
         self.src[self.const_base:] = torch.arange(256, dtype=torch.uint8, device=dev).repeat_interleave(L)
@@ -151,16 +148,10 @@ class ObservationBuilder:
             luts.append(lut)
             lut_off.append(n_lut)
             n_lut += s * s + 1
-        # Full resolution: a cell's *key* is its known-map code + 4 if it has an unknown 4-neighbour;
-        # key_lut turns a key into the bytes of the four planes.
-        key_lut = torch.zeros(8, 4, dtype=torch.uint8)
-        for key in range(8):
-            code, frontier = key % 4, key // 4
-            key_lut[key] = torch.tensor([code in (FREE, VISITED), code == OBSTACLE, code == VISITED,
-                                         frontier and code in (FREE, VISITED)], dtype=torch.uint8) * 255
-        key1 = torch.full((self.Hp1, self.Wp1), OBSTACLE, dtype=torch.long)
+        # Full resolution: one byte per cell, its known-map code + 4 if it has an unknown 4-neighbour.
+        key1 = torch.full((self.Hp1, self.Wp1), OBSTACLE, dtype=torch.uint8)
         key1[half: half + H, half: half + W] = UNKNOWN
-        tmpl_bytes[self.Rc:] = key_lut[key1.flatten()].t().flatten()
+        tmpl_bytes[self.Rc:] = key1.flatten()
         self.tmpl_counts = tmpl_counts.to(dev, self.count_dtype)
         self.tmpl_bytes = tmpl_bytes.to(dev)
         self.lut = torch.cat(luts).to(dev) if luts else torch.zeros(1, dtype=torch.uint8, device=dev)
@@ -175,15 +166,21 @@ class ObservationBuilder:
         self._scale_wp = torch.tensor([self.geom[s][4] for s in pooled], dtype=torch.long, device=dev)
         self._scale_plane = torch.tensor([self.geom[s][3] * self.geom[s][4] for s in pooled], dtype=torch.long,
                                          device=dev)
+        # s1 planes per known-map code (+4 when a frontier): free, obstacle, visited, frontier bytes.
+        key_lut = torch.zeros(8, 4, dtype=torch.uint8)
+        for key in range(8):
+            code, frontier = key % 4, key // 4
+            key_lut[key] = torch.tensor([code in (FREE, VISITED), code == OBSTACLE, code == VISITED,
+                                         frontier and code in (FREE, VISITED)], dtype=torch.uint8) * 255
         self.key_lut = key_lut.to(dev)
+        self._key_planes = [key_lut[:, p].contiguous().to(dev) for p in range(4)]
         nb5 = torch.cat([torch.zeros(1, 2, dtype=torch.long), MOVES])
         self._nb5 = nb5.to(dev)  # a cell and its 4-neighbours
         k5 = nb5[:, 0] * (W + 4) + nb5[:, 1]
         self._k5 = k5.to(dev)  # [5] offsets in kpad
         # [5 * 5]: each of the 5 cells, then its 4-neighbours (the frontier test reads them).
         self._k25 = (k5[:, None] + torch.cat([torch.zeros(1, dtype=torch.long), k5[1:]])[None, :]).reshape(-1).to(dev)
-        p5 = nb5[:, 0] * self.Wp1 + nb5[:, 1]  # [5] offsets in a full-resolution plane
-        self._p5x4 = (p5[:, None] + torch.arange(4) * self.P1).to(dev)  # [5, 4]: and in each of the 4 planes
+        self._p5 = (nb5[:, 0] * self.Wp1 + nb5[:, 1]).to(dev)  # [5] offsets in the full-resolution plane
         self._moves = MOVES.to(dev)
 
         # ---- the row gather: per channel a source group and a constant offset ----------------
@@ -203,11 +200,11 @@ class ObservationBuilder:
         self._s1_channel = None
         for s in self.obs_scales:
             if s == 1:
+                # The key rows land in the free channel and are expanded to the 4 planes in place.
                 self._s1_channel = ch
-                for p in (0, 1, 2):  # free, obstacle, visited
-                    add(3, self.Rc + p * self.P1, self.Wp1)
-                add(0, zero_row, 0)  # base (an overlay)
-                add(3, self.Rc + 3 * self.P1, self.Wp1)  # frontier
+                add(3, self.Rc, self.Wp1)
+                for _ in range(4):
+                    add(0, zero_row, 0)
                 overlays.append(("base", 1, ch + 3))
                 ch += 5
             else:
@@ -335,7 +332,7 @@ class ObservationBuilder:
         k25 = self.kpad.take(kat[..., None] + self._k25).view(n, K, 5, 5)  # [cell, 4-neighbours of it]
         key = k25[..., 0].long() + 4 * (k25[..., 1:] == UNKNOWN).any(-1).long()
         px = rbase.view(n, 1) + where[..., S + 1]
-        self.src.put_(px[..., None, None] + self._p5x4, self.key_lut.index_select(0, key.view(-1)))
+        self.src.put_(px[..., None] + self._p5, key.to(torch.uint8))
 
     def rebuild(self, idx: torch.Tensor) -> None:
         """Render the robots ``idx`` from scratch from the world's known map (after direct edits of
@@ -366,8 +363,8 @@ class ObservationBuilder:
         kp[idx, 1:-1, 1:-1] = pad.to(torch.int8)
         unk = pad == UNKNOWN
         nb_unk = unk[:, :-2, 1:-1] | unk[:, 2:, 1:-1] | unk[:, 1:-1, :-2] | unk[:, 1:-1, 2:]
-        p1 = self.tmpl_bytes[self.Rc:].view(4, self.Hp1, self.Wp1).expand(n, 4, self.Hp1, self.Wp1).clone()
-        p1[:, :, half: half + H, half: half + W] = self.key_lut[code + 4 * nb_unk.long()].permute(0, 3, 1, 2)
+        p1 = self.tmpl_bytes[self.Rc:].view(self.Hp1, self.Wp1).expand(n, self.Hp1, self.Wp1).clone()
+        p1[:, half: half + H, half: half + W] = (code + 4 * nb_unk.long()).to(torch.uint8)
         rows[:, self.Rc:] = p1.reshape(n, -1)
         seg[idx] = rows
         if cnts is not None:
@@ -412,6 +409,11 @@ class ObservationBuilder:
         if out is None:
             out = torch.empty(B, C, L, L, dtype=torch.uint8, device=self.device)
         torch.index_select(self.rows, 0, starts.view(-1), out=out.view(B * C * L, L))
+        if self._s1_channel is not None:
+            c1 = self._s1_channel
+            key = out[:, c1].int().view(-1)
+            for p, ch in zip((1, 2, 3, 0), (c1 + 1, c1 + 2, c1 + 4, c1)):
+                out[:, ch].copy_(torch.index_select(self._key_planes[p], 0, key).view(B, L, L))
         # Single pixels, all overlays at once: the base (every view), the robot (global view), the guide.
         flat = out.view(-1)
         if self._overlays:
