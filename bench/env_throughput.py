@@ -193,6 +193,29 @@ def bench_reset(args, dev: str, sync) -> dict:
     return dict(first=times[0], second=times[1], cpu=cpu[1], maps=t_maps)
 
 
+def count_ops(env: CoverageEnv, steps: int = 10, seed: int = 0) -> float:
+    """Torch ops dispatched per ``env.step`` (a TorchDispatchMode counts every aten call, views
+    included): what bounds the step at small sizes, where each op costs a few µs of overhead."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    class Count(TorchDispatchMode):
+        n = 0
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            Count.n += 1
+            return func(*args, **(kwargs or {}))
+
+    B = env.B
+    g = torch.Generator().manual_seed(seed)
+    tds = [TensorDict({"action": torch.randint(0, 4, (B,), generator=g).to(env.device)}, batch_size=[B],
+                      device=env.device) for _ in range(steps)]
+    env.step(tds[0])
+    with Count():
+        for td in tds:
+            env.step(td)
+    return Count.n / steps
+
+
 def bench_big_map(args) -> list:
     """One single-robot episode on ``--big-map``: the plain frontier loop, eval's frontier, the CNN."""
     import numpy as np
@@ -306,6 +329,16 @@ def run(args) -> None:
     print("the same env.step and lean loops in CPU seconds of this process (less disturbed by other jobs than wall time):")
     print(table(cpu_rows, ["map", "device", "B", "CPU steps/s torch", "CPU steps/s lean", "CPU ratio lean"]))
     print()
+    for dev in args.device:
+        for hw in args.maps:
+            env = CoverageEnv(RandomMaps(hw, hw, args.density), batch_size=(1024,), seed=args.seed, device=dev)
+            env.reset()
+            genv = CoverageEnv(RandomMaps(hw, hw, args.density), batch_size=(1,), seed=args.seed, device=dev,
+                               obs_guide=True)
+            genv.reset()
+            print(f"torch ops per env.step ({dev}, {hw}x{hw}): {count_ops(env):.0f} at B = 1024 (default "
+                  f"observation), {count_ops(genv):.0f} at B = 1 with the guide channel")
+            del env, genv
     for hw, (ob, tb) in obs_line.items():
         print(f"{hw}x{hw}: observation {ob:,.0f} B per robot-step (uint8 [C, L, L]); the whole step "
               f"TensorDict of _step {tb:,.0f} B per robot-step")

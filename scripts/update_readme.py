@@ -74,12 +74,15 @@ def bench_summary(text: str) -> str:
                 if line.startswith("32x32: observation")), "?")
     reset = next((line.split(": ", 1)[1] for line in lines if line.startswith("reset cpu")), None)
     big = [line for line in lines if line.strip().startswith("eval.py --policy")]
+    ops = next((line.split(": ", 1)[1] for line in lines if line.startswith("torch ops per env.step (cpu, 32x32)")),
+               None)
     r = lambda m, b, i: rows[(m, b)][i] if (m, b) in rows else "?"  # noqa: E731
     out = (f"At B = 1024 the torch env makes {r('32x32', 1024, 3)} robot-steps/s on 32×32 and {r('128x128', 1024, 3)} "
            f"on 128×128, {r('32x32', 1024, 6)}× and {r('128x128', 1024, 6)}× the lean one-robot numpy loop of the same "
            "run (`bench/lean_numpy.py`: move, bump, sensor, visited, a 5-channel full-map observation; target: at "
-           "least 2×). What bounds it now is per-op overhead: a step is about 660 small torch calls (about half "
-           "of them the reward terms, the outcome and the TensorDict packing of the env glue, the rest the world's "
+           "least 2×). What bounds it now is per-op overhead: a step is a few hundred small torch calls "
+           f"({ops or '?'}; about a fifth of them the reward terms, as many the read-outs and TensorDict packing "
+           "of the env glue, the rest the world's "
            "writes and the views' incremental gathers and scatters over the cells the step touched), plus one row "
            f"gather of the observation's C × L rows of L bytes per robot ({obs} bytes per robot-step); the map size "
            "enters only through the memory these "
