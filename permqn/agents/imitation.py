@@ -1,0 +1,139 @@
+"""Imitation of the known-map reference: DAgger pretraining of the CNN Q-network (issue 9, item 4).
+
+The *teacher* is the known-map reference's rule (:mod:`permqn.reference`): the moves that start a
+shortest path over the **true** map to the nearest coverable cell not yet visited. It is
+privileged (it reads ``World.obstacle`` and ``World.coverable``), so it is a teacher, never a
+competitor. Its answer is a *set* of moves (every first move of a shortest path), computed for the
+whole batch by the one batched search, :func:`permqn.planning.nearest_target_moves`, on a code map
+built from the true map.
+
+The *student* is the DQN's :class:`~permqn.agents.dqn.QNetwork` over the robot's own observation.
+DAgger (Ross et al., 2011): robots act with the teacher's move with probability ``beta`` (halved
+every iteration) and the student's greedy move otherwise; every visited state is stored with the
+teacher's move set, and the network is fitted to the aggregate by maximising the log-probability
+that its softmax gives to the teacher's set. The env runs on across iterations (episodes are reset
+as they end), so late-episode states, where the pockets left behind are found again, are in the
+data. The result is a ``kind: dqn`` checkpoint that ``eval.py`` loads like any other; it can also
+initialise a DQN run (``dqn.init_from``, where the config has it).
+
+Every choice here (the set likelihood, beta halving, the buffer, one pass over the buffer per
+iteration) is ours.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Callable, Optional
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict
+
+from permqn import checkpoint
+from permqn.config import Config, to_dict
+from permqn.planning import nearest_target_moves
+from permqn.world.cells import FREE, OBSTACLE, VISITED
+
+
+def teacher_moves(world) -> torch.Tensor:
+    """Bool ``[B, 4]``: the moves that start a shortest path over the true map to the nearest
+    coverable, unvisited cell (all False when everything is covered). Privileged: reads the true map."""
+    codes = torch.where(world.visited, VISITED, torch.where(world.coverable, FREE, OBSTACLE)).to(torch.int8)
+    return nearest_target_moves(codes, world.pos)[0]
+
+
+def set_nll(q: torch.Tensor, moves: torch.Tensor) -> torch.Tensor:
+    """Mean of ``-log sum_{a in moves} softmax(q)_a`` over the rows with a non-empty teacher set."""
+    logp = F.log_softmax(q, -1)
+    valid = moves.any(-1)
+    if not bool(valid.any()):
+        return q.sum() * 0.0
+    return -torch.logsumexp(logp.masked_fill(~moves, -1e9), -1)[valid].mean()
+
+
+def dagger(qnet: torch.nn.Module, env, *, iterations: int, steps: int, buffer: int = 120_000,
+           batch_size: int = 256, lr: float = 1e-3, beta0: float = 1.0, seed: int = 0,
+           log: Optional[Callable[[str], None]] = None) -> list[dict]:
+    """Fit ``qnet`` to the teacher by DAgger on ``env`` (a batched :class:`~permqn.envs.CoverageEnv`).
+
+    Args:
+        qnet: the network (trained in place).
+        env: the env the data comes from (its robots run on across iterations).
+        iterations: DAgger iterations; iteration ``k`` acts with the teacher with probability
+            ``beta0 * 0.5 ** k``.
+        steps: env steps per iteration (``steps * env.B`` new samples).
+        buffer: most samples kept (a ring: the oldest go first).
+        batch_size: samples per gradient step; one pass over the buffer per iteration.
+        lr: Adam learning rate.
+        beta0: teacher probability of the first iteration (0 = the student acts from the start).
+        seed: seed of the action draws and the minibatches.
+        log: called with one line per iteration.
+
+    Returns:
+        One dict per iteration: ``beta``, ``samples``, ``loss`` (mean of the last updates),
+        ``episodes`` (ended in the iteration), ``coverage`` (their mean), ``seconds``.
+    """
+    gen = torch.Generator().manual_seed(int(seed))
+    opt = torch.optim.Adam(qnet.parameters(), lr=lr)
+    B = env.B
+    obs = torch.zeros(buffer, *env.observation_spec["observation"].shape[1:], dtype=torch.uint8)
+    tgt = torch.zeros(buffer, 4, dtype=torch.bool)
+    n = ptr = 0
+    td = env.reset()
+    history = []
+    t0 = time.perf_counter()
+    for it in range(iterations):
+        beta = beta0 * 0.5 ** it
+        covered: list[float] = []
+        qnet.eval()
+        for _ in range(steps):
+            o = td["observation"]
+            teach = teacher_moves(env.world)
+            rows = (torch.arange(B) + ptr) % buffer
+            obs[rows], tgt[rows] = o.cpu(), teach.cpu()
+            ptr, n = (ptr + B) % buffer, min(buffer, n + B)
+            with torch.no_grad():
+                student = qnet(o).argmax(-1)
+            some = teach | ~teach.any(-1, keepdim=True)
+            expert = torch.multinomial(some.float(), 1, generator=gen).reshape(B).to(student.device)
+            act = torch.where(torch.rand(B, generator=gen).to(student.device) < beta, expert, student)
+            nxt = env.fast_step(act, reward=False)
+            done = nxt["done"].reshape(B)
+            if bool(done.any()):
+                covered += nxt["coverage"].reshape(B)[done].tolist()
+                td = env._reset(TensorDict({"_reset": done.reshape(B, 1)}, batch_size=[B], device=env.device))
+            else:
+                td = nxt
+        qnet.train()
+        losses = []
+        for _ in range(max(1, n // batch_size)):
+            idx = torch.randint(0, n, (batch_size,), generator=gen)
+            loss = set_nll(qnet(obs[idx].to(o.device)), tgt[idx].to(o.device))
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            losses.append(float(loss))
+        qnet.eval()
+        tail = losses[-50:]
+        row = {"beta": beta, "samples": n, "loss": sum(tail) / len(tail), "episodes": len(covered),
+               "coverage": sum(covered) / len(covered) if covered else None,
+               "seconds": time.perf_counter() - t0}
+        history.append(row)
+        if log is not None:
+            log(f"iteration {it}: beta {beta:.3f}, {n} samples, loss {row['loss']:.3f}, "
+                f"{len(covered)} episodes ended, {row['seconds']:.0f} s")
+    return history
+
+
+def save_student(path: Path, cfg: Config, qnet: torch.nn.Module, env, history: list) -> None:
+    """A ``kind: dqn`` checkpoint of the student (what eval.py loads), with the DAgger history."""
+    from permqn.agents.dqn import env_obs_kwargs
+
+    checkpoint.save({
+        "kind": "dqn", "version": 1, "config": to_dict(cfg), "seed": int(cfg.seed),
+        "env_kwargs": env_obs_kwargs(cfg), "channel_names": list(env.channel_names),
+        "in_channels": int(env.n_channels), "qnet": {k: v.cpu() for k, v in qnet.state_dict().items()},
+        "memory": {}, "frames": 0, "updates": 0, "episodes": 0, "evals": 0, "final": True,
+        "imitation": [{k: (float(v) if v is not None else None) for k, v in h.items()} for h in history],
+    }, Path(path))

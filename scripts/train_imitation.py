@@ -1,0 +1,65 @@
+"""Pretrain the CNN by imitation of the known-map reference (DAgger; permqn.agents.imitation).
+
+    python scripts/train_imitation.py [--config configs/dqn-fast.yaml] [--iterations 10] [--steps 600]
+        [--init CHECKPOINT] [--out checkpoints/cnn-imitation.pt] [group.key=value ...]
+
+The env, observation and network come from the config (a DQN config); the trajectory memory and
+the loop breaker are switched off in the written checkpoint, so ``eval.py --policy OUT`` runs the
+network alone. ``--init`` continues from a checkpoint's weights (then the student acts from the
+start: beta 0). Model selection must not use the maps a results table reports (the env draws
+generated maps).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from permqn.errors import InputError, cli_errors  # noqa: E402
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--config", type=Path, default=ROOT / "configs" / "dqn-fast.yaml")
+    p.add_argument("--iterations", type=int, default=10)
+    p.add_argument("--steps", type=int, default=600, help="env steps per iteration (all robots at once)")
+    p.add_argument("--buffer", type=int, default=120_000)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--init", type=Path, help="start from this checkpoint's weights (beta 0)")
+    p.add_argument("--out", type=Path, default=ROOT / "checkpoints" / "cnn-imitation.pt")
+    p.add_argument("overrides", nargs="*")
+    args = p.parse_args(argv)
+    for name in ("iterations", "steps", "buffer"):
+        if getattr(args, name) < 1:
+            raise InputError(f"--{name}", f"must be >= 1, got {getattr(args, name)}")
+    if not args.lr > 0:
+        raise InputError("--lr", f"must be > 0, got {args.lr}")
+    import torch
+
+    from permqn import checkpoint
+    from permqn.agents import dqn, imitation
+    from permqn.config import load_config
+    from permqn.envs import make_env
+
+    cfg = load_config(args.config, list(args.overrides) + ["memory.enabled=false", "dqn.eval_epsilon=0"])
+    torch.manual_seed(cfg.seed)
+    torch.set_num_threads(cfg.dqn.threads)
+    env = make_env(cfg.env, cfg.reward, seed=cfg.seed + 123)
+    qnet = dqn.make_qnet(cfg, env.n_channels)
+    if args.init is not None:
+        qnet.load_state_dict(checkpoint.load(args.init)["qnet"])
+    history = imitation.dagger(qnet, env, iterations=args.iterations, steps=args.steps, buffer=args.buffer,
+                               lr=args.lr, beta0=0.0 if args.init is not None else 1.0, seed=cfg.seed,
+                               log=lambda line: print(line, file=sys.stderr, flush=True))
+    imitation.save_student(args.out, cfg, qnet, env, history)
+    print(f"wrote {args.out}; evaluate it with: python eval.py --policy {args.out} --maps permqn/data/maps "
+          "--episodes 3 --seed 0")
+
+
+if __name__ == "__main__":
+    with cli_errors():
+        main()

@@ -1,0 +1,75 @@
+"""The known-map teacher and DAgger pretraining (permqn.agents.imitation)."""
+
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from permqn.agents import imitation
+from permqn.envs import CoverageEnv
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_teacher_walks_the_true_map_to_the_nearest_unvisited_cell():
+    # 3 x 4, a wall at (0, 1) and (1, 1): from (0, 0) the robot knows nothing, but the teacher sees
+    # the true map: the nearest unvisited cell is (1, 0), one move down.
+    grid = np.zeros((3, 4), dtype=bool)
+    grid[0:2, 1] = True
+    env = CoverageEnv(grid, batch_size=[1], start=(0, 0))
+    env.reset()
+    assert imitation.teacher_moves(env.world).tolist() == [[False, True, False, False]]
+    # With (1, 0) visited too, the nearest unvisited cell is (2, 0), two moves away, still down first.
+    env.world.visited[0, 1, 0] = True
+    assert imitation.teacher_moves(env.world).tolist() == [[False, True, False, False]]
+    # Everything visited: no move is taught.
+    env.world.visited[0] = env.world.coverable[0]
+    assert imitation.teacher_moves(env.world).tolist() == [[False, False, False, False]]
+
+
+def test_teacher_gives_every_first_move_of_a_shortest_path():
+    # Open 3 x 3, robot in the centre, only the corner (0, 0) unvisited: up and left both start a
+    # shortest path (length 2).
+    env = CoverageEnv(np.zeros((3, 3), dtype=bool), batch_size=[1], start=(1, 1))
+    env.reset()
+    env.world.visited[0] = True
+    env.world.visited[0, 0, 0] = False
+    assert imitation.teacher_moves(env.world).tolist() == [[True, False, True, False]]
+
+
+def test_set_nll_by_hand():
+    q = torch.zeros(2, 4)
+    moves = torch.tensor([[True, True, False, False], [False, False, False, False]])
+    # Row 0: -log(1/4 + 1/4) = log 2; row 1 (no teacher move) is left out of the mean.
+    assert math.isclose(float(imitation.set_nll(q, moves)), math.log(2), rel_tol=1e-6)
+    q = torch.tensor([[math.log(3), 0.0, 0.0, 0.0]])
+    assert math.isclose(float(imitation.set_nll(q, torch.tensor([[True, False, False, False]]))),
+                        -math.log(3 / 6), rel_tol=1e-6)
+
+
+def test_tiny_dagger_run_writes_a_checkpoint_eval_loads(tmp_path):
+    out = tmp_path / "student.pt"
+    cmd = [sys.executable, "scripts/train_imitation.py", "--iterations", "2", "--steps", "6", "--out", str(out),
+           "env.batch_size=4", "env.random_height=[8,12]", "env.random_width=[8,12]"]
+    run = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    assert "iteration 1: beta 0.500, 48 samples" in run.stderr
+    from permqn import checkpoint
+
+    ckpt = checkpoint.load(out)
+    assert ckpt["kind"] == "dqn" and len(ckpt["imitation"]) == 2
+    assert ckpt["config"]["memory"]["enabled"] is False and ckpt["config"]["dqn"]["eval_epsilon"] == 0
+    ev = subprocess.run([sys.executable, "eval.py", "--policy", str(out), "--random", "10", "10", "0.1", "1",
+                         "--episodes", "1"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert ev.returncode == 0, ev.stderr
+    assert "(mean over maps)" in ev.stdout
+
+
+def test_bad_arguments_are_one_line_errors(tmp_path):
+    run = subprocess.run([sys.executable, "scripts/train_imitation.py", "--steps", "0", "--out", str(tmp_path / "x.pt")],
+                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert run.returncode == 2 and run.stderr.strip() == "error: --steps: must be >= 1, got 0"
+    assert not (tmp_path / "x.pt").exists()
