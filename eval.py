@@ -128,8 +128,9 @@ def main(argv=None) -> None:
         env_kwargs, make = checkpoint_policy(args.policy)
     # Missions (docs/missions.md): every mission has the dock action.
     mission = args.return_to_base or args.recharge > 0
-    env_kwargs = dict(env_kwargs, dock=mission, recharge=args.recharge, charge_steps=args.charge_steps,
-                      dynamic_obstacles=args.dynamic_obstacles)
+    # A mission-trained checkpoint keeps its action set (dock) and mission channels in any evaluation.
+    env_kwargs = dict(env_kwargs, dock=mission or bool(env_kwargs.get("dock", False)), recharge=args.recharge,
+                      charge_steps=args.charge_steps, dynamic_obstacles=args.dynamic_obstacles)
     make_policy = (lambda env: SafeReturn(make(env), env)) if args.safe_return else make
 
     result, figures = evaluate_maps(

@@ -41,7 +41,9 @@ class EnvConfig:
         obstacle_density: obstacle density of generated maps, a float or ``[lo, hi]``.
         batch_size: number of robots stepped together (0 = an unbatched env).
         start: base cell ``[row, col]``; ``None`` = seeded random cell of the largest free component.
-        budget_factor: energy budget = ``budget_factor * n_free`` (used when ``energy_budget`` is None).
+        budget_factor: energy budget = ``budget_factor * n_free`` (used when ``energy_budget`` is None);
+            a number, or ``[lo, hi]``: a factor drawn uniformly per episode from the env's seeded
+            generator (ours, for training over a range of budgets; docs/missions.md).
         energy_budget: absolute energy budget, overrides ``budget_factor``.
         sensor_range: cells revealed ahead of the robot (the paper's is 1).
         return_to_base: the episode only terminates successfully back at the base.
@@ -65,6 +67,10 @@ class EnvConfig:
         recharge: maximum number of charges at the base (0 = off; implies dock and return_to_base).
         charge_steps: steps one charge lasts, the docking step included (>= 1).
         obs_home: add the ``home_distance`` channel (shortest known path home / battery capacity).
+        obs_home_guide: add the ``home_guide`` channel (the moves that start a shortest known path
+            home) and the ``home_spare`` plane (energy left beyond the path home and a margin, in
+            units of ``permqn.missions.HOME_SPARE_SCALE`` steps, clipped to [0, 1]); ours, for the
+            mission-trained DQN (docs/missions.md).
     """
 
     map: str = "random"
@@ -73,7 +79,7 @@ class EnvConfig:
     obstacle_density: Union[float, list] = 0.2
     batch_size: int = 0
     start: Optional[list] = None
-    budget_factor: float = 3.0
+    budget_factor: Union[float, list] = 3.0
     energy_budget: Optional[float] = None
     sensor_range: int = 1
     return_to_base: bool = False
@@ -92,6 +98,7 @@ class EnvConfig:
     recharge: int = 0
     charge_steps: int = 1
     obs_home: bool = False
+    obs_home_guide: bool = False
 
 
 @dataclass
@@ -124,6 +131,14 @@ class RewardConfig:
         coverage_bonus: terminal bonus on full coverage (extension, 0 = off).
         return_bonus: terminal bonus for ending at the base (extension, 0 = off).
         empty_battery_penalty: terminal penalty for running the battery empty (extension, 0 = off).
+        stranded_penalty: missions: paid (as a negative reward) on the step a robot is stranded
+            (ours, 0 = off).
+        dock_bonus: missions: paid on a dock at the base (a charge or an episode-ending dock),
+            times the fraction of the battery used before it, so docking with a full battery pays
+            nothing (ours, 0 = off).
+        home_shaping: missions: potential-based shaping on the energy deficit of the way home,
+            ``home_shaping * (deficit_prev - deficit)`` with ``deficit = max(0, d + margin - E)``
+            (``d`` the known path home, ``E`` the energy, ``permqn.missions.HOME_MARGIN``); ours, 0 = off.
     """
 
     coverage_modulation: Literal["literal", "periodic"] = "literal"
@@ -153,6 +168,9 @@ class RewardConfig:
     coverage_bonus: float = 0.0
     return_bonus: float = 0.0
     empty_battery_penalty: float = 0.0
+    stranded_penalty: float = 0.0
+    dock_bonus: float = 0.0
+    home_shaping: float = 0.0
 
 
 # ----------------------------------------------------------------------------------------------
@@ -458,6 +476,14 @@ class DQNConfig:
             (:class:`permqn.agents.dqn.FusedDQNLoss`) instead of torchrl's two. Same loss; which is
             faster depends on the device (``bench/train_throughput.py``).
         dueling: dueling Q head (value + advantage streams, Wang et al. 2016) instead of one MLP.
+        eval_missions: missions of the periodic held-out evaluation (ours): a list of
+            ``[budget_factor, recharge]``, each a ``return_to_base`` mission (``recharge`` 0) or a
+            recharge mission with at most ``recharge`` charges; every entry runs the held-out maps and
+            the selection score (``train.keep_best``) is over all of them. Empty = one evaluation
+            with the env's own settings (the first default).
+        init_from: a ``kind: dqn`` checkpoint whose weights start a new run (ours): layers of equal
+            shape are copied, the first conv by observation channel name (new channels start at 0),
+            the last layer by action (a new action keeps its fresh weights). ``None`` = random.
     """
 
     channels: list = field(default_factory=lambda: [32, 64, 64])
@@ -485,6 +511,8 @@ class DQNConfig:
     n_step: int = 1
     fused_forward: bool = False
     dueling: bool = False
+    eval_missions: list = field(default_factory=list)
+    init_from: Optional[str] = None
 
 
 @dataclass
@@ -624,6 +652,26 @@ def int_or_range(lo):
     return rule
 
 
+def positive_or_range(v):
+    """A number > 0 or an inclusive ``[lo, hi]`` pair of numbers with 0 < lo <= hi."""
+    pair = v if isinstance(v, list) else [v, v]
+    if len(pair) != 2 or not all(_is_num(x) for x in pair):
+        return f"must be a number or a [lo, hi] pair of numbers, got {v!r}"
+    return None if 0 < pair[0] <= pair[1] else f"must be > 0 (and lo <= hi), got {v!r}"
+
+
+def eval_missions_list(v):
+    for item in v:
+        ok = isinstance(item, list) and len(item) == 2 and _is_num(item[0]) and _is_int(item[1])
+        if not ok or not item[0] > 0 or item[1] < 0:
+            return f"must be a list of [budget_factor > 0, recharge >= 0], got {item!r}"
+    return None
+
+
+def checkpoint_path(v):
+    return None if v.strip().endswith(".pt") else f"must be a .pt checkpoint file, got {v!r}"
+
+
 def density_or_range(v):
     pair = v if isinstance(v, list) else [v, v]
     if len(pair) != 2 or not all(_is_num(x) for x in pair):
@@ -693,13 +741,14 @@ RULES: dict = {
     # env
     "env.map": map_source, "env.random_height": int_or_range(2), "env.random_width": int_or_range(2),
     "env.obstacle_density": density_or_range, "env.batch_size": at_least(0), "env.start": optional(cell),
-    "env.budget_factor": above(0), "env.energy_budget": optional(above(0)), "env.sensor_range": at_least(1),
+    "env.budget_factor": positive_or_range, "env.energy_budget": optional(above(0)), "env.sensor_range": at_least(1),
     "env.return_to_base": ANY, "env.max_steps": optional(at_least(1)),
     "env.high_cost_density": within(0.0, 1.0, hi_open=True), "env.high_cost": above(0),
     "env.dynamic_obstacles": at_least(0), "env.state_encoding": ANY, "env.obs_crop": odd_at_least_3,
     "env.obs_scales": numbers(positive_int=True, min_len=1), "env.obs_global": ANY, "env.obs_guide": ANY,
     "env.cell_size": optional(above(0)), "env.memory_limit_gb": optional(above(0)),
     "env.dock": ANY, "env.recharge": at_least(0), "env.charge_steps": at_least(1), "env.obs_home": ANY,
+    "env.obs_home_guide": ANY,
     # reward
     "reward.coverage_modulation": ANY, "reward.decay_factor": RATE, "reward.period": above(0),
     "reward.path_length_mode": ANY, "reward.path_sign": ANY, "reward.path_k": above(0),
@@ -711,6 +760,7 @@ RULES: dict = {
     "reward.revisit_penalty": at_least(0), "reward.bump_penalty": at_least(0),
     "reward.guide_shaping": at_least(0), "reward.coverage_bonus": at_least(0),
     "reward.return_bonus": at_least(0), "reward.empty_battery_penalty": at_least(0),
+    "reward.stranded_penalty": at_least(0), "reward.dock_bonus": at_least(0), "reward.home_shaping": at_least(0),
     # replay
     "replay.enabled": ANY, "replay.capacity": at_least(1), "replay.n_step": at_least(1),
     "replay.gamma": UNIT, "replay.time_decay": RATE, "replay.epsilon": above(0),
@@ -735,6 +785,7 @@ RULES: dict = {
     "dqn.eval_random": eval_random_list, "dqn.eval_epsilon": UNIT, "dqn.eval_breaker": ANY,
     "dqn.threads": at_least(0), "dqn.mask_known_obstacles": ANY, "dqn.replay_ratio": at_least(0),
     "dqn.n_step": at_least(1), "dqn.fused_forward": ANY, "dqn.dueling": ANY,
+    "dqn.eval_missions": eval_missions_list, "dqn.init_from": optional(checkpoint_path),
     # train
     "train.episodes": at_least(1), "train.total_frames": at_least(1), "train.eval_every": at_least(0),
     "train.eval_episodes": at_least(1), "train.eval_maps": eval_maps_list,

@@ -64,7 +64,8 @@ class CoverageEnv(EnvBase):
         return_to_base: success also needs the robot back at the base.
         seed: seed of the env's private generators.
         device: torch device of all state (``"cuda"`` works when available).
-        budget_factor: see ``energy_budget`` (default 3, as eval.py).
+        budget_factor: see ``energy_budget`` (default 3, as eval.py); a ``(lo, hi)`` pair draws a
+            factor per episode (seeded; :func:`permqn.missions.draw_budget_factors`).
         max_steps: truncation horizon; ``None`` = twice the energy budget.
         reward: a :class:`permqn.config.RewardConfig` (default: its defaults).
         high_cost_density: fraction of free cells with terrain cost ``high_cost`` (0 = off).
@@ -84,6 +85,8 @@ class CoverageEnv(EnvBase):
             ``return_to_base``).
         charge_steps: steps one charge lasts (the docking step included).
         obs_home: add the ``home_distance`` observation channel.
+        obs_home_guide: add the ``home_guide`` channel and the ``home_spare`` plane, after the
+            others (:meth:`permqn.missions.HomeDistance.moves`, :meth:`~permqn.missions.HomeDistance.spare`).
         include_known_map: add ``"known_map"`` (int8 ``[H, W]`` cell codes) to every step, for the
             classical baselines and plots (off by default: it costs ``H*W`` bytes per step).
         map_name: name used in error messages when ``map_source`` is an array.
@@ -116,6 +119,7 @@ class CoverageEnv(EnvBase):
         recharge: int = 0,
         charge_steps: int = 1,
         obs_home: bool = False,
+        obs_home_guide: bool = False,
         include_known_map: bool = False,
         map_name: Optional[str] = None,
     ):
@@ -135,7 +139,8 @@ class CoverageEnv(EnvBase):
         self.B = int(batch_size[0]) if len(batch_size) else 1
         self.sensor_range = int(sensor_range)
         self.return_to_base = bool(return_to_base)
-        self.budget_factor = float(budget_factor)
+        self.budget_factor = (tuple(float(f) for f in budget_factor) if isinstance(budget_factor, (tuple, list))
+                              else float(budget_factor))
         self.fixed_budget = None if energy_budget is None else float(energy_budget)
         self.fixed_max_steps = max_steps
         self.reward_cfg = reward if reward is not None else RewardConfig()
@@ -152,7 +157,8 @@ class CoverageEnv(EnvBase):
         self.missions = missions.MissionRules(bool(dock), self.return_to_base, int(recharge), int(charge_steps))
         self.return_to_base, self.dock = self.missions.return_to_base, self.missions.dock
         self.obs_home = bool(obs_home)
-        self._track_home = self.obs_home or self.missions.active
+        self.obs_home_guide = bool(obs_home_guide)
+        self._track_home = self.obs_home or self.obs_home_guide or self.missions.active
         self._needs_guide = self.obs_guide or self.reward_cfg.guide_shaping > 0
 
         # ---- map source -------------------------------------------------------------------
@@ -202,8 +208,13 @@ class CoverageEnv(EnvBase):
                                         self.obs_home)
         self.guide = Guide(self.world)
         self.home = missions.HomeDistance(self.world) if self._track_home else None
-        self.channel_names = self.views.channel_names
-        self.n_channels = self.views.n_channels
+        self.channel_names = list(self.views.channel_names) + (["home_guide", "home_spare"] if self.obs_home_guide else [])
+        self.n_channels = len(self.channel_names)
+        rc = self.reward_cfg
+        self._mission_reward = self.missions.active and (
+            getattr(rc, "stranded_penalty", 0) > 0 or getattr(rc, "dock_bonus", 0) > 0)
+        self._home_shaping = self.home is not None and getattr(rc, "home_shaping", 0) > 0
+        self._deficit = torch.zeros(self.B, device=device)  # home_shaping's potential
         self._fixed = None if fixed is None else fixed.to(device).clone()
         self._fixed_same = fixed is not None and _all_same(fixed)
         self._gdist = torch.zeros(self.B, dtype=torch.long, device=device)  # distance to the nearest target
@@ -291,6 +302,8 @@ class CoverageEnv(EnvBase):
             moves, dist = self.guide()
             self._gdist[idx] = dist[idx]
             self._guide_now = moves
+        if self._home_shaping:
+            self._deficit[idx] = missions.home_deficit(self.world.energy, self.home.distance())[idx]
         out = self._observe(new_cell=torch.ones(self.B, dtype=torch.bool, device=self.device),
                             bump=torch.zeros(self.B, dtype=torch.bool, device=self.device))
         zeros = torch.zeros(self.B, 1, device=self.device)
@@ -331,6 +344,7 @@ class CoverageEnv(EnvBase):
         left out (evaluation reads none)."""
         B, w = self.B, self.world
         action = action.reshape(B).to(self.device).long()
+        charges_before = w.charges.clone() if self._mission_reward else None
         ev = w.step(action, self._gen)
         if self.home is not None:
             self.home.update(ev)
@@ -354,12 +368,22 @@ class CoverageEnv(EnvBase):
             self.reward_cfg, new_cell=ev.new_cell, revisit=ev.revisit, bump=ev.bump, step_count=w.steps.float(),
             path_length=w.path, p_battery=w.energy / w.budget, p_battery_prev=ev.p_prev,
             full_coverage=end.full, at_base=end.at_base, battery_empty=end.empty, guide_dist_prev=gdist_prev,
-            guide_dist=self._gdist,
+            guide_dist=self._gdist, **self._mission_terms(end, charges_before),
         )
         for key in REWARD_PART_KEYS:
             out[key] = parts[key].reshape(B, 1).float()
         out["reward"] = parts["reward"].reshape(B, 1).float()
         return self._wrap(out)
+
+    def _mission_terms(self, end, charges_before) -> dict:
+        """The mission inputs of :func:`permqn.rewards.reward_terms` (none without mission rewards)."""
+        out = {}
+        if self._mission_reward:  # a dock at the base: an episode-ending dock or a charge started
+            out.update(stranded=end.stranded, dock_home=self.world.end_dock | (self.world.charges > charges_before))
+        if self._home_shaping:
+            prev, self._deficit = self._deficit, missions.home_deficit(self.world.energy, self.home.distance())
+            out.update(home_deficit_prev=prev, home_deficit=self._deficit)
+        return out
 
     # ------------------------------------------------------------------------------------------
     # what a step returns
@@ -392,6 +416,8 @@ class CoverageEnv(EnvBase):
                 self.refresh_views()
             out["observation"] = self.views.observe(
                 guide_moves, home=self.home.fraction() if self.obs_home else None)
+            if self.obs_home_guide:
+                out["observation"] = torch.cat([out["observation"], self._home_planes()], 1)
         out.update({
             "position": pos.clone(),
             "state": state,
@@ -422,6 +448,16 @@ class CoverageEnv(EnvBase):
         if self.home is not None:
             out["home_distance"] = self.home.distance().reshape(B, 1)
         return out
+
+    def _home_planes(self) -> torch.Tensor:
+        """uint8 ``[B, 2, L, L]``: ``home_guide`` (255 at the crop's 4-neighbours of the robot that
+        start a shortest known path home) and ``home_spare`` (a constant plane)."""
+        B, L, h = self.B, self.obs_crop, self.obs_crop // 2
+        planes = torch.zeros(B, 2, L * L, dtype=torch.uint8, device=self.device)
+        px = torch.tensor([(h - 1) * L + h, (h + 1) * L + h, h * L + h - 1, h * L + h + 1], device=self.device)
+        planes[:, 0, px] = self.home.moves().to(torch.uint8) * 255
+        planes[:, 1] = (self.home.spare() * 255).round().to(torch.uint8)[:, None]
+        return planes.view(B, 2, L, L)
 
     def _wrap(self, out: dict) -> TensorDict:
         # Every value is built here with the right batch shape and device: skip the validation.
@@ -543,7 +579,8 @@ def make_env(
         return_to_base=env_cfg.return_to_base,
         seed=seed,
         device=device,
-        budget_factor=env_cfg.budget_factor,
+        budget_factor=(tuple(env_cfg.budget_factor) if isinstance(env_cfg.budget_factor, (list, tuple))
+                       else env_cfg.budget_factor),
         max_steps=env_cfg.max_steps,
         reward=reward_cfg,
         high_cost_density=env_cfg.high_cost_density,
@@ -558,6 +595,7 @@ def make_env(
         recharge=env_cfg.recharge,
         charge_steps=env_cfg.charge_steps,
         obs_home=env_cfg.obs_home,
+        obs_home_guide=getattr(env_cfg, "obs_home_guide", False),
     )
     kwargs.update(overrides)
     return CoverageEnv(source, **kwargs)

@@ -39,12 +39,19 @@ import torch
 
 from permqn.world.cells import DOCK, FREE, VISITED
 
-__all__ = ["DOCK", "NO_PATH", "MissionRules", "HomeDistance", "dock_phase", "charge_energy", "mission_end",
+__all__ = ["DOCK", "NO_PATH", "HOME_MARGIN", "HOME_SPARE_SCALE", "home_deficit", "draw_budget_factors", "MissionRules", "HomeDistance", "dock_phase", "charge_energy", "mission_end",
            "mission_max_steps", "coverage_per_charge", "relax_home_distance", "home_distance_field",
            "update_home_distance", "distance_at"]
 
 #: Distance of a cell with no known path to the base (any value above H * W works).
 NO_PATH = 1 << 30
+#: Spare energy units kept beyond the known path home by the mission features (ours): the
+#: ``home_spare`` plane and the ``home_shaping`` deficit are zero at ``E = d + HOME_MARGIN``.
+HOME_MARGIN = 2
+#: Steps of spare energy that fill the ``home_spare`` plane (ours): ``(E - d - HOME_MARGIN) / 64``
+#: clipped to [0, 1]; a byte then resolves a quarter of a step near the point of no return,
+#: which the battery plane (1/255 of the capacity) cannot on big maps.
+HOME_SPARE_SCALE = 64.0
 
 
 @dataclass(frozen=True)
@@ -178,6 +185,23 @@ def mission_max_steps(max_steps: torch.Tensor, rules: MissionRules) -> torch.Ten
     if rules.recharge <= 0:
         return max_steps
     return max_steps * (rules.recharge + 1) + rules.recharge * rules.charge_steps
+
+
+def home_deficit(energy: torch.Tensor, home_distance: torch.Tensor) -> torch.Tensor:
+    """Float ``[B]``: ``max(0, d + HOME_MARGIN - E)``, the energy missing for the walk home with its
+    margin (0 with no known path home, ``d < 0``): the potential of ``reward.home_shaping``."""
+    d = home_distance.float()
+    return torch.where(d < 0, 0.0, (d + HOME_MARGIN - energy).clamp(min=0))
+
+
+def draw_budget_factors(factor, n: int, rng, device) -> "float | torch.Tensor":
+    """The budget factors of ``n`` new episodes: ``factor`` itself when it is a number; for a
+    ``(lo, hi)`` pair, ``n`` draws uniform in ``[lo, hi]`` from the numpy generator ``rng`` (the
+    env's seeded one, after the bases), float32 on ``device``."""
+    if not isinstance(factor, tuple):
+        return factor
+    lo, hi = factor
+    return torch.as_tensor(rng.uniform(lo, hi, n), dtype=torch.float32, device=device)
 
 
 def coverage_per_charge(coverage: float, charges: float) -> float:
@@ -340,3 +364,22 @@ class HomeDistance:
         no known path leads home): the ``home_distance`` observation channel."""
         d = self.distance().float()
         return torch.where(d < 0, 1.0, d / self.world.budget).clamp(0, 1)
+
+    def moves(self) -> torch.Tensor:
+        """Bool ``[B, 4]`` in action order: the moves that start a shortest known path home (the
+        neighbours one closer to the base; none at the base or with no known path): the
+        ``home_guide`` channel."""
+        w = self.world
+        d = self.distance()
+        from permqn.world.cells import neighbours
+
+        nr, nc, inside = neighbours(w.pos, w.H, w.W)
+        nd = self.dist[w._ar[:, None], nr, nc]
+        return inside & (d[:, None] > 0) & (nd == (d - 1)[:, None])
+
+    def spare(self) -> torch.Tensor:
+        """Float ``[B]`` in ``[0, 1]``: ``(E - d - HOME_MARGIN) / HOME_SPARE_SCALE`` clipped (1 with no
+        known path home): the ``home_spare`` plane; 0 means "go home now" to keep the margin."""
+        d = self.distance().float()
+        spare = (self.world.energy - d - HOME_MARGIN) / HOME_SPARE_SCALE
+        return torch.where(d < 0, 1.0, spare).clamp(0, 1)

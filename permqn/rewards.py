@@ -399,6 +399,10 @@ def reward_terms(
     battery_empty: Tensor,
     guide_dist_prev: Optional[Tensor] = None,
     guide_dist: Optional[Tensor] = None,
+    stranded: Optional[Tensor] = None,
+    dock_home: Optional[Tensor] = None,
+    home_deficit_prev: Optional[Tensor] = None,
+    home_deficit: Optional[Tensor] = None,
 ) -> dict[str, Tensor]:
     """One step's reward for a batch of robots, and its parts (for logging).
 
@@ -421,6 +425,12 @@ def reward_terms(
         guide_dist_prev: [B], distance to the nearest target before the step (only read when
             ``cfg.guide_shaping > 0``; see :func:`guide_shaping_reward`).
         guide_dist: [B], the same after the step.
+        stranded: bool [B], the robot was stranded this step (pays ``-stranded_penalty``; missions).
+        dock_home: bool [B], the robot docked at the base this step (pays ``dock_bonus`` times the
+            battery fraction used before the step; missions).
+        home_deficit_prev, home_deficit: [B], :func:`permqn.missions.home_deficit` before and after
+            the step (read when ``cfg.home_shaping > 0``: pays ``home_shaping * (prev - now)``, a
+            potential-based term, ours).
 
     Returns:
         float32 tensors [B] under ``r_coverage`` (Eq 2, 0 unless ``new_cell``), ``r_energy`` (Eq 4
@@ -472,11 +482,21 @@ def reward_terms(
         - cfg.empty_battery_penalty * battery_empty.to(dt)
     )
 
+    stranded_penalty = getattr(cfg, "stranded_penalty", 0.0)
+    if stranded is not None and stranded_penalty > 0:
+        r_terminal = r_terminal - stranded_penalty * stranded.to(dt)
+    dock_bonus = getattr(cfg, "dock_bonus", 0.0)
+    if dock_home is not None and dock_bonus > 0:
+        r_terminal = r_terminal + dock_bonus * dock_home.to(dt) * (1.0 - p_battery_prev.to(dt)).clamp(0, 1)
+
     r_shaping = zero
+    home_shaping = getattr(cfg, "home_shaping", 0.0)
+    if home_shaping > 0 and home_deficit_prev is not None and home_deficit is not None:
+        r_shaping = r_shaping + home_shaping * (home_deficit_prev.to(dt) - home_deficit.to(dt))
     if cfg.guide_shaping > 0:
         if guide_dist_prev is None or guide_dist is None:
             raise ValueError("reward.guide_shaping > 0 needs guide_dist_prev and guide_dist")
-        r_shaping = guide_shaping_reward(guide_dist_prev, guide_dist, cfg.guide_shaping).to(p.device)
+        r_shaping = r_shaping + guide_shaping_reward(guide_dist_prev, guide_dist, cfg.guide_shaping).to(p.device)
 
     reward = total_reward(r_coverage, r_energy, cfg.path_sign * r_path, w1, w2, w3)
     reward = reward + r_penalty + r_terminal + r_shaping

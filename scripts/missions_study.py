@@ -50,8 +50,8 @@ def policy_factory(name: str, shield: bool, seed: int):
 def run(name: str, shield: bool, maps: list[Path], *, episodes: int, seed: int, budget_factor: float,
         recharge: int = 0, charge_steps: int = 1, dynamic: int = 0, return_to_base: bool = True) -> dict:
     env_kwargs, make = policy_factory(name, shield, seed)
-    env_kwargs.update(dock=return_to_base or recharge > 0, recharge=recharge, charge_steps=charge_steps,
-                      dynamic_obstacles=dynamic)
+    env_kwargs.update(dock=return_to_base or recharge > 0 or bool(env_kwargs.get("dock", False)), recharge=recharge,
+                      charge_steps=charge_steps, dynamic_obstacles=dynamic)
     t0 = time.perf_counter()
     result, _ = evaluate_maps(make, maps, episodes=episodes, seed=seed, budget_factor=budget_factor,
                               return_to_base=return_to_base, env_kwargs=env_kwargs)

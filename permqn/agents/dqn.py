@@ -80,10 +80,13 @@ class QNetwork(nn.Module):
             ``DQNConfig.mask_known_obstacles``).
         dueling: a dueling head (Wang et al., 2016): ``Q = V + A - mean(A)`` from two MLP streams
             of width ``hidden`` (``dqn.dueling``).
+        base_channel: index of the ``s1/base`` channel: with 5 actions and masking on, the dock's
+            value is lowered by ``MASK_PENALTY`` away from the base (the robot knows where its base
+            is; a dock elsewhere only wastes a step). Ours, docs/missions.md.
     """
 
     def __init__(self, in_channels: int, crop: int, channels=(32, 64, 64), hidden: int = 256, n_actions: int = 4,
-                 mask_channel: Optional[int] = None, dueling: bool = False):
+                 mask_channel: Optional[int] = None, dueling: bool = False, base_channel: Optional[int] = None):
         super().__init__()
         if not channels:
             raise ValueError("QNetwork needs at least one conv layer")
@@ -102,6 +105,8 @@ class QNetwork(nn.Module):
             self.value_head = nn.Sequential(nn.Flatten(), nn.Linear(flat, int(hidden)), nn.ReLU(), nn.Linear(int(hidden), 1))
         self.in_channels, self.crop = int(in_channels), int(crop)
         self.mask_channel = mask_channel
+        self.base_channel = base_channel
+        self.n_actions = int(n_actions)
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
         lead = observation.shape[:-3]
@@ -112,7 +117,8 @@ class QNetwork(nn.Module):
             q = self.value_head(f) + q - q.mean(-1, keepdim=True)
         q = q.reshape(*lead, -1)
         if self.mask_channel is not None:
-            q = q - MASK_PENALTY * blocked_moves(observation, self.mask_channel).to(q.dtype)
+            q = q - MASK_PENALTY * blocked_actions(observation, self.mask_channel, self.n_actions,
+                                                   self.base_channel).to(q.dtype)
         return q
 
 
@@ -134,6 +140,21 @@ def blocked_moves(observation: torch.Tensor, obstacle_channel: int) -> torch.Ten
     """Bool ``[*, 4]``: the neighbour in each action's direction (up, down, left, right) is a
     known obstacle or off the map, read off the full-resolution crop's obstacle channel."""
     return neighbour_values(observation, obstacle_channel) == 255
+
+
+def blocked_actions(observation: torch.Tensor, obstacle_channel: int, n_actions: int = 4,
+                    base_channel: Optional[int] = None) -> torch.Tensor:
+    """Bool ``[*, n_actions]``: :func:`blocked_moves`, and with a fifth action (dock) whether the
+    robot is away from its base (the ``s1/base`` pixel at the crop's centre is not set)."""
+    blocked = blocked_moves(observation, obstacle_channel)
+    if n_actions <= 4:
+        return blocked
+    h = observation.shape[-1] // 2
+    if base_channel is None:
+        away = torch.zeros_like(blocked[..., :1])
+    else:
+        away = (observation[..., base_channel, h, h] != 255)[..., None]
+    return torch.cat([blocked, away], -1)
 
 
 def guide_moves_of(observation: torch.Tensor, guide_channel: int) -> torch.Tensor:
@@ -167,27 +188,89 @@ def obstacle_channel(cfg: Config) -> Optional[int]:
 class ActionMask(TensorDictModuleBase):
     """Writes ``"action_mask"`` (moves not into a known obstacle) so exploration skips bumps."""
 
-    def __init__(self, obstacle_channel: int):
+    def __init__(self, obstacle_channel: int, n_actions: int = 4, base_channel: Optional[int] = None):
         super().__init__()
         self.channel = int(obstacle_channel)
+        self.n_actions, self.base_channel = int(n_actions), base_channel
         self.in_keys, self.out_keys = ["observation"], ["action_mask"]
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
-        mask = ~blocked_moves(td.get("observation"), self.channel)
+        mask = ~blocked_actions(td.get("observation"), self.channel, self.n_actions, self.base_channel)
         td.set("action_mask", mask | ~mask.any(-1, keepdim=True))
         return td
 
 
 def env_obs_kwargs(cfg: Config) -> dict:
-    """The observation settings a checkpoint stores, so evaluation builds a matching env."""
-    return {"obs_crop": int(cfg.env.obs_crop), "obs_scales": [int(s) for s in cfg.env.obs_scales],
-            "obs_global": bool(cfg.env.obs_global), "obs_guide": bool(cfg.env.obs_guide)}
+    """The observation settings a checkpoint stores, so evaluation builds a matching env; for a
+    mission model also the action set and the mission channels (``dock``, ``obs_home``,
+    ``obs_home_guide``: only when one is on, so older checkpoints keep their four keys)."""
+    out = {"obs_crop": int(cfg.env.obs_crop), "obs_scales": [int(s) for s in cfg.env.obs_scales],
+           "obs_global": bool(cfg.env.obs_global), "obs_guide": bool(cfg.env.obs_guide)}
+    e = cfg.env
+    dock = bool(e.dock or e.recharge > 0)
+    if dock or e.obs_home or e.obs_home_guide:
+        out.update(dock=dock, obs_home=bool(e.obs_home), obs_home_guide=bool(e.obs_home_guide))
+    return out
 
 
-def make_qnet(cfg: Config, n_channels: int) -> QNetwork:
+def env_n_actions(cfg: Config) -> int:
+    """The action count of the training env of ``cfg`` (5 with the dock)."""
+    return 5 if (cfg.env.dock or cfg.env.recharge > 0) else 4
+
+
+def base_channel(cfg: Config) -> Optional[int]:
+    """The ``s1/base`` channel index for the dock mask (5 actions, masking on), else ``None``."""
+    if env_n_actions(cfg) < 5 or not cfg.dqn.mask_known_obstacles:
+        return None
+    from permqn.envs import observation_channels
+
+    names = observation_channels(cfg.env.obs_scales, cfg.env.obs_global, cfg.env.obs_guide, cfg.env.obs_home)
+    return names.index("s1/base") if "s1/base" in names else None
+
+
+def make_qnet(cfg: Config, n_channels: int, n_actions: Optional[int] = None) -> QNetwork:
     """The :class:`QNetwork` of a config for an observation with ``n_channels`` channels."""
     return QNetwork(n_channels, cfg.env.obs_crop, cfg.dqn.channels, cfg.dqn.hidden,
-                    mask_channel=obstacle_channel(cfg), dueling=cfg.dqn.dueling)
+                    n_actions=env_n_actions(cfg) if n_actions is None else n_actions,
+                    mask_channel=obstacle_channel(cfg), dueling=cfg.dqn.dueling, base_channel=base_channel(cfg))
+
+
+def init_from_checkpoint(qnet: QNetwork, path, channel_names: list) -> dict:
+    """Start ``qnet`` from the weights of the ``kind: dqn`` checkpoint ``path`` (``dqn.init_from``).
+
+    Every parameter of equal shape is copied; the first conv's input channels are matched by name
+    (a channel the checkpoint lacks starts at 0, so the copied network computes what it did); the
+    last layer is copied row by row for the actions both have (a new action, the dock, keeps its
+    fresh initialisation). Returns ``{"copied": [...], "partial": [...]}`` (parameter names).
+    """
+    from permqn.agents import read_checkpoint
+
+    ckpt = read_checkpoint(Path(path))
+    if ckpt.get("kind") != "dqn" or "qnet" not in ckpt:
+        raise InputError(path, "dqn.init_from: not a dqn checkpoint")
+    src = ckpt["qnet"]
+    src_names = list(ckpt.get("channel_names", []))
+    own = qnet.state_dict()
+    first = next(k for k in own if k.startswith("features.") and k.endswith(".weight"))
+    out = {"copied": [], "partial": []}
+    with torch.no_grad():
+        for k, v in own.items():
+            if k not in src:
+                continue
+            w = src[k]
+            if w.shape == v.shape and not (k == first and src_names != list(channel_names)):
+                v.copy_(w)
+                out["copied"].append(k)
+            elif k == first and w.shape[0] == v.shape[0] and w.shape[2:] == v.shape[2:]:
+                v.zero_()
+                for j, name in enumerate(channel_names):
+                    if name in src_names:
+                        v[:, j].copy_(w[:, src_names.index(name)])
+                out["partial"].append(k)
+            elif w.dim() >= 1 and w.shape[1:] == v.shape[1:] and w.shape[0] < v.shape[0]:
+                v[: w.shape[0]].copy_(w)  # the output layer: the actions both have
+                out["partial"].append(k)
+    return out
 
 
 def make_actor(qnet: QNetwork, env) -> TensorDictModuleBase:
@@ -231,7 +314,7 @@ def build_learner(cfg: Config, env, device: torch.device | str = "cpu") -> Learn
     from torchrl.objectives import HardUpdate, SoftUpdate
 
     d = cfg.dqn
-    qnet = make_qnet(cfg, env.n_channels).to(device)
+    qnet = make_qnet(cfg, env.n_channels, env.missions.n_actions).to(device)
     actor = make_actor(qnet, env).to(device)
     loss_cls = FusedDQNLoss if (d.fused_forward and d.double_dqn) else DQNLoss
     loss = loss_cls(actor, loss_function=d.loss, delay_value=True, double_dqn=d.double_dqn)
@@ -485,10 +568,15 @@ class StagnationEpsilon(TensorDictModuleBase):
         guide_channel: the ``guide`` channel for ``dqn.eval_breaker: guide``: the replacement
             action is then drawn among the guide's moves (towards the nearest unknown or unvisited
             cell) instead of at random. Counted in ``overrides``.
+        spare_channel: the ``home_spare`` plane of a mission model: the breaker then leaves the
+            network alone while that plane is below 1 (fewer than ``HOME_SPARE_SCALE`` steps of
+            energy to spare beyond the way home: the trip home has no new cells and must not be
+            "broken") and when the network docks (ours, docs/missions.md).
     """
 
     def __init__(self, batch: int, eps: float, window: int = 10, repeat_limit: int = 3, seed: int = 0,
-                 obstacle_channel: Optional[int] = None, guide_channel: Optional[int] = None):
+                 obstacle_channel: Optional[int] = None, guide_channel: Optional[int] = None,
+                 spare_channel: Optional[int] = None):
         super().__init__()
         from permqn.memory import StagnationDetector
 
@@ -498,9 +586,10 @@ class StagnationEpsilon(TensorDictModuleBase):
         self.gen = torch.Generator().manual_seed(int(seed))
         self.obstacle_channel = obstacle_channel
         self.guide_channel = guide_channel
+        self.spare_channel = spare_channel
         self.overrides = 0  # actions replaced so far (for reporting)
         self.in_keys, self.out_keys = ["action", "state", "new_cell", "step_count"], ["action"]
-        if obstacle_channel is not None or guide_channel is not None:
+        if obstacle_channel is not None or guide_channel is not None or spare_channel is not None:
             self.in_keys = self.in_keys + ["observation"]
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
@@ -515,6 +604,11 @@ class StagnationEpsilon(TensorDictModuleBase):
         new_cell = td.get("new_cell").reshape(-1).bool().cpu() | init
         stag = self.detector.update(new_cell, prev)
         rand = torch.rand(b, generator=self.gen) < self.eps
+        if self.spare_channel is not None:
+            obs = td.get("observation")
+            h = obs.shape[-1] // 2
+            low = obs[..., self.spare_channel, h, h].reshape(b).cpu() < 255
+            rand = rand & ~low & (flat < 4)
         if self.guide_channel is not None:
             allowed = guide_moves_of(td.get("observation"), self.guide_channel).reshape(b, 4).cpu()
         elif self.obstacle_channel is not None:
@@ -603,9 +697,11 @@ def _greedy_policy(cfg: Config, qnet: QNetwork, env, memory=None, seed: int = 0)
     if cfg.memory.enabled and memory is not None:
         modules += [_InitFlag(), make_memory_module(cfg, env.B, env.channel_names, memory)]
     if cfg.dqn.eval_epsilon > 0:
+        names = list(env.channel_names)
         modules.append(StagnationEpsilon(env.B, cfg.dqn.eval_epsilon, cfg.memory.window,
                                          cfg.memory.repeat_limit, seed=seed, obstacle_channel=obstacle_channel(cfg),
-                                         guide_channel=guide_channel(cfg)))
+                                         guide_channel=guide_channel(cfg),
+                                         spare_channel=names.index("home_spare") if "home_spare" in names else None))
     return TensorDictSequential(*modules) if len(modules) > 1 else modules[0]
 
 
@@ -628,15 +724,19 @@ def policy_from_checkpoint(ckpt: dict, path: Path) -> tuple[dict, Callable]:
     env_kwargs = ckpt.get("env_kwargs")
     if not isinstance(env_kwargs, dict) or "qnet" not in ckpt:
         raise InputError(path, "dqn checkpoint lacks 'env_kwargs' or 'qnet'")
-    env_kwargs = {"obs_crop": int(env_kwargs["obs_crop"]), "obs_scales": tuple(env_kwargs["obs_scales"]),
-                  "obs_global": bool(env_kwargs["obs_global"]),
-                  "obs_guide": bool(env_kwargs.get("obs_guide", False))}
+    stored = env_kwargs
+    env_kwargs = {"obs_crop": int(stored["obs_crop"]), "obs_scales": tuple(stored["obs_scales"]),
+                  "obs_global": bool(stored["obs_global"]),
+                  "obs_guide": bool(stored.get("obs_guide", False))}
+    for key in ("dock", "obs_home", "obs_home_guide"):  # a mission model's action set and channels
+        if key in stored:
+            env_kwargs[key] = bool(stored[key])
     memory_state = ckpt.get("memory")
 
     def make_policy(env):
         if list(env.channel_names) != list(ckpt.get("channel_names", env.channel_names)):
             raise InputError(path, "the env's observation channels differ from the checkpoint's")
-        qnet = make_qnet(cfg, env.n_channels).to(env.device)
+        qnet = make_qnet(cfg, env.n_channels, env.missions.n_actions).to(env.device)
         try:
             qnet.load_state_dict(ckpt["qnet"])
         except RuntimeError as err:
@@ -659,11 +759,15 @@ BEST_STEPS_WEIGHT = 0.05
 
 
 def selection_score(aggregate: dict) -> float:
-    """The ``train.keep_best`` score of an evaluation: ``coverage - 0.05 * steps_ratio``."""
+    """The ``train.keep_best`` score of an evaluation: ``coverage - 0.05 * steps_ratio``, minus the
+    stranded rate in mission evaluations (ours: a stranded episode costs as much as a whole map)."""
     cov, sr = aggregate.get("coverage"), aggregate.get("steps_ratio")
     if cov is None:
         return -math.inf
-    return float(cov) - BEST_STEPS_WEIGHT * (float(sr) if sr is not None else 3.0)
+    score = float(cov) - BEST_STEPS_WEIGHT * (float(sr) if sr is not None else 3.0)
+    if aggregate.get("stranded") is not None:
+        score -= float(aggregate["stranded"])
+    return score
 
 
 def export_checkpoint(src: str | Path, dst: str | Path) -> dict:
@@ -703,19 +807,33 @@ def evaluate(cfg: Config, qnet: QNetwork, memory, seed: int, plot: bool = False)
     recalls_before = memory.recalls if memory is not None else 0
     per_map, figures = [], {}
     files, randoms = _eval_sources(cfg)
-    common = dict(episodes=cfg.train.eval_episodes, budget_factor=cfg.env.budget_factor,
-                  return_to_base=cfg.env.return_to_base, reward=cfg.reward, device=cfg.device,
-                  env_kwargs=kwargs, cell_size=cfg.env.cell_size, memory_limit_gb=cfg.env.memory_limit_gb)
+    e = cfg.env
+    budget = tuple(e.budget_factor) if isinstance(e.budget_factor, list) else e.budget_factor
+    # (label, budget_factor, return_to_base, env options) of each evaluated mission
+    missions = [("", budget, e.return_to_base, dict(recharge=e.recharge, charge_steps=e.charge_steps))]
+    if cfg.dqn.eval_missions:
+        missions = [(f"rtb{f:g}/" if n == 0 else f"recharge{f:g}/", float(f), True,
+                     dict(recharge=int(n), charge_steps=e.charge_steps)) for f, n in cfg.dqn.eval_missions]
     plot_dir = Path(".") if plot else None
-    if files:
-        res, figs = evaluate_maps(make, files, seed=seed, plot_dir=plot_dir, **common)
-        per_map += res["per_map"]
-        figures.update(figs)
-    for i, (h, w, density, count) in enumerate(randoms):
-        res, figs = evaluate_maps(make, [], seed=seed + 10_000 + i, random_maps=(int(h), int(w), float(density), int(count)),
-                                  plot_dir=plot_dir if not figures else None, **common)
-        per_map += res["per_map"]
-        figures.update(figs)
+    for label, budget, rtb, options in missions:
+        common = dict(episodes=cfg.train.eval_episodes, budget_factor=budget,
+                      return_to_base=rtb, reward=cfg.reward, device=cfg.device,
+                      env_kwargs=dict(kwargs, **options) if "dock" in kwargs else kwargs,
+                      cell_size=e.cell_size, memory_limit_gb=e.memory_limit_gb)
+        rows = []
+        if files:
+            res, figs = evaluate_maps(make, files, seed=seed, plot_dir=plot_dir, **common)
+            rows += res["per_map"]
+            figures.update(figs)
+        for i, (h, w, density, count) in enumerate(randoms):
+            res, figs = evaluate_maps(make, [], seed=seed + 10_000 + i,
+                                      random_maps=(int(h), int(w), float(density), int(count)),
+                                      plot_dir=plot_dir if not figures else None, **common)
+            rows += res["per_map"]
+            figures.update(figs)
+        for row in rows:
+            row["map"] = label + row["map"]
+        per_map += rows
     qnet.train(was_training)
     eval_recalls = 0
     if memory is not None:
@@ -827,6 +945,9 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
 
     env = make_env(cfg.env, cfg.reward, seed=cfg.seed + frames, device=device)
     learner = build_learner(cfg, env, device)
+    if ckpt is None and cfg.dqn.init_from:
+        init_from_checkpoint(learner.qnet, cfg.dqn.init_from, env.channel_names)
+        learner.loss.target_value_network_params.update_(learner.loss.value_network_params)
     memory_module = make_memory_module(cfg, env.B, env.channel_names)
     memory = memory_module.memory
     if ckpt is not None:
@@ -842,7 +963,7 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
                             action_mask_key="action_mask" if mask_ch is not None else None)
     egreedy = egreedy.to(device)
     egreedy.eps.fill_(_epsilon_at(cfg, frames))
-    modules = ([ActionMask(mask_ch)] if mask_ch is not None else []) + [greedy, egreedy]
+    modules = ([ActionMask(mask_ch, env.missions.n_actions, base_channel(cfg))] if mask_ch is not None else []) + [greedy, egreedy]
     backend, workers = cfg.collector.backend, cfg.collector.workers
     memory_key = f"dqn-{os.getpid()}-{id(memory)}"
     if cfg.memory.enabled:
@@ -926,6 +1047,9 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
                            "steps_ratio": float(last["step_count"].reshape(-1)[0]) / max(n_free - 1, 1.0),
                            "steps": float(last["step_count"].reshape(-1)[0]),
                            "n_free": n_free}
+                    if "stranded" in last.keys():  # a mission episode
+                        row.update(returned=float(last["at_base"].reshape(-1)[0]),
+                                   stranded=float(last["stranded"].reshape(-1)[0]))
                     row.update({("episode_reward" if k == "reward" else k): float(acc[k][b]) for k in REWARD_PARTS})
                     ep_rows.append(row)
                     for k in REWARD_PARTS:

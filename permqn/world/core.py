@@ -93,7 +93,9 @@ class World:
         self.sensor_range = int(sensor_range)
         self.n_dynamic = int(dynamic_obstacles)
         self.start = start
-        self.budget_factor = float(budget_factor)
+        # a number, or a (lo, hi) range drawn per episode (permqn.missions.draw_budget_factors)
+        self.budget_factor = (tuple(float(f) for f in budget_factor) if isinstance(budget_factor, (tuple, list))
+                              else float(budget_factor))
         self.fixed_budget = None if energy_budget is None else float(energy_budget)
         self.fixed_max_steps = max_steps
         self.high_cost_density = float(high_cost_density)
@@ -170,7 +172,7 @@ class World:
         self.base[idx] = base_t
         self.pos[idx] = base_t
         budget = (torch.full((n,), self.fixed_budget, device=self.device) if self.fixed_budget is not None
-                  else self.budget_factor * n_free.float())
+                  else missions.draw_budget_factors(self.budget_factor, n, np_rng, self.device) * n_free.float())
         self._reset_state(idx, budget)
         if self.explicit_cost is not None:
             self.cost[idx] = self.explicit_cost

@@ -1,0 +1,175 @@
+"""The mission DQN (issue 10, point 4): budget ranges, the mission channels and reward terms, and a
+tiny ``configs/dqn-mission.yaml`` run end to end (5 actions, eval.py with ``--return-to-base``)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import eval as eval_cli
+import train
+from permqn import missions
+from permqn.agents import read_checkpoint
+from permqn.config import RewardConfig, load_config
+from permqn.envs import CoverageEnv, make_env
+from permqn.maps import RandomMaps
+from permqn.rewards import reward_terms
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _factors(env):
+    return (env.world.budget / env.world.n_free.float()).tolist()
+
+
+def test_budget_range_is_drawn_per_episode_seeded_and_in_range():
+    maps = RandomMaps((8, 16), (8, 16), (0.0, 0.2))
+    a = CoverageEnv(maps, batch_size=(32,), budget_factor=(0.5, 3.0), seed=3)
+    a.reset()
+    fa = _factors(a)
+    assert all(0.5 - 1e-5 <= f <= 3.0 + 1e-5 for f in fa)
+    assert max(fa) - min(fa) > 1.0  # drawn per robot, not one factor for all
+    b = CoverageEnv(maps, batch_size=(32,), budget_factor=(0.5, 3.0), seed=3)
+    b.reset()
+    assert _factors(b) == fa  # seeded
+    c = CoverageEnv(maps, batch_size=(32,), budget_factor=(0.5, 3.0), seed=4)
+    c.reset()
+    assert _factors(c) != fa
+    # a new episode draws again
+    td = a.reset()
+    a._reset(td.set("_reset", torch.ones(32, 1, dtype=torch.bool)))
+    assert _factors(a) != fa
+
+
+def test_scalar_budget_is_unchanged_by_the_range_option():
+    maps = RandomMaps((8, 16), (8, 16), (0.0, 0.2))
+    a = CoverageEnv(maps, batch_size=(8,), budget_factor=1.5, seed=1)
+    b = CoverageEnv(maps, batch_size=(8,), budget_factor=[1.5, 1.5], seed=1)
+    ta, tb = a.reset(), b.reset()
+    assert torch.equal(a.world.budget, 1.5 * a.world.n_free.float())
+    assert torch.equal(ta["base"], tb["base"])  # the draw comes after the bases
+
+
+def test_config_budget_range_reaches_the_env():
+    cfg = load_config(ROOT / "configs/dqn-mission.yaml", ["env.batch_size=8", "env.random_height=[8, 12]",
+                                                           "env.random_width=[8, 12]"])
+    env = make_env(cfg.env, cfg.reward, seed=0)
+    env.reset()
+    assert all(0.5 - 1e-5 <= f <= 3.0 + 1e-5 for f in _factors(env))
+    assert env.action_spec.n == 5 and env.channel_names[-2:] == ["home_guide", "home_spare"]
+
+
+@pytest.mark.parametrize("value", ["[2, 1]", "[0, 1]", "[1, 2, 3]"])
+def test_bad_budget_range_is_a_one_line_error_exit_2(value, tmp_path):
+    proc = subprocess.run([sys.executable, str(ROOT / "train.py"), "--config", str(ROOT / "configs/dqn-mission.yaml"),
+                           "--run-dir", str(tmp_path / "r"), f"env.budget_factor={value}"],
+                          capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().count("\n") == 0 and "env.budget_factor" in proc.stderr
+    assert not (tmp_path / "r").exists()
+
+
+def test_home_guide_and_spare_planes():
+    grid = np.zeros((5, 9), dtype=bool)
+    env = CoverageEnv(grid, batch_size=(1,), start=(2, 0), energy_budget=30.0, return_to_base=True, dock=True,
+                      obs_home_guide=True, obs_crop=5, obs_scales=(1,), obs_global=False)
+    td = env.reset()
+    for _ in range(3):  # right, three times: the way home is left
+        td = env.fast_step(torch.tensor([3]))
+    obs = td["observation"][0]
+    g, sp = env.channel_names.index("home_guide"), env.channel_names.index("home_spare")
+    h = 2
+    assert obs[g, h, h - 1] == 255 and int(obs[g].sum()) == 255  # only "left" leads home
+    d, e = int(td["home_distance"]), float(td["energy"])
+    assert d == 3 and e == 27.0
+    assert int(obs[sp, 0, 0]) == round(255 * (e - d - missions.HOME_MARGIN) / missions.HOME_SPARE_SCALE)
+    assert bool(env.home.moves()[0, 2]) and int(env.home.moves().sum()) == 1
+
+
+def test_mission_reward_terms():
+    cfg = RewardConfig(stranded_penalty=5.0, dock_bonus=2.0, home_shaping=1.0, revisit_penalty=0, bump_penalty=0,
+                       energy_aware=False, constant_weights=[0.0, 0.0, 0.0])
+    z = torch.zeros(3, dtype=torch.bool)
+    common = dict(new_cell=z, revisit=z, bump=z, step_count=torch.ones(3), path_length=torch.ones(3),
+                  p_battery=torch.full((3,), 0.5), p_battery_prev=torch.tensor([0.5, 0.25, 1.0]),
+                  full_coverage=z, at_base=z, battery_empty=z)
+    out = reward_terms(cfg, **common, stranded=torch.tensor([True, False, False]),
+                       dock_home=torch.tensor([False, True, True]),
+                       home_deficit_prev=torch.tensor([0.0, 0.0, 3.0]), home_deficit=torch.tensor([2.0, 0.0, 3.0]))
+    assert out["r_terminal"].tolist() == [-5.0, 1.5, 0.0]  # a dock with a full battery pays nothing
+    assert out["r_shaping"].tolist() == [-2.0, 0.0, 0.0]
+    assert missions.home_deficit(torch.tensor([5.0, 1.0, 9.0]), torch.tensor([4, -1, 3])).tolist() == [1.0, 0.0, 0.0]
+    # defaults: no mission term
+    base = reward_terms(RewardConfig(), **common)
+    again = reward_terms(RewardConfig(), **common, stranded=torch.ones(3, dtype=torch.bool),
+                         dock_home=torch.ones(3, dtype=torch.bool), home_deficit_prev=torch.zeros(3),
+                         home_deficit=torch.ones(3))
+    assert torch.equal(base["reward"], again["reward"])
+
+
+TINY = [
+    "env.random_height=[6, 9]", "env.random_width=[6, 9]", "env.batch_size=4", "env.budget_factor=[0.8, 2.0]",
+    "dqn.channels=[8, 16]", "dqn.hidden=32", "dqn.frames_per_batch=64", "dqn.warmup_frames=64",
+    "dqn.replay_ratio=0", "dqn.updates_per_batch=2", "dqn.eps_frames=256", "dqn.eval_random=[[7, 7, 0.1, 1]]",
+    "dqn.eval_missions=[[1.0, 0], [0.5, 3]]", "dqn.init_from=null",
+    "replay.capacity=2000", "replay.batch_size=16", "train.total_frames=256", "train.eval_every=128",
+    "train.eval_episodes=1", "train.checkpoint_every=0", "logging.progress=false", "logging.tensorboard=false",
+]
+
+
+@pytest.fixture(scope="module")
+def mission_run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("mission") / "run"
+    train.main(["--config", str(ROOT / "configs/dqn-mission.yaml"), "--run-dir", str(run_dir), *TINY])
+    return run_dir
+
+
+def test_mission_checkpoint_has_five_actions_and_mission_options(mission_run):
+    ckpt = read_checkpoint(mission_run / "checkpoint.pt")
+    assert ckpt["qnet"]["head.3.weight"].shape[0] == 5  # up, down, left, right, dock
+    assert ckpt["env_kwargs"]["dock"] and ckpt["env_kwargs"]["obs_home"] and ckpt["env_kwargs"]["obs_home_guide"]
+    assert ckpt["channel_names"][-2:] == ["home_guide", "home_spare"]
+    metrics = json.loads((mission_run / "metrics.json").read_text())
+    maps = [r["map"] for r in metrics["per_map"]]
+    assert any(m.startswith("rtb1/") for m in maps) and any(m.startswith("recharge0.5/") for m in maps)
+    assert "stranded" in metrics["aggregate"]
+
+
+def test_eval_cli_on_the_mission_checkpoint(mission_run, tmp_path):
+    out = tmp_path / "out.json"
+    grid = tmp_path / "m.npy"
+    np.save(grid, np.zeros((6, 6), dtype=bool))
+    eval_cli.main(["--policy", str(mission_run / "checkpoint.pt"), "--maps", str(grid), "--return-to-base",
+                   "--budget-factor", "1.0", "--episodes", "2", "--json", str(out)])
+    agg = json.loads(out.read_text())["aggregate"]
+    for key in ("returned", "stranded", "charges", "coverage_per_charge", "coverage", "steps"):
+        assert agg.get(key) is not None, key
+    # without a mission flag the checkpoint's dock action (5 actions) is kept
+    eval_cli.main(["--policy", str(mission_run / "checkpoint.pt"), "--maps", str(grid), "--json", str(out)])
+    # with the shield: the shield's counts are reported
+    eval_cli.main(["--policy", str(mission_run / "checkpoint.pt"), "--maps", str(grid), "--recharge", "3",
+                   "--budget-factor", "0.5", "--safe-return", "--json", str(out)])
+    agg = json.loads(out.read_text())["aggregate"]
+    assert agg["stranded"] == 0 and "shield_steps" in agg
+
+
+def test_init_from_copies_by_channel_and_action():
+    from permqn.agents.dqn import build_learner, init_from_checkpoint
+
+    cfg = load_config(ROOT / "configs/dqn-mission.yaml", ["env.batch_size=2", "env.random_height=[8, 8]",
+                                                           "env.random_width=[8, 8]"])
+    env = make_env(cfg.env, cfg.reward, seed=0)
+    learner = build_learner(cfg, env)
+    done = init_from_checkpoint(learner.qnet, ROOT / "checkpoints/cnn-default.pt", env.channel_names)
+    assert "features.0.weight" in done["partial"] and "head.3.weight" in done["partial"]
+    src = read_checkpoint(ROOT / "checkpoints/cnn-default.pt")
+    names = list(src["channel_names"])
+    w = learner.qnet.features[0].weight
+    for j, name in enumerate(env.channel_names):
+        want = src["qnet"]["features.0.weight"][:, names.index(name)] if name in names else torch.zeros_like(w[:, j])
+        assert torch.equal(w[:, j].detach(), want), name
+    assert torch.equal(learner.qnet.head[3].weight[:4].detach(), src["qnet"]["head.3.weight"])
