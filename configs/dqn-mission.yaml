@@ -47,10 +47,12 @@ reward:
   revisit_penalty: 0.1
   bump_penalty: 0.3
   guide_shaping: 0.2
-  return_bonus: 2.0            # covered and home
+  return_bonus: 5.0            # covered and home
   dock_bonus: 2.0              # x the battery fraction used: a late dock pays, an early one little
-  stranded_penalty: 5.0
-  home_shaping: 1.0            # -1 per unit of energy missing for the way home (potential-based)
+  stranded_penalty: 10.0
+  home_shaping: 3.0            # -3 per unit of energy missing for the way home (potential-based): more than
+                               # a new cell pays (~0.8 + 0.2 guide), so at the point of no return the way
+                               # home is the best move (1.0 was not: exploring on until stranded paid more)
 replay:
   sampler: uniform
   capacity: 50000

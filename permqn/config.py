@@ -484,6 +484,10 @@ class DQNConfig:
         init_from: a ``kind: dqn`` checkpoint whose weights start a new run (ours): layers of equal
             shape are copied, the first conv by observation channel name (new channels start at 0),
             the last layer by action (a new action keeps its fresh weights). ``None`` = random.
+        ignore_channels: observation channels the network does not read (their input is zeroed;
+            ours). The mission model ignores ``step_fraction``: steps / max_steps means something
+            else in every mission (``max_steps`` grows with the charges), so a network that reads it
+            would behave differently with ``recharge`` than in its ``return_to_base`` training.
     """
 
     channels: list = field(default_factory=lambda: [32, 64, 64])
@@ -513,6 +517,7 @@ class DQNConfig:
     dueling: bool = False
     eval_missions: list = field(default_factory=list)
     init_from: Optional[str] = None
+    ignore_channels: list = field(default_factory=list)
 
 
 @dataclass
@@ -668,6 +673,10 @@ def eval_missions_list(v):
     return None
 
 
+def channel_name_list(v):
+    return None if all(isinstance(x, str) and x.strip() for x in v) else f"must be a list of channel names, got {v!r}"
+
+
 def checkpoint_path(v):
     return None if v.strip().endswith(".pt") else f"must be a .pt checkpoint file, got {v!r}"
 
@@ -786,6 +795,7 @@ RULES: dict = {
     "dqn.threads": at_least(0), "dqn.mask_known_obstacles": ANY, "dqn.replay_ratio": at_least(0),
     "dqn.n_step": at_least(1), "dqn.fused_forward": ANY, "dqn.dueling": ANY,
     "dqn.eval_missions": eval_missions_list, "dqn.init_from": optional(checkpoint_path),
+    "dqn.ignore_channels": channel_name_list,
     # train
     "train.episodes": at_least(1), "train.total_frames": at_least(1), "train.eval_every": at_least(0),
     "train.eval_episodes": at_least(1), "train.eval_maps": eval_maps_list,

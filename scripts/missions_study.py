@@ -30,15 +30,19 @@ from permqn.safety import SafeReturn  # noqa: E402
 MAP_DIR = ROOT / "permqn" / "data" / "maps"
 DEFAULT_MAPS = ["empty-32-32", "random-32-32-10", "random-32-32-20", "random-64-64-20", "empty-64-64", "lak307d"]
 CNN = ROOT / "checkpoints" / "cnn-default.pt"
+#: The mission-trained model (configs/dqn-mission.yaml; docs/missions.md, "The mission DQN").
+CNN_MISSION = ROOT / "checkpoints" / "cnn-mission.pt"
+LEARNED = {"cnn": CNN, "cnn-mission": CNN_MISSION}
 SMALL_OBS = dict(obs_crop=3, obs_scales=(1,), obs_global=False)  # planners read the known map only
 
 
 def policy_factory(name: str, shield: bool, seed: int):
-    """``(env_kwargs, make_policy)`` for a baseline name or ``cnn`` (the shipped checkpoint)."""
-    if name == "cnn":
+    """``(env_kwargs, make_policy)`` for a baseline name, ``cnn`` (the shipped checkpoint) or
+    ``cnn-mission`` (the mission-trained one)."""
+    if name in LEARNED:
         from permqn.agents import checkpoint_policy
 
-        env_kwargs, make = checkpoint_policy(CNN)
+        env_kwargs, make = checkpoint_policy(LEARNED[name])
     else:
         env_kwargs = dict(SMALL_OBS)
         make = lambda env: baselines.make_baseline(name, env, seed=seed)  # noqa: E731
@@ -90,7 +94,7 @@ def classical(args, maps) -> None:
         for name in args.policies:
             # The learned agent runs with and without the shield (the targets are about the agent
             # alone); the planners need the shield to come home at all (without: --unshielded).
-            for shield in (False, True) if args.unshielded or name == "cnn" else (True,):
+            for shield in (False, True) if args.unshielded or name in LEARNED else (True,):
                 res = run(name, shield, maps, episodes=args.episodes, seed=args.seed, **kw)
                 rows.append((label, f"{name}{' + safe return' if shield else ''}", res))
     text = header(args, "Missions")
@@ -115,20 +119,21 @@ def mission_targets(rows, settings) -> str:
     """Issue 10's targets for the learned agent, read off the table's rows (not typed in)."""
     agg = {(label, pol): res["aggregate"] for label, pol, res in rows}
     rtb, rch = settings[0][0], settings[1][0]
-    cnn, ref = "cnn", "frontier + safe return"
+    cnn, ref = ("cnn-mission" if (rtb, "cnn-mission") in agg else "cnn"), "frontier + safe return"
     if (rtb, cnn) not in agg or (rtb, ref) not in agg:
         return ""
     a, f = agg[(rtb, cnn)], agg[(rtb, ref)]
     met1 = a["returned"] >= 1.0 and a["coverage"] >= f["coverage"]
     b, g = agg[(rch, cnn)], agg[(rch, ref)]
     met2 = b["coverage"] >= 1.0 and (b.get("stranded") or 0) == 0 and b["steps"] <= g["steps"]
-    return (f"Targets (issue 10) for the learned agent alone, without the shield: at {rtb}, returned "
+    return (f"Targets (issue 10) for the learned agent alone ({cnn}), without the shield: at {rtb}, returned "
             f"{fmt(a['returned'])} (target 1.000) with coverage {fmt(a['coverage'])} against frontier + safe "
             f"return's {fmt(f['coverage'])}: **{'met' if met1 else 'not met'}**; with {rch}: coverage "
             f"{fmt(b['coverage'])} (target 1.000), stranded {fmt(b.get('stranded'))} (target 0), steps "
             f"{fmt(b['steps'], 0)} against frontier + safe return's {fmt(g['steps'], 0)}: "
-            f"**{'met' if met2 else 'not met'}**. The shipped CNN was trained without missions (3 x n_free, no "
-            "dock); its rows with the shield show what the shield makes of it.")
+            f"**{'met' if met2 else 'not met'}**. The shipped CNN (`cnn`) was trained without missions (3 x n_free, "
+            "no dock); `cnn-mission` is configs/dqn-mission.yaml's model; the rows with the shield show what the "
+            "shield makes of each.")
 
 
 def bar_plot(rows, path: Path, metrics) -> None:
@@ -271,10 +276,13 @@ def main(argv=None) -> None:
     p.add_argument("--charges", type=int, default=20, help="maximum charges of the recharge missions")
     p.add_argument("--unshielded", action="store_true", help="classical: also the policies without the shield")
     p.add_argument("--ks", nargs="*", type=int, default=[0, 5, 20], help="dynamic: obstacle counts")
-    p.add_argument("--policies", nargs="*", default=["frontier", "boustrophedon", "cnn"])
+    p.add_argument("--policies", nargs="*", default=None,
+                   help="default: frontier boustrophedon cnn (and cnn-mission in classical)")
     p.add_argument("--budget-factor", type=float, default=1.5, help="dynamic: budget x n_free")
     p.add_argument("--picture-maps", nargs=2, default=["random-32-32-20", "lak307d"])
     args = p.parse_args(argv)
+    if args.policies is None:
+        args.policies = ["frontier", "boustrophedon", "cnn"] + (["cnn-mission"] if args.part == "classical" else [])
     torch.set_num_threads(1)
     maps = [MAP_DIR / f"{m}.map" for m in args.maps]
     {"classical": classical, "dynamic": dynamic, "pictures": pictures}[args.part](args, maps)

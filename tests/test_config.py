@@ -49,7 +49,7 @@ OUT_OF_RANGE = {
     "dqn.updates_per_batch": "0", "dqn.warmup_frames": "-1", "dqn.eval_random": "[[24, 24, 0.1, 0]]",
     "dqn.eval_epsilon": "2", "dqn.eval_breaker": "stop", "dqn.threads": "-1",
     "dqn.replay_ratio": "-0.5", "dqn.n_step": "0",
-    "dqn.eval_missions": "[[0, 0]]", "dqn.init_from": "''",
+    "dqn.eval_missions": "[[0, 0]]", "dqn.init_from": "''", "dqn.ignore_channels": "[1]",
     "train.episodes": "0", "train.total_frames": "0", "train.eval_every": "-1", "train.eval_episodes": "0",
     "train.eval_maps": "['']", "train.checkpoint_every": "-1", "train.stop_at": "-1",
     "logging.image_every": "-1",

@@ -173,3 +173,24 @@ def test_init_from_copies_by_channel_and_action():
         want = src["qnet"]["features.0.weight"][:, names.index(name)] if name in names else torch.zeros_like(w[:, j])
         assert torch.equal(w[:, j].detach(), want), name
     assert torch.equal(learner.qnet.head[3].weight[:4].detach(), src["qnet"]["head.3.weight"])
+
+
+def test_ignored_channel_does_not_change_the_values():
+    from permqn.agents.dqn import make_qnet
+
+    cfg = load_config(ROOT / "configs/dqn-mission.yaml", ["dqn.ignore_channels=[step_fraction]", "env.batch_size=2",
+                                                           "env.random_height=[8, 8]", "env.random_width=[8, 8]"])
+    env = make_env(cfg.env, cfg.reward, seed=0)
+    net = make_qnet(cfg, env.n_channels, 5, env.channel_names)
+    obs = env.reset()["observation"].clone()
+    j = env.channel_names.index("step_fraction")
+    q = net(obs)
+    obs[:, j] = 200
+    assert torch.equal(net(obs), q)
+    obs[:, env.channel_names.index("home_spare")] = 0
+    assert not torch.equal(net(obs), q)
+    from permqn.errors import InputError
+
+    with pytest.raises(InputError, match="dqn.ignore_channels"):
+        make_qnet(load_config(ROOT / "configs/dqn-mission.yaml", ["dqn.ignore_channels=[nope]"]), env.n_channels, 5,
+                  env.channel_names)

@@ -31,7 +31,7 @@ import os
 import time
 import warnings
 from pathlib import Path
-from typing import Any, Callable, Optional
+from typing import Any, Callable, Optional, Sequence
 
 import numpy as np
 import torch
@@ -83,10 +83,12 @@ class QNetwork(nn.Module):
         base_channel: index of the ``s1/base`` channel: with 5 actions and masking on, the dock's
             value is lowered by ``MASK_PENALTY`` away from the base (the robot knows where its base
             is; a dock elsewhere only wastes a step). Ours, docs/missions.md.
+        ignore: input channels the network does not read (zeroed; ``dqn.ignore_channels``).
     """
 
     def __init__(self, in_channels: int, crop: int, channels=(32, 64, 64), hidden: int = 256, n_actions: int = 4,
-                 mask_channel: Optional[int] = None, dueling: bool = False, base_channel: Optional[int] = None):
+                 mask_channel: Optional[int] = None, dueling: bool = False, base_channel: Optional[int] = None,
+                 ignore: Sequence[int] = ()):
         super().__init__()
         if not channels:
             raise ValueError("QNetwork needs at least one conv layer")
@@ -107,10 +109,17 @@ class QNetwork(nn.Module):
         self.mask_channel = mask_channel
         self.base_channel = base_channel
         self.n_actions = int(n_actions)
+        keep = None
+        if ignore:
+            keep = torch.ones(int(in_channels), 1, 1)
+            keep[list(ignore)] = 0.0
+        self.register_buffer("ignore", keep, persistent=False)
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
         lead = observation.shape[:-3]
         x = observation.reshape(-1, *observation.shape[-3:]).float() / 255.0
+        if self.ignore is not None:
+            x = x * self.ignore
         f = self.features(x)
         q = self.head(f)
         if self.value_head is not None:
@@ -228,11 +237,19 @@ def base_channel(cfg: Config) -> Optional[int]:
     return names.index("s1/base") if "s1/base" in names else None
 
 
-def make_qnet(cfg: Config, n_channels: int, n_actions: Optional[int] = None) -> QNetwork:
-    """The :class:`QNetwork` of a config for an observation with ``n_channels`` channels."""
+def make_qnet(cfg: Config, n_channels: int, n_actions: Optional[int] = None,
+              channel_names: Optional[Sequence[str]] = None) -> QNetwork:
+    """The :class:`QNetwork` of a config for an observation with ``n_channels`` channels (named
+    ``channel_names``: needed for ``dqn.ignore_channels``)."""
+    ignore = []
+    for name in cfg.dqn.ignore_channels:
+        if channel_names is None or name not in channel_names:
+            raise InputError("dqn.ignore_channels", f"{name!r} is not a channel of the observation")
+        ignore.append(list(channel_names).index(name))
     return QNetwork(n_channels, cfg.env.obs_crop, cfg.dqn.channels, cfg.dqn.hidden,
                     n_actions=env_n_actions(cfg) if n_actions is None else n_actions,
-                    mask_channel=obstacle_channel(cfg), dueling=cfg.dqn.dueling, base_channel=base_channel(cfg))
+                    mask_channel=obstacle_channel(cfg), dueling=cfg.dqn.dueling, base_channel=base_channel(cfg),
+                    ignore=ignore)
 
 
 def init_from_checkpoint(qnet: QNetwork, path, channel_names: list) -> dict:
@@ -314,7 +331,7 @@ def build_learner(cfg: Config, env, device: torch.device | str = "cpu") -> Learn
     from torchrl.objectives import HardUpdate, SoftUpdate
 
     d = cfg.dqn
-    qnet = make_qnet(cfg, env.n_channels, env.missions.n_actions).to(device)
+    qnet = make_qnet(cfg, env.n_channels, env.missions.n_actions, env.channel_names).to(device)
     actor = make_actor(qnet, env).to(device)
     loss_cls = FusedDQNLoss if (d.fused_forward and d.double_dqn) else DQNLoss
     loss = loss_cls(actor, loss_function=d.loss, delay_value=True, double_dqn=d.double_dqn)
@@ -736,7 +753,7 @@ def policy_from_checkpoint(ckpt: dict, path: Path) -> tuple[dict, Callable]:
     def make_policy(env):
         if list(env.channel_names) != list(ckpt.get("channel_names", env.channel_names)):
             raise InputError(path, "the env's observation channels differ from the checkpoint's")
-        qnet = make_qnet(cfg, env.n_channels, env.missions.n_actions).to(env.device)
+        qnet = make_qnet(cfg, env.n_channels, env.missions.n_actions, env.channel_names).to(env.device)
         try:
             qnet.load_state_dict(ckpt["qnet"])
         except RuntimeError as err:
