@@ -194,3 +194,11 @@ def test_ignored_channel_does_not_change_the_values():
     with pytest.raises(InputError, match="dqn.ignore_channels"):
         make_qnet(load_config(ROOT / "configs/dqn-mission.yaml", ["dqn.ignore_channels=[nope]"]), env.n_channels, 5,
                   env.channel_names)
+
+
+def test_four_action_checkpoint_runs_in_a_dock_env(tmp_path):
+    out, grid = tmp_path / "out.json", tmp_path / "m.npy"
+    np.save(grid, np.zeros((6, 6), dtype=bool))
+    eval_cli.main(["--policy", str(ROOT / "checkpoints/cnn-default.pt"), "--maps", str(grid), "--return-to-base",
+                   "--budget-factor", "1.0", "--json", str(out)])
+    assert json.loads(out.read_text())["aggregate"]["charges"] == 0  # it never docks (4 outputs)

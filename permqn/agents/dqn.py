@@ -753,7 +753,9 @@ def policy_from_checkpoint(ckpt: dict, path: Path) -> tuple[dict, Callable]:
     def make_policy(env):
         if list(env.channel_names) != list(ckpt.get("channel_names", env.channel_names)):
             raise InputError(path, "the env's observation channels differ from the checkpoint's")
-        qnet = make_qnet(cfg, env.n_channels, env.missions.n_actions, env.channel_names).to(env.device)
+        # the action set the network was trained with (a 4-action model also runs in a dock env: it
+        # never docks; the shield does that for it)
+        qnet = make_qnet(cfg, env.n_channels, env_n_actions(cfg), env.channel_names).to(env.device)
         try:
             qnet.load_state_dict(ckpt["qnet"])
         except RuntimeError as err:
