@@ -38,7 +38,7 @@ from permqn.world.cells import (ACTION_NAMES, CELL_CODES, FREE, MOVES, NEIGHBOUR
                                 neighbours)
 from permqn.world.core import World
 from permqn.world.guide import Guide
-from permqn.world.observation import ObservationBuilder, observation_channels, pool_from_scratch
+from permqn.world.observation import ObservationBuilder, crop_neighbour_pixels, observation_channels, pool_from_scratch
 
 __all__ = ["CoverageEnv", "make_env", "observation_channels", "UNKNOWN", "FREE", "OBSTACLE", "VISITED",
            "CELL_CODES", "ACTION_NAMES", "MOVES", "REWARD_PART_KEYS", "STAT_KEYS"]
@@ -139,8 +139,6 @@ class CoverageEnv(EnvBase):
         self.B = int(batch_size[0]) if len(batch_size) else 1
         self.sensor_range = int(sensor_range)
         self.return_to_base = bool(return_to_base)
-        self.budget_factor = (tuple(float(f) for f in budget_factor) if isinstance(budget_factor, (tuple, list))
-                              else float(budget_factor))
         self.fixed_budget = None if energy_budget is None else float(energy_budget)
         self.fixed_max_steps = max_steps
         self.reward_cfg = reward if reward is not None else RewardConfig()
@@ -199,11 +197,12 @@ class CoverageEnv(EnvBase):
         # ---- the world and its views ----------------------------------------------------------
         self.world = World(
             self.B, self.H, self.W, device=device, sensor_range=self.sensor_range,
-            dynamic_obstacles=self.n_dynamic, start=self.start, budget_factor=self.budget_factor,
+            dynamic_obstacles=self.n_dynamic, start=self.start, budget_factor=budget_factor,
             energy_budget=self.fixed_budget, max_steps=self.fixed_max_steps,
             high_cost_density=self.high_cost_density, high_cost=self.high_cost, terrain_cost=terrain_cost,
             return_to_base=self.return_to_base, rules=self.missions,
         )
+        self.budget_factor = self.world.budget_factor  # a number or a (lo, hi) range, as the core holds it
         self.views = ObservationBuilder(self.world, self.obs_crop, self.obs_scales, self.obs_global, self.obs_guide,
                                         self.obs_home)
         self.guide = Guide(self.world)
@@ -212,8 +211,8 @@ class CoverageEnv(EnvBase):
         self.n_channels = len(self.channel_names)
         rc = self.reward_cfg
         self._mission_reward = self.missions.active and (
-            getattr(rc, "stranded_penalty", 0) > 0 or getattr(rc, "dock_bonus", 0) > 0)
-        self._home_shaping = self.home is not None and getattr(rc, "home_shaping", 0) > 0
+            rc.stranded_penalty > 0 or rc.dock_bonus > 0)
+        self._home_shaping = self.home is not None and rc.home_shaping > 0
         self._deficit = torch.zeros(self.B, device=device)  # home_shaping's potential
         self._fixed = None if fixed is None else fixed.to(device).clone()
         self._fixed_same = fixed is not None and _all_same(fixed)
@@ -451,9 +450,9 @@ class CoverageEnv(EnvBase):
     def _home_planes(self) -> torch.Tensor:
         """uint8 ``[B, 2, L, L]``: ``home_guide`` (255 at the crop's 4-neighbours of the robot that
         start a shortest known path home) and ``home_spare`` (a constant plane)."""
-        B, L, h = self.B, self.obs_crop, self.obs_crop // 2
+        B, L = self.B, self.obs_crop
         planes = torch.zeros(B, 2, L * L, dtype=torch.uint8, device=self.device)
-        px = torch.tensor([(h - 1) * L + h, (h + 1) * L + h, h * L + h - 1, h * L + h + 1], device=self.device)
+        px = torch.tensor(crop_neighbour_pixels(L), device=self.device)
         planes[:, 0, px] = self.home.moves().to(torch.uint8) * 255
         planes[:, 1] = (self.home.spare() * 255).round().to(torch.uint8)[:, None]
         return planes.view(B, 2, L, L)

@@ -1,4 +1,4 @@
-"""Planning on the known map: the one breadth-first search of the project, in two forms.
+"""Planning on the known map: the one breadth-first search of the project, in its forms.
 
 * :func:`shortest_path` -- one robot, plain Python over the flattened known map (``bytes``), stopping
   at the first target: the classical baselines (:mod:`permqn.baselines`) walk its paths.
@@ -6,6 +6,9 @@
   to the nearest *target* (an unknown cell or a known-free cell not yet visited), and that path's
   length. The guide channel (:mod:`permqn.world.guide`), the guide-shaping reward and the tabular
   ``frontier_neighbours`` encoding (:func:`permqn.agents.tabular.frontier_direction`) read it.
+* :func:`first_moves` -- the same answer as :func:`nearest_target_moves` for one robot, in plain
+  Python (a layered search carrying first-move bit masks), giving up past a cell budget: the guide's
+  path for small CPU batches, where a near target costs a few cells instead of ~100 torch ops.
 
 Both search 4-connected paths through cells that are not known obstacles (unknown cells count as
 passable: the robot cannot know better), expanding neighbours in action order (up, down, left, right).

@@ -66,6 +66,13 @@ def pool_from_scratch(known: torch.Tensor, visited: torch.Tensor, s: int) -> tor
     return torch.nn.functional.avg_pool2d(chans, s, s, ceil_mode=True, divisor_override=1)
 
 
+def crop_neighbour_pixels(crop: int) -> list[int]:
+    """Flat pixel indices of the crop centre's 4-neighbours in action order (up, down, left, right):
+    where the single-pixel move channels (``guide``, ``home_guide``) mark their moves."""
+    h = crop // 2
+    return [(h - 1) * crop + h, (h + 1) * crop + h, h * crop + h - 1, h * crop + h + 1]
+
+
 def _to_byte(fraction: torch.Tensor) -> torch.Tensor:
     """Fractions in ``[0, 1]`` (float32) to observation bytes, exactly as the planes are quantised."""
     return (fraction * 255).round_().to(torch.uint8)
@@ -271,8 +278,7 @@ class ObservationBuilder:
         self._all_rbase = self._robot_base[:, None, None]
         self._all_rk = self._robot_k[:, None]
         if obs_guide:
-            self._guide_px = torch.tensor([(half - 1) * L + half, (half + 1) * L + half,
-                                           half * L + half - 1, half * L + half + 1], device=dev)
+            self._guide_px = torch.tensor(crop_neighbour_pixels(L), device=dev)
 
     # ------------------------------------------------------------------------------------------
     # keeping the rendered views up to date
