@@ -15,7 +15,7 @@ from pathlib import Path
 
 from permqn.errors import InputError, cli_errors
 
-BASELINES = ("random", "frontier", "boustrophedon", "known-map")
+BASELINES = ("random", "frontier", "warnsdorff", "boustrophedon", "known-map")
 
 
 def parse_args(argv=None) -> argparse.Namespace:

@@ -16,6 +16,9 @@ The policies:
 * :class:`FrontierPolicy` -- walk the shortest path over cells not known to be obstacles to the
   nearest cell that is neither visited nor a known obstacle (unknown or known-free); replan on
   discovery.
+* :class:`WarnsdorffPolicy` -- the frontier's planner with Warnsdorff's tie-break: of the open
+  neighbours, take the one with the fewest open neighbours of its own (then the heading, then
+  action order), so the robot finishes a corridor, a corner or a pocket before it leaves it.
 * :class:`BoustrophedonPolicy` -- BA*-like: sweep with the fixed motion priority up, down, right,
   left (which traces columns up and down, shifting one column right at each end), and when no
   neighbour is open, backtrack along the shortest known path to the nearest open cell (the same
@@ -57,7 +60,7 @@ NOT_OBSTACLE = tuple(code != OBSTACLE for code in range(4))  # frontier paths: u
 KNOWN_FREE = tuple(code in (FREE, VISITED) for code in range(4))  # paths home: sensed free only
 OPEN = tuple(code in (UNKNOWN, FREE) for code in range(4))  # cells still to cover
 
-BASELINES = ("random", "frontier", "boustrophedon", "known-map")
+BASELINES = ("random", "frontier", "warnsdorff", "boustrophedon", "known-map")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -275,6 +278,39 @@ class FrontierPolicy(_PlannerPolicy):
         return best
 
 
+def open_neighbours(codes: bytes, height: int, width: int, cell: int) -> int:
+    """How many 4-neighbours of ``cell`` are still to cover (unknown or known free, not visited)."""
+    n = 0
+    for a in range(4):
+        nb = neighbour(cell, a, height, width)
+        if nb is not None and OPEN[codes[nb]]:
+            n += 1
+    return n
+
+
+class WarnsdorffPolicy(FrontierPolicy):
+    """Nearest-frontier exploration with Warnsdorff's tie-break (ours; docs/neural.md).
+
+    As :class:`FrontierPolicy`, but of the adjacent open cells it takes the one with the fewest open
+    neighbours of its own (Warnsdorff's rule for knight's tours: the most constrained square
+    first), then the current heading, then action order. A cell with few open neighbours is one
+    the robot would otherwise leave behind and walk back for (a corridor's end, a corner, a cell
+    beside a wall), so it clears those on the way instead of at the end.
+    """
+
+    def local_action(self, b: int, codes: bytes, height: int, width: int, cell: int) -> Optional[int]:
+        best, best_key = None, None
+        heading = self._heading[b]
+        for a in range(4):
+            nb = neighbour(cell, a, height, width)
+            if nb is None or not OPEN[codes[nb]]:
+                continue
+            key = (open_neighbours(codes, height, width, nb), a != heading)
+            if best_key is None or key < best_key:
+                best, best_key = a, key
+        return best
+
+
 class BoustrophedonPolicy(_PlannerPolicy):
     """Boustrophedon sweeping with backtracking (BA*-like).
 
@@ -310,7 +346,7 @@ def __getattr__(name: str) -> Any:
 
 
 def make_baseline(name: str, env: Any = None, seed: int = 0) -> TensorDictModuleBase:
-    """Build a baseline by name (``random``, ``frontier``, ``boustrophedon``, or ``known-map``, the
+    """Build a baseline by name (``random``, ``frontier``, ``warnsdorff``, ``boustrophedon``, or ``known-map``, the
     privileged reference of :mod:`permqn.reference`).
 
     Args:
@@ -322,6 +358,8 @@ def make_baseline(name: str, env: Any = None, seed: int = 0) -> TensorDictModule
         return RandomPolicy(env, seed=seed)
     if name == "frontier":
         return FrontierPolicy(env)
+    if name == "warnsdorff":
+        return WarnsdorffPolicy(env)
     if name == "boustrophedon":
         return BoustrophedonPolicy(env)
     if name == "known-map":  # the privileged reference (it reads env.true_map): permqn.reference

@@ -488,6 +488,12 @@ class DQNConfig:
             ours). The mission model ignores ``step_fraction``: steps / max_steps means something
             else in every mission (``max_steps`` grows with the charges), so a network that reads it
             would behave differently with ``recharge`` than in its ``return_to_base`` training.
+        guide_actions: the network chooses only among the moves of the ``guide`` channel (the
+            moves that start a shortest known path to the nearest target, frontier's candidates):
+            the other moves' values are pushed down by ``MASK_PENALTY`` inside the network and
+            exploration never picks them (when no guide move is left, nothing is masked by it).
+            The planner proposes, the network picks; since every guide move shortens the way to a
+            target, no loop breaker is needed for coverage. Ours (issue 9); needs ``env.obs_guide``.
     """
 
     channels: list = field(default_factory=lambda: [32, 64, 64])
@@ -518,6 +524,7 @@ class DQNConfig:
     eval_missions: list = field(default_factory=list)
     init_from: Optional[str] = None
     ignore_channels: list = field(default_factory=list)
+    guide_actions: bool = False
 
 
 @dataclass
@@ -795,7 +802,7 @@ RULES: dict = {
     "dqn.threads": at_least(0), "dqn.mask_known_obstacles": ANY, "dqn.replay_ratio": at_least(0),
     "dqn.n_step": at_least(1), "dqn.fused_forward": ANY, "dqn.dueling": ANY,
     "dqn.eval_missions": eval_missions_list, "dqn.init_from": optional(checkpoint_path),
-    "dqn.ignore_channels": channel_name_list,
+    "dqn.ignore_channels": channel_name_list, "dqn.guide_actions": ANY,
     # train
     "train.episodes": at_least(1), "train.total_frames": at_least(1), "train.eval_every": at_least(0),
     "train.eval_episodes": at_least(1), "train.eval_maps": eval_maps_list,
@@ -819,6 +826,8 @@ def _cross_checks(cfg: "Config") -> list[tuple[str, str]]:
         out.append(("dqn.eps_end", f"must not exceed dqn.eps_start ({cfg.dqn.eps_start}), got {cfg.dqn.eps_end}"))
     if cfg.dqn.eval_breaker == "guide" and not cfg.env.obs_guide and cfg.mode == "dqn":
         out.append(("dqn.eval_breaker", "'guide' needs env.obs_guide: true"))
+    if cfg.dqn.guide_actions and not cfg.env.obs_guide and cfg.mode == "dqn":
+        out.append(("dqn.guide_actions", "needs env.obs_guide: true"))
     if cfg.collector.backend == "direct" and cfg.collector.workers != 1:
         out.append(("collector.workers", f"backend 'direct' runs one worker, got {cfg.collector.workers}"))
     return out

@@ -1,7 +1,8 @@
 """Pretrain the CNN by imitation of the known-map reference (DAgger; permqn.agents.imitation).
 
     python scripts/train_imitation.py [--config configs/dqn-fast.yaml] [--iterations 10] [--steps 600]
-        [--init CHECKPOINT] [--out checkpoints/cnn-imitation.pt] [group.key=value ...]
+        [--init CHECKPOINT] [--teacher known-map|frontier|warnsdorff|boustrophedon]
+        [--out checkpoints/cnn-imitation.pt] [group.key=value ...]
 
 The env, observation and network come from the config (a DQN config); the trajectory memory and
 the loop breaker are switched off in the written checkpoint, so ``eval.py --policy OUT`` runs the
@@ -30,6 +31,8 @@ def main(argv=None) -> None:
     p.add_argument("--buffer", type=int, default=120_000)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--init", type=Path, help="start from this checkpoint's weights (beta 0)")
+    p.add_argument("--teacher", default="known-map", choices=["known-map", "frontier", "warnsdorff", "boustrophedon"],
+                   help="known-map: the privileged reference's moves; else a classical planner's move")
     p.add_argument("--out", type=Path, default=ROOT / "checkpoints" / "cnn-imitation.pt")
     p.add_argument("overrides", nargs="*")
     args = p.parse_args(argv)
@@ -48,13 +51,15 @@ def main(argv=None) -> None:
     cfg = load_config(args.config, list(args.overrides) + ["memory.enabled=false", "dqn.eval_epsilon=0"])
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.dqn.threads)
-    env = make_env(cfg.env, cfg.reward, seed=cfg.seed + 123)
+    planner = args.teacher != "known-map"
+    env = make_env(cfg.env, cfg.reward, seed=cfg.seed + 123, include_known_map=planner)
     qnet = dqn.make_qnet(cfg, env.n_channels)
     if args.init is not None:
         qnet.load_state_dict(checkpoint.load(args.init)["qnet"])
     history = imitation.dagger(qnet, env, iterations=args.iterations, steps=args.steps, buffer=args.buffer,
                                lr=args.lr, beta0=0.0 if args.init is not None else 1.0, seed=cfg.seed,
-                               log=lambda line: print(line, file=sys.stderr, flush=True))
+                               log=lambda line: print(line, file=sys.stderr, flush=True),
+                               teacher=imitation.planner_teacher(args.teacher) if planner else None)
     imitation.save_student(args.out, cfg, qnet, env, history)
     print(f"wrote {args.out}; evaluate it with: python eval.py --policy {args.out} --maps permqn/data/maps "
           "--episodes 3 --seed 0")

@@ -263,3 +263,42 @@ def test_safe_return_margin_is_checked():
 def test_make_baseline_unknown_name():
     with pytest.raises(ValueError, match="frontier"):
         make_baseline("dijkstra", None)
+
+
+# ----------------------------------------------------------------------------------------------
+# Warnsdorff's tie-break
+# ----------------------------------------------------------------------------------------------
+
+
+def _warnsdorff_case() -> np.ndarray:
+    """5 x 5 known map, robot at (2, 2) heading up: the cell above (known free) has 3 open
+    neighbours, the one to the right (known free) only 1; left and down are known obstacles."""
+    k = np.full((5, 5), U, dtype=np.int8)
+    k[2, 2] = V
+    k[1, 2] = F   # up: open neighbours (0, 2), (1, 1), (1, 3) unknown -> 3
+    k[2, 3] = F   # right: open neighbours (1, 3) only -> 1
+    k[3, 3] = O
+    k[2, 4] = O
+    k[2, 1] = O   # left
+    k[3, 2] = O   # down
+    return k
+
+
+def test_warnsdorff_takes_the_most_constrained_open_neighbour():
+    from permqn.baselines import WarnsdorffPolicy, open_neighbours
+
+    k = _warnsdorff_case()
+    codes = k.tobytes()
+    assert open_neighbours(codes, 5, 5, 1 * 5 + 2) == 3
+    assert open_neighbours(codes, 5, 5, 2 * 5 + 3) == 1
+    td = hand_td([k], [(2, 2)], step_count=0)
+    # frontier: both candidates are known free, the heading (up) breaks the tie
+    assert int(FrontierPolicy()(td.clone())["action"]) == UP
+    assert int(WarnsdorffPolicy()(td.clone())["action"]) == RIGHT
+    assert isinstance(make_baseline("warnsdorff"), WarnsdorffPolicy)
+
+
+def test_warnsdorff_covers_the_hand_made_map():
+    env = CoverageEnv(GRID_6X6, batch_size=[2], start=(0, 0), include_known_map=True)
+    metrics, _ = run_episodes(env, make_baseline("warnsdorff", env))
+    assert all(m["coverage"] == 1.0 for m in metrics)

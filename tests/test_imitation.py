@@ -73,3 +73,24 @@ def test_bad_arguments_are_one_line_errors(tmp_path):
                          cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert run.returncode == 2 and run.stderr.strip() == "error: --steps: must be >= 1, got 0"
     assert not (tmp_path / "x.pt").exists()
+
+
+def test_planner_teacher_gives_the_planners_move_one_hot():
+    import numpy as np
+
+    from permqn.agents.imitation import planner_teacher
+    from permqn.baselines import make_baseline
+    from permqn.envs import CoverageEnv
+
+    grid = np.zeros((6, 6), dtype=bool)
+    grid[2, 1:5] = True
+    env = CoverageEnv(grid, batch_size=[3], seed=0, include_known_map=True)
+    ref_env = CoverageEnv(grid, batch_size=[3], seed=0, include_known_map=True)
+    teach, ref = planner_teacher("warnsdorff"), make_baseline("warnsdorff", ref_env)
+    td, td_ref = env.reset(), ref_env.reset()
+    for _ in range(12):
+        moves = teach(env, td)
+        a = ref(td_ref)["action"]
+        assert moves.sum(-1).tolist() == [1, 1, 1] and moves.long().argmax(-1).tolist() == a.tolist()
+        td = env.fast_step(a, reward=False)
+        td_ref = ref_env.fast_step(a, reward=False)

@@ -84,11 +84,13 @@ class QNetwork(nn.Module):
             value is lowered by ``MASK_PENALTY`` away from the base (the robot knows where its base
             is; a dock elsewhere only wastes a step). Ours, docs/missions.md.
         ignore: input channels the network does not read (zeroed; ``dqn.ignore_channels``).
+        guide_mask_channel: index of the ``guide`` channel: if given, the values of moves the guide
+            does not mark are lowered by ``MASK_PENALTY`` (when it marks any; ``dqn.guide_actions``).
     """
 
     def __init__(self, in_channels: int, crop: int, channels=(32, 64, 64), hidden: int = 256, n_actions: int = 4,
                  mask_channel: Optional[int] = None, dueling: bool = False, base_channel: Optional[int] = None,
-                 ignore: Sequence[int] = ()):
+                 ignore: Sequence[int] = (), guide_mask_channel: Optional[int] = None):
         super().__init__()
         if not channels:
             raise ValueError("QNetwork needs at least one conv layer")
@@ -109,6 +111,7 @@ class QNetwork(nn.Module):
         self.mask_channel = mask_channel
         self.base_channel = base_channel
         self.n_actions = int(n_actions)
+        self.guide_mask_channel = guide_mask_channel
         keep = None
         if ignore:
             keep = torch.ones(int(in_channels), 1, 1)
@@ -128,6 +131,8 @@ class QNetwork(nn.Module):
         if self.mask_channel is not None:
             q = q - MASK_PENALTY * blocked_actions(observation, self.mask_channel, self.n_actions,
                                                    self.base_channel).to(q.dtype)
+        if self.guide_mask_channel is not None:
+            q = q - MASK_PENALTY * off_guide(observation, self.guide_mask_channel, self.n_actions).to(q.dtype)
         return q
 
 
@@ -175,6 +180,27 @@ def guide_moves_of(observation: torch.Tensor, guide_channel: int) -> torch.Tenso
     return neighbour_values(observation, guide_channel) == 255
 
 
+def off_guide(observation: torch.Tensor, guide_channel: int, n_actions: int = 4) -> torch.Tensor:
+    """Bool ``[*, n_actions]``: the moves the ``guide`` channel does not mark, where it marks at
+    least one (with nothing left to reach no move is ruled out); a fifth action (dock) never."""
+    g = guide_moves_of(observation, guide_channel)
+    off = ~g & g.any(-1, keepdim=True)
+    if n_actions > 4:
+        off = torch.cat([off, torch.zeros_like(off[..., :1])], -1)
+    return off
+
+
+def guide_action_channel(cfg: Config) -> Optional[int]:
+    """The ``guide`` channel index when ``dqn.guide_actions`` is on, else ``None``."""
+    if not cfg.dqn.guide_actions:
+        return None
+    if not cfg.env.obs_guide:
+        raise InputError("dqn.guide_actions", "needs env.obs_guide: true")
+    from permqn.envs import observation_channels
+
+    return observation_channels(cfg.env.obs_scales, cfg.env.obs_global, True).index("guide")
+
+
 def guide_channel(cfg: Config) -> Optional[int]:
     """The ``guide`` channel index when ``dqn.eval_breaker`` is ``guide``, else ``None``."""
     if cfg.dqn.eval_breaker != "guide":
@@ -199,16 +225,23 @@ def obstacle_channel(cfg: Config) -> Optional[int]:
 
 
 class ActionMask(TensorDictModuleBase):
-    """Writes ``"action_mask"`` (moves not into a known obstacle) so exploration skips bumps."""
+    """Writes ``"action_mask"`` so exploration skips what the network masks: moves into a known
+    obstacle (``obstacle_channel``) and, with ``guide_channel``, moves the guide does not mark."""
 
-    def __init__(self, obstacle_channel: int, n_actions: int = 4, base_channel: Optional[int] = None):
+    def __init__(self, obstacle_channel: Optional[int], n_actions: int = 4, base_channel: Optional[int] = None,
+                 guide_channel: Optional[int] = None):
         super().__init__()
-        self.channel = int(obstacle_channel)
-        self.n_actions, self.base_channel = int(n_actions), base_channel
+        self.channel = None if obstacle_channel is None else int(obstacle_channel)
+        self.n_actions, self.base_channel, self.guide_channel = int(n_actions), base_channel, guide_channel
         self.in_keys, self.out_keys = ["observation"], ["action_mask"]
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
-        mask = ~blocked_actions(td.get("observation"), self.channel, self.n_actions, self.base_channel)
+        obs = td.get("observation")
+        mask = torch.ones(*obs.shape[:-3], self.n_actions, dtype=torch.bool, device=obs.device)
+        if self.channel is not None:
+            mask &= ~blocked_actions(obs, self.channel, self.n_actions, self.base_channel)
+        if self.guide_channel is not None:
+            mask &= ~off_guide(obs, self.guide_channel, self.n_actions)
         td.set("action_mask", mask | ~mask.any(-1, keepdim=True))
         return td
 
@@ -253,7 +286,7 @@ def make_qnet(cfg: Config, n_channels: int, n_actions: Optional[int] = None,
     return QNetwork(n_channels, cfg.env.obs_crop, cfg.dqn.channels, cfg.dqn.hidden,
                     n_actions=env_n_actions(cfg) if n_actions is None else n_actions,
                     mask_channel=obstacle_channel(cfg), dueling=cfg.dqn.dueling, base_channel=base_channel(cfg),
-                    ignore=ignore)
+                    ignore=ignore, guide_mask_channel=guide_action_channel(cfg))
 
 
 def init_from_checkpoint(qnet: QNetwork, path, channel_names: list) -> dict:
@@ -1015,13 +1048,15 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
         if ckpt.get("memory"):
             memory.load_state_dict(ckpt["memory"])
     greedy = make_actor(learner.qnet, env)
-    mask_ch = obstacle_channel(cfg)
+    mask_ch, guide_ch = obstacle_channel(cfg), guide_action_channel(cfg)
+    masked = mask_ch is not None or guide_ch is not None
     egreedy = EGreedyModule(env.full_action_spec_unbatched["action"], eps_init=cfg.dqn.eps_start,
                             eps_end=cfg.dqn.eps_end, annealing_num_steps=max(1, cfg.dqn.eps_frames),
-                            action_mask_key="action_mask" if mask_ch is not None else None)
+                            action_mask_key="action_mask" if masked else None)
     egreedy = egreedy.to(device)
     egreedy.eps.fill_(_epsilon_at(cfg, frames))
-    modules = ([ActionMask(mask_ch, env.missions.n_actions, base_channel(cfg))] if mask_ch is not None else []) + [greedy, egreedy]
+    mask = ActionMask(mask_ch, env.missions.n_actions, base_channel(cfg), guide_ch)
+    modules = ([mask] if masked else []) + [greedy, egreedy]
     backend, workers = cfg.collector.backend, cfg.collector.workers
     memory_key = f"dqn-{os.getpid()}-{id(memory)}"
     if cfg.memory.enabled:

@@ -1,11 +1,16 @@
-"""Imitation of the known-map reference: DAgger pretraining of the CNN Q-network (issue 9, item 4).
+"""Imitation of a teacher: DAgger pretraining of the CNN Q-network (issue 9, item 4).
 
-The *teacher* is the known-map reference's rule (:mod:`permqn.reference`): the moves that start a
+The default *teacher* is the known-map reference's rule (:mod:`permqn.reference`): the moves that start a
 shortest path over the **true** map to the nearest coverable cell not yet visited. It is
 privileged (it reads ``World.obstacle`` and ``World.coverable``), so it is a teacher, never a
 competitor. Its answer is a *set* of moves (every first move of a shortest path), computed for the
 whole batch by the one batched search, :func:`permqn.planning.nearest_target_moves`, on a code map
 built from the true map.
+
+A classical planner can teach instead (:func:`planner_teacher`: its one move per step, read from the
+robot's own known map, so nothing is privileged): the learned explorer of ``configs/dqn-guided.yaml``
+starts as a copy of the Warnsdorff planner (:class:`permqn.baselines.WarnsdorffPolicy`) before its
+DQN fine-tuning.
 
 The *student* is the DQN's :class:`~permqn.agents.dqn.QNetwork` over the robot's own observation.
 DAgger (Ross et al., 2011): robots act with the teacher's move with probability ``beta`` (halved
@@ -43,6 +48,24 @@ def teacher_moves(world) -> torch.Tensor:
     return nearest_target_moves(codes, world.pos)[0]
 
 
+def planner_teacher(name: str) -> Callable:
+    """``teach(env, td) -> bool [B, 4]``: the move a classical planner (:func:`permqn.baselines.make_baseline`)
+    takes in the step TensorDict ``td`` (which must hold ``"known_map"``), one-hot. The planner keeps
+    its per-robot plans across calls and replans when the student took it off course."""
+    from permqn.baselines import make_baseline
+
+    policy = None
+
+    def teach(env, td) -> torch.Tensor:
+        nonlocal policy
+        if policy is None:
+            policy = make_baseline(name, env)
+        a = policy(td.select("known_map", "position", "base", "step_count").clone(False)).get("action")
+        return F.one_hot(a.reshape(env.B).long(), 4).bool()
+
+    return teach
+
+
 def set_nll(q: torch.Tensor, moves: torch.Tensor) -> torch.Tensor:
     """Mean of ``-log sum_{a in moves} softmax(q)_a`` over the rows with a non-empty teacher set."""
     logp = F.log_softmax(q, -1)
@@ -54,7 +77,7 @@ def set_nll(q: torch.Tensor, moves: torch.Tensor) -> torch.Tensor:
 
 def dagger(qnet: torch.nn.Module, env, *, iterations: int, steps: int, buffer: int = 120_000,
            batch_size: int = 256, lr: float = 1e-3, beta0: float = 1.0, seed: int = 0,
-           log: Optional[Callable[[str], None]] = None) -> list[dict]:
+           log: Optional[Callable[[str], None]] = None, teacher: Optional[Callable] = None) -> list[dict]:
     """Fit ``qnet`` to the teacher by DAgger on ``env`` (a batched :class:`~permqn.envs.CoverageEnv`).
 
     Args:
@@ -69,13 +92,18 @@ def dagger(qnet: torch.nn.Module, env, *, iterations: int, steps: int, buffer: i
         beta0: teacher probability of the first iteration (0 = the student acts from the start).
         seed: seed of the action draws and the minibatches.
         log: called with one line per iteration.
+        teacher: ``teach(env, td) -> bool [B, 4]`` (e.g. :func:`planner_teacher`); ``None`` = the
+            known-map reference's :func:`teacher_moves`.
 
     Returns:
         One dict per iteration: ``beta``, ``samples``, ``loss`` (mean of the last updates),
         ``episodes`` (ended in the iteration), ``coverage`` (their mean), ``seconds``.
     """
+    from permqn.agents.dqn import off_guide
+
     gen = torch.Generator().manual_seed(int(seed))
     opt = torch.optim.Adam(qnet.parameters(), lr=lr)
+    guide_ch = getattr(qnet, "guide_mask_channel", None)
     B = env.B
     obs = torch.zeros(buffer, *env.observation_spec["observation"].shape[1:], dtype=torch.uint8)
     tgt = torch.zeros(buffer, 4, dtype=torch.bool)
@@ -89,7 +117,9 @@ def dagger(qnet: torch.nn.Module, env, *, iterations: int, steps: int, buffer: i
         qnet.eval()
         for _ in range(steps):
             o = td["observation"]
-            teach = teacher_moves(env.world)
+            teach = teacher_moves(env.world) if teacher is None else teacher(env, td).to(o.device)
+            if guide_ch is not None:  # a guide-restricted student learns only the teacher's guide moves
+                teach = teach & ~off_guide(o, guide_ch)
             rows = (torch.arange(B) + ptr) % buffer
             obs[rows], tgt[rows] = o.cpu(), teach.cpu()
             ptr, n = (ptr + B) % buffer, min(buffer, n + B)

@@ -1,0 +1,73 @@
+"""The network choosing among the guide's moves only (dqn.guide_actions, issue 9)."""
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from permqn.agents.dqn import MASK_PENALTY, ActionMask, QNetwork, guide_moves_of, off_guide
+from permqn.config import load_config
+from permqn.errors import InputError
+from permqn.envs import CoverageEnv, observation_channels
+
+NAMES = observation_channels((1,), False, True)
+GUIDE = NAMES.index("guide")
+
+
+def _corridor_env(batch: int = 1):
+    """A 3 x 5 map, base (1, 0): the only unknown cells lie to the right, so only "right" is a guide move
+    once the neighbours up and down are known obstacles."""
+    grid = np.ones((3, 5), dtype=bool)
+    grid[1, :] = False
+    return CoverageEnv(grid, batch_size=[batch], start=(1, 0), obs_crop=5, obs_scales=(1,), obs_global=False,
+                       obs_guide=True)
+
+
+def _sensed(env):
+    """Step into the walls above and below the base, so the guide leaves only one move."""
+    td = env.reset()
+    for a in (0, 1):
+        td["action"] = torch.full((env.B,), a)
+        td = env.step(td)["next"]
+    return td
+
+
+@pytest.mark.parametrize("batch", [1, 3])
+def test_off_guide_marks_every_move_but_the_guides(batch):
+    td = _sensed(_corridor_env(batch))
+    g = guide_moves_of(td["observation"], GUIDE)
+    assert g.tolist() == [[False, False, False, True]] * batch  # right only: the rest is known
+    assert off_guide(td["observation"], GUIDE).tolist() == [[True, True, True, False]] * batch
+    # a fifth action (dock) is never ruled out by the guide
+    assert off_guide(td["observation"], GUIDE, 5)[0].tolist() == [True, True, True, False, False]
+
+
+def test_off_guide_rules_out_nothing_when_nothing_is_left():
+    obs = torch.zeros(2, len(NAMES), 5, 5, dtype=torch.uint8)
+    obs[1, GUIDE, 1, 2] = 255  # the move up
+    assert off_guide(obs, GUIDE).tolist() == [[False] * 4, [False, True, True, True]]
+
+
+def test_network_and_exploration_mask_follow_the_guide():
+    td = _sensed(_corridor_env())
+    torch.manual_seed(0)
+    net = QNetwork(len(NAMES), 5, channels=[8], hidden=16, guide_mask_channel=GUIDE)
+    ref = QNetwork(len(NAMES), 5, channels=[8], hidden=16)
+    ref.load_state_dict(net.state_dict())
+    diff = ref(td["observation"]) - net(td["observation"])
+    assert diff[0].tolist() == pytest.approx([MASK_PENALTY, MASK_PENALTY, MASK_PENALTY, 0.0])
+    assert int(net(td["observation"]).argmax(-1)) == 3
+    am = ActionMask(None, guide_channel=GUIDE)(TensorDict({"observation": td["observation"]}, batch_size=[1]))
+    assert am["action_mask"].tolist() == [[False, False, False, True]]
+
+
+def test_guide_actions_needs_the_guide_channel(tmp_path):
+    path = tmp_path / "c.yaml"
+    path.write_text("mode: dqn\nenv:\n  obs_guide: false\ndqn:\n  guide_actions: true\n")
+    with pytest.raises(InputError, match="dqn.guide_actions"):
+        load_config(path)
+
+
+def test_guided_config_loads():
+    cfg = load_config("configs/dqn-guided.yaml")
+    assert cfg.dqn.guide_actions and cfg.env.obs_guide and not cfg.memory.enabled and cfg.dqn.eval_epsilon == 0
