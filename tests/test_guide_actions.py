@@ -71,3 +71,19 @@ def test_guide_actions_needs_the_guide_channel(tmp_path):
 def test_guided_config_loads():
     cfg = load_config("configs/dqn-guided.yaml")
     assert cfg.dqn.guide_actions and cfg.env.obs_guide and not cfg.memory.enabled and cfg.dqn.eval_epsilon == 0
+
+
+def test_shipped_guided_model_covers_a_real_map_without_breaker():
+    """checkpoints/cnn-guided.pt: guide actions on, no loop breaker, no memory; full coverage."""
+    from pathlib import Path
+
+    from permqn.agents import checkpoint_policy, read_checkpoint
+    from permqn.evaluation import evaluate_maps
+
+    path = Path(__file__).resolve().parents[1] / "checkpoints" / "cnn-guided.pt"
+    cfg = read_checkpoint(path)["config"]
+    assert cfg["dqn"]["guide_actions"] and cfg["dqn"]["eval_epsilon"] == 0 and not cfg["memory"]["enabled"]
+    env_kwargs, make_policy = checkpoint_policy(path)
+    mp = Path(__file__).resolve().parents[1] / "permqn" / "data" / "maps" / "random-32-32-20.map"
+    res, _ = evaluate_maps(make_policy, [mp], episodes=2, seed=0, env_kwargs=env_kwargs)
+    assert res["per_map"][0]["coverage"] == 1.0
