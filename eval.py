@@ -20,7 +20,7 @@ BASELINES = ("random", "frontier", "warnsdorff", "boustrophedon", "known-map")
 
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--policy", required=True, help="random | frontier | boustrophedon | known-map (privileged reference: sees the true map) | PATH/TO/checkpoint.pt")
+    p.add_argument("--policy", required=True, help="random | frontier | warnsdorff | boustrophedon | known-map (privileged reference: sees the true map) | PATH/TO/checkpoint.pt")
     p.add_argument("--maps", nargs="*", default=[], help="map files or directories")
     p.add_argument("--random", nargs=4, metavar=("H", "W", "DENSITY", "COUNT"), help="also generated maps")
     p.add_argument("--start", nargs=2, type=int, metavar=("ROW", "COL"), help="base cell (default: seeded random)")

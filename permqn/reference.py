@@ -19,7 +19,7 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 
-from permqn.baselines import FrontierPolicy
+from permqn.baselines import FrontierPolicy, WarnsdorffPolicy
 from permqn.envs import FREE, OBSTACLE, VISITED
 
 
@@ -51,3 +51,12 @@ class KnownMapPolicy(FrontierPolicy):
             return super().forward(td)
         finally:
             td.set("known_map", known)
+
+
+class KnownMapWarnsdorffPolicy(KnownMapPolicy):
+    """The known-map tour with :class:`permqn.baselines.WarnsdorffPolicy`'s tie-break (fewest open
+    neighbours on the true map, then the heading, then action order). Privileged like
+    :class:`KnownMapPolicy`: a *teacher* for imitation (``scripts/train_imitation.py --teacher
+    known-map-warnsdorff``), never a competitor. Ours (docs/neural.md, "Guide actions")."""
+
+    local_action = WarnsdorffPolicy.local_action

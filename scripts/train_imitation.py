@@ -1,7 +1,7 @@
 """Pretrain the CNN by imitation of the known-map reference (DAgger; permqn.agents.imitation).
 
     python scripts/train_imitation.py [--config configs/dqn-fast.yaml] [--iterations 10] [--steps 600]
-        [--init CHECKPOINT] [--teacher known-map|frontier|warnsdorff|boustrophedon]
+        [--init CHECKPOINT] [--teacher known-map|known-map-warnsdorff|frontier|warnsdorff|boustrophedon]
         [--out checkpoints/cnn-imitation.pt] [group.key=value ...]
 
 The env, observation and network come from the config (a DQN config); the trajectory memory and
@@ -31,8 +31,10 @@ def main(argv=None) -> None:
     p.add_argument("--buffer", type=int, default=120_000)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--init", type=Path, help="start from this checkpoint's weights (beta 0)")
-    p.add_argument("--teacher", default="known-map", choices=["known-map", "frontier", "warnsdorff", "boustrophedon"],
-                   help="known-map: the privileged reference's moves; else a classical planner's move")
+    p.add_argument("--teacher", default="known-map", choices=["known-map", "known-map-warnsdorff", "frontier", "warnsdorff",
+                                                          "boustrophedon"],
+                   help="known-map: the privileged reference's moves; known-map-warnsdorff: the privileged tour "
+                        "with Warnsdorff's tie-break; else a classical planner's move")
     p.add_argument("--out", type=Path, default=ROOT / "checkpoints" / "cnn-imitation.pt")
     p.add_argument("overrides", nargs="*")
     args = p.parse_args(argv)

@@ -49,3 +49,12 @@ def test_known_map_tour_never_bumps_and_is_not_longer_than_frontier_on_random_ma
 def test_known_map_policy_needs_the_env():
     with pytest.raises(ValueError, match="needs the env"):
         KnownMapPolicy(None)
+
+
+@pytest.mark.parametrize("batch", [1, 3])
+def test_known_map_warnsdorff_teacher_never_bumps_and_covers(batch):
+    from permqn.reference import KnownMapWarnsdorffPolicy
+
+    grids = RandomMaps(20, 20, 0.25).sample(batch, __import__("torch").Generator().manual_seed(3)).numpy()
+    for r in _run(KnownMapWarnsdorffPolicy, grids, batch=batch, start=None):
+        assert r["coverage"] == 1.0 and r["bumps"] == 0

@@ -49,9 +49,10 @@ def teacher_moves(world) -> torch.Tensor:
 
 
 def planner_teacher(name: str) -> Callable:
-    """``teach(env, td) -> bool [B, 4]``: the move a classical planner (:func:`permqn.baselines.make_baseline`)
-    takes in the step TensorDict ``td`` (which must hold ``"known_map"``), one-hot. The planner keeps
-    its per-robot plans across calls and replans when the student took it off course."""
+    """``teach(env, td) -> bool [B, 4]``: the move a classical planner (:func:`permqn.baselines.make_baseline`,
+    or ``known-map-warnsdorff``: :class:`permqn.reference.KnownMapWarnsdorffPolicy`, privileged) takes in
+    the step TensorDict ``td`` (which must hold ``"known_map"``), one-hot. The planner keeps its
+    per-robot plans across calls and replans when the student took it off course."""
     from permqn.baselines import make_baseline
 
     policy = None
@@ -59,7 +60,12 @@ def planner_teacher(name: str) -> Callable:
     def teach(env, td) -> torch.Tensor:
         nonlocal policy
         if policy is None:
-            policy = make_baseline(name, env)
+            if name == "known-map-warnsdorff":  # privileged: it reads the true map (a teacher only)
+                from permqn.reference import KnownMapWarnsdorffPolicy
+
+                policy = KnownMapWarnsdorffPolicy(env)
+            else:
+                policy = make_baseline(name, env)
         a = policy(td.select("known_map", "position", "base", "step_count").clone(False)).get("action")
         return F.one_hot(a.reshape(env.B).long(), 4).bool()
 
@@ -143,7 +149,7 @@ def dagger(qnet: torch.nn.Module, env, *, iterations: int, steps: int, buffer: i
             opt.zero_grad()
             loss.backward()
             opt.step()
-            losses.append(float(loss))
+            losses.append(float(loss.detach()))
         qnet.eval()
         tail = losses[-50:]
         row = {"beta": beta, "samples": n, "loss": sum(tail) / len(tail), "episodes": len(covered),
