@@ -62,7 +62,7 @@ def main(argv=None) -> None:
                                lr=args.lr, beta0=0.0 if args.init is not None else 1.0, seed=cfg.seed,
                                log=lambda line: print(line, file=sys.stderr, flush=True),
                                teacher=imitation.planner_teacher(args.teacher) if planner else None)
-    imitation.save_student(args.out, cfg, qnet, env, history)
+    imitation.save_student(args.out, cfg, qnet, env, history, teacher=args.teacher)
     print(f"wrote {args.out}; evaluate it with: python eval.py --policy {args.out} --maps permqn/data/maps "
           "--episodes 3 --seed 0")
 

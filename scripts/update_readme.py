@@ -108,13 +108,18 @@ def model_parts(ckpt_path: Path) -> str:
     """What the shipped model uses, read off its checkpoint's config (not typed in)."""
     from permqn.agents import read_checkpoint
 
-    cfg = read_checkpoint(ckpt_path)["config"]
+    ckpt = read_checkpoint(ckpt_path)
+    cfg = ckpt["config"]
     rp, env, rw, d, mem = cfg["replay"], cfg["env"], cfg["reward"], cfg["dqn"], cfg["memory"]
+    imitation = "imitation" in ckpt  # trained by DAgger (permqn.agents.imitation): no replay, no reward
     replay = {"perm": "the paper's prioritized replay (Eqs 11-14)", "td": "TD-error prioritized replay",
               "uniform": "uniform replay (not the paper's prioritized replay)"}[rp["sampler"]] \
         if rp["enabled"] else "no replay"
-    parts = [replay]
-    if env.get("obs_guide"):
+    parts = [f"DAgger imitation of `{ckpt.get('teacher', 'known-map')}` (no replay, no reward, none of the "
+             "paper's learning parts)"] if imitation else [replay]
+    if env.get("obs_guide") and imitation:
+        parts.append("the guide channel (ours)")
+    elif env.get("obs_guide"):
         parts.append(f"the guide channel (ours)" + (f" with its distance shaping (scale {rw['guide_shaping']}, ours)"
                                                     if rw.get("guide_shaping") else ""))
     if d.get("eval_epsilon", 0) > 0:
@@ -125,7 +130,8 @@ def model_parts(ckpt_path: Path) -> str:
     if d.get("guide_actions"):
         parts.append("guide actions (ours: only the guide's moves are chosen from)")
     parts.append("the trajectory memory" if mem["enabled"] else "no trajectory memory")
-    parts.append("the Eqs 8-10 energy-aware weights" if rw["energy_aware"] else "constant reward weights")
+    if not imitation:
+        parts.append("the Eqs 8-10 energy-aware weights" if rw["energy_aware"] else "constant reward weights")
     return ", ".join(parts)
 
 
@@ -209,9 +215,9 @@ def main() -> None:
     if GUIDED.is_file():
         lines += [f"What `checkpoints/cnn-guided.pt` uses (read off its config): {model_parts(GUIDED)}. It chooses only "
                   "among the guide's moves (the first moves of the shortest known paths to the nearest unknown or "
-                  "unvisited cell: frontier's candidates), so the planner proposes and the network picks; it was "
-                  "pretrained by imitation of `warnsdorff` and fine-tuned by DQN ([docs/neural.md](docs/neural.md), "
-                  "\"Guide actions\"). No loop breaker, no trajectory memory.", ""]
+                  "unvisited cell: frontier's candidates), so the planner proposes and the network picks; no DQN "
+                  "fine-tuning (it made the model worse: [docs/neural.md](docs/neural.md), \"Guide actions\"). "
+                  "No loop breaker.", ""]
     if MODEL.is_file():
         lines += [f"What the shipped model `checkpoints/cnn-default.pt` uses (read off its config): "
                   f"{model_parts(MODEL)}. Its numbers are those of this combination, not of the paper's method alone.", ""]

@@ -162,8 +162,10 @@ def dagger(qnet: torch.nn.Module, env, *, iterations: int, steps: int, buffer: i
     return history
 
 
-def save_student(path: Path, cfg: Config, qnet: torch.nn.Module, env, history: list) -> None:
-    """A ``kind: dqn`` checkpoint of the student (what eval.py loads), with the DAgger history."""
+def save_student(path: Path, cfg: Config, qnet: torch.nn.Module, env, history: list,
+                 teacher: str = "known-map") -> None:
+    """A ``kind: dqn`` checkpoint of the student (what eval.py loads), with the DAgger history and
+    the teacher's name."""
     from permqn.agents.dqn import env_obs_kwargs
 
     checkpoint.save({
@@ -172,4 +174,5 @@ def save_student(path: Path, cfg: Config, qnet: torch.nn.Module, env, history: l
         "in_channels": int(env.n_channels), "qnet": {k: v.cpu() for k, v in qnet.state_dict().items()},
         "memory": {}, "frames": 0, "updates": 0, "episodes": 0, "evals": 0, "final": True,
         "imitation": [{k: (float(v) if v is not None else None) for k, v in h.items()} for h in history],
+        "teacher": str(teacher),
     }, Path(path))
