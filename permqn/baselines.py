@@ -265,6 +265,10 @@ class FrontierPolicy(_PlannerPolicy):
         env: the env it acts in (unused beyond the interface; sizes are read per call).
     """
 
+    def tie_key(self, codes: bytes, height: int, width: int, nb: int, a: int, heading: int) -> tuple:
+        """The key that orders the adjacent open cells (the smallest is taken; action order last)."""
+        return (codes[nb] != FREE, a != heading)
+
     def local_action(self, b: int, codes: bytes, height: int, width: int, cell: int) -> Optional[int]:
         best, best_key = None, None
         heading = self._heading[b]
@@ -272,7 +276,7 @@ class FrontierPolicy(_PlannerPolicy):
             nb = neighbour(cell, a, height, width)
             if nb is None or not OPEN[codes[nb]]:
                 continue
-            key = (codes[nb] != FREE, a != heading)
+            key = self.tie_key(codes, height, width, nb, a, heading)
             if best_key is None or key < best_key:
                 best, best_key = a, key
         return best
@@ -298,17 +302,8 @@ class WarnsdorffPolicy(FrontierPolicy):
     beside a wall), so it clears those on the way instead of at the end.
     """
 
-    def local_action(self, b: int, codes: bytes, height: int, width: int, cell: int) -> Optional[int]:
-        best, best_key = None, None
-        heading = self._heading[b]
-        for a in range(4):
-            nb = neighbour(cell, a, height, width)
-            if nb is None or not OPEN[codes[nb]]:
-                continue
-            key = (open_neighbours(codes, height, width, nb), a != heading)
-            if best_key is None or key < best_key:
-                best, best_key = a, key
-        return best
+    def tie_key(self, codes: bytes, height: int, width: int, nb: int, a: int, heading: int) -> tuple:
+        return (open_neighbours(codes, height, width, nb), a != heading)
 
 
 class BoustrophedonPolicy(_PlannerPolicy):

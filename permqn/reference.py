@@ -59,4 +59,4 @@ class KnownMapWarnsdorffPolicy(KnownMapPolicy):
     :class:`KnownMapPolicy`: a *teacher* for imitation (``scripts/train_imitation.py --teacher
     known-map-warnsdorff``), never a competitor. Ours (docs/neural.md, "Guide actions")."""
 
-    local_action = WarnsdorffPolicy.local_action
+    tie_key = WarnsdorffPolicy.tie_key
