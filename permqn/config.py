@@ -66,6 +66,9 @@ class EnvConfig:
         dock: add action 4, dock (missions, docs/missions.md; off = the paper's four actions).
         recharge: maximum number of charges at the base (0 = off; implies dock and return_to_base).
         charge_steps: steps one charge lasts, the docking step included (>= 1).
+        recharge_fraction: with ``recharge``, the share of episodes that run the recharge mission,
+            in [0, 1]; the others run ``return_to_base`` with the dock (drawn per episode, seeded;
+            ours, for training one model on both missions; 1 = every episode, no draw).
         obs_home: add the ``home_distance`` channel (shortest known path home / battery capacity).
         obs_home_guide: add the ``home_guide`` channel (the moves that start a shortest known path
             home) and the ``home_spare`` plane (energy left beyond the path home and a margin, in
@@ -97,6 +100,7 @@ class EnvConfig:
     dock: bool = False
     recharge: int = 0
     charge_steps: int = 1
+    recharge_fraction: float = 1.0
     obs_home: bool = False
     obs_home_guide: bool = False
 
@@ -757,7 +761,7 @@ RULES: dict = {
     "env.obs_scales": numbers(positive_int=True, min_len=1), "env.obs_global": ANY, "env.obs_guide": ANY,
     "env.cell_size": optional(above(0)), "env.memory_limit_gb": optional(above(0)),
     "env.dock": ANY, "env.recharge": at_least(0), "env.charge_steps": at_least(1), "env.obs_home": ANY,
-    "env.obs_home_guide": ANY,
+    "env.obs_home_guide": ANY, "env.recharge_fraction": UNIT,
     # reward
     "reward.coverage_modulation": ANY, "reward.decay_factor": RATE, "reward.period": above(0),
     "reward.path_length_mode": ANY, "reward.path_sign": ANY, "reward.path_k": above(0),

@@ -84,6 +84,9 @@ class CoverageEnv(EnvBase):
         recharge: maximum number of charges at the base (0 = off; implies ``dock`` and
             ``return_to_base``).
         charge_steps: steps one charge lasts (the docking step included).
+        recharge_fraction: with ``recharge``, the share of episodes that may charge; the others run
+            ``return_to_base`` with the dock (drawn per episode, seeded:
+            :func:`permqn.missions.draw_charge_limits`; 1 = all, no draw).
         obs_home: add the ``home_distance`` observation channel.
         obs_home_guide: add the ``home_guide`` channel and the ``home_spare`` plane, after the
             others (:meth:`permqn.missions.HomeDistance.moves`, :meth:`~permqn.missions.HomeDistance.spare`).
@@ -118,6 +121,7 @@ class CoverageEnv(EnvBase):
         dock: bool = False,
         recharge: int = 0,
         charge_steps: int = 1,
+        recharge_fraction: float = 1.0,
         obs_home: bool = False,
         obs_home_guide: bool = False,
         include_known_map: bool = False,
@@ -152,7 +156,8 @@ class CoverageEnv(EnvBase):
         self.obs_guide = bool(obs_guide)
         self.include_known_map = bool(include_known_map)
         # the mission rules (permqn.missions): recharge implies dock and return_to_base
-        self.missions = missions.MissionRules(bool(dock), self.return_to_base, int(recharge), int(charge_steps))
+        self.missions = missions.MissionRules(bool(dock), self.return_to_base, int(recharge), int(charge_steps),
+                                              float(recharge_fraction))
         self.return_to_base, self.dock = self.missions.return_to_base, self.missions.dock
         self.obs_home = bool(obs_home)
         self.obs_home_guide = bool(obs_home_guide)
@@ -593,6 +598,7 @@ def make_env(
         dock=env_cfg.dock,
         recharge=env_cfg.recharge,
         charge_steps=env_cfg.charge_steps,
+        recharge_fraction=getattr(env_cfg, "recharge_fraction", 1.0),
         obs_home=env_cfg.obs_home,
         obs_home_guide=getattr(env_cfg, "obs_home_guide", False),
     )

@@ -40,7 +40,7 @@ import torch
 from permqn.world.cells import DOCK, FREE, VISITED
 
 __all__ = ["DOCK", "NO_PATH", "HOME_MARGIN", "HOME_SPARE_SCALE", "home_deficit", "draw_budget_factors", "MissionRules", "HomeDistance", "dock_phase", "charge_energy", "mission_end",
-           "mission_max_steps", "coverage_per_charge", "relax_home_distance", "home_distance_field",
+           "mission_max_steps", "draw_charge_limits", "coverage_per_charge", "relax_home_distance", "home_distance_field",
            "update_home_distance", "distance_at"]
 
 #: Distance of a cell with no known path to the base (any value above H * W works).
@@ -63,18 +63,26 @@ class MissionRules:
         return_to_base: success needs the robot back at the base.
         recharge: maximum number of charges (0 = off); implies ``dock`` and ``return_to_base``.
         charge_steps: steps one charge lasts (>= 1), the docking step included.
+        recharge_fraction: with ``recharge``, the share of episodes that run the recharge mission
+            (ours, for training on both missions in one batch): each new episode draws
+            (:func:`draw_charge_limits`) whether its robot may charge (``recharge`` charges) or
+            runs ``return_to_base`` with the dock (no charge: a dock at the base ends it). 1 = every
+            episode recharges (the default, no draw).
     """
 
     dock: bool = False
     return_to_base: bool = False
     recharge: int = 0
     charge_steps: int = 1
+    recharge_fraction: float = 1.0
 
     def __post_init__(self) -> None:
         if self.recharge < 0:
             raise ValueError(f"recharge must be >= 0 (the maximum number of charges), got {self.recharge}")
         if self.charge_steps < 1:
             raise ValueError(f"charge_steps must be >= 1, got {self.charge_steps}")
+        if not 0.0 <= self.recharge_fraction <= 1.0:
+            raise ValueError(f"recharge_fraction must be in [0, 1], got {self.recharge_fraction}")
         if self.recharge > 0:  # charging needs the dock, and a charging robot must come home
             object.__setattr__(self, "dock", True)
             object.__setattr__(self, "return_to_base", True)
@@ -96,6 +104,7 @@ def dock_phase(
     charges: torch.Tensor,
     covered: torch.Tensor,
     rules: MissionRules,
+    max_charges: "torch.Tensor | None" = None,
 ) -> dict:
     """What the dock and charging rules make of this step's actions, before the robots move.
 
@@ -106,6 +115,8 @@ def dock_phase(
         charges: long ``[B]``, charges started so far.
         covered: bool ``[B]``, every coverable cell visited.
         rules: the mission options.
+        max_charges: long ``[B]``, each robot's charge limit (:func:`draw_charge_limits`; 0 = its
+            episode is a ``return_to_base`` one); ``None`` = ``rules.recharge`` for every robot.
 
     Returns:
         ``hold`` (the robot does not move: a dock or a charging step), ``end_dock`` (a dock that
@@ -119,7 +130,8 @@ def dock_phase(
     dock = (action == DOCK) & ~busy
     docked = dock & at_base
     if rules.recharge > 0:
-        start = docked & (charges < rules.recharge) & ~covered
+        limit = rules.recharge if max_charges is None else max_charges
+        start = docked & (charges < limit) & ~covered
     else:
         start = no
     end_dock = docked & ~start
@@ -156,6 +168,7 @@ def mission_end(
     charges: torch.Tensor,
     charge_left: torch.Tensor,
     rules: MissionRules,
+    max_charges: "torch.Tensor | None" = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``(terminated, success, stranded)``, bool ``[B]`` each, after the step.
 
@@ -167,12 +180,14 @@ def mission_end(
         charges: charges started so far.
         charge_left: charging steps left (a charging robot is never out of energy for good).
         rules: the mission options.
+        max_charges: as in :func:`dock_phase` (a robot with limit 0 ends exactly as with
+            ``return_to_base``: an empty battery ends its episode, at the base or not).
     """
     home_needed = rules.return_to_base or rules.recharge > 0
     success = covered & (at_base if home_needed else torch.ones_like(covered))
     stranded = empty & ~at_base if home_needed else torch.zeros_like(covered)
     if rules.recharge > 0:
-        out_of_charges = charges >= rules.recharge
+        out_of_charges = charges >= (rules.recharge if max_charges is None else max_charges)
         dead = stranded | (empty & at_base & out_of_charges & (charge_left <= 0))
     else:
         dead = empty
@@ -180,11 +195,27 @@ def mission_end(
     return terminated, success, stranded
 
 
-def mission_max_steps(max_steps: torch.Tensor, rules: MissionRules) -> torch.Tensor:
-    """Truncation horizon with recharging: the plain horizon per battery, plus the charging steps."""
+def mission_max_steps(max_steps: torch.Tensor, rules: MissionRules,
+                      max_charges: "torch.Tensor | None" = None) -> torch.Tensor:
+    """Truncation horizon with recharging: the plain horizon per battery, plus the charging steps
+    (per robot with ``max_charges``, as in :func:`dock_phase`)."""
     if rules.recharge <= 0:
         return max_steps
-    return max_steps * (rules.recharge + 1) + rules.recharge * rules.charge_steps
+    n = rules.recharge if max_charges is None else max_charges
+    return max_steps * (n + 1) + n * rules.charge_steps
+
+
+def draw_charge_limits(rules: MissionRules, n: int, rng, device) -> torch.Tensor:
+    """Long ``[n]``: the charge limits of ``n`` new episodes. ``rules.recharge`` for each when
+    ``rules.recharge_fraction`` is 1 (no draw: the seeded runs of a recharge env are unchanged);
+    otherwise each episode recharges with probability ``recharge_fraction`` (one uniform draw per
+    episode from the numpy generator ``rng``, the env's seeded one, after the budget factors) and
+    runs ``return_to_base`` (limit 0) otherwise."""
+    full = torch.full((n,), int(rules.recharge), dtype=torch.long, device=device)
+    if rules.recharge <= 0 or rules.recharge_fraction >= 1.0:
+        return full
+    pick = torch.as_tensor(rng.random(n) < rules.recharge_fraction, device=device)
+    return torch.where(pick, full, torch.zeros_like(full))
 
 
 def home_deficit(energy: torch.Tensor, home_distance: torch.Tensor) -> torch.Tensor:

@@ -18,6 +18,7 @@ from permqn.missions import (
     charge_energy,
     coverage_per_charge,
     dock_phase,
+    draw_charge_limits,
     home_distance_field,
     mission_end,
     relax_home_distance,
@@ -223,6 +224,54 @@ def test_recharge_max_steps_cover_every_battery():
     env = CoverageEnv(CORRIDOR, start=(0, 0), energy_budget=4, recharge=2, charge_steps=3)
     env.reset()
     assert int(env._max_steps[0]) == 2 * 4 * 3 + 2 * 3
+
+
+def test_recharge_fraction_mixes_return_to_base_episodes_per_robot():
+    # 64 robots, half of the episodes may charge (seeded draw), the others are return_to_base ones.
+    B = 64
+    env = CoverageEnv(CORRIDOR, batch_size=(B,), start=(0, 0), energy_budget=4, recharge=2, charge_steps=1,
+                      recharge_fraction=0.5, seed=3)
+    td = env.reset()
+    limits = env.world.max_charges.clone()
+    assert set(limits.tolist()) == {0, 2} and 10 < int((limits > 0).sum()) < 54
+    again = CoverageEnv(CORRIDOR, batch_size=(B,), start=(0, 0), energy_budget=4, recharge=2, charge_steps=1,
+                        recharge_fraction=0.5, seed=3)
+    again.reset()
+    assert torch.equal(again.world.max_charges, limits)  # seeded
+    # each robot's horizon follows its own mission
+    assert env._max_steps.view(-1).tolist() == [8 * 3 + 2 if n else 8 for n in limits.tolist()]
+    for a in (RIGHT, LEFT):
+        td = act(env, td, a)
+    td = act(env, td, DOCK)  # at the base: a charge where allowed, else the end of a return_to_base episode
+    charged = limits > 0
+    assert torch.equal(td["charges"].view(-1), charged.long())
+    assert torch.equal(td["terminated"].view(-1), ~charged)
+    assert (td["energy"].view(-1)[charged] == 4).all()
+
+
+def test_recharge_fraction_limit_zero_is_return_to_base():
+    # a robot of limit 0 in a recharge env ends like one of a return_to_base env: an empty battery
+    # at the base ends the episode, a dock at the base returns it.
+    rules = MissionRules(recharge=3, recharge_fraction=0.0)
+    assert draw_charge_limits(rules, 5, np.random.default_rng(0), "cpu").tolist() == [0] * 5
+    assert draw_charge_limits(MissionRules(recharge=3), 2, None, "cpu").tolist() == [3, 3]  # no draw at 1
+    limit = torch.tensor([0, 3])
+    term, _, _ = mission_end(torch.tensor([False, False]), torch.tensor([True, True]), torch.tensor([True, True]),
+                             torch.tensor([False, False]), torch.tensor([0, 0]), torch.tensor([0, 0]), rules, limit)
+    assert term.tolist() == [True, False]
+    out = dock_phase(torch.tensor([DOCK, DOCK]), torch.tensor([True, True]), torch.tensor([0, 0]),
+                     torch.tensor([0, 0]), torch.tensor([False, False]), rules, limit)
+    assert out["end_dock"].tolist() == [True, False] and out["charges"].tolist() == [0, 1]
+    with pytest.raises(ValueError, match="recharge_fraction"):
+        MissionRules(recharge=1, recharge_fraction=1.5)
+
+
+def test_recharge_fraction_one_keeps_seeded_resets():
+    kw = dict(batch_size=(8,), energy_budget=30, recharge=2, seed=5)
+    grid = np.zeros((6, 6), bool)
+    x, y = CoverageEnv(grid, **kw), CoverageEnv(grid, recharge_fraction=1.0, **kw)
+    assert torch.equal(x.reset()["position"], y.reset()["position"])
+    assert (x.world.max_charges == 2).all()
 
 
 # ----------------------------------------------------------------------------------------------

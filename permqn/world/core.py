@@ -102,7 +102,7 @@ class World:
         self.high_cost = float(high_cost)
         rules = rules if rules is not None else missions.MissionRules()
         if return_to_base and not rules.return_to_base:
-            rules = missions.MissionRules(rules.dock, True, rules.recharge, rules.charge_steps)
+            rules = missions.MissionRules(rules.dock, True, rules.recharge, rules.charge_steps, rules.recharge_fraction)
         self.rules = rules
         self.return_to_base = rules.return_to_base
         self.moves = MOVES.to(device)
@@ -141,6 +141,8 @@ class World:
         # that ends the episode (permqn.missions.dock_phase).
         self.charges = z(B)
         self.charge_left = z(B)
+        # each episode's charge limit (permqn.missions.draw_charge_limits; 0 = a return_to_base episode)
+        self.max_charges = torch.full((B,), int(rules.recharge), dtype=torch.long, device=device)
         self.end_dock = z(B, dtype=torch.bool)
         self._ar = torch.arange(B, device=device)
         self._cell_offset = self._ar * (H * W)
@@ -176,6 +178,7 @@ class World:
         self.pos[idx] = base_t
         budget = (torch.full((n,), self.fixed_budget, device=self.device) if self.fixed_budget is not None
                   else missions.draw_budget_factors(self.budget_factor, n, np_rng, self.device) * n_free.float())
+        self.max_charges[idx] = missions.draw_charge_limits(self.rules, n, np_rng, self.device)
         self._reset_state(idx, budget)
         if self.explicit_cost is not None:
             self.cost[idx] = self.explicit_cost
@@ -212,7 +215,7 @@ class World:
         self.max_steps[idx] = (
             torch.full((n,), int(self.fixed_max_steps), dtype=torch.long, device=self.device)
             if self.fixed_max_steps is not None
-            else missions.mission_max_steps((2 * budget).ceil().long(), self.rules)
+            else missions.mission_max_steps((2 * budget).ceil().long(), self.rules, self.max_charges[idx])
         )
         # Missions: no charge used, not charging.
         self.charges[idx] = 0
@@ -248,7 +251,7 @@ class World:
         dock = None
         if self.rules.dock:  # which robots hold still this step (a dock, or charging)
             dock = missions.dock_phase(action, (self.pos == self.base).all(-1), self.charge_left, self.charges,
-                                       self.n_visited >= self.n_free, self.rules)
+                                       self.n_visited >= self.n_free, self.rules, self.max_charges)
             target = self.pos + self.action_deltas.index_select(0, action)
         else:
             target = self.pos + self.moves.index_select(0, action)
@@ -319,7 +322,7 @@ class World:
         empty = self.energy <= 0
         if self.rules.active:
             terminated, success, stranded = missions.mission_end(
-                full, at_base, empty, self.end_dock, self.charges, self.charge_left, self.rules)
+                full, at_base, empty, self.end_dock, self.charges, self.charge_left, self.rules, self.max_charges)
         else:
             success = full
             terminated = success | empty
