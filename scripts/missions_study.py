@@ -3,6 +3,8 @@
     python scripts/missions_study.py classical   # (a) frontier / boustrophedon + safe return missions
     python scripts/missions_study.py dynamic     # (b) dynamic obstacles K = 0, 5, 20, with / without shield
     python scripts/missions_study.py pictures    # (c) path coloured by battery; recharge coloured by charge
+    python scripts/missions_study.py classical --policies cnn-mission --keep-rows
+                                                 # (a) rerun only these policies' rows, keep the others
 
 Every policy of a table runs on the same maps, bases (seeded by ``--seed``), budget and episodes,
 through :func:`permqn.evaluation.evaluate_maps` (the engine of ``eval.py``). Each part writes a
@@ -83,8 +85,50 @@ def header(args, title: str) -> str:
 # ----------------------------------------------------------------------------------------------
 
 
+CLASSICAL_MD = ROOT / "docs" / "missions-classical.md"
+
+
+def read_classical(path: Path) -> dict:
+    """The rows of an earlier ``classical`` table (for ``--keep-rows``): ``{"command", "maps",
+    "episodes", "seed", "rows": [(label, policy, {"aggregate", "cells"})], "map_names"}``, the
+    aggregates parsed from the main table (as printed, 3 decimals) and the per-map cells verbatim."""
+    import re
+
+    text = path.read_text()
+    m = re.search(r"Regenerate: `([^`]*)` \(maps: ([^;]*); (\d+) episodes per map, seed (\d+),", text)
+    if m is None:
+        raise SystemExit(f"{path}: no 'Regenerate:' line to keep rows from")
+    out = {"command": m.group(1), "maps": [x.strip() for x in m.group(2).split(",")],
+           "episodes": int(m.group(3)), "seed": int(m.group(4)), "rows": [], "map_names": []}
+    lines = text.splitlines()
+    head = next(i for i, ln in enumerate(lines) if ln.startswith("| mission | policy | coverage"))
+    cols = [c.strip() for c in lines[head].strip("|").split("|")][2:]
+    for ln in lines[head + 2:]:
+        if not ln.startswith("|"):
+            break
+        cells = [c.strip() for c in ln.strip("|").split("|")]
+        agg = {c: (None if v == "-" else float(v)) for c, v in zip(cols, cells[2:])}
+        out["rows"].append((cells[0], cells[1], {"aggregate": agg, "cells": None}))
+    per = next(i for i, ln in enumerate(lines) if ln.startswith("Per map"))
+    header = next(i for i in range(per, len(lines)) if lines[i].startswith("| mission | policy |"))
+    out["map_names"] = [c.strip() for c in lines[header].strip("|").split("|")][2:]
+    by_key = {(lab, pol): res for lab, pol, res in out["rows"]}
+    for ln in lines[header + 2:]:
+        if not ln.startswith("|"):
+            break
+        cells = [c.strip() for c in ln.strip("|").split("|")]
+        by_key[(cells[0], cells[1])]["cells"] = cells[2:]
+    return out
+
+
 def classical(args, maps) -> None:
     rows = []
+    kept = None
+    if args.keep_rows:  # rerun args.policies only; the other rows stay as the earlier full run wrote them
+        kept = read_classical(CLASSICAL_MD)
+        if (kept["maps"], kept["episodes"], kept["seed"]) != (list(args.maps), args.episodes, args.seed):
+            raise SystemExit(f"--keep-rows: {CLASSICAL_MD.name} was written with maps {kept['maps']}, "
+                             f"{kept['episodes']} episodes, seed {kept['seed']}; rerun it whole for other settings")
     settings = [("return_to_base, 1.0 x n_free", dict(budget_factor=1.0)),
                 (f"recharge (max {args.charges}), 0.5 x n_free per charge",
                  dict(budget_factor=0.5, recharge=args.charges))]
@@ -97,21 +141,37 @@ def classical(args, maps) -> None:
             for shield in (False, True) if args.unshielded or name in LEARNED else (True,):
                 res = run(name, shield, maps, episodes=args.episodes, seed=args.seed, **kw)
                 rows.append((label, f"{name}{' + safe return' if shield else ''}", res))
-    text = header(args, "Missions")
+    if kept is not None:  # the earlier rows in their order, the rerun ones in their place (new ones last)
+        fresh = {(label, pol): res for label, pol, res in rows}
+        merged = [(label, pol, fresh.pop((label, pol), res)) for label, pol, res in kept["rows"]]
+        rows = merged + [(label, pol, res) for (label, pol), res in fresh.items()]
+        rows.sort(key=lambda r: [s[0] for s in settings].index(r[0]))  # stable: grouped by mission
+        text = (f"# Missions\n\nRegenerate: `{kept['command']}` (maps: {', '.join(args.maps)}; {args.episodes} "
+                f"episodes per map, seed {args.seed}, the same seeded bases for every policy); the rows of "
+                f"{', '.join(args.policies)} (with and without the shield) rerun with "
+                f"`python scripts/missions_study.py {' '.join(sys.argv[1:])}` ({time.strftime('%Y-%m-%d')}, torch "
+                f"{torch.__version__}, CPU), the others kept from the earlier full run.\n\n")
+    else:
+        text = header(args, "Missions")
     text += "| mission | policy | " + " | ".join(cols) + " |\n|" + "---|" * (len(cols) + 2) + "\n"
     for label, pol, res in rows:
         agg = res["aggregate"]
         text += f"| {label} | {pol} | " + " | ".join(fmt(agg.get(c)) for c in cols) + " |\n"
     text += "\n" + mission_targets(rows, settings) + "\n"
     text += "\nPer map (coverage / returned / stranded / charges / steps_ratio):\n\n"
-    names = [r["map"] for r in rows[0][2]["per_map"]]
+    names = kept["map_names"] if kept is not None else [r["map"] for r in rows[0][2]["per_map"]]
     text += "| mission | policy | " + " | ".join(names) + " |\n|" + "---|" * (len(names) + 2) + "\n"
     for label, pol, res in rows:
+        if "per_map" not in res:  # a kept row
+            text += f"| {label} | {pol} | " + " | ".join(res["cells"]) + " |\n"
+            continue
+        if [r["map"] for r in res["per_map"]] != names:
+            raise SystemExit(f"{pol}: maps {[r['map'] for r in res['per_map']]} differ from the table's {names}")
         cells = [f"{fmt(r['coverage'], 2)} / {fmt(r['returned'], 2)} / {fmt(r.get('stranded'), 2)} / "
                  f"{fmt(r.get('charges'), 1)} / {fmt(r['steps_ratio'], 2)}" for r in res["per_map"]]
         text += f"| {label} | {pol} | " + " | ".join(cells) + " |\n"
-    write_atomic(ROOT / "docs" / "missions-classical.md", text)
-    bar_plot(rows, ROOT / "docs" / "missions-classical.png", ("coverage", "returned", "stranded"))
+    write_atomic(CLASSICAL_MD, text)
+    bar_plot(rows, CLASSICAL_MD.with_suffix(".png"), ("coverage", "returned", "stranded"))
     print(text)
 
 
@@ -275,6 +335,9 @@ def main(argv=None) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--charges", type=int, default=20, help="maximum charges of the recharge missions")
     p.add_argument("--unshielded", action="store_true", help="classical: also the policies without the shield")
+    p.add_argument("--keep-rows", action="store_true",
+                   help="classical: rerun only --policies, keep the other rows of docs/missions-classical.md "
+                        "(same maps, episodes and seed, checked)")
     p.add_argument("--ks", nargs="*", type=int, default=[0, 5, 20], help="dynamic: obstacle counts")
     p.add_argument("--policies", nargs="*", default=None,
                    help="default: frontier boustrophedon cnn (and cnn-mission in classical)")
