@@ -5,6 +5,8 @@
 #  * training maps up to 64 x 64 (was 48: lak307d, 84 x 84, is where cnn-mission was stranded);
 #  * a low epsilon (0.05 -> 0.01 over 300k frames: the behaviour is learned, the run refines it).
 # Model selection as before: the 8 generated held-out maps at both missions (never the shipped maps).
+# Result (docs/missions.md, run mission4): better than cnn-mission.pt on the held-out maps and with
+# recharge on the shipped maps, worse in return_to_base on lak307d: not shipped.
 name: dqn-mission2
 seed: 0
 device: cpu

@@ -5,7 +5,7 @@
 
 Every checkpoint runs the evaluation of ``permqn.agents.dqn.evaluate`` (the periodic evaluation of
 training, the one ``train.keep_best`` selects on) with the *same* settings, read from ``--config``
-(default ``configs/dqn-mission.yaml``): its seed, ``dqn.eval_random`` (or ``--random``),
+(default ``configs/dqn-mission.yaml``): its seed (or ``--seed``: another held-out set), ``dqn.eval_random`` (or ``--random``),
 ``dqn.eval_missions``, ``dqn.eval_epsilon`` / ``eval_breaker`` and ``train.eval_episodes``. The
 maps are generated with seeds ``seed + 10_000 + i``, disjoint from the training maps; the shipped
 maps of ``permqn/data/maps`` are never used here (docs/missions.md: model selection is never on
@@ -35,13 +35,13 @@ from permqn.metrics import combine  # noqa: E402
 KEYS = ("coverage", "returned", "stranded", "charges", "steps", "steps_ratio")
 
 
-def evaluate_checkpoint(path: Path, ref, random_maps=None) -> dict:
+def evaluate_checkpoint(path: Path, ref, random_maps=None, seed=None) -> dict:
     """The held-out evaluation of checkpoint ``path`` with the evaluation settings of config ``ref``."""
     ckpt = read_checkpoint(path)
     cfg = dqn._checkpoint_config(ckpt, path)
     d = ref.dqn
     cfg = dataclasses.replace(
-        cfg, seed=ref.seed,
+        cfg, seed=ref.seed if seed is None else int(seed),
         dqn=dataclasses.replace(cfg.dqn, eval_random=random_maps if random_maps is not None else d.eval_random,
                                 eval_missions=d.eval_missions, eval_epsilon=d.eval_epsilon,
                                 eval_breaker=d.eval_breaker),
@@ -67,6 +67,8 @@ def main(argv=None) -> None:
                    help="the evaluation settings (seed, dqn.eval_random, dqn.eval_missions, ...)")
     p.add_argument("--random", nargs="*", type=float, default=None,
                    help="held-out maps instead of dqn.eval_random: H W density count, repeated")
+    p.add_argument("--seed", type=int, default=None,
+                   help="maps of another seed (seed + 10_000 + i) than the config's, for a second held-out set")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)
     torch.set_num_threads(1)
@@ -80,7 +82,7 @@ def main(argv=None) -> None:
     results = []
     for path in args.checkpoints:
         t0 = time.perf_counter()
-        out = evaluate_checkpoint(path, ref, random_maps)
+        out = evaluate_checkpoint(path, ref, random_maps, args.seed)
         results.append(out)
         print(f"{path} ({out['frames']:,} frames): score {out['score']:.3f} ({time.perf_counter() - t0:.0f} s)")
         for m, agg in out["missions"].items():
