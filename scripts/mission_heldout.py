@@ -35,7 +35,7 @@ from permqn.metrics import combine  # noqa: E402
 KEYS = ("coverage", "returned", "stranded", "charges", "steps", "steps_ratio")
 
 
-def evaluate_checkpoint(path: Path, ref, random_maps=None, seed=None) -> dict:
+def evaluate_checkpoint(path: Path, ref, random_maps=None, seed=None, eval_missions=None) -> dict:
     """The held-out evaluation of checkpoint ``path`` with the evaluation settings of config ``ref``."""
     ckpt = read_checkpoint(path)
     cfg = dqn._checkpoint_config(ckpt, path)
@@ -43,7 +43,8 @@ def evaluate_checkpoint(path: Path, ref, random_maps=None, seed=None) -> dict:
     cfg = dataclasses.replace(
         cfg, seed=ref.seed if seed is None else int(seed),
         dqn=dataclasses.replace(cfg.dqn, eval_random=random_maps if random_maps is not None else d.eval_random,
-                                eval_missions=d.eval_missions, eval_epsilon=d.eval_epsilon,
+                                eval_missions=eval_missions if eval_missions is not None else d.eval_missions,
+                                eval_epsilon=d.eval_epsilon,
                                 eval_breaker=d.eval_breaker),
         train=dataclasses.replace(cfg.train, eval_episodes=ref.train.eval_episodes, eval_maps=[]),
     )
@@ -69,6 +70,8 @@ def main(argv=None) -> None:
                    help="held-out maps instead of dqn.eval_random: H W density count, repeated")
     p.add_argument("--seed", type=int, default=None,
                    help="maps of another seed (seed + 10_000 + i) than the config's, for a second held-out set")
+    p.add_argument("--missions", nargs="*", type=float, default=None,
+                   help="missions instead of dqn.eval_missions: budget_factor charges, repeated (0 = return_to_base)")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)
     torch.set_num_threads(1)
@@ -79,10 +82,16 @@ def main(argv=None) -> None:
             p.error("--random takes H W density count, repeated")
         r = args.random
         random_maps = [[int(r[i]), int(r[i + 1]), float(r[i + 2]), int(r[i + 3])] for i in range(0, len(r), 4)]
+    eval_missions = None
+    if args.missions is not None:
+        if len(args.missions) % 2:
+            p.error("--missions takes budget_factor charges, repeated")
+        m = args.missions
+        eval_missions = [[float(m[i]), int(m[i + 1])] for i in range(0, len(m), 2)]
     results = []
     for path in args.checkpoints:
         t0 = time.perf_counter()
-        out = evaluate_checkpoint(path, ref, random_maps, args.seed)
+        out = evaluate_checkpoint(path, ref, random_maps, args.seed, eval_missions)
         results.append(out)
         print(f"{path} ({out['frames']:,} frames): score {out['score']:.3f} ({time.perf_counter() - t0:.0f} s)")
         for m, agg in out["missions"].items():
