@@ -211,7 +211,11 @@ def main() -> None:
                   f"{fmt(by[best])} (worst map {worst:.3f}× it, lowest coverage {fmt(cov)}): "
                   f"**{'met' if met else 'not met'}**; against the better of the first two planners ({old}, "
                   f"{fmt(by[old])}): **{'met' if by[model] < by[old] else 'not met'}**. The known-map reference "
-                  f"gets {fmt(by['known-map'])}.", ""]
+                  f"gets {fmt(by['known-map'])}." + (
+                      " The margin over warnsdorff is smaller than the spread of the training seeds and of the "
+                      "bases (three seeds and a second set of bases in [docs/neural.md](docs/neural.md), "
+                      "\"Guide actions\"): the model is as good as the planner it imitates, not reliably "
+                      "better." if model == "cnn-guided" else ""), ""]
     if GUIDED.is_file():
         lines += [f"What `checkpoints/cnn-guided.pt` uses (read off its config): {model_parts(GUIDED)}. It chooses only "
                   "among the guide's moves (the first moves of the shortest known paths to the nearest unknown or "
