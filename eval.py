@@ -49,10 +49,11 @@ def parse_args(argv=None) -> argparse.Namespace:
 def print_table(result: dict) -> None:
     cols = ("coverage", "steps", "steps_ratio", "t99", "bumps", "revisits", "returned", "success")
     cols += tuple(c for c in ("stranded", "charges", "shield_steps") if c in result["aggregate"])
-    print(f"{'map':<28}" + "".join(f"{c:>12}" for c in cols))
+    w = max(12, *(len(c) + 1 for c in cols))  # every header keeps a space before it
+    print(f"{'map':<28}" + "".join(f"{c:>{w}}" for c in cols))
     for row in result["per_map"] + [dict(result["aggregate"], map="(mean over maps)")]:
         cells = [row.get(c) for c in cols]
-        print(f"{row['map'][:27]:<28}" + "".join(f"{'-':>12}" if v is None else f"{v:>12.3f}" for v in cells))
+        print(f"{row['map'][:27]:<28}" + "".join(f"{'-':>{w}}" if v is None else f"{v:>{w}.3f}" for v in cells))
 
 
 def parse_random(values: list) -> tuple:
