@@ -345,7 +345,7 @@ def main(argv=None) -> None:
     p.add_argument("--picture-maps", nargs=2, default=["random-32-32-20", "lak307d"])
     args = p.parse_args(argv)
     if args.policies is None:
-        args.policies = ["frontier", "boustrophedon", "cnn"] + (["cnn-mission"] if args.part == "classical" else [])
+        args.policies = ["frontier", "warnsdorff", "boustrophedon", "cnn"] + (["cnn-mission"] if args.part == "classical" else [])
     torch.set_num_threads(1)
     maps = [MAP_DIR / f"{m}.map" for m in args.maps]
     {"classical": classical, "dynamic": dynamic, "pictures": pictures}[args.part](args, maps)
