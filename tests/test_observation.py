@@ -186,3 +186,25 @@ def test_guide_distance_and_shaping_reward_in_the_env():
     assert td["r_shaping"].item() == pytest.approx(0.5)
     td = env.step(td.set("action", torch.tensor([0])))["next"]  # back up: one cell further
     assert td["r_shaping"].item() == pytest.approx(-0.5)
+
+
+@pytest.mark.parametrize("batch", [1, 3])
+@pytest.mark.parametrize("views", [dict(obs_guide=True), dict(obs_scales=(1, 3), obs_global=False),
+                                   dict(obs_guide=True, obs_home=True, dock=True, return_to_base=True)])
+def test_small_batch_observation_is_the_batched_one(batch, views):
+    """ObservationBuilder's plain-Python path for small CPU batches gives the batched path's bytes."""
+    from permqn.maps import RandomMaps
+
+    grids = RandomMaps(14, 17, 0.25).sample(batch, torch.Generator().manual_seed(5)).numpy()
+    env = CoverageEnv(grids if batch > 1 else grids[0], batch_size=[batch], seed=1, obs_crop=7, **views)
+    gen = torch.Generator().manual_seed(2)
+    td = env.reset()
+    assert env.views.PYTHON_MAX_BATCH >= batch
+    for _ in range(60):
+        td = env.fast_step(torch.randint(0, env.missions.n_actions, (batch,), generator=gen), reward=False)
+        home = env.home.fraction() if env.obs_home else None
+        guide = env.guide_moves() if env.obs_guide else None
+        small = env.views._observe_small(guide, None, home)
+        assert torch.equal(small, env.views._observe_batched(guide, None, home))
+        if guide is not None:
+            assert torch.equal(small, td["observation"])

@@ -394,10 +394,79 @@ class ObservationBuilder:
     # the observation
     # ------------------------------------------------------------------------------------------
 
+    #: Batches up to this size on the CPU compute the row starts and the single pixels in plain
+    #: Python (:meth:`_observe_small`): a handful of torch ops instead of ~90 (single-robot
+    #: evaluation on a big map). Same bytes (tested).
+    PYTHON_MAX_BATCH = 4
+
     def observe(self, guide_moves: Optional[torch.Tensor] = None, out: Optional[torch.Tensor] = None,
                 home: Optional[torch.Tensor] = None) -> torch.Tensor:
         """The uint8 observation ``[B, C, L, L]`` of the current state (written into ``out`` if given);
         ``home`` is the ``home_distance`` fraction ``[B]`` (with ``obs_home``)."""
+        w = self.world
+        if w.B <= self.PYTHON_MAX_BATCH and self.device.type == "cpu":
+            return self._observe_small(guide_moves, out, home)
+        return self._observe_batched(guide_moves, out, home)
+
+    def _py(self) -> dict:
+        """Python-list copies of the lookup tables :meth:`_observe_small` reads (built once)."""
+        if getattr(self, "_py_tables", None) is None:
+            self._py_tables = dict(
+                pos_lut=self._pos_lut.tolist(), group=self._group.tolist(), chan_px=self._chan_px.tolist(),
+                ov=list(zip(self._ov_a.tolist(), self._ov_b.tolist(), self._ov_h.tolist())),
+                guide_px=self._guide_px.tolist() if self.guide_channel is not None else None)
+        return self._py_tables
+
+    def _observe_small(self, guide_moves, out, home) -> torch.Tensor:
+        """:meth:`_observe_batched` for a few robots on the CPU: the same bytes, the row starts and
+        the single pixels computed in Python from the same lookup tables and the same float ops."""
+        w = self.world
+        B, L, C, W = w.B, self.L, self.n_channels, w.W
+        t = self._py()
+        pos, base = w.pos.tolist(), w.base.tolist()
+        battery = _to_byte(w.battery()).tolist()
+        frac = _to_byte((w.steps.float() / w.max_steps.clamp(min=1).float()).clamp(0, 1)).tolist()
+        homes = _to_byte(home).tolist() if self.obs_home else None
+        nc = 1 + len(self._centred)
+        T, px, vals = [], [], []
+        moves = guide_moves.tolist() if (self.guide_channel is not None and guide_moves is not None) else None
+        for b in range(B):
+            rb = b * self.R
+            at = t["pos_lut"][pos[b][0] * W + pos[b][1]]
+            row = [0, battery[b] * L, frac[b] * L, rb + at[0], rb] + [rb + x for x in at[1:nc]]
+            if homes is not None:
+                row.append(homes[b] * L)
+            T.append(row)
+            bt = t["pos_lut"][base[b][0] * W + base[b][1]]
+            ob = b * self._obs_stride
+            for k, (ca, cb, ch) in enumerate(t["ov"]):
+                i = ca * bt[nc + 2 * k] + cb * at[nc + 2 * k] + ch
+                j = ca * bt[nc + 2 * k + 1] + cb * at[nc + 2 * k + 1] + ch
+                vals.append(255 if (0 <= i < L and 0 <= j < L) else 0)
+                px.append(min(max(i, 0), L - 1) * L + min(max(j, 0), L - 1) + t["chan_px"][k] + ob)
+            if moves is not None:
+                g0 = ob + self.guide_channel * L * L
+                px += [g0 + p for p in t["guide_px"]]
+                vals += [255 if m else 0 for m in moves[b]]
+        starts = torch.tensor(T).index_select(1, self._group)[:, :, None] + self._const_roff
+        if out is None:
+            out = torch.empty(B, C, L, L, dtype=torch.uint8, device=self.device)
+        torch.index_select(self.rows, 0, starts.view(-1), out=out.view(B * C * L, L))
+        self._expand_s1(out)
+        if px:
+            out.view(-1).put_(torch.tensor(px), torch.tensor(vals, dtype=torch.uint8))
+        return out
+
+    def _expand_s1(self, out: torch.Tensor) -> None:
+        """The key rows gathered into the ``s1`` free channel, expanded to its 4 planes in place."""
+        if self._s1_channel is not None:
+            B, L = out.shape[0], self.L
+            c1 = self._s1_channel
+            key = out[:, c1].int().view(-1)
+            for p, ch in zip((1, 2, 3, 0), (c1 + 1, c1 + 2, c1 + 4, c1)):
+                out[:, ch].copy_(torch.index_select(self._key_planes[p], 0, key).view(B, L, L))
+
+    def _observe_batched(self, guide_moves, out, home) -> torch.Tensor:
         w = self.world
         B, L, C = w.B, self.L, self.n_channels
         pos = w.pos
@@ -415,11 +484,7 @@ class ObservationBuilder:
         if out is None:
             out = torch.empty(B, C, L, L, dtype=torch.uint8, device=self.device)
         torch.index_select(self.rows, 0, starts.view(-1), out=out.view(B * C * L, L))
-        if self._s1_channel is not None:
-            c1 = self._s1_channel
-            key = out[:, c1].int().view(-1)
-            for p, ch in zip((1, 2, 3, 0), (c1 + 1, c1 + 2, c1 + 4, c1)):
-                out[:, ch].copy_(torch.index_select(self._key_planes[p], 0, key).view(B, L, L))
+        self._expand_s1(out)
         # Single pixels, all overlays at once: the base (every view), the robot (global view), the guide.
         flat = out.view(-1)
         if self._overlays:
