@@ -213,6 +213,7 @@ class CoverageEnv(EnvBase):
         self.guide = Guide(self.world)
         self.home = missions.HomeDistance(self.world) if self._track_home else None
         self.channel_names = list(self.views.channel_names) + (["home_guide", "home_spare"] if self.obs_home_guide else [])
+        self._home_px = torch.tensor(crop_neighbour_pixels(self.obs_crop), device=device)  # home_guide's pixels
         self.n_channels = len(self.channel_names)
         rc = self.reward_cfg
         self._mission_reward = self.missions.active and (
@@ -457,8 +458,7 @@ class CoverageEnv(EnvBase):
         start a shortest known path home) and ``home_spare`` (a constant plane)."""
         B, L = self.B, self.obs_crop
         planes = torch.zeros(B, 2, L * L, dtype=torch.uint8, device=self.device)
-        px = torch.tensor(crop_neighbour_pixels(L), device=self.device)
-        planes[:, 0, px] = self.home.moves().to(torch.uint8) * 255
+        planes[:, 0, self._home_px] = self.home.moves().to(torch.uint8) * 255
         planes[:, 1] = (self.home.spare() * 255).round().to(torch.uint8)[:, None]
         return planes.view(B, 2, L, L)
 
@@ -571,10 +571,10 @@ def make_env(
         shape, name = source.max_shape, "env.random_height"
     else:
         # loaded here (not by the env) so that cell_size applies and the size is checked first
-        source = maps_lib.load_map(env_cfg.map, getattr(env_cfg, "cell_size", None))
+        source = maps_lib.load_map(env_cfg.map, env_cfg.cell_size)
         shape, name = source.shape, env_cfg.map
         overrides.setdefault("map_name", str(env_cfg.map))
-    maps_lib.check_memory(shape[0], shape[1], bs, getattr(env_cfg, "memory_limit_gb", None), name)
+    maps_lib.check_memory(shape[0], shape[1], bs, env_cfg.memory_limit_gb, name)
     kwargs = dict(
         batch_size=(bs,) if bs else (),
         start=env_cfg.start,
@@ -598,9 +598,9 @@ def make_env(
         dock=env_cfg.dock,
         recharge=env_cfg.recharge,
         charge_steps=env_cfg.charge_steps,
-        recharge_fraction=getattr(env_cfg, "recharge_fraction", 1.0),
+        recharge_fraction=env_cfg.recharge_fraction,
         obs_home=env_cfg.obs_home,
-        obs_home_guide=getattr(env_cfg, "obs_home_guide", False),
+        obs_home_guide=env_cfg.obs_home_guide,
     )
     kwargs.update(overrides)
     return CoverageEnv(source, **kwargs)

@@ -190,26 +190,28 @@ def off_guide(observation: torch.Tensor, guide_channel: int, n_actions: int = 4)
     return off
 
 
+def _guide_index(cfg: Config, key: str, problem: str) -> int:
+    """The ``guide`` channel's index in the observation of ``cfg`` (``key`` names the option that
+    needs it, for the error when ``env.obs_guide`` is off)."""
+    if not cfg.env.obs_guide:
+        raise InputError(key, problem)
+    from permqn.envs import observation_channels
+
+    return observation_channels(cfg.env.obs_scales, cfg.env.obs_global, True).index("guide")
+
+
 def guide_action_channel(cfg: Config) -> Optional[int]:
     """The ``guide`` channel index when ``dqn.guide_actions`` is on, else ``None``."""
     if not cfg.dqn.guide_actions:
         return None
-    if not cfg.env.obs_guide:
-        raise InputError("dqn.guide_actions", "needs env.obs_guide: true")
-    from permqn.envs import observation_channels
-
-    return observation_channels(cfg.env.obs_scales, cfg.env.obs_global, True).index("guide")
+    return _guide_index(cfg, "dqn.guide_actions", "needs env.obs_guide: true")
 
 
 def guide_channel(cfg: Config) -> Optional[int]:
     """The ``guide`` channel index when ``dqn.eval_breaker`` is ``guide``, else ``None``."""
     if cfg.dqn.eval_breaker != "guide":
         return None
-    if not cfg.env.obs_guide:
-        raise InputError("dqn.eval_breaker", "'guide' needs env.obs_guide: true")
-    from permqn.envs import observation_channels
-
-    return observation_channels(cfg.env.obs_scales, cfg.env.obs_global, True).index("guide")
+    return _guide_index(cfg, "dqn.eval_breaker", "'guide' needs env.obs_guide: true")
 
 
 def obstacle_channel(cfg: Config) -> Optional[int]:

@@ -179,7 +179,6 @@ class ObservationBuilder:
             code, frontier = key % 4, key // 4
             key_lut[key] = torch.tensor([code in (FREE, VISITED), code == OBSTACLE, code == VISITED,
                                          frontier and code in (FREE, VISITED)], dtype=torch.uint8) * 255
-        self.key_lut = key_lut.to(dev)
         self._key_planes = [key_lut[:, p].contiguous().to(dev) for p in range(4)]
         nb5 = torch.cat([torch.zeros(1, 2, dtype=torch.long), MOVES])
         self._nb5 = nb5.to(dev)  # a cell and its 4-neighbours
@@ -279,6 +278,7 @@ class ObservationBuilder:
         self._all_rk = self._robot_k[:, None]
         if obs_guide:
             self._guide_px = torch.tensor(crop_neighbour_pixels(L), device=dev)
+        self._py_tables: Optional[dict] = None  # built by _py() on the first small-batch observe
 
     # ------------------------------------------------------------------------------------------
     # keeping the rendered views up to date
@@ -410,7 +410,7 @@ class ObservationBuilder:
 
     def _py(self) -> dict:
         """Python-list copies of the lookup tables :meth:`_observe_small` reads (built once)."""
-        if getattr(self, "_py_tables", None) is None:
+        if self._py_tables is None:
             self._py_tables = dict(
                 pos_lut=self._pos_lut.tolist(), group=self._group.tolist(), chan_px=self._chan_px.tolist(),
                 ov=list(zip(self._ov_a.tolist(), self._ov_b.tolist(), self._ov_h.tolist())),
