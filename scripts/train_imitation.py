@@ -2,7 +2,7 @@
 
     python scripts/train_imitation.py [--config configs/dqn-fast.yaml] [--iterations 10] [--steps 600]
         [--init CHECKPOINT] [--teacher known-map|known-map-warnsdorff|frontier|warnsdorff|boustrophedon]
-        [--out checkpoints/cnn-imitation.pt] [group.key=value ...]
+        [--safe-return MARGIN] [--out checkpoints/cnn-imitation.pt] [group.key=value ...]
 
 The env, observation and network come from the config (a DQN config); the trajectory memory and
 the loop breaker are switched off in the written checkpoint, so ``eval.py --policy OUT`` runs the
@@ -35,6 +35,9 @@ def main(argv=None) -> None:
                                                           "boustrophedon"],
                    help="known-map: the privileged reference's moves; known-map-warnsdorff: the privileged tour "
                         "with Warnsdorff's tie-break; else a classical planner's move")
+    p.add_argument("--safe-return", type=float, default=None, metavar="MARGIN",
+                   help="wrap the planner teacher in the safe-return shield with this margin (a mission "
+                        "teacher: it heads home and docks; the config needs the dock, e.g. env.return_to_base)")
     p.add_argument("--out", type=Path, default=ROOT / "checkpoints" / "cnn-imitation.pt")
     p.add_argument("overrides", nargs="*")
     args = p.parse_args(argv)
@@ -43,6 +46,11 @@ def main(argv=None) -> None:
             raise InputError(f"--{name}", f"must be >= 1, got {getattr(args, name)}")
     if not args.lr > 0:
         raise InputError("--lr", f"must be > 0, got {args.lr}")
+    if args.safe_return is not None:
+        if args.teacher == "known-map":
+            raise InputError("--safe-return", "needs a planner teacher (--teacher warnsdorff, ...)")
+        if not args.safe_return >= 0:
+            raise InputError("--safe-return", f"must be >= 0, got {args.safe_return}")
     import torch
 
     from permqn import checkpoint
@@ -61,8 +69,9 @@ def main(argv=None) -> None:
     history = imitation.dagger(qnet, env, iterations=args.iterations, steps=args.steps, buffer=args.buffer,
                                lr=args.lr, beta0=0.0 if args.init is not None else 1.0, seed=cfg.seed,
                                log=lambda line: print(line, file=sys.stderr, flush=True),
-                               teacher=imitation.planner_teacher(args.teacher) if planner else None)
-    imitation.save_student(args.out, cfg, qnet, env, history, teacher=args.teacher)
+                               teacher=imitation.planner_teacher(args.teacher, args.safe_return) if planner else None)
+    name = args.teacher if args.safe_return is None else f"{args.teacher} + safe return (margin {args.safe_return:g})"
+    imitation.save_student(args.out, cfg, qnet, env, history, teacher=name)
     print(f"wrote {args.out}; evaluate it with: python eval.py --policy {args.out} --maps permqn/data/maps "
           "--episodes 3 --seed 0")
 

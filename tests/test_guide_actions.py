@@ -87,3 +87,30 @@ def test_shipped_guided_model_covers_a_real_map_without_breaker():
     mp = Path(__file__).resolve().parents[1] / "permqn" / "data" / "maps" / "random-32-32-20.map"
     res, _ = evaluate_maps(make_policy, [mp], episodes=2, seed=0, env_kwargs=env_kwargs)
     assert res["per_map"][0]["coverage"] == 1.0
+
+
+def test_off_guide_with_home_guide_allows_the_way_home_too():
+    """A mission model (dqn.guide_actions with env.obs_home_guide): the guide's moves and the moves of
+    a shortest known path home are allowed, nothing else; the dock is never ruled out by them."""
+    home = len(NAMES)  # a home_guide channel after the others, as the env appends it
+    obs = torch.zeros(2, len(NAMES) + 1, 5, 5, dtype=torch.uint8)
+    obs[:, GUIDE, 1, 2] = 255  # the guide: up
+    obs[0, home, 2, 1] = 255  # the way home: left (robot 0); robot 1 is at its base (no home move)
+    assert off_guide(obs, GUIDE, 4, home).tolist() == [[False, True, False, True], [False, True, True, True]]
+    assert off_guide(obs, GUIDE, 5, home)[0].tolist() == [False, True, False, True, False]
+    obs[1, GUIDE] = 0
+    obs[1, home, 3, 2] = 255  # everything covered: only the way home (down) is left
+    assert off_guide(obs, GUIDE, 4, home)[1].tolist() == [True, False, True, True]
+
+
+def test_mission_guided_config_allows_the_home_guide_channel():
+    from permqn.agents.dqn import home_guide_action_channel, make_qnet
+    from permqn.envs import make_env
+
+    cfg = load_config("configs/dqn-mission-guided.yaml", ["env.batch_size=2"])
+    env = make_env(cfg.env, cfg.reward, seed=0)
+    ch = home_guide_action_channel(cfg)
+    assert ch == env.channel_names.index("home_guide")
+    qnet = make_qnet(cfg, env.n_channels, env.missions.n_actions, env.channel_names)
+    assert qnet.home_guide_channel == ch and qnet.n_actions == 5
+    assert home_guide_action_channel(load_config("configs/dqn-guided.yaml")) is None

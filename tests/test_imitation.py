@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
 from permqn.agents import imitation
@@ -94,3 +95,31 @@ def test_planner_teacher_gives_the_planners_move_one_hot():
         assert moves.sum(-1).tolist() == [1, 1, 1] and moves.long().argmax(-1).tolist() == a.tolist()
         td = env.fast_step(a, reward=False)
         td_ref = ref_env.fast_step(a, reward=False)
+
+
+@pytest.mark.parametrize("batch", [1, 2])
+def test_safe_planner_teacher_turns_home_and_docks(batch):
+    """The mission teacher (a planner + the safe-return shield): on a corridor with a battery for
+    about half of it, it turns home in time, docks (action 4, one-hot over five actions) and is
+    never stranded (the planner bumps the walls to sense them, so a battery of 24 covers 6 cells)."""
+
+    from permqn.agents.imitation import planner_teacher
+    from permqn.envs import CoverageEnv
+
+    grid = np.ones((3, 24), dtype=bool)
+    grid[1, :] = False
+    env = CoverageEnv(grid, batch_size=[batch], start=(1, 0), energy_budget=24, return_to_base=True, dock=True,
+                      include_known_map=True, obs_home_guide=True, seed=0)
+    teach = planner_teacher("warnsdorff", safe_margin=2)
+    td, docked = env.reset(), None
+    for t in range(200):
+        moves = teach(env, td)
+        assert moves.shape == (batch, 5) and moves.sum(-1).tolist() == [1] * batch
+        a = moves.long().argmax(-1)
+        td = env.fast_step(a, reward=False)
+        assert not td["stranded"].any()
+        if bool(td["done"].all()):
+            docked = a
+            break
+    assert docked is not None and docked.tolist() == [4] * batch
+    assert td["at_base"].all() and (td["coverage"] < 1).all() and (td["coverage"] > 0.2).all()

@@ -86,11 +86,15 @@ class QNetwork(nn.Module):
         ignore: input channels the network does not read (zeroed; ``dqn.ignore_channels``).
         guide_mask_channel: index of the ``guide`` channel: if given, the values of moves the guide
             does not mark are lowered by ``MASK_PENALTY`` (when it marks any; ``dqn.guide_actions``).
+        home_guide_channel: index of the ``home_guide`` channel (a mission model with
+            ``dqn.guide_actions``): the moves it marks (a shortest known path home) are allowed too,
+            so the network itself decides when to turn home (:func:`off_guide`).
     """
 
     def __init__(self, in_channels: int, crop: int, channels=(32, 64, 64), hidden: int = 256, n_actions: int = 4,
                  mask_channel: Optional[int] = None, dueling: bool = False, base_channel: Optional[int] = None,
-                 ignore: Sequence[int] = (), guide_mask_channel: Optional[int] = None):
+                 ignore: Sequence[int] = (), guide_mask_channel: Optional[int] = None,
+                 home_guide_channel: Optional[int] = None):
         super().__init__()
         if not channels:
             raise ValueError("QNetwork needs at least one conv layer")
@@ -112,6 +116,7 @@ class QNetwork(nn.Module):
         self.base_channel = base_channel
         self.n_actions = int(n_actions)
         self.guide_mask_channel = guide_mask_channel
+        self.home_guide_channel = home_guide_channel
         keep = None
         if ignore:
             keep = torch.ones(int(in_channels), 1, 1)
@@ -132,7 +137,8 @@ class QNetwork(nn.Module):
             q = q - MASK_PENALTY * blocked_actions(observation, self.mask_channel, self.n_actions,
                                                    self.base_channel).to(q.dtype)
         if self.guide_mask_channel is not None:
-            q = q - MASK_PENALTY * off_guide(observation, self.guide_mask_channel, self.n_actions).to(q.dtype)
+            q = q - MASK_PENALTY * off_guide(observation, self.guide_mask_channel, self.n_actions,
+                                             self.home_guide_channel).to(q.dtype)
         return q
 
 
@@ -180,10 +186,15 @@ def guide_moves_of(observation: torch.Tensor, guide_channel: int) -> torch.Tenso
     return neighbour_values(observation, guide_channel) == 255
 
 
-def off_guide(observation: torch.Tensor, guide_channel: int, n_actions: int = 4) -> torch.Tensor:
+def off_guide(observation: torch.Tensor, guide_channel: int, n_actions: int = 4,
+              home_guide_channel: Optional[int] = None) -> torch.Tensor:
     """Bool ``[*, n_actions]``: the moves the ``guide`` channel does not mark, where it marks at
-    least one (with nothing left to reach no move is ruled out); a fifth action (dock) never."""
+    least one (with nothing left to reach no move is ruled out); a fifth action (dock) never.
+    With ``home_guide_channel`` the moves that channel marks (towards the base) are not ruled out
+    either: the allowed moves are the guide's and the way home's."""
     g = guide_moves_of(observation, guide_channel)
+    if home_guide_channel is not None:
+        g = g | (neighbour_values(observation, home_guide_channel) == 255)
     off = ~g & g.any(-1, keepdim=True)
     if n_actions > 4:
         off = torch.cat([off, torch.zeros_like(off[..., :1])], -1)
@@ -205,6 +216,17 @@ def guide_action_channel(cfg: Config) -> Optional[int]:
     if not cfg.dqn.guide_actions:
         return None
     return _guide_index(cfg, "dqn.guide_actions", "needs env.obs_guide: true")
+
+
+def home_guide_action_channel(cfg: Config) -> Optional[int]:
+    """The ``home_guide`` channel index when ``dqn.guide_actions`` and ``env.obs_home_guide`` are on
+    (a mission model chooses among the guide's moves and the way home's), else ``None``."""
+    if not (cfg.dqn.guide_actions and cfg.env.obs_home_guide):
+        return None
+    from permqn.envs import observation_channels
+
+    e = cfg.env
+    return len(observation_channels(e.obs_scales, e.obs_global, e.obs_guide, e.obs_home))
 
 
 def guide_channel(cfg: Config) -> Optional[int]:
@@ -231,10 +253,11 @@ class ActionMask(TensorDictModuleBase):
     obstacle (``obstacle_channel``) and, with ``guide_channel``, moves the guide does not mark."""
 
     def __init__(self, obstacle_channel: Optional[int], n_actions: int = 4, base_channel: Optional[int] = None,
-                 guide_channel: Optional[int] = None):
+                 guide_channel: Optional[int] = None, home_guide_channel: Optional[int] = None):
         super().__init__()
         self.channel = None if obstacle_channel is None else int(obstacle_channel)
         self.n_actions, self.base_channel, self.guide_channel = int(n_actions), base_channel, guide_channel
+        self.home_guide_channel = home_guide_channel
         self.in_keys, self.out_keys = ["observation"], ["action_mask"]
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
@@ -243,7 +266,7 @@ class ActionMask(TensorDictModuleBase):
         if self.channel is not None:
             mask &= ~blocked_actions(obs, self.channel, self.n_actions, self.base_channel)
         if self.guide_channel is not None:
-            mask &= ~off_guide(obs, self.guide_channel, self.n_actions)
+            mask &= ~off_guide(obs, self.guide_channel, self.n_actions, self.home_guide_channel)
         td.set("action_mask", mask | ~mask.any(-1, keepdim=True))
         return td
 
@@ -288,7 +311,8 @@ def make_qnet(cfg: Config, n_channels: int, n_actions: Optional[int] = None,
     return QNetwork(n_channels, cfg.env.obs_crop, cfg.dqn.channels, cfg.dqn.hidden,
                     n_actions=env_n_actions(cfg) if n_actions is None else n_actions,
                     mask_channel=obstacle_channel(cfg), dueling=cfg.dqn.dueling, base_channel=base_channel(cfg),
-                    ignore=ignore, guide_mask_channel=guide_action_channel(cfg))
+                    ignore=ignore, guide_mask_channel=guide_action_channel(cfg),
+                    home_guide_channel=home_guide_action_channel(cfg))
 
 
 def init_from_checkpoint(qnet: QNetwork, path, channel_names: list) -> dict:
@@ -1057,7 +1081,7 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
                             action_mask_key="action_mask" if masked else None)
     egreedy = egreedy.to(device)
     egreedy.eps.fill_(_epsilon_at(cfg, frames))
-    mask = ActionMask(mask_ch, env.missions.n_actions, base_channel(cfg), guide_ch)
+    mask = ActionMask(mask_ch, env.missions.n_actions, base_channel(cfg), guide_ch, home_guide_action_channel(cfg))
     modules = ([mask] if masked else []) + [greedy, egreedy]
     backend, workers = cfg.collector.backend, cfg.collector.workers
     memory_key = f"dqn-{os.getpid()}-{id(memory)}"

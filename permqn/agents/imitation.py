@@ -48,14 +48,22 @@ def teacher_moves(world) -> torch.Tensor:
     return nearest_target_moves(codes, world.pos)[0]
 
 
-def planner_teacher(name: str) -> Callable:
-    """``teach(env, td) -> bool [B, 4]``: the move a classical planner (:func:`permqn.baselines.make_baseline`,
-    or ``known-map-warnsdorff``: :class:`permqn.reference.KnownMapWarnsdorffPolicy`, privileged) takes in
-    the step TensorDict ``td`` (which must hold ``"known_map"``), one-hot. The planner keeps its
-    per-robot plans across calls and replans when the student took it off course."""
+def planner_teacher(name: str, safe_margin: Optional[float] = None) -> Callable:
+    """``teach(env, td) -> bool [B, n_actions]``: the move a classical planner
+    (:func:`permqn.baselines.make_baseline`, or ``known-map-warnsdorff``:
+    :class:`permqn.reference.KnownMapWarnsdorffPolicy`, privileged) takes in the step TensorDict
+    ``td`` (which must hold ``"known_map"``), one-hot over the env's actions. The planner keeps its
+    per-robot plans across calls and replans when the student took it off course.
+
+    With ``safe_margin`` the planner is wrapped in the safe-return shield
+    (:class:`permqn.safety.SafeReturn` with that margin): the teacher of a mission model, which
+    heads home when the energy left only just covers the known path home plus the margin, and docks
+    there. The student learns when to turn home from what it sees (the ``home_spare`` plane); in
+    evaluation no shield acts for it."""
     from permqn.baselines import make_baseline
 
     policy = None
+    keys = ["known_map", "position", "base", "step_count"]
 
     def teach(env, td) -> torch.Tensor:
         nonlocal policy
@@ -66,8 +74,13 @@ def planner_teacher(name: str) -> Callable:
                 policy = KnownMapWarnsdorffPolicy(env)
             else:
                 policy = make_baseline(name, env)
-        a = policy(td.select("known_map", "position", "base", "step_count").clone(False)).get("action")
-        return F.one_hot(a.reshape(env.B).long(), 4).bool()
+            if safe_margin is not None:
+                from permqn.safety import SafeReturn
+
+                policy = SafeReturn(policy, env, margin=safe_margin)
+                keys.extend(k for k in ("energy", "battery", "home_distance", "charging") if k in td.keys())
+        a = policy(td.select(*keys).clone(False)).get("action")
+        return F.one_hot(a.reshape(env.B).long(), env.missions.n_actions).bool()
 
     return teach
 
@@ -98,7 +111,7 @@ def dagger(qnet: torch.nn.Module, env, *, iterations: int, steps: int, buffer: i
         beta0: teacher probability of the first iteration (0 = the student acts from the start).
         seed: seed of the action draws and the minibatches.
         log: called with one line per iteration.
-        teacher: ``teach(env, td) -> bool [B, 4]`` (e.g. :func:`planner_teacher`); ``None`` = the
+        teacher: ``teach(env, td) -> bool [B, n_actions]`` (e.g. :func:`planner_teacher`); ``None`` = the
             known-map reference's :func:`teacher_moves`.
 
     Returns:
@@ -107,12 +120,14 @@ def dagger(qnet: torch.nn.Module, env, *, iterations: int, steps: int, buffer: i
     """
     from permqn.agents.dqn import off_guide
 
+    n_actions = env.missions.n_actions
+    home_ch = getattr(qnet, "home_guide_channel", None)
     gen = torch.Generator().manual_seed(int(seed))
     opt = torch.optim.Adam(qnet.parameters(), lr=lr)
     guide_ch = getattr(qnet, "guide_mask_channel", None)
     B = env.B
     obs = torch.zeros(buffer, *env.observation_spec["observation"].shape[1:], dtype=torch.uint8)
-    tgt = torch.zeros(buffer, 4, dtype=torch.bool)
+    tgt = torch.zeros(buffer, n_actions, dtype=torch.bool)
     n = ptr = 0
     td = env.reset()
     history = []
@@ -124,8 +139,10 @@ def dagger(qnet: torch.nn.Module, env, *, iterations: int, steps: int, buffer: i
         for _ in range(steps):
             o = td["observation"]
             teach = teacher_moves(env.world) if teacher is None else teacher(env, td).to(o.device)
+            if teach.shape[-1] < n_actions:  # a 4-move teacher in a dock env: it never docks
+                teach = F.pad(teach, (0, n_actions - teach.shape[-1]))
             if guide_ch is not None:  # a guide-restricted student learns only the teacher's guide moves
-                teach = teach & ~off_guide(o, guide_ch)
+                teach = teach & ~off_guide(o, guide_ch, n_actions, home_ch)
             rows = (torch.arange(B) + ptr) % buffer
             obs[rows], tgt[rows] = o.cpu(), teach.cpu()
             ptr, n = (ptr + B) % buffer, min(buffer, n + B)
