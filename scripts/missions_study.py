@@ -34,7 +34,10 @@ DEFAULT_MAPS = ["empty-32-32", "random-32-32-10", "random-32-32-20", "random-64-
 CNN = ROOT / "checkpoints" / "cnn-default.pt"
 #: The mission-trained model (configs/dqn-mission.yaml; docs/missions.md, "The mission DQN").
 CNN_MISSION = ROOT / "checkpoints" / "cnn-mission.pt"
-LEARNED = {"cnn": CNN, "cnn-mission": CNN_MISSION}
+#: The guided mission model (configs/dqn-mission-guided.yaml, scripts/train_mission_model.sh;
+#: docs/missions.md, "The guided mission model"): what the targets are read off when present.
+CNN_MISSION_GUIDED = ROOT / "checkpoints" / "cnn-mission-guided.pt"
+LEARNED = {"cnn": CNN, "cnn-mission": CNN_MISSION, "cnn-mission-guided": CNN_MISSION_GUIDED}
 SMALL_OBS = dict(obs_crop=3, obs_scales=(1,), obs_global=False)  # planners read the known map only
 
 
@@ -179,7 +182,8 @@ def mission_targets(rows, settings) -> str:
     """Issue 10's targets for the learned agent, read off the table's rows (not typed in)."""
     agg = {(label, pol): res["aggregate"] for label, pol, res in rows}
     rtb, rch = settings[0][0], settings[1][0]
-    cnn, ref = ("cnn-mission" if (rtb, "cnn-mission") in agg else "cnn"), "frontier + safe return"
+    ref = "frontier + safe return"
+    cnn = next((n for n in ("cnn-mission-guided", "cnn-mission", "cnn") if (rtb, n) in agg), "cnn")
     if (rtb, cnn) not in agg or (rtb, ref) not in agg:
         return ""
     a, f = agg[(rtb, cnn)], agg[(rtb, ref)]
@@ -192,8 +196,9 @@ def mission_targets(rows, settings) -> str:
             f"{fmt(b['coverage'])} (target 1.000), stranded {fmt(b.get('stranded'))} (target 0), steps "
             f"{fmt(b['steps'], 0)} against frontier + safe return's {fmt(g['steps'], 0)}: "
             f"**{'met' if met2 else 'not met'}**. The shipped CNN (`cnn`) was trained without missions (3 x n_free, "
-            "no dock); `cnn-mission` is configs/dqn-mission.yaml's model; the rows with the shield show what the "
-            "shield makes of each.")
+            "no dock); `cnn-mission` is configs/dqn-mission.yaml's model (DQN), `cnn-mission-guided` "
+            "configs/dqn-mission-guided.yaml's (DAgger of warnsdorff + safe return); the rows with the shield show "
+            "what the shield makes of each.")
 
 
 def bar_plot(rows, path: Path, metrics) -> None:
@@ -340,12 +345,13 @@ def main(argv=None) -> None:
                         "(same maps, episodes and seed, checked)")
     p.add_argument("--ks", nargs="*", type=int, default=[0, 5, 20], help="dynamic: obstacle counts")
     p.add_argument("--policies", nargs="*", default=None,
-                   help="default: frontier boustrophedon cnn (and cnn-mission in classical)")
+                   help="default: frontier warnsdorff boustrophedon cnn (and cnn-mission, cnn-mission-guided in classical)")
     p.add_argument("--budget-factor", type=float, default=1.5, help="dynamic: budget x n_free")
     p.add_argument("--picture-maps", nargs=2, default=["random-32-32-20", "lak307d"])
     args = p.parse_args(argv)
     if args.policies is None:
-        args.policies = ["frontier", "warnsdorff", "boustrophedon", "cnn"] + (["cnn-mission"] if args.part == "classical" else [])
+        args.policies = ["frontier", "warnsdorff", "boustrophedon", "cnn"] + (
+            ["cnn-mission", "cnn-mission-guided"] if args.part == "classical" else [])
     torch.set_num_threads(1)
     maps = [MAP_DIR / f"{m}.map" for m in args.maps]
     {"classical": classical, "dynamic": dynamic, "pictures": pictures}[args.part](args, maps)

@@ -2,7 +2,7 @@
 
     python scripts/train_imitation.py [--config configs/dqn-fast.yaml] [--iterations 10] [--steps 600]
         [--init CHECKPOINT] [--teacher known-map|known-map-warnsdorff|frontier|warnsdorff|boustrophedon]
-        [--safe-return MARGIN] [--out checkpoints/cnn-imitation.pt] [group.key=value ...]
+        [--safe-return MARGIN [--focus SHARE]] [--out checkpoints/cnn-imitation.pt] [group.key=value ...]
 
 The env, observation and network come from the config (a DQN config); the trajectory memory and
 the loop breaker are switched off in the written checkpoint, so ``eval.py --policy OUT`` runs the
@@ -38,6 +38,8 @@ def main(argv=None) -> None:
     p.add_argument("--safe-return", type=float, default=None, metavar="MARGIN",
                    help="wrap the planner teacher in the safe-return shield with this margin (a mission "
                         "teacher: it heads home and docks; the config needs the dock, e.g. env.return_to_base)")
+    p.add_argument("--focus", type=float, default=0.0,
+                   help="share of each minibatch drawn from the shield's steps (with --safe-return; ours: 0.25)")
     p.add_argument("--out", type=Path, default=ROOT / "checkpoints" / "cnn-imitation.pt")
     p.add_argument("overrides", nargs="*")
     args = p.parse_args(argv)
@@ -46,6 +48,10 @@ def main(argv=None) -> None:
             raise InputError(f"--{name}", f"must be >= 1, got {getattr(args, name)}")
     if not args.lr > 0:
         raise InputError("--lr", f"must be > 0, got {args.lr}")
+    if not 0 <= args.focus < 1:
+        raise InputError("--focus", f"must be in [0, 1), got {args.focus}")
+    if args.focus and args.safe_return is None:
+        raise InputError("--focus", "needs --safe-return (it over-samples the shield's steps)")
     if args.safe_return is not None:
         if args.teacher == "known-map":
             raise InputError("--safe-return", "needs a planner teacher (--teacher warnsdorff, ...)")
@@ -67,7 +73,7 @@ def main(argv=None) -> None:
     if args.init is not None:
         qnet.load_state_dict(checkpoint.load(args.init)["qnet"])
     history = imitation.dagger(qnet, env, iterations=args.iterations, steps=args.steps, buffer=args.buffer,
-                               lr=args.lr, beta0=0.0 if args.init is not None else 1.0, seed=cfg.seed,
+                               lr=args.lr, focus=args.focus, beta0=0.0 if args.init is not None else 1.0, seed=cfg.seed,
                                log=lambda line: print(line, file=sys.stderr, flush=True),
                                teacher=imitation.planner_teacher(args.teacher, args.safe_return) if planner else None)
     name = args.teacher if args.safe_return is None else f"{args.teacher} + safe return (margin {args.safe_return:g})"

@@ -111,10 +111,11 @@ def test_safe_planner_teacher_turns_home_and_docks(batch):
     env = CoverageEnv(grid, batch_size=[batch], start=(1, 0), energy_budget=24, return_to_base=True, dock=True,
                       include_known_map=True, obs_home_guide=True, seed=0)
     teach = planner_teacher("warnsdorff", safe_margin=2)
-    td, docked = env.reset(), None
+    td, docked, shielded = env.reset(), None, []
     for t in range(200):
-        moves = teach(env, td)
+        moves, shield = teach(env, td)
         assert moves.shape == (batch, 5) and moves.sum(-1).tolist() == [1] * batch
+        shielded.append(bool(shield.all()))
         a = moves.long().argmax(-1)
         td = env.fast_step(a, reward=False)
         assert not td["stranded"].any()
@@ -122,4 +123,18 @@ def test_safe_planner_teacher_turns_home_and_docks(batch):
             docked = a
             break
     assert docked is not None and docked.tolist() == [4] * batch
+    turn = shielded.index(True)  # the shield's steps: from the turn home to the dock, none before
+    assert turn > 0 and all(shielded[turn:]) and not any(shielded[:turn])
     assert td["at_base"].all() and (td["coverage"] < 1).all() and (td["coverage"] > 0.2).all()
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--focus", "0.5"], "error: --focus: needs --safe-return (it over-samples the shield's steps)"),
+    (["--safe-return", "2"], "error: --safe-return: needs a planner teacher (--teacher warnsdorff, ...)"),
+    (["--teacher", "warnsdorff", "--safe-return", "2", "--focus", "1.5"], "error: --focus: must be in [0, 1), got 1.5"),
+])
+def test_mission_teacher_arguments_are_one_line_errors(tmp_path, args, message):
+    run = subprocess.run([sys.executable, "scripts/train_imitation.py", *args, "--out", str(tmp_path / "x.pt")],
+                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert run.returncode == 2 and run.stderr.strip() == message
+    assert not (tmp_path / "x.pt").exists()

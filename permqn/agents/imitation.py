@@ -59,7 +59,8 @@ def planner_teacher(name: str, safe_margin: Optional[float] = None) -> Callable:
     (:class:`permqn.safety.SafeReturn` with that margin): the teacher of a mission model, which
     heads home when the energy left only just covers the known path home plus the margin, and docks
     there. The student learns when to turn home from what it sees (the ``home_spare`` plane); in
-    evaluation no shield acts for it."""
+    evaluation no shield acts for it. Its ``teach`` then returns ``(moves, shielded)``: the robots
+    whose move the shield chose, which :func:`dagger` can over-sample (``focus``)."""
     from permqn.baselines import make_baseline
 
     policy = None
@@ -79,8 +80,9 @@ def planner_teacher(name: str, safe_margin: Optional[float] = None) -> Callable:
 
                 policy = SafeReturn(policy, env, margin=safe_margin)
                 keys.extend(k for k in ("energy", "battery", "home_distance", "charging") if k in td.keys())
-        a = policy(td.select(*keys).clone(False)).get("action")
-        return F.one_hot(a.reshape(env.B).long(), env.missions.n_actions).bool()
+        out = policy(td.select(*keys).clone(False))
+        moves = F.one_hot(out.get("action").reshape(env.B).long(), env.missions.n_actions).bool()
+        return (moves, out.get("shield").reshape(env.B)) if safe_margin is not None else moves
 
     return teach
 
@@ -96,7 +98,8 @@ def set_nll(q: torch.Tensor, moves: torch.Tensor) -> torch.Tensor:
 
 def dagger(qnet: torch.nn.Module, env, *, iterations: int, steps: int, buffer: int = 120_000,
            batch_size: int = 256, lr: float = 1e-3, beta0: float = 1.0, seed: int = 0,
-           log: Optional[Callable[[str], None]] = None, teacher: Optional[Callable] = None) -> list[dict]:
+           log: Optional[Callable[[str], None]] = None, teacher: Optional[Callable] = None,
+           focus: float = 0.0) -> list[dict]:
     """Fit ``qnet`` to the teacher by DAgger on ``env`` (a batched :class:`~permqn.envs.CoverageEnv`).
 
     Args:
@@ -111,8 +114,13 @@ def dagger(qnet: torch.nn.Module, env, *, iterations: int, steps: int, buffer: i
         beta0: teacher probability of the first iteration (0 = the student acts from the start).
         seed: seed of the action draws and the minibatches.
         log: called with one line per iteration.
-        teacher: ``teach(env, td) -> bool [B, n_actions]`` (e.g. :func:`planner_teacher`); ``None`` = the
-            known-map reference's :func:`teacher_moves`.
+        teacher: ``teach(env, td) -> bool [B, n_actions]`` (e.g. :func:`planner_teacher`), or
+            ``(moves, flag)`` with a bool ``[B]`` flag marking the samples ``focus`` over-samples
+            (the safe-return teacher's shielded steps); ``None`` = the known-map reference's
+            :func:`teacher_moves`.
+        focus: share of every minibatch drawn from the flagged samples (0 = uniform over the
+            buffer). The steps home are a few percent of a mission's samples but decide whether
+            the robot is stranded, so the mission model over-samples them (ours).
 
     Returns:
         One dict per iteration: ``beta``, ``samples``, ``loss`` (mean of the last updates),
@@ -128,6 +136,7 @@ def dagger(qnet: torch.nn.Module, env, *, iterations: int, steps: int, buffer: i
     B = env.B
     obs = torch.zeros(buffer, *env.observation_spec["observation"].shape[1:], dtype=torch.uint8)
     tgt = torch.zeros(buffer, n_actions, dtype=torch.bool)
+    flag = torch.zeros(buffer, dtype=torch.bool)
     n = ptr = 0
     td = env.reset()
     history = []
@@ -138,13 +147,17 @@ def dagger(qnet: torch.nn.Module, env, *, iterations: int, steps: int, buffer: i
         qnet.eval()
         for _ in range(steps):
             o = td["observation"]
-            teach = teacher_moves(env.world) if teacher is None else teacher(env, td).to(o.device)
+            teach = teacher_moves(env.world) if teacher is None else teacher(env, td)
+            flagged = torch.zeros(B, dtype=torch.bool)
+            if isinstance(teach, tuple):
+                teach, flagged = teach
+            teach = teach.to(o.device)
             if teach.shape[-1] < n_actions:  # a 4-move teacher in a dock env: it never docks
                 teach = F.pad(teach, (0, n_actions - teach.shape[-1]))
             if guide_ch is not None:  # a guide-restricted student learns only the teacher's guide moves
                 teach = teach & ~off_guide(o, guide_ch, n_actions, home_ch)
             rows = (torch.arange(B) + ptr) % buffer
-            obs[rows], tgt[rows] = o.cpu(), teach.cpu()
+            obs[rows], tgt[rows], flag[rows] = o.cpu(), teach.cpu(), flagged.cpu()
             ptr, n = (ptr + B) % buffer, min(buffer, n + B)
             with torch.no_grad():
                 student = qnet(o).argmax(-1)
@@ -160,8 +173,12 @@ def dagger(qnet: torch.nn.Module, env, *, iterations: int, steps: int, buffer: i
                 td = nxt
         qnet.train()
         losses = []
+        focused = flag[:n].nonzero().reshape(-1)
+        k = int(round(focus * batch_size)) if len(focused) else 0
         for _ in range(max(1, n // batch_size)):
-            idx = torch.randint(0, n, (batch_size,), generator=gen)
+            idx = torch.randint(0, n, (batch_size - k,), generator=gen)
+            if k:
+                idx = torch.cat([idx, focused[torch.randint(0, len(focused), (k,), generator=gen)]])
             loss = set_nll(qnet(obs[idx].to(o.device)), tgt[idx].to(o.device))
             opt.zero_grad()
             loss.backward()

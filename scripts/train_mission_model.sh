@@ -1,0 +1,16 @@
+#!/usr/bin/env bash
+# Train the learned mission agent of issue 10 (checkpoints/cnn-mission-guided.pt): DAgger imitation of
+# Warnsdorff + the safe-return shield (margin 4) by the guide-restricted mission CNN of
+# configs/dqn-mission-guided.yaml (docs/missions.md, "The guided mission model"). A quarter of every
+# minibatch comes from the shield's steps (the way home and the dock). About 8 minutes on an idle
+# 2-core CPU (one torch thread).
+#   bash scripts/train_mission_model.sh [OUT] [SEED]
+# The env draws generated maps only (16-64 cells a side, density 0-0.3, budgets 0.5-2 x n_free,
+# 30 % recharge episodes): no shipped map is seen; the seed was chosen on generated held-out maps.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PYTHON:-python}
+OUT=${1:-checkpoints/cnn-mission-guided.pt}
+SEED=${2:-0}
+"$PY" scripts/train_imitation.py --config configs/dqn-mission-guided.yaml --teacher warnsdorff --safe-return 4 \
+    --focus 0.25 --iterations 12 --steps 500 --buffer 200000 --out "$OUT" seed="$SEED"
