@@ -2,7 +2,7 @@
 
     python scripts/train_imitation.py [--config configs/dqn-fast.yaml] [--iterations 10] [--steps 600]
         [--init CHECKPOINT] [--teacher known-map|known-map-warnsdorff|frontier|warnsdorff|boustrophedon]
-        [--safe-return MARGIN [--focus SHARE]] [--out checkpoints/cnn-imitation.pt] [group.key=value ...]
+        [--safe-return MARGIN [--focus SHARE] [--monotone-spare]] [--out checkpoints/cnn-imitation.pt] [group.key=value ...]
 
 The env, observation and network come from the config (a DQN config); the trajectory memory and
 the loop breaker are switched off in the written checkpoint, so ``eval.py --policy OUT`` runs the
@@ -40,6 +40,9 @@ def main(argv=None) -> None:
                         "teacher: it heads home and docks; the config needs the dock, e.g. env.return_to_base)")
     p.add_argument("--focus", type=float, default=0.0,
                    help="share of each minibatch drawn from the shield's steps (with --safe-return; ours: 0.25)")
+    p.add_argument("--monotone-spare", action="store_true",
+                   help="with --safe-return: redraw the home_spare plane of half of each minibatch, lower for the "
+                        "shield's steps and higher for the others (the teacher's choice is monotone in it)")
     p.add_argument("--out", type=Path, default=ROOT / "checkpoints" / "cnn-imitation.pt")
     p.add_argument("overrides", nargs="*")
     args = p.parse_args(argv)
@@ -52,6 +55,8 @@ def main(argv=None) -> None:
         raise InputError("--focus", f"must be in [0, 1), got {args.focus}")
     if args.focus and args.safe_return is None:
         raise InputError("--focus", "needs --safe-return (it over-samples the shield's steps)")
+    if args.monotone_spare and args.safe_return is None:
+        raise InputError("--monotone-spare", "needs --safe-return (it redraws the spare energy of the shield's steps)")
     if args.safe_return is not None:
         if args.teacher == "known-map":
             raise InputError("--safe-return", "needs a planner teacher (--teacher warnsdorff, ...)")
@@ -73,7 +78,7 @@ def main(argv=None) -> None:
     if args.init is not None:
         qnet.load_state_dict(checkpoint.load(args.init)["qnet"])
     history = imitation.dagger(qnet, env, iterations=args.iterations, steps=args.steps, buffer=args.buffer,
-                               lr=args.lr, focus=args.focus, beta0=0.0 if args.init is not None else 1.0, seed=cfg.seed,
+                               lr=args.lr, focus=args.focus, monotone_spare=args.monotone_spare, beta0=0.0 if args.init is not None else 1.0, seed=cfg.seed,
                                log=lambda line: print(line, file=sys.stderr, flush=True),
                                teacher=imitation.planner_teacher(args.teacher, args.safe_return) if planner else None)
     name = args.teacher if args.safe_return is None else f"{args.teacher} + safe return (margin {args.safe_return:g})"

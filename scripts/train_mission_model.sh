@@ -13,4 +13,4 @@ PY=${PYTHON:-python}
 OUT=${1:-checkpoints/cnn-mission-guided.pt}
 SEED=${2:-0}
 "$PY" scripts/train_imitation.py --config configs/dqn-mission-guided.yaml --teacher warnsdorff --safe-return 4 \
-    --focus 0.25 --iterations 12 --steps 500 --buffer 200000 --out "$OUT" seed="$SEED"
+    --focus 0.25 --monotone-spare --iterations 12 --steps 500 --buffer 200000 --out "$OUT" seed="$SEED"

@@ -132,9 +132,26 @@ def test_safe_planner_teacher_turns_home_and_docks(batch):
     (["--focus", "0.5"], "error: --focus: needs --safe-return (it over-samples the shield's steps)"),
     (["--safe-return", "2"], "error: --safe-return: needs a planner teacher (--teacher warnsdorff, ...)"),
     (["--teacher", "warnsdorff", "--safe-return", "2", "--focus", "1.5"], "error: --focus: must be in [0, 1), got 1.5"),
+    (["--monotone-spare"], "error: --monotone-spare: needs --safe-return (it redraws the spare energy of the shield's steps)"),
 ])
 def test_mission_teacher_arguments_are_one_line_errors(tmp_path, args, message):
     run = subprocess.run([sys.executable, "scripts/train_imitation.py", *args, "--out", str(tmp_path / "x.pt")],
                          cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert run.returncode == 2 and run.stderr.strip() == message
     assert not (tmp_path / "x.pt").exists()
+
+
+def test_redraw_spare_is_monotone_in_the_teachers_choice():
+    """monotone_spare: a shielded sample's spare plane only goes down, another one's only up; the plane
+    stays constant; the other channels are untouched."""
+    from permqn.agents.imitation import _redraw_spare
+
+    gen = torch.Generator().manual_seed(0)
+    x = torch.full((400, 3, 5, 5), 100, dtype=torch.uint8)
+    x[:, 0] = 7
+    flagged = torch.arange(400) % 2 == 0
+    y = _redraw_spare(x.clone(), flagged, 1, gen)
+    v = y[:, 1, 0, 0].long()
+    assert (y[:, 1] == y[:, 1, :1, :1]).all() and (y[:, [0, 2]] == x[:, [0, 2]]).all()
+    assert (v[flagged] <= 100).all() and (v[~flagged] >= 100).all()
+    assert (v[flagged] < 100).any() and (v[~flagged] > 100).any() and (v == 100).sum() >= 150  # half kept

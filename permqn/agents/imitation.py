@@ -99,7 +99,7 @@ def set_nll(q: torch.Tensor, moves: torch.Tensor) -> torch.Tensor:
 def dagger(qnet: torch.nn.Module, env, *, iterations: int, steps: int, buffer: int = 120_000,
            batch_size: int = 256, lr: float = 1e-3, beta0: float = 1.0, seed: int = 0,
            log: Optional[Callable[[str], None]] = None, teacher: Optional[Callable] = None,
-           focus: float = 0.0) -> list[dict]:
+           focus: float = 0.0, monotone_spare: bool = False) -> list[dict]:
     """Fit ``qnet`` to the teacher by DAgger on ``env`` (a batched :class:`~permqn.envs.CoverageEnv`).
 
     Args:
@@ -121,6 +121,12 @@ def dagger(qnet: torch.nn.Module, env, *, iterations: int, steps: int, buffer: i
         focus: share of every minibatch drawn from the flagged samples (0 = uniform over the
             buffer). The steps home are a few percent of a mission's samples but decide whether
             the robot is stranded, so the mission model over-samples them (ours).
+        monotone_spare: redraw the ``home_spare`` plane of half the minibatch's samples: a flagged
+            (shielded) sample gets a value drawn uniformly at or below its own, any other one a
+            value at or above it. The safe-return teacher's choice is monotone in the spare
+            energy (with less it would head home all the more; with more, the planner's move
+            stands), so the labels stay true; without it the student sees a low spare only where it
+            erred, and learned to dither between the way home and the guide there (ours).
 
     Returns:
         One dict per iteration: ``beta``, ``samples``, ``loss`` (mean of the last updates),
@@ -137,6 +143,7 @@ def dagger(qnet: torch.nn.Module, env, *, iterations: int, steps: int, buffer: i
     obs = torch.zeros(buffer, *env.observation_spec["observation"].shape[1:], dtype=torch.uint8)
     tgt = torch.zeros(buffer, n_actions, dtype=torch.bool)
     flag = torch.zeros(buffer, dtype=torch.bool)
+    spare_ch = env.channel_names.index("home_spare") if monotone_spare else None
     n = ptr = 0
     td = env.reset()
     history = []
@@ -179,7 +186,10 @@ def dagger(qnet: torch.nn.Module, env, *, iterations: int, steps: int, buffer: i
             idx = torch.randint(0, n, (batch_size - k,), generator=gen)
             if k:
                 idx = torch.cat([idx, focused[torch.randint(0, len(focused), (k,), generator=gen)]])
-            loss = set_nll(qnet(obs[idx].to(o.device)), tgt[idx].to(o.device))
+            x = obs[idx]
+            if spare_ch is not None:
+                x = _redraw_spare(x, flag[idx], spare_ch, gen)
+            loss = set_nll(qnet(x.to(o.device)), tgt[idx].to(o.device))
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -194,6 +204,18 @@ def dagger(qnet: torch.nn.Module, env, *, iterations: int, steps: int, buffer: i
             log(f"iteration {it}: beta {beta:.3f}, {n} samples, loss {row['loss']:.3f}, "
                 f"{len(covered)} episodes ended, {row['seconds']:.0f} s")
     return history
+
+
+def _redraw_spare(x: torch.Tensor, flagged: torch.Tensor, channel: int, gen: torch.Generator) -> torch.Tensor:
+    """``x`` (uint8 ``[n, C, L, L]``, a copy) with the constant plane ``channel`` redrawn for half the
+    rows: at or below its value where ``flagged``, at or above it elsewhere (``dagger``'s
+    ``monotone_spare``)."""
+    v = x[:, channel, 0, 0].long()
+    u = torch.rand(len(v), generator=gen)
+    new = torch.where(flagged, (u * (v + 1)).floor().long(), v + (u * (256 - v)).floor().long()).clamp(0, 255)
+    pick = torch.rand(len(v), generator=gen) < 0.5
+    x[:, channel] = torch.where(pick, new, v).to(torch.uint8)[:, None, None]
+    return x
 
 
 def save_student(path: Path, cfg: Config, qnet: torch.nn.Module, env, history: list,
