@@ -3,6 +3,7 @@
     python scripts/missions_study.py classical   # (a) frontier / boustrophedon + safe return missions
     python scripts/missions_study.py dynamic     # (b) dynamic obstacles K = 0, 5, 20, with / without shield
     python scripts/missions_study.py pictures    # (c) path coloured by battery; recharge coloured by charge
+    python scripts/missions_study.py pictures --picture-policy cnn-mission-guided   # the same, the learned model alone
     python scripts/missions_study.py classical --policies cnn-mission --keep-rows
                                                  # (a) rerun only these policies' rows, keep the others
 
@@ -262,9 +263,10 @@ def dynamic(args, maps) -> None:
 
 
 def trace_episode(env, policy) -> dict:
-    """Positions, battery, charges and shield flags of robot 0's episode, step by step."""
+    """Positions, battery, charges, known distance home and shield flags of robot 0's episode, step by step."""
     td = env.reset()
     pos, battery, charges, shield = [td["position"][0].tolist()], [float(td["battery"][0])], [0], [False]
+    home = [int(td["home_distance"][0])]
     while True:
         td = policy(td)
         shield.append(bool(td["shield"][0]) if "shield" in td.keys() else False)
@@ -272,10 +274,24 @@ def trace_episode(env, policy) -> dict:
         pos.append(td["position"][0].tolist())
         battery.append(float(td["battery"][0]))
         charges.append(int(td["charges"][0]) if "charges" in td.keys() else 0)
+        home.append(int(td["home_distance"][0]))
         if bool(td["done"][0]):
-            return dict(pos=torch.tensor(pos), battery=battery, charges=charges, shield=shield,
+            return dict(pos=torch.tensor(pos), battery=battery, charges=charges, shield=shield, home=home,
                         coverage=float(td["coverage"][0]), at_base=bool(td["at_base"][0]),
                         stranded=bool(td["stranded"][0]), steps=int(td["step_count"][0]))
+
+
+def walks_home(home: list) -> list:
+    """Steps where a robot turned home by itself: the start of each uninterrupted walk that ends at the
+    base (the known distance home falls by one every step until 0), one per return."""
+    turns = []
+    for i in range(1, len(home)):
+        if home[i] == 0 and home[i - 1] > 0:  # arrived: walk back while the distance rose by one per step
+            j = i
+            while j > 0 and home[j - 1] == home[j] + 1:
+                j -= 1
+            turns.append(j)
+    return turns
 
 
 def pictures(args, maps) -> None:
@@ -289,10 +305,11 @@ def pictures(args, maps) -> None:
     specs = [(args.picture_maps[0], dict(budget_factor=1.0, return_to_base=True, dock=True), "battery"),
              (args.picture_maps[1], dict(budget_factor=0.5, recharge=args.charges), "charge")]
     for ax, (mname, kw, colour_by) in zip(axes, specs):
+        env_kwargs, make = policy_factory(args.picture_policy, args.picture_policy not in LEARNED, args.seed)
+        env_kwargs.update(kw)
         env = CoverageEnv(MAP_DIR / f"{mname}.map", batch_size=[1], seed=args.seed, include_known_map=True,
-                          **SMALL_OBS, **kw)
-        pol = SafeReturn(baselines.make_baseline("frontier", env), env)
-        tr = trace_episode(env, pol)
+                          **env_kwargs)
+        tr = trace_episode(env, make(env))
         p = tr["pos"].numpy()
         obstacle = env.true_map[0].numpy()
         visited = np.zeros_like(obstacle)
@@ -312,7 +329,10 @@ def pictures(args, maps) -> None:
         ax.add_collection(lc)
         cb = fig.colorbar(lc, ax=ax, fraction=0.046)
         cb.set_label("battery fraction" if colour_by == "battery" else "charge (0 = first battery)")
-        turns = [i for i in range(1, len(tr["shield"])) if tr["shield"][i] and not tr["shield"][i - 1]]
+        if args.picture_policy in LEARNED:  # no shield: where its own walks home began
+            turns = walks_home(tr["home"])
+        else:
+            turns = [i for i in range(1, len(tr["shield"])) if tr["shield"][i] and not tr["shield"][i - 1]]
         for i in turns:
             r, c = p[i - 1]
             ax.scatter([c], [r], marker="X", s=110, color="black", zorder=4)
@@ -320,13 +340,17 @@ def pictures(args, maps) -> None:
         ax.scatter([b[1]], [b[0]], marker="*", s=220, color="gold", edgecolor="black", zorder=5)
         what = (f"return_to_base, budget 1.0 x n_free" if colour_by == "battery"
                 else f"recharge, 0.5 x n_free per charge, {tr['charges'][-1]} charges")
-        ax.set_title(f"{mname}: frontier + safe return\n{what}; coverage {tr['coverage']:.3f}, "
-                     f"{'home' if tr['at_base'] else 'away'}, {tr['steps']} steps\n(X = where the shield turned home)", fontsize=9)
+        learned = args.picture_policy in LEARNED
+        who = args.picture_policy + ("" if learned else " + safe return")
+        mark = "where it turned home by itself" if learned else "where the shield turned home"
+        ax.set_title(f"{mname}: {who}\n{what}; coverage {tr['coverage']:.3f}, "
+                     f"{'home' if tr['at_base'] else 'away'}, {tr['steps']} steps\n(X = {mark})", fontsize=9)
         ax.set_xticks([])
         ax.set_yticks([])
         out.append((mname, colour_by, tr, len(turns)))
     fig.tight_layout()
-    fig.savefig(ROOT / "docs" / "missions-paths.png", dpi=100)
+    name = "missions-paths.png" if args.picture_policy == "frontier" else f"missions-paths-{args.picture_policy}.png"
+    fig.savefig(ROOT / "docs" / name, dpi=100)
     for mname, colour_by, tr, n_turns in out:
         print(f"{mname} ({colour_by}): coverage {tr['coverage']:.3f}, steps {tr['steps']}, charges "
               f"{tr['charges'][-1]}, home {tr['at_base']}, stranded {tr['stranded']}, turns home {n_turns}")
@@ -348,6 +372,8 @@ def main(argv=None) -> None:
                    help="default: frontier warnsdorff boustrophedon cnn (and cnn-mission, cnn-mission-guided in classical)")
     p.add_argument("--budget-factor", type=float, default=1.5, help="dynamic: budget x n_free")
     p.add_argument("--picture-maps", nargs=2, default=["random-32-32-20", "lak307d"])
+    p.add_argument("--picture-policy", default="frontier",
+                   help="pictures: a planner (with the shield) or a learned model (alone: cnn-mission-guided, ...)")
     args = p.parse_args(argv)
     if args.policies is None:
         args.policies = ["frontier", "warnsdorff", "boustrophedon", "cnn"] + (

@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # Train the learned mission agent of issue 10 (checkpoints/cnn-mission-guided.pt): DAgger imitation of
 # Warnsdorff + the safe-return shield (margin 4) by the guide-restricted mission CNN of
-# configs/dqn-mission-guided.yaml (docs/missions.md, "The guided mission model"). A quarter of every
-# minibatch comes from the shield's steps (the way home and the dock). About 8 minutes on an idle
+# configs/dqn-mission-guided.yaml (docs/missions.md, "The guided mission model"). 40 % of every
+# minibatch comes from the shield's steps (the way home and the dock), and half of it has its spare
+# energy redrawn (--monotone-spare). About 11 minutes on an idle
 # 2-core CPU (one torch thread).
 #   bash scripts/train_mission_model.sh [OUT] [SEED]
 # The env draws generated maps only (16-64 cells a side, density 0-0.3, budgets 0.5-2 x n_free,
@@ -13,4 +14,4 @@ PY=${PYTHON:-python}
 OUT=${1:-checkpoints/cnn-mission-guided.pt}
 SEED=${2:-0}
 "$PY" scripts/train_imitation.py --config configs/dqn-mission-guided.yaml --teacher warnsdorff --safe-return 4 \
-    --focus 0.25 --monotone-spare --iterations 12 --steps 500 --buffer 200000 --out "$OUT" seed="$SEED"
+    --focus 0.4 --monotone-spare --iterations 16 --steps 500 --buffer 200000 --out "$OUT" seed="$SEED"

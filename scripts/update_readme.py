@@ -327,12 +327,25 @@ def missions_section() -> list:
            "", *table, ""]
     if targets:
         out += [targets, ""]
+    if (ROOT / "checkpoints" / "cnn-mission-guided.pt").is_file():
+        out += ["What `cnn-mission-guided` uses (docs/missions.md, \"The guided mission model\"): the CNN Q-network "
+                "of the neural mode choosing among the guide's moves, the moves of a shortest known path home and the "
+                "dock; trained by DAgger imitation of warnsdorff + safe return (`bash scripts/train_mission_model.sh`), "
+                "so none of the paper's learning parts (no reward, no replay, no trajectory memory); in these rows it "
+                "acts alone unless `+ safe return` says otherwise. Energy-aware against constant weights (the paper's "
+                "Fig. 3), tabular and DQN: the energy-aware weights do not beat constant ones at our budgets "
+                "(docs/missions.md, studies (d) and (e)).", ""]
     if (ROOT / "docs" / "missions-paths.png").is_file():
         out += ["![missions](docs/missions-paths.png)", "",
                 "Left: `random-32-32-20`, `return_to_base` at 1.0 × n_free, frontier + safe return, the path coloured "
                 "by the battery, X where the shield turned the robot home. Right: `lak307d`, `recharge` at 0.5 × "
                 "n_free per charge, the path coloured by the charge it was driven on "
                 "(`python scripts/missions_study.py pictures`).", ""]
+    if (ROOT / "docs" / "missions-paths-cnn-mission-guided.png").is_file():
+        out += ["![learned missions](docs/missions-paths-cnn-mission-guided.png)", "",
+                "The same two missions driven by the learned `cnn-mission-guided` alone (no shield): X where it "
+                "turned home by itself (the start of each uninterrupted walk to the base; "
+                "`python scripts/missions_study.py pictures --picture-policy cnn-mission-guided`).", ""]
     return out
 
 

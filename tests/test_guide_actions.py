@@ -114,3 +114,25 @@ def test_mission_guided_config_allows_the_home_guide_channel():
     qnet = make_qnet(cfg, env.n_channels, env.missions.n_actions, env.channel_names)
     assert qnet.home_guide_channel == ch and qnet.n_actions == 5
     assert home_guide_action_channel(load_config("configs/dqn-guided.yaml")) is None
+
+
+@pytest.mark.parametrize("mission", [dict(return_to_base=True, budget_factor=1.0),
+                                     dict(return_to_base=True, budget_factor=0.5, recharge=20)])
+def test_shipped_mission_model_comes_home_by_itself(mission):
+    """checkpoints/cnn-mission-guided.pt alone (no shield, no breaker): back at the base and never
+    stranded on a real map, with return_to_base at 1.0 x n_free and with recharge at 0.5."""
+    from pathlib import Path
+
+    from permqn.agents import checkpoint_policy
+    from permqn.evaluation import evaluate_maps
+
+    root = Path(__file__).resolve().parents[1]
+    env_kwargs, make_policy = checkpoint_policy(root / "checkpoints" / "cnn-mission-guided.pt")
+    assert env_kwargs["dock"] and env_kwargs["obs_home_guide"]
+    recharge = mission.pop("recharge", 0)
+    env_kwargs.update(recharge=recharge)
+    res, _ = evaluate_maps(make_policy, [root / "permqn" / "data" / "maps" / "random-32-32-10.map"], episodes=2,
+                           seed=0, env_kwargs=env_kwargs, **mission)
+    row = res["per_map"][0]
+    assert row["returned"] == 1.0 and row["stranded"] == 0.0
+    assert row["coverage"] == 1.0 if recharge else row["coverage"] > 0.8

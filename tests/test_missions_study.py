@@ -39,3 +39,9 @@ def test_keep_rows_with_nothing_rerun_rewrites_the_same_table(study, tmp_path, m
     assert "kept from the earlier full run" in after[2]
     with pytest.raises(SystemExit, match="rerun it whole"):
         study.main(["classical", "--policies", "--keep-rows", "--episodes", "1"])
+
+
+def test_walks_home_marks_where_each_uninterrupted_walk_home_began(study):
+    # out to 3, home (turned at step 3), out to 2 and home again (turned at step 8); no arrival, no mark
+    assert study.walks_home([0, 1, 2, 3, 2, 1, 0, 1, 2, 1, 0]) == [3, 8]
+    assert study.walks_home([0, 1, 2, 3, 4]) == []
