@@ -111,3 +111,20 @@ def plot_path(env, paths: torch.Tensor, episode: int = 0, steps: int | None = No
     ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()
     return fig
+
+
+def budget_curves(res: dict, budgets, labels, path, metrics=("returned", "coverage"), title: str = "{}") -> None:
+    """The Fig. 3 studies' picture: per metric, mean +- std over seeds against the budget, one line
+    per label. ``res[(budget, label)]`` is a list of per-seed dicts; ``title`` formats the metric."""
+    fig, axes = plt.subplots(1, len(metrics), figsize=(5 * len(metrics), 4))
+    for label in labels:
+        for ax, c in zip(axes, metrics):
+            m = [np.mean([r[c] for r in res[(b, label)]]) for b in budgets]
+            s = [np.std([r[c] for r in res[(b, label)]]) for b in budgets]
+            ax.errorbar(budgets, m, yerr=s, marker="o", capsize=3, label=label)
+            ax.set_xlabel("budget x n_free")
+            ax.set_title(title.format(c))
+    axes[0].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

@@ -110,20 +110,11 @@ def main(argv=None) -> None:
             md.append(f"| {budget} | {label} | " + " | ".join(fmt([r[c] for r in rs]) for c in COLS) + " |")
     text = "\n".join(md) + "\n"
     from permqn.checkpoint import atomic_write
-    from permqn.plotting import plt
+    from permqn.plotting import budget_curves
 
     atomic_write(ROOT / "docs" / "missions-fig3-neural.md", lambda f: f.write(text))
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-    for label, _ in WEIGHTS:
-        for ax, c in zip(axes, ("returned", "coverage")):
-            m = [np.mean([r[c] for r in res[(b, label)]]) for b in args.budgets]
-            s = [np.std([r[c] for r in res[(b, label)]]) for b in args.budgets]
-            ax.errorbar(args.budgets, m, yerr=s, marker="o", capsize=3, label=label)
-            ax.set_xlabel("budget x n_free")
-            ax.set_title(f"{c} (DQN, return_to_base)")
-    axes[0].legend()
-    fig.tight_layout()
-    fig.savefig(ROOT / "docs" / "missions-fig3-neural.png", dpi=100)
+    budget_curves(res, args.budgets, [label for label, _ in WEIGHTS], ROOT / "docs" / "missions-fig3-neural.png",
+                  title="{} (DQN, return_to_base)")
     print(text)
 
 

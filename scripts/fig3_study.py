@@ -63,19 +63,9 @@ def main(argv=None) -> None:
         md.append(f"| {budget} | {label} | " + " | ".join(fmt([r[c] for r in rs]) for c in cols) + " |")
     text = "\n".join(md) + "\n"
     (ROOT / "docs" / "missions-fig3.md").write_text(text)
-    from permqn.plotting import plt
+    from permqn.plotting import budget_curves
 
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-    for label in ("energy-aware (Eqs 8-10)", "constant"):
-        for ax, c in zip(axes, ("returned", "coverage")):
-            m = [np.mean([r[c] for r in res[(b, label)]]) for b in args.budgets]
-            s = [np.std([r[c] for r in res[(b, label)]]) for b in args.budgets]
-            ax.errorbar(args.budgets, m, yerr=s, marker="o", capsize=3, label=label)
-            ax.set_xlabel("budget x n_free")
-            ax.set_title(c)
-    axes[0].legend()
-    fig.tight_layout()
-    fig.savefig(ROOT / "docs" / "missions-fig3.png", dpi=100)
+    budget_curves(res, args.budgets, ("energy-aware (Eqs 8-10)", "constant"), ROOT / "docs" / "missions-fig3.png")
     print(text)
 
 
