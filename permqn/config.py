@@ -498,6 +498,8 @@ class DQNConfig:
             exploration never picks them (when no guide move is left, nothing is masked by it).
             The planner proposes, the network picks; since every guide move shortens the way to a
             target, no loop breaker is needed for coverage. Ours (issue 9); needs ``env.obs_guide``.
+            With ``env.obs_home_guide`` (a mission model) the moves of a shortest known path home
+            are allowed too, so the network decides when to turn home (issue 10).
     """
 
     channels: list = field(default_factory=lambda: [32, 64, 64])

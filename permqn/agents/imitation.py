@@ -10,7 +10,11 @@ built from the true map.
 A classical planner can teach instead (:func:`planner_teacher`: its one move per step, read from the
 robot's own known map, so nothing is privileged): the learned explorer of ``configs/dqn-guided.yaml``
 starts as a copy of the Warnsdorff planner (:class:`permqn.baselines.WarnsdorffPolicy`) before its
-DQN fine-tuning.
+DQN fine-tuning. Wrapped in the safe-return shield (``planner_teacher(name, safe_margin)``) a planner
+teaches missions: the guided mission model of ``configs/dqn-mission-guided.yaml`` learns from
+Warnsdorff + safe return when to turn home and when to dock (docs/missions.md), with two
+additions for the few steps that decide whether a robot is stranded (``dagger``'s ``focus`` and
+``monotone_spare``).
 
 The *student* is the DQN's :class:`~permqn.agents.dqn.QNetwork` over the robot's own observation.
 DAgger (Ross et al., 2011): robots act with the teacher's move with probability ``beta`` (halved
@@ -66,7 +70,7 @@ def planner_teacher(name: str, safe_margin: Optional[float] = None) -> Callable:
     policy = None
     keys = ["known_map", "position", "base", "step_count"]
 
-    def teach(env, td) -> torch.Tensor:
+    def teach(env, td):
         nonlocal policy
         if policy is None:
             if name == "known-map-warnsdorff":  # privileged: it reads the true map (a teacher only)
