@@ -3,8 +3,8 @@
 # Warnsdorff + the safe-return shield (margin 4) by the guide-restricted mission CNN of
 # configs/dqn-mission-guided.yaml (docs/missions.md, "The guided mission model"). 40 % of every
 # minibatch comes from the shield's steps (the way home and the dock), and half of it has its spare
-# energy redrawn (--monotone-spare). About 11 minutes on an idle
-# 2-core CPU (one torch thread).
+# energy redrawn (--monotone-spare). 15 minutes measured on a 2-core CPU running other work
+# too (one torch thread), so less on an idle one.
 #   bash scripts/train_mission_model.sh [OUT] [SEED]
 # The env draws generated maps only (16-64 cells a side, density 0-0.3, budgets 0.5-2 x n_free,
 # 30 % recharge episodes): no shipped map is seen; the seed was chosen on generated held-out maps.
