@@ -304,8 +304,9 @@ def pictures(args, maps) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(13, 6.5))
     specs = [(args.picture_maps[0], dict(budget_factor=1.0, return_to_base=True, dock=True), "battery"),
              (args.picture_maps[1], dict(budget_factor=0.5, recharge=args.charges), "charge")]
+    learned = args.picture_policy in LEARNED  # a learned model runs alone, a planner with the shield
     for ax, (mname, kw, colour_by) in zip(axes, specs):
-        env_kwargs, make = policy_factory(args.picture_policy, args.picture_policy not in LEARNED, args.seed)
+        env_kwargs, make = policy_factory(args.picture_policy, not learned, args.seed)
         env_kwargs.update(kw)
         env = CoverageEnv(MAP_DIR / f"{mname}.map", batch_size=[1], seed=args.seed, include_known_map=True,
                           **env_kwargs)
@@ -329,7 +330,7 @@ def pictures(args, maps) -> None:
         ax.add_collection(lc)
         cb = fig.colorbar(lc, ax=ax, fraction=0.046)
         cb.set_label("battery fraction" if colour_by == "battery" else "charge (0 = first battery)")
-        if args.picture_policy in LEARNED:  # no shield: where its own walks home began
+        if learned:  # no shield: where its own walks home began
             turns = walks_home(tr["home"])
         else:
             turns = [i for i in range(1, len(tr["shield"])) if tr["shield"][i] and not tr["shield"][i - 1]]
@@ -340,7 +341,6 @@ def pictures(args, maps) -> None:
         ax.scatter([b[1]], [b[0]], marker="*", s=220, color="gold", edgecolor="black", zorder=5)
         what = (f"return_to_base, budget 1.0 x n_free" if colour_by == "battery"
                 else f"recharge, 0.5 x n_free per charge, {tr['charges'][-1]} charges")
-        learned = args.picture_policy in LEARNED
         who = args.picture_policy + ("" if learned else " + safe return")
         mark = "where it turned home by itself" if learned else "where the shield turned home"
         ax.set_title(f"{mname}: {who}\n{what}; coverage {tr['coverage']:.3f}, "

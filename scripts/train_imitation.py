@@ -70,6 +70,8 @@ def main(argv=None) -> None:
     from permqn.envs import make_env
 
     cfg = load_config(args.config, list(args.overrides) + ["memory.enabled=false", "dqn.eval_epsilon=0"])
+    if args.monotone_spare and not cfg.env.obs_home_guide:
+        raise InputError(args.config, "--monotone-spare needs env.obs_home_guide: true (the home_spare plane)")
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.dqn.threads)
     planner = args.teacher != "known-map"

@@ -134,6 +134,7 @@ def test_safe_planner_teacher_turns_home_and_docks(batch):
     (["--teacher", "warnsdorff", "--safe-return", "2", "--focus", "1.5"], "error: --focus: must be in [0, 1), got 1.5"),
     (["--monotone-spare"], "error: --monotone-spare: needs --safe-return (it redraws the spare energy of the shield's steps)"),
 ])
+
 def test_mission_teacher_arguments_are_one_line_errors(tmp_path, args, message):
     run = subprocess.run([sys.executable, "scripts/train_imitation.py", *args, "--out", str(tmp_path / "x.pt")],
                          cwd=ROOT, capture_output=True, text=True, timeout=120)
@@ -155,3 +156,12 @@ def test_redraw_spare_is_monotone_in_the_teachers_choice():
     assert (y[:, 1] == y[:, 1, :1, :1]).all() and (y[:, [0, 2]] == x[:, [0, 2]]).all()
     assert (v[flagged] <= 100).all() and (v[~flagged] >= 100).all()
     assert (v[flagged] < 100).any() and (v[~flagged] > 100).any() and (v == 100).sum() >= 150  # half kept
+
+
+def test_monotone_spare_needs_the_home_spare_plane(tmp_path):
+    run = subprocess.run([sys.executable, "scripts/train_imitation.py", "--config", "configs/dqn-guided.yaml",
+                          "--teacher", "warnsdorff", "--safe-return", "2", "--monotone-spare",
+                          "--out", str(tmp_path / "x.pt")], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert run.returncode == 2 and run.stderr.strip().endswith(
+        "--monotone-spare needs env.obs_home_guide: true (the home_spare plane)")
+    assert len(run.stderr.strip().splitlines()) == 1 and not (tmp_path / "x.pt").exists()
