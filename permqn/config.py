@@ -74,6 +74,13 @@ class EnvConfig:
             home) and the ``home_spare`` plane (energy left beyond the path home and a margin, in
             units of ``permqn.missions.HOME_SPARE_SCALE`` steps, clipped to [0, 1]); ours, for the
             mission-trained DQN (docs/missions.md).
+        home_spare_steps: steps of spare energy that fill the ``home_spare`` plane (default
+            ``permqn.missions.HOME_SPARE_SCALE`` = 64); fewer make the point where the plane reaches
+            0 easier to read (16 resolves a step in 16 of the plane's 255 levels; ours, for the
+            guided mission model, docs/missions.md).
+        obs_home_closer: with ``obs_home_guide``, add the ``home_closer`` plane (255 when the last
+            move brought the robot one step closer to home along its known path): a one-step memory
+            of having turned home (ours, docs/missions.md).
     """
 
     map: str = "random"
@@ -103,6 +110,8 @@ class EnvConfig:
     recharge_fraction: float = 1.0
     obs_home: bool = False
     obs_home_guide: bool = False
+    home_spare_steps: float = 64.0
+    obs_home_closer: bool = False
 
 
 @dataclass
@@ -770,7 +779,8 @@ RULES: dict = {
     "env.obs_scales": numbers(positive_int=True, min_len=1), "env.obs_global": ANY, "env.obs_guide": ANY,
     "env.cell_size": optional(above(0)), "env.memory_limit_gb": optional(above(0)),
     "env.dock": ANY, "env.recharge": at_least(0), "env.charge_steps": at_least(1), "env.obs_home": ANY,
-    "env.obs_home_guide": ANY, "env.recharge_fraction": UNIT,
+    "env.obs_home_guide": ANY, "env.recharge_fraction": UNIT, "env.home_spare_steps": above(0),
+    "env.obs_home_closer": ANY,
     # reward
     "reward.coverage_modulation": ANY, "reward.decay_factor": RATE, "reward.period": above(0),
     "reward.path_length_mode": ANY, "reward.path_sign": ANY, "reward.path_k": above(0),
@@ -834,6 +844,8 @@ def _cross_checks(cfg: "Config") -> list[tuple[str, str]]:
         out.append(("dqn.eval_breaker", "'guide' needs env.obs_guide: true"))
     if cfg.dqn.guide_actions and not cfg.env.obs_guide and cfg.mode == "dqn":
         out.append(("dqn.guide_actions", "needs env.obs_guide: true"))
+    if cfg.env.obs_home_closer and not cfg.env.obs_home_guide:
+        out.append(("env.obs_home_closer", "needs env.obs_home_guide: true"))
     if cfg.collector.backend == "direct" and cfg.collector.workers != 1:
         out.append(("collector.workers", f"backend 'direct' runs one worker, got {cfg.collector.workers}"))
     return out

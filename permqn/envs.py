@@ -90,6 +90,10 @@ class CoverageEnv(EnvBase):
         obs_home: add the ``home_distance`` observation channel.
         obs_home_guide: add the ``home_guide`` channel and the ``home_spare`` plane, after the
             others (:meth:`permqn.missions.HomeDistance.moves`, :meth:`~permqn.missions.HomeDistance.spare`).
+        home_spare_steps: steps of spare energy that fill the ``home_spare`` plane.
+        obs_home_closer: with ``obs_home_guide``, add the ``home_closer`` plane (255 when the last
+            move brought the robot one step closer to the base along its known path home): a
+            one-step memory of having turned home, so a student can keep to its way home.
         include_known_map: add ``"known_map"`` (int8 ``[H, W]`` cell codes) to every step, for the
             classical baselines and plots (off by default: it costs ``H*W`` bytes per step).
         map_name: name used in error messages when ``map_source`` is an array.
@@ -124,6 +128,8 @@ class CoverageEnv(EnvBase):
         recharge_fraction: float = 1.0,
         obs_home: bool = False,
         obs_home_guide: bool = False,
+        home_spare_steps: float = missions.HOME_SPARE_SCALE,
+        obs_home_closer: bool = False,
         include_known_map: bool = False,
         map_name: Optional[str] = None,
     ):
@@ -161,6 +167,12 @@ class CoverageEnv(EnvBase):
         self.return_to_base, self.dock = self.missions.return_to_base, self.missions.dock
         self.obs_home = bool(obs_home)
         self.obs_home_guide = bool(obs_home_guide)
+        if not home_spare_steps > 0:
+            raise ValueError(f"home_spare_steps must be > 0, got {home_spare_steps}")
+        self.home_spare_steps = float(home_spare_steps)
+        if obs_home_closer and not self.obs_home_guide:
+            raise ValueError("obs_home_closer needs obs_home_guide (it follows the home_guide and home_spare planes)")
+        self.obs_home_closer = bool(obs_home_closer)
         self._track_home = self.obs_home or self.obs_home_guide or self.missions.active
         self._needs_guide = self.obs_guide or self.reward_cfg.guide_shaping > 0
 
@@ -212,8 +224,10 @@ class CoverageEnv(EnvBase):
                                         self.obs_home)
         self.guide = Guide(self.world)
         self.home = missions.HomeDistance(self.world) if self._track_home else None
-        self.channel_names = list(self.views.channel_names) + (["home_guide", "home_spare"] if self.obs_home_guide else [])
+        self.channel_names = (list(self.views.channel_names) + (["home_guide", "home_spare"] if self.obs_home_guide else [])
+                              + (["home_closer"] if self.obs_home_closer else []))
         self._home_px = torch.tensor(crop_neighbour_pixels(self.obs_crop), device=device)  # home_guide's pixels
+        self._home_closer = torch.zeros(self.B, dtype=torch.bool, device=device)  # the home_closer plane
         self.n_channels = len(self.channel_names)
         rc = self.reward_cfg
         self._mission_reward = self.missions.active and (
@@ -330,6 +344,7 @@ class CoverageEnv(EnvBase):
         self.views.update(idx, cells - (idx * (self.H * self.W))[:, None], old, first)
         if self.home is not None:  # the home field from the base's first sensing
             self.home.reset(idx)
+        self._home_closer[idx] = False
         if self.random_maps is not None and not bool(inside.all()):
             self.views.rebuild(idx)
 
@@ -350,9 +365,13 @@ class CoverageEnv(EnvBase):
         B, w = self.B, self.world
         action = action.reshape(B).to(self.device).long()
         charges_before = w.charges.clone() if self._mission_reward else None
+        d_prev = self.home.distance() if self.obs_home_closer else None
         ev = w.step(action, self._gen)
         if self.home is not None:
             self.home.update(ev)
+        if d_prev is not None:
+            d = self.home.distance()
+            self._home_closer = (d_prev > 0) & (d >= 0) & (d == d_prev - 1)
         if observation and not self._views_stale:
             self.views.update(None, ev.touched, ev.touched_old, ev.touched_first)
         else:
@@ -454,13 +473,17 @@ class CoverageEnv(EnvBase):
         return out
 
     def _home_planes(self) -> torch.Tensor:
-        """uint8 ``[B, 2, L, L]``: ``home_guide`` (255 at the crop's 4-neighbours of the robot that
-        start a shortest known path home) and ``home_spare`` (a constant plane)."""
+        """uint8 ``[B, 2 or 3, L, L]``: ``home_guide`` (255 at the crop's 4-neighbours of the robot that
+        start a shortest known path home), ``home_spare`` (a constant plane) and, with
+        ``obs_home_closer``, ``home_closer`` (constant: 255 after a step one closer to home)."""
         B, L = self.B, self.obs_crop
-        planes = torch.zeros(B, 2, L * L, dtype=torch.uint8, device=self.device)
+        n = 3 if self.obs_home_closer else 2
+        planes = torch.zeros(B, n, L * L, dtype=torch.uint8, device=self.device)
         planes[:, 0, self._home_px] = self.home.moves().to(torch.uint8) * 255
-        planes[:, 1] = (self.home.spare() * 255).round().to(torch.uint8)[:, None]
-        return planes.view(B, 2, L, L)
+        planes[:, 1] = (self.home.spare(self.home_spare_steps) * 255).round().to(torch.uint8)[:, None]
+        if self.obs_home_closer:
+            planes[:, 2] = self._home_closer.to(torch.uint8)[:, None] * 255
+        return planes.view(B, n, L, L)
 
     def _wrap(self, out: dict) -> TensorDict:
         # Every value is built here with the right batch shape and device: skip the validation.
@@ -601,6 +624,8 @@ def make_env(
         recharge_fraction=env_cfg.recharge_fraction,
         obs_home=env_cfg.obs_home,
         obs_home_guide=env_cfg.obs_home_guide,
+        home_spare_steps=env_cfg.home_spare_steps,
+        obs_home_closer=env_cfg.obs_home_closer,
     )
     kwargs.update(overrides)
     return CoverageEnv(source, **kwargs)

@@ -408,9 +408,9 @@ class HomeDistance:
         nd = self.dist[w._ar[:, None], nr, nc]
         return inside & (d[:, None] > 0) & (nd == (d - 1)[:, None])
 
-    def spare(self) -> torch.Tensor:
-        """Float ``[B]`` in ``[0, 1]``: ``(E - d - HOME_MARGIN) / HOME_SPARE_SCALE`` clipped (1 with no
-        known path home): the ``home_spare`` plane; 0 means "go home now" to keep the margin."""
+    def spare(self, scale: float = HOME_SPARE_SCALE) -> torch.Tensor:
+        """Float ``[B]`` in ``[0, 1]``: ``(E - d - HOME_MARGIN) / scale`` clipped (1 with no known path
+        home): the ``home_spare`` plane; 0 means "go home now" to keep the margin."""
         d = self.distance().float()
-        spare = (self.world.energy - d - HOME_MARGIN) / HOME_SPARE_SCALE
+        spare = (self.world.energy - d - HOME_MARGIN) / scale
         return torch.where(d < 0, 1.0, spare).clamp(0, 1)

@@ -16,6 +16,7 @@ from permqn import missions
 from permqn.agents import read_checkpoint
 from permqn.config import RewardConfig, load_config
 from permqn.envs import CoverageEnv, make_env
+from permqn.errors import InputError
 from permqn.maps import RandomMaps
 from permqn.rewards import reward_terms
 
@@ -73,10 +74,12 @@ def test_bad_budget_range_is_a_one_line_error_exit_2(value, tmp_path):
     assert not (tmp_path / "r").exists()
 
 
-def test_home_guide_and_spare_planes():
+@pytest.mark.parametrize("spare_steps", [missions.HOME_SPARE_SCALE, 16.0])
+def test_home_guide_and_spare_planes(spare_steps):
     grid = np.zeros((5, 9), dtype=bool)
     env = CoverageEnv(grid, batch_size=(1,), start=(2, 0), energy_budget=30.0, return_to_base=True, dock=True,
-                      obs_home_guide=True, obs_crop=5, obs_scales=(1,), obs_global=False)
+                      obs_home_guide=True, obs_crop=5, obs_scales=(1,), obs_global=False,
+                      home_spare_steps=spare_steps)
     td = env.reset()
     for _ in range(3):  # right, three times: the way home is left
         td = env.fast_step(torch.tensor([3]))
@@ -86,7 +89,7 @@ def test_home_guide_and_spare_planes():
     assert obs[g, h, h - 1] == 255 and int(obs[g].sum()) == 255  # only "left" leads home
     d, e = int(td["home_distance"]), float(td["energy"])
     assert d == 3 and e == 27.0
-    assert int(obs[sp, 0, 0]) == round(255 * (e - d - missions.HOME_MARGIN) / missions.HOME_SPARE_SCALE)
+    assert int(obs[sp, 0, 0]) == round(255 * min(1.0, (e - d - missions.HOME_MARGIN) / spare_steps))
     assert bool(env.home.moves()[0, 2]) and int(env.home.moves().sum()) == 1
 
 
@@ -126,6 +129,49 @@ def mission_run(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("mission") / "run"
     train.main(["--config", str(ROOT / "configs/dqn-mission.yaml"), "--run-dir", str(run_dir), *TINY])
     return run_dir
+
+
+def test_home_closer_plane_marks_a_step_towards_home():
+    grid = np.zeros((5, 9), dtype=bool)
+    env = CoverageEnv(grid, batch_size=(1,), start=(2, 0), energy_budget=30.0, return_to_base=True, dock=True,
+                      obs_home_guide=True, obs_home_closer=True, obs_crop=5, obs_scales=(1,), obs_global=False)
+    td = env.reset()
+    c = env.channel_names.index("home_closer")
+    assert env.channel_names[-3:] == ["home_guide", "home_spare", "home_closer"]
+    seen = [int(td["observation"][0, c, 0, 0])]
+    for a in (3, 3, 2, 2, 0, 1, 3):  # right, right (away), left, left (home), up (away), down (home), right
+        td = env.fast_step(torch.tensor([a]))
+        assert int(td["observation"][0, c].min()) == int(td["observation"][0, c].max())  # a constant plane
+        seen.append(int(td["observation"][0, c, 0, 0]))
+    assert seen == [0, 0, 0, 255, 255, 0, 255, 0]
+    td = env.reset()
+    assert int(td["observation"][0, c, 0, 0]) == 0
+    with pytest.raises(ValueError, match="obs_home_closer needs obs_home_guide"):
+        CoverageEnv(grid, batch_size=(1,), obs_home_closer=True)
+
+
+def test_home_closer_without_home_guide_is_a_config_error():
+    with pytest.raises(InputError, match="env.obs_home_closer: needs env.obs_home_guide"):
+        load_config(ROOT / "configs/dqn-mission.yaml", ["env.obs_home_guide=false", "env.obs_home_closer=true"])
+
+
+def test_home_spare_steps_is_stored_only_when_not_the_default():
+    from permqn.agents.dqn import env_obs_kwargs
+    from permqn.config import load_config
+
+    cfg = load_config(ROOT / "configs/dqn-mission.yaml")
+    assert "home_spare_steps" not in env_obs_kwargs(cfg)  # older checkpoints: the plane they were trained on
+    cfg.env.home_spare_steps = 16.0
+    assert env_obs_kwargs(cfg)["home_spare_steps"] == 16.0
+
+
+def test_home_spare_steps_out_of_range_is_a_one_line_error(tmp_path):
+    proc = subprocess.run([sys.executable, "train.py", "--config", "configs/dqn-mission.yaml", "--run-dir",
+                           str(tmp_path / "r"), "env.home_spare_steps=0"],
+                          capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().count("\n") == 0 and "env.home_spare_steps" in proc.stderr
+    assert not (tmp_path / "r").exists()
 
 
 def test_mission_checkpoint_has_five_actions_and_mission_options(mission_run):

@@ -44,6 +44,7 @@ from torchrl.objectives.utils import distance_loss
 from permqn import checkpoint
 from permqn.config import Config, from_dict, to_dict
 from permqn.errors import InputError
+from permqn.missions import HOME_SPARE_SCALE
 
 #: Keys a stored transition keeps (what DQNLoss needs, plus the replay priority).
 TRANSITION_KEYS = (
@@ -281,6 +282,10 @@ def env_obs_kwargs(cfg: Config) -> dict:
     dock = bool(e.dock or e.recharge > 0)
     if dock or e.obs_home or e.obs_home_guide:
         out.update(dock=dock, obs_home=bool(e.obs_home), obs_home_guide=bool(e.obs_home_guide))
+    if e.obs_home_guide and float(e.home_spare_steps) != HOME_SPARE_SCALE:  # older checkpoints: the default
+        out["home_spare_steps"] = float(e.home_spare_steps)
+    if e.obs_home_closer:
+        out["obs_home_closer"] = True
     return out
 
 
@@ -843,9 +848,11 @@ def policy_from_checkpoint(ckpt: dict, path: Path) -> tuple[dict, Callable]:
     env_kwargs = {"obs_crop": int(stored["obs_crop"]), "obs_scales": tuple(stored["obs_scales"]),
                   "obs_global": bool(stored["obs_global"]),
                   "obs_guide": bool(stored.get("obs_guide", False))}
-    for key in ("dock", "obs_home", "obs_home_guide"):  # a mission model's action set and channels
+    for key in ("dock", "obs_home", "obs_home_guide", "obs_home_closer"):  # a mission model's actions and channels
         if key in stored:
             env_kwargs[key] = bool(stored[key])
+    if "home_spare_steps" in stored:
+        env_kwargs["home_spare_steps"] = float(stored["home_spare_steps"])
     memory_state = ckpt.get("memory")
 
     def make_policy(env):
