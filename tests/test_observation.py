@@ -199,7 +199,7 @@ def test_small_batch_observation_is_the_batched_one(batch, views):
     env = CoverageEnv(grids if batch > 1 else grids[0], batch_size=[batch], seed=1, obs_crop=7, **views)
     gen = torch.Generator().manual_seed(2)
     td = env.reset()
-    assert env.views.PYTHON_MAX_BATCH >= batch
+    assert env.world.small_batch and env.world.PYTHON_MAX_BATCH >= batch
     for _ in range(60):
         td = env.fast_step(torch.randint(0, env.missions.n_actions, (batch,), generator=gen), reward=False)
         home = env.home.fraction() if env.obs_home else None

@@ -81,7 +81,7 @@ def test_python_first_moves_equal_the_batched_wavefront(shape):
 @pytest.mark.parametrize("batch", [1, 3, 8])
 def test_guide_small_batch_path_equals_the_wavefront(batch):
     """The env's guide gives the same moves and distances with and without the Python search
-    (batch 8 is above PYTHON_MAX_BATCH: the wavefront either way), far targets included."""
+    (batch 8 is above World.PYTHON_MAX_BATCH: the wavefront either way), far targets included."""
     from permqn.envs import CoverageEnv
 
     env = CoverageEnv(maps_lib.RandomMaps(30, 30, 0.2), batch_size=[batch], seed=3, obs_guide=True)

@@ -82,6 +82,11 @@ class World:
             the paper's task). Their ``return_to_base`` is or-ed with ``return_to_base``.
     """
 
+    #: Batches up to this size on the CPU take the plain-Python paths of the views built on the world
+    #: (the guide's per-robot search, the observation's row starts and pixels): a few Python steps
+    #: instead of ~100 small torch ops, for single-robot evaluation on a big map. Same answers (tested).
+    PYTHON_MAX_BATCH = 4
+
     def __init__(self, batch: int, height: int, width: int, *, device: torch.device, sensor_range: int = 1,
                  dynamic_obstacles: int = 0, start: Optional[tuple[int, int]] = None, budget_factor: float = 3.0,
                  energy_budget: Optional[float] = None, max_steps: Optional[int] = None,
@@ -90,6 +95,7 @@ class World:
                  rules: Optional["missions.MissionRules"] = None):
         B, H, W = int(batch), int(height), int(width)
         self.B, self.H, self.W, self.device = B, H, W, device
+        self.small_batch = B <= self.PYTHON_MAX_BATCH and torch.device(device).type == "cpu"
         self.sensor_range = int(sensor_range)
         self.n_dynamic = int(dynamic_obstacles)
         self.start = start

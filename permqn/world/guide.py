@@ -25,11 +25,6 @@ class Guide:
         radii: window radii tried before the whole grid (see :func:`nearest_target_moves`).
     """
 
-    #: Batches up to this size on the CPU search each robot in plain Python first
-    #: (:func:`permqn.planning.first_moves`): a few cells for a near target instead of ~100 small
-    #: torch ops; robots whose target is far fall back to the batched wavefront. Same answer.
-    PYTHON_MAX_BATCH = 4
-
     def __init__(self, world, radii: Sequence[int] = DEFAULT_RADII):
         self.world = world
         self.radii = tuple(radii)
@@ -37,7 +32,9 @@ class Guide:
     def __call__(self) -> tuple[torch.Tensor, torch.Tensor]:
         """``(moves, dist)``: bool ``[B, 4]`` in action order and long ``[B]`` (0 when nothing is left)."""
         w = self.world
-        if w.B <= self.PYTHON_MAX_BATCH and w.device.type == "cpu":
+        # A small CPU batch (World.small_batch) searches each robot in plain Python first
+        # (permqn.planning.first_moves): a few cells for a near target; a far one falls back to the wavefront.
+        if w.small_batch:
             return self._small_batch()
         return nearest_target_moves(w.known, w.pos, w.visited, radii=self.radii)
 

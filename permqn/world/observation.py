@@ -394,17 +394,12 @@ class ObservationBuilder:
     # the observation
     # ------------------------------------------------------------------------------------------
 
-    #: Batches up to this size on the CPU compute the row starts and the single pixels in plain
-    #: Python (:meth:`_observe_small`): a handful of torch ops instead of ~90 (single-robot
-    #: evaluation on a big map). Same bytes (tested).
-    PYTHON_MAX_BATCH = 4
-
     def observe(self, guide_moves: Optional[torch.Tensor] = None, out: Optional[torch.Tensor] = None,
                 home: Optional[torch.Tensor] = None) -> torch.Tensor:
         """The uint8 observation ``[B, C, L, L]`` of the current state (written into ``out`` if given);
         ``home`` is the ``home_distance`` fraction ``[B]`` (with ``obs_home``)."""
         w = self.world
-        if w.B <= self.PYTHON_MAX_BATCH and self.device.type == "cpu":
+        if w.small_batch:  # row starts and single pixels in plain Python (World.PYTHON_MAX_BATCH)
             return self._observe_small(guide_moves, out, home)
         return self._observe_batched(guide_moves, out, home)
 
