@@ -90,9 +90,10 @@ def test_planner_teacher_gives_the_planners_move_one_hot():
     teach, ref = planner_teacher("warnsdorff"), make_baseline("warnsdorff", ref_env)
     td, td_ref = env.reset(), ref_env.reset()
     for _ in range(12):
-        moves = teach(env, td)
+        moves, shielded = teach(env, td)
         a = ref(td_ref)["action"]
         assert moves.sum(-1).tolist() == [1, 1, 1] and moves.long().argmax(-1).tolist() == a.tolist()
+        assert not shielded.any()  # no shield, nothing flagged
         td = env.fast_step(a, reward=False)
         td_ref = ref_env.fast_step(a, reward=False)
 

@@ -53,8 +53,8 @@ def teacher_moves(world) -> torch.Tensor:
 
 
 def planner_teacher(name: str, safe_margin: Optional[float] = None) -> Callable:
-    """``teach(env, td) -> bool [B, n_actions]``: the move a classical planner
-    (:func:`permqn.baselines.make_baseline`, or ``known-map-warnsdorff``:
+    """``teach(env, td) -> (moves, shielded)``: ``moves`` (bool ``[B, n_actions]``) is the move a
+    classical planner (:func:`permqn.baselines.make_baseline`, or ``known-map-warnsdorff``:
     :class:`permqn.reference.KnownMapWarnsdorffPolicy`, privileged) takes in the step TensorDict
     ``td`` (which must hold ``"known_map"``), one-hot over the env's actions. The planner keeps its
     per-robot plans across calls and replans when the student took it off course.
@@ -63,8 +63,8 @@ def planner_teacher(name: str, safe_margin: Optional[float] = None) -> Callable:
     (:class:`permqn.safety.SafeReturn` with that margin): the teacher of a mission model, which
     heads home when the energy left only just covers the known path home plus the margin, and docks
     there. The student learns when to turn home from what it sees (the ``home_spare`` plane); in
-    evaluation no shield acts for it. Its ``teach`` then returns ``(moves, shielded)``: the robots
-    whose move the shield chose, which :func:`dagger` can over-sample (``focus``)."""
+    evaluation no shield acts for it. ``shielded`` (bool ``[B]``) marks the robots whose move the
+    shield chose, which :func:`dagger` can over-sample (``focus``); without a shield it is all false."""
     from permqn.baselines import make_baseline
 
     policy = None
@@ -86,7 +86,8 @@ def planner_teacher(name: str, safe_margin: Optional[float] = None) -> Callable:
                 keys.extend(k for k in ("energy", "battery", "home_distance", "charging") if k in td.keys())
         out = policy(td.select(*keys).clone(False))
         moves = F.one_hot(out.get("action").reshape(env.B).long(), env.missions.n_actions).bool()
-        return (moves, out.get("shield").reshape(env.B)) if safe_margin is not None else moves
+        shielded = out.get("shield").reshape(env.B) if safe_margin is not None else torch.zeros(env.B, dtype=torch.bool)
+        return moves, shielded
 
     return teach
 
@@ -118,10 +119,10 @@ def dagger(qnet: torch.nn.Module, env, *, iterations: int, steps: int, buffer: i
         beta0: teacher probability of the first iteration (0 = the student acts from the start).
         seed: seed of the action draws and the minibatches.
         log: called with one line per iteration.
-        teacher: ``teach(env, td) -> bool [B, n_actions]`` (e.g. :func:`planner_teacher`), or
-            ``(moves, flag)`` with a bool ``[B]`` flag marking the samples ``focus`` over-samples
-            (the safe-return teacher's shielded steps); ``None`` = the known-map reference's
-            :func:`teacher_moves`.
+        teacher: ``teach(env, td) -> (moves, flag)``: the teacher's moves (bool ``[B, n_actions]``)
+            and a bool ``[B]`` flag marking the samples ``focus`` over-samples (the safe-return
+            teacher's shielded steps), as :func:`planner_teacher` returns them; ``None`` = the
+            known-map reference's :func:`teacher_moves`, flagging none.
         focus: share of every minibatch drawn from the flagged samples (0 = uniform over the
             buffer). The steps home are a few percent of a mission's samples but decide whether
             the robot is stranded, so the mission model over-samples them (ours).
@@ -158,10 +159,10 @@ def dagger(qnet: torch.nn.Module, env, *, iterations: int, steps: int, buffer: i
         qnet.eval()
         for _ in range(steps):
             o = td["observation"]
-            teach = teacher_moves(env.world) if teacher is None else teacher(env, td)
-            flagged = torch.zeros(B, dtype=torch.bool)
-            if isinstance(teach, tuple):
-                teach, flagged = teach
+            if teacher is None:
+                teach, flagged = teacher_moves(env.world), torch.zeros(B, dtype=torch.bool)
+            else:
+                teach, flagged = teacher(env, td)
             teach = teach.to(o.device)
             if teach.shape[-1] < n_actions:  # a 4-move teacher in a dock env: it never docks
                 teach = F.pad(teach, (0, n_actions - teach.shape[-1]))
