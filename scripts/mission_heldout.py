@@ -48,8 +48,7 @@ def evaluate_checkpoint(path: Path, ref, random_maps=None, seed=None, eval_missi
                                 eval_breaker=d.eval_breaker),
         train=dataclasses.replace(cfg.train, eval_episodes=ref.train.eval_episodes, eval_maps=[]),
     )
-    qnet = dqn.make_qnet(cfg, int(ckpt["in_channels"]), dqn.env_n_actions(cfg), ckpt["channel_names"])
-    qnet.load_state_dict(ckpt["qnet"])
+    qnet = dqn.qnet_from_checkpoint(cfg, ckpt, path, int(ckpt["in_channels"]), ckpt["channel_names"])
     res, _ = dqn.evaluate(cfg, qnet, None, cfg.seed)
     missions = {}
     for row in res["per_map"]:

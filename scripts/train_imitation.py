@@ -78,7 +78,7 @@ def main(argv=None) -> None:
     env = make_env(cfg.env, cfg.reward, seed=cfg.seed + 123, include_known_map=planner)
     qnet = dqn.make_qnet(cfg, env.n_channels)
     if args.init is not None:
-        qnet.load_state_dict(checkpoint.load(args.init)["qnet"])
+        qnet.load_state_dict(dqn.single_network_state(checkpoint.load(args.init), args.init))
     history = imitation.dagger(qnet, env, iterations=args.iterations, steps=args.steps, buffer=args.buffer,
                                lr=args.lr, focus=args.focus, monotone_spare=args.monotone_spare, beta0=0.0 if args.init is not None else 1.0, seed=cfg.seed,
                                log=lambda line: print(line, file=sys.stderr, flush=True),

@@ -320,6 +320,34 @@ def make_qnet(cfg: Config, n_channels: int, n_actions: Optional[int] = None,
                     home_guide_channel=home_guide_action_channel(cfg))
 
 
+def qnet_from_checkpoint(cfg: Config, ckpt: dict, path, n_channels: int,
+                         channel_names: Optional[Sequence[str]] = None) -> nn.Module:
+    """The network of a ``kind: dqn`` checkpoint with its weights loaded, in eval mode: a
+    :class:`QNetwork`, or a :class:`permqn.agents.ensemble.QEnsemble` of ``ckpt["ensemble"]`` of
+    them. Weights that do not fit are a one-line :class:`InputError` naming ``path``."""
+    make = lambda: make_qnet(cfg, n_channels, env_n_actions(cfg), channel_names)  # noqa: E731
+    k = int(ckpt.get("ensemble", 0) or 0)
+    if k:
+        from permqn.agents.ensemble import QEnsemble
+
+        qnet = QEnsemble([make() for _ in range(k)])
+    else:
+        qnet = make()
+    try:
+        qnet.load_state_dict(ckpt["qnet"])
+    except RuntimeError as err:
+        raise InputError(path, f"weights do not fit the network ({str(err).splitlines()[0][:100]})") from None
+    return qnet.eval()
+
+
+def single_network_state(ckpt: dict, path) -> dict:
+    """``ckpt["qnet"]`` of a single-network checkpoint (what training can start from); an ensemble
+    checkpoint is a one-line :class:`InputError` (it evaluates, it is not trained on)."""
+    if ckpt.get("ensemble"):
+        raise InputError(path, f"an ensemble of {ckpt['ensemble']} networks cannot be trained on; start from one of its members")
+    return ckpt["qnet"]
+
+
 def init_from_checkpoint(qnet: QNetwork, path, channel_names: list) -> dict:
     """Start ``qnet`` from the weights of the ``kind: dqn`` checkpoint ``path`` (``dqn.init_from``).
 
@@ -333,7 +361,7 @@ def init_from_checkpoint(qnet: QNetwork, path, channel_names: list) -> dict:
     ckpt = read_checkpoint(Path(path))
     if ckpt.get("kind") != "dqn" or "qnet" not in ckpt:
         raise InputError(path, "dqn.init_from: not a dqn checkpoint")
-    src = ckpt["qnet"]
+    src = single_network_state(ckpt, path)
     src_names = list(ckpt.get("channel_names", []))
     own = qnet.state_dict()
     first = next(k for k in own if k.startswith("features.") and k.endswith(".weight"))
@@ -860,12 +888,7 @@ def policy_from_checkpoint(ckpt: dict, path: Path) -> tuple[dict, Callable]:
             raise InputError(path, "the env's observation channels differ from the checkpoint's")
         # the action set the network was trained with (a 4-action model also runs in a dock env: it
         # never docks; the shield does that for it)
-        qnet = make_qnet(cfg, env.n_channels, env_n_actions(cfg), env.channel_names).to(env.device)
-        try:
-            qnet.load_state_dict(ckpt["qnet"])
-        except RuntimeError as err:
-            raise InputError(path, f"weights do not fit the network ({str(err).splitlines()[0][:100]})") from None
-        qnet.eval()
+        qnet = qnet_from_checkpoint(cfg, ckpt, path, env.n_channels, env.channel_names).to(env.device)
         memory = None
         if cfg.memory.enabled and memory_state:
             from permqn.memory import TrajectoryMemory

@@ -1,0 +1,77 @@
+"""Ensembles of Q-networks (permqn.agents.ensemble, scripts/ensemble_models.py)."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from permqn.agents import checkpoint_policy, dqn, imitation, read_checkpoint
+from permqn.agents.ensemble import QEnsemble, ensemble_checkpoint
+from permqn.config import load_config
+from permqn.envs import make_env
+from permqn.errors import InputError
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ["env.random_height=[8, 10]", "env.random_width=[8, 10]", "env.batch_size=3", "dqn.channels=[8, 16]",
+        "dqn.hidden=16"]
+
+
+def _student(tmp_path, seed, extra=()):
+    """A small, untrained mission student's checkpoint (its weights depend on the seed)."""
+    cfg = load_config(ROOT / "configs/dqn-mission-guided.yaml", TINY + [f"seed={seed}", *extra])
+    torch.manual_seed(seed)
+    env = make_env(cfg.env, cfg.reward, seed=1)
+    qnet = dqn.make_qnet(cfg, env.n_channels)
+    path = tmp_path / f"s{seed}.pt"
+    imitation.save_student(path, cfg, qnet, env, history=[], teacher="warnsdorff")
+    return path, cfg, env
+
+
+@pytest.mark.parametrize("k", [1, 3])
+def test_ensemble_is_the_mean_of_its_members(k):
+    torch.manual_seed(0)
+    members = [dqn.QNetwork(4, 5, channels=(4,), hidden=8, n_actions=4) for _ in range(k)]
+    obs = torch.randint(0, 256, (2, 4, 5, 5), dtype=torch.uint8)
+    want = sum(m(obs) for m in members) / k
+    assert torch.allclose(QEnsemble(members)(obs), want)
+    with pytest.raises(ValueError):
+        QEnsemble([])
+
+
+def test_ensemble_checkpoint_acts_on_the_mean_of_the_members(tmp_path):
+    (a, cfg, env), (b, _, _) = _student(tmp_path, 0), _student(tmp_path, 1)
+    ckpt = ensemble_checkpoint([a, b])
+    assert ckpt["ensemble"] == 2 and [m["seed"] for m in ckpt["members"]] == [0, 1]
+    out = tmp_path / "ens.pt"
+    from permqn import checkpoint
+
+    checkpoint.save(ckpt, out)
+    env_kwargs, make = checkpoint_policy(out)
+    td = env.reset()
+    acted = make(env)(td.clone())
+    qa = dqn.qnet_from_checkpoint(cfg, read_checkpoint(a), a, env.n_channels, env.channel_names)
+    qb = dqn.qnet_from_checkpoint(cfg, read_checkpoint(b), b, env.n_channels, env.channel_names)
+    with torch.no_grad():
+        mean = (qa(td["observation"]) + qb(td["observation"])) / 2
+    got = acted["action"]
+    got = got.argmax(-1) if got.shape[-1] == mean.shape[-1] and got.dim() == 2 else got.reshape(-1)
+    assert torch.equal(got, mean.argmax(-1))
+    with pytest.raises(InputError, match="cannot be trained on"):
+        dqn.single_network_state(read_checkpoint(out), out)
+
+
+def test_members_must_see_the_same_observation(tmp_path):
+    a, _, _ = _student(tmp_path, 0)
+    b, _, _ = _student(tmp_path, 1, extra=["env.obs_home_closer=true"])
+    with pytest.raises(InputError, match="channel_names|env_kwargs"):
+        ensemble_checkpoint([a, b])
+    with pytest.raises(InputError, match="at least two"):
+        ensemble_checkpoint([a])
+    out = tmp_path / "ens.pt"
+    proc = subprocess.run([sys.executable, "scripts/ensemble_models.py", str(a), str(b), "--out", str(out)],
+                          capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().count("\n") == 0 and str(b) in proc.stderr and "Traceback" not in proc.stderr
+    assert not out.exists()
