@@ -41,12 +41,15 @@ def test_ensemble_is_the_mean_of_its_members(k):
 
 
 def test_ensemble_checkpoint_acts_on_the_mean_of_the_members(tmp_path):
+    from permqn import checkpoint
+
     (a, cfg, env), (b, _, _) = _student(tmp_path, 0), _student(tmp_path, 1)
+    old = read_checkpoint(a)  # a checkpoint saved before an option existed: the default is assumed
+    del old["config"]["env"]["obs_home_closer"]
+    checkpoint.save(old, a)
     ckpt = ensemble_checkpoint([a, b])
     assert ckpt["ensemble"] == 2 and [m["seed"] for m in ckpt["members"]] == [0, 1]
     out = tmp_path / "ens.pt"
-    from permqn import checkpoint
-
     checkpoint.save(ckpt, out)
     env_kwargs, make = checkpoint_policy(out)
     td = env.reset()

@@ -51,8 +51,12 @@ class QEnsemble(nn.Module):
         return out / len(self.members)
 
 
-def _config_without_seed(ckpt: dict) -> dict:
-    cfg = dict(ckpt.get("config", {}))
+def _config_without_seed(ckpt: dict, path) -> dict:
+    """The checkpoint's config with the defaults of today's options filled in (a checkpoint saved
+    before an option existed holds no key for it), less its seed and name."""
+    from permqn.config import Config, from_dict, to_dict
+
+    cfg = to_dict(from_dict(Config, dict(ckpt.get("config", {})), str(path)))
     cfg.pop("seed", None)
     cfg.pop("name", None)
     return cfg
@@ -79,7 +83,7 @@ def ensemble_checkpoint(paths: Sequence[str | Path]) -> dict:
         for key in MATCHING_KEYS:
             if c.get(key) != first.get(key):
                 raise InputError(p, f"its {key} differ from those of {paths[0]}: the members must see the same observation")
-        if _config_without_seed(c) != _config_without_seed(first):
+        if _config_without_seed(c, p) != _config_without_seed(first, paths[0]):
             raise InputError(p, f"its config differs from that of {paths[0]} (beyond the seed)")
     state = {}
     for i, c in enumerate(ckpts):
