@@ -3,15 +3,41 @@
 # Warnsdorff + the safe-return shield (margin 4) by the guide-restricted mission CNN of
 # configs/dqn-mission-guided.yaml (docs/missions.md, "The guided mission model"). 40 % of every
 # minibatch comes from the shield's steps (the way home and the dock), and half of it has its spare
-# energy redrawn (--monotone-spare). 15 minutes measured on a 2-core CPU running other work
-# too (one torch thread), so less on an idle one.
-#   bash scripts/train_mission_model.sh [OUT] [SEED]
-# The env draws generated maps only (16-64 cells a side, density 0-0.3, budgets 0.5-2 x n_free,
-# 30 % recharge episodes): no shipped map is seen; the seed was chosen on generated held-out maps.
+# energy redrawn (--monotone-spare). One network per seed, all seeds at once (one torch thread each);
+# with two or more seeds OUT is their ensemble (scripts/ensemble_models.py: the mean of the networks'
+# outputs), with one seed that network alone.
+#   bash scripts/train_mission_model.sh [OUT] [SEED ...]      (default: OUT seeds 0 1 2)
+# The members are kept in MEMBERS (default runs/mission-members). About 11 minutes per seed alone
+# on the 2-core CPU, about 20 for three seeds at once (measured). The env draws generated maps only
+# (16-64 cells a side, density 0-0.3, budgets 0.5-2 x n_free, 30 % recharge episodes): no shipped
+# map is seen; the recipe and the seeds were chosen on generated held-out maps.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python}
 OUT=${1:-checkpoints/cnn-mission-guided.pt}
-SEED=${2:-0}
-"$PY" scripts/train_imitation.py --config configs/dqn-mission-guided.yaml --teacher warnsdorff --safe-return 4 \
-    --focus 0.4 --monotone-spare --iterations 16 --steps 500 --buffer 200000 --out "$OUT" seed="$SEED"
+shift || true
+SEEDS=("$@")
+[ ${#SEEDS[@]} -eq 0 ] && SEEDS=(0 1 2)
+MEMBERS=${MEMBERS:-runs/mission-members}
+mkdir -p "$MEMBERS"
+pids=()
+for s in "${SEEDS[@]}"; do
+    "$PY" scripts/train_imitation.py --config configs/dqn-mission-guided.yaml --teacher warnsdorff --safe-return 4 \
+        --focus 0.4 --monotone-spare --iterations 16 --steps 500 --buffer 200000 --out "$MEMBERS/seed$s.pt" \
+        seed="$s" > "$MEMBERS/seed$s.log" 2>&1 &
+    pids+=($!)
+done
+for i in "${!pids[@]}"; do
+    if ! wait "${pids[$i]}"; then
+        echo "error: training seed ${SEEDS[$i]} failed; see $MEMBERS/seed${SEEDS[$i]}.log" >&2
+        exit 1
+    fi
+done
+if [ ${#SEEDS[@]} -eq 1 ]; then
+    cp "$MEMBERS/seed${SEEDS[0]}.pt" "$OUT"
+    echo "wrote $OUT (seed ${SEEDS[0]})"
+else
+    members=()
+    for s in "${SEEDS[@]}"; do members+=("$MEMBERS/seed$s.pt"); done
+    "$PY" scripts/ensemble_models.py "${members[@]}" --out "$OUT"
+fi

@@ -328,9 +328,10 @@ def missions_section() -> list:
     if targets:
         out += [targets, ""]
     if (ROOT / "checkpoints" / "cnn-mission-guided.pt").is_file():
-        out += ["What `cnn-mission-guided` uses (docs/missions.md, \"The guided mission model\"): the CNN Q-network "
-                "of the neural mode choosing among the guide's moves, the moves of a shortest known path home and the "
-                "dock; trained by DAgger imitation of warnsdorff + safe return (`bash scripts/train_mission_model.sh`), "
+        out += ["What `cnn-mission-guided` uses (docs/missions.md, \"The guided mission model\"): an ensemble of "
+                "three CNN Q-networks of the neural mode (seeds 0, 1, 2; the argmax of their mean output) choosing "
+                "among the guide's moves, the moves of a shortest known path home and the dock; each trained by DAgger "
+                "imitation of warnsdorff + safe return (`bash scripts/train_mission_model.sh`), "
                 "so none of the paper's learning parts (no reward, no replay, no trajectory memory); in these rows it "
                 "acts alone unless `+ safe return` says otherwise. Energy-aware against constant weights (the paper's "
                 "Fig. 3), tabular and DQN: the energy-aware weights do not beat constant ones at our budgets "

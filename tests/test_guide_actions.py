@@ -136,3 +136,26 @@ def test_shipped_mission_model_comes_home_by_itself(mission):
     row = res["per_map"][0]
     assert row["returned"] == 1.0 and row["stranded"] == 0.0
     assert row["coverage"] == 1.0 if recharge else row["coverage"] > 0.8
+
+
+def test_shipped_mission_model_is_an_ensemble_and_the_shield_check_runs():
+    """The shipped mission model is the ensemble of three seeds; scripts/mission_shield_check.py
+    counts its shield states and off-home moves on generated maps (never more off-home moves than
+    shield states, one JSON line per checkpoint)."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from permqn.agents import read_checkpoint
+
+    root = Path(__file__).resolve().parents[1]
+    ckpt = read_checkpoint(root / "checkpoints" / "cnn-mission-guided.pt")
+    assert ckpt["ensemble"] == 3 and [m["seed"] for m in ckpt["members"]] == [0, 1, 2]
+    proc = subprocess.run([sys.executable, "scripts/mission_shield_check.py", "checkpoints/cnn-mission-guided.pt",
+                           "--random", "16", "0.1", "2", "--seed", "5"], capture_output=True, text=True, cwd=root,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    row = json.loads(proc.stdout.strip())
+    assert row["episodes"] == 2 and 0 <= row["off_home"] <= row["shield_states"] and row["stranded"] == 0
+    assert row["shield_states"] > 0  # at half a battery per charge the teacher heads home on 16 x 16
