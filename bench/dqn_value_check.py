@@ -32,9 +32,7 @@ def value_vs_return(path: str, robots: int = 16, steps: int = 700, window: int =
     ck = read_checkpoint(Path(path))
     cfg = from_dict(Config, ck["config"], str(path))
     env = make_env(cfg.env, cfg.reward, seed=777, batch_size=robots)
-    qnet = dqn.make_qnet(cfg, env.n_channels)
-    qnet.load_state_dict(ck["qnet"])
-    qnet.eval()
+    qnet = dqn.qnet_from_checkpoint(cfg, ck, path, env.n_channels, env.channel_names)
     gen = torch.Generator().manual_seed(0)
     td = env.reset()
     qs, rewards, terms = [], [], []

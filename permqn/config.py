@@ -72,7 +72,7 @@ class EnvConfig:
         obs_home: add the ``home_distance`` channel (shortest known path home / battery capacity).
         obs_home_guide: add the ``home_guide`` channel (the moves that start a shortest known path
             home) and the ``home_spare`` plane (energy left beyond the path home and a margin, in
-            units of ``permqn.missions.HOME_SPARE_SCALE`` steps, clipped to [0, 1]); ours, for the
+            units of ``home_spare_steps`` steps, clipped to [0, 1]); ours, for the
             mission-trained DQN (docs/missions.md).
         home_spare_steps: steps of spare energy that fill the ``home_spare`` plane (default
             ``permqn.missions.HOME_SPARE_SCALE`` = 64); fewer make the point where the plane reaches

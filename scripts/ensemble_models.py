@@ -19,7 +19,7 @@ sys.path.insert(0, str(ROOT))
 
 from permqn import checkpoint  # noqa: E402
 from permqn.agents.ensemble import ensemble_checkpoint  # noqa: E402
-from permqn.errors import cli_errors  # noqa: E402
+from permqn.errors import InputError, cli_errors  # noqa: E402
 
 
 def main(argv=None) -> None:
@@ -29,7 +29,10 @@ def main(argv=None) -> None:
     args = p.parse_args(argv)
     with cli_errors():
         ckpt = ensemble_checkpoint(args.checkpoints)
-    checkpoint.save(ckpt, args.out)
+        try:
+            checkpoint.save(ckpt, args.out)
+        except OSError as err:
+            raise InputError(args.out, f"cannot write the ensemble: {err.strerror or err}") from None
     seeds = ", ".join(str(m["seed"]) for m in ckpt["members"])
     print(f"wrote {args.out}: an ensemble of {ckpt['ensemble']} networks (seeds {seeds}); evaluate it with: "
           f"python eval.py --policy {args.out} --maps permqn/data/maps --episodes 3 --seed 0")

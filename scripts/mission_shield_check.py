@@ -1,6 +1,6 @@
 """How often a mission model leaves its way home where the safe-return teacher would head home.
 
-    python scripts/mission_shield_check.py checkpoints/cnn-mission-guided.pt --random 64 64 0.2 32 --seed 60001
+    python scripts/mission_shield_check.py checkpoints/cnn-mission-guided.pt --random 64 0.2 32 --seed 60001
 
 Every checkpoint runs ``recharge`` episodes (budget 0.5 x n_free per charge, at most 20 charges)
 on generated maps (``RandomMaps``, the env seeded ``--seed``: no shipped map), batched, with no

@@ -7,20 +7,28 @@
 # with two or more seeds OUT is their ensemble (scripts/ensemble_models.py: the mean of the networks'
 # outputs), with one seed that network alone.
 #   bash scripts/train_mission_model.sh [OUT] [SEED ...]      (default: OUT seeds 0 1 2)
-# The members are kept in MEMBERS (default runs/mission-members). About 11 minutes per seed alone
-# on the 2-core CPU, about 20 for three seeds at once (measured). The env draws generated maps only
+# The members are kept in MEMBERS (default runs/mission-members). Two seeds at once took 11 minutes
+# on the 2-core CPU (one torch thread each); three at once share the two cores. The env draws generated maps only
 # (16-64 cells a side, density 0-0.3, budgets 0.5-2 x n_free, 30 % recharge episodes): no shipped
 # map is seen; the recipe and the seeds were chosen on generated held-out maps.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python}
 OUT=${1:-checkpoints/cnn-mission-guided.pt}
-shift || true
+if [ $# -gt 0 ]; then shift; fi
 SEEDS=("$@")
-[ ${#SEEDS[@]} -eq 0 ] && SEEDS=(0 1 2)
+if [ ${#SEEDS[@]} -eq 0 ]; then SEEDS=(0 1 2); fi
+declare -A seen=()
+for s in "${SEEDS[@]}"; do
+    if ! [[ "$s" =~ ^[0-9]+$ ]]; then echo "error: seed '$s': expected a non-negative integer" >&2; exit 2; fi
+    if [ -n "${seen[$s]:-}" ]; then echo "error: seed $s is listed twice: the members must differ" >&2; exit 2; fi
+    seen[$s]=1
+done
 MEMBERS=${MEMBERS:-runs/mission-members}
-mkdir -p "$MEMBERS"
+mkdir -p "$MEMBERS" "$(dirname "$OUT")"
 pids=()
+# A failed seed or an interrupt stops the other trainings too (background jobs ignore Ctrl-C).
+trap 'if [ ${#pids[@]} -gt 0 ]; then kill "${pids[@]}" 2>/dev/null || true; fi' EXIT
 for s in "${SEEDS[@]}"; do
     "$PY" scripts/train_imitation.py --config configs/dqn-mission-guided.yaml --teacher warnsdorff --safe-return 4 \
         --focus 0.4 --monotone-spare --iterations 16 --steps 500 --buffer 200000 --out "$MEMBERS/seed$s.pt" \
@@ -33,8 +41,9 @@ for i in "${!pids[@]}"; do
         exit 1
     fi
 done
+pids=()
 if [ ${#SEEDS[@]} -eq 1 ]; then
-    cp "$MEMBERS/seed${SEEDS[0]}.pt" "$OUT"
+    cp "$MEMBERS/seed${SEEDS[0]}.pt" "$OUT.tmp" && mv "$OUT.tmp" "$OUT"  # never a half-copied OUT
     echo "wrote $OUT (seed ${SEEDS[0]})"
 else
     members=()

@@ -328,8 +328,13 @@ def missions_section() -> list:
     if targets:
         out += [targets, ""]
     if (ROOT / "checkpoints" / "cnn-mission-guided.pt").is_file():
-        out += ["What `cnn-mission-guided` uses (docs/missions.md, \"The guided mission model\"): an ensemble of "
-                "three CNN Q-networks of the neural mode (seeds 0, 1, 2; the argmax of their mean output) choosing "
+        from permqn.agents import read_checkpoint
+
+        members = read_checkpoint(ROOT / "checkpoints" / "cnn-mission-guided.pt").get("members") or []
+        what = (f"an ensemble of {len(members)} CNN Q-networks of the neural mode (seeds "
+                f"{', '.join(str(m['seed']) for m in members)}; the argmax of their mean output)" if members
+                else "the CNN Q-network of the neural mode")
+        out += ["What `cnn-mission-guided` uses (docs/missions.md, \"The guided mission model\"): " + what + " choosing "
                 "among the guide's moves, the moves of a shortest known path home and the dock; each trained by DAgger "
                 "imitation of warnsdorff + safe return (`bash scripts/train_mission_model.sh`), "
                 "so none of the paper's learning parts (no reward, no replay, no trajectory memory); in these rows it "

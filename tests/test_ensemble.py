@@ -57,10 +57,11 @@ def test_ensemble_checkpoint_acts_on_the_mean_of_the_members(tmp_path):
     qa = dqn.qnet_from_checkpoint(cfg, read_checkpoint(a), a, env.n_channels, env.channel_names)
     qb = dqn.qnet_from_checkpoint(cfg, read_checkpoint(b), b, env.n_channels, env.channel_names)
     with torch.no_grad():
-        mean = (qa(td["observation"]) + qb(td["observation"])) / 2
-    got = acted["action"]
-    got = got.argmax(-1) if got.shape[-1] == mean.shape[-1] and got.dim() == 2 else got.reshape(-1)
-    assert torch.equal(got, mean.argmax(-1))
+        va, vb = qa(td["observation"]), qb(td["observation"])
+    assert not torch.allclose(va, vb)  # two different networks ...
+    assert torch.allclose(acted["action_value"], (va + vb) / 2)  # ... and the policy acts on their mean
+    assert torch.equal(acted["action"].reshape(-1), ((va + vb) / 2).argmax(-1))
+    assert not any(k in ckpt for k in ("optimizer", "loss", "imitation", "frames"))  # not a training state
     with pytest.raises(InputError, match="cannot be trained on"):
         dqn.single_network_state(read_checkpoint(out), out)
 
@@ -72,6 +73,11 @@ def test_members_must_see_the_same_observation(tmp_path):
         ensemble_checkpoint([a, b])
     with pytest.raises(InputError, match="at least two"):
         ensemble_checkpoint([a])
+    with pytest.raises(InputError, match="listed twice"):
+        ensemble_checkpoint([a, a])
+    c, _, _ = _student(tmp_path, 2, extra=["dqn.hidden=32"])
+    with pytest.raises(InputError, match="config differs"):
+        ensemble_checkpoint([_student(tmp_path, 3)[0], c])
     out = tmp_path / "ens.pt"
     proc = subprocess.run([sys.executable, "scripts/ensemble_models.py", str(a), str(b), "--out", str(out)],
                           capture_output=True, text=True, cwd=ROOT, timeout=120)

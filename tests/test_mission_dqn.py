@@ -155,14 +155,27 @@ def test_home_closer_without_home_guide_is_a_config_error():
         load_config(ROOT / "configs/dqn-mission.yaml", ["env.obs_home_guide=false", "env.obs_home_closer=true"])
 
 
-def test_home_spare_steps_is_stored_only_when_not_the_default():
+def test_home_spare_steps_is_stored_only_when_not_the_default(tmp_path):
+    from permqn.agents import checkpoint_policy, dqn, imitation
     from permqn.agents.dqn import env_obs_kwargs
-    from permqn.config import load_config
+    from permqn.config import EnvConfig
 
+    assert EnvConfig().home_spare_steps == missions.HOME_SPARE_SCALE  # one default
     cfg = load_config(ROOT / "configs/dqn-mission.yaml")
     assert "home_spare_steps" not in env_obs_kwargs(cfg)  # older checkpoints: the plane they were trained on
     cfg.env.home_spare_steps = 16.0
-    assert env_obs_kwargs(cfg)["home_spare_steps"] == 16.0
+    cfg.env.obs_home_closer = True
+    assert env_obs_kwargs(cfg)["home_spare_steps"] == 16.0 and env_obs_kwargs(cfg)["obs_home_closer"]
+    # a checkpoint with both builds its env with both
+    cfg.env.batch_size, cfg.env.random_height, cfg.env.random_width = 2, [8, 8], [8, 8]
+    env = make_env(cfg.env, cfg.reward, seed=0)
+    path = tmp_path / "m.pt"
+    imitation.save_student(path, cfg, dqn.make_qnet(cfg, env.n_channels), env, history=[])
+    env_kwargs, make = checkpoint_policy(path)
+    assert env_kwargs["home_spare_steps"] == 16.0 and env_kwargs["obs_home_closer"] is True
+    own = CoverageEnv(np.zeros((8, 8), dtype=bool), batch_size=(2,), seed=0, **env_kwargs)
+    assert own.home_spare_steps == 16.0 and own.channel_names[-1] == "home_closer"
+    assert make(own)(own.reset())["action"].shape == (2,)
 
 
 def test_home_spare_steps_out_of_range_is_a_one_line_error(tmp_path):

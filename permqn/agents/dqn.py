@@ -682,7 +682,7 @@ class StagnationEpsilon(TensorDictModuleBase):
             action is then drawn among the guide's moves (towards the nearest unknown or unvisited
             cell) instead of at random. Counted in ``overrides``.
         spare_channel: the ``home_spare`` plane of a mission model: the breaker then leaves the
-            network alone while that plane is below 1 (fewer than ``HOME_SPARE_SCALE`` steps of
+            network alone while that plane is below 1 (fewer than ``env.home_spare_steps`` steps of
             energy to spare beyond the way home: the trip home has no new cells and must not be
             "broken") and when the network docks (ours, docs/missions.md).
     """

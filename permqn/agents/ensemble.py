@@ -8,7 +8,7 @@ member sees the same observation and applies its own action masks (a masked acti
 ``MASK_PENALTY`` in every member, so it stays masked in the mean).
 
 An ensemble checkpoint (:func:`ensemble_checkpoint`, ``scripts/ensemble_models.py``) is the first
-member's checkpoint with ``"ensemble"`` (the member count), ``"members"`` (their source files and
+member's checkpoint without its training state (:data:`TRAINING_KEYS`), with ``"ensemble"`` (the member count), ``"members"`` (their source files and
 seeds) and the :class:`QEnsemble` state dict as ``"qnet"``; it loads like any ``kind: dqn``
 checkpoint in eval.py (:func:`permqn.agents.dqn.policy_from_checkpoint`). It evaluates; it cannot
 be trained on (resume, ``dqn.init_from``). Ours (docs/missions.md, "The guided mission model").
@@ -24,7 +24,11 @@ from torch import nn
 
 from permqn.errors import InputError
 
-__all__ = ["QEnsemble", "ensemble_checkpoint", "MATCHING_KEYS"]
+__all__ = ["QEnsemble", "ensemble_checkpoint", "MATCHING_KEYS", "TRAINING_KEYS"]
+
+#: Keys of a member's checkpoint that describe its training, not the network: an ensemble holds
+#: none of them (it is not trained on; its memory would be one member's).
+TRAINING_KEYS = ("optimizer", "loss", "memory", "frames", "updates", "episodes", "evals", "imitation", "json")
 
 #: What the members of an ensemble must share: the kind, the env and observation settings and the
 #: channel order (the network reads the same observation), and the network's shape (config).
@@ -73,6 +77,8 @@ def ensemble_checkpoint(paths: Sequence[str | Path]) -> dict:
 
     if len(paths) < 2:
         raise InputError("checkpoints", f"an ensemble needs at least two checkpoints, got {len(paths)}")
+    if len({Path(p).resolve() for p in paths}) < len(paths):
+        raise InputError("checkpoints", "a checkpoint is listed twice: the members must be different networks")
     ckpts = [read_checkpoint(p) for p in paths]
     first = ckpts[0]
     for p, c in zip(paths, ckpts):
@@ -88,7 +94,7 @@ def ensemble_checkpoint(paths: Sequence[str | Path]) -> dict:
     state = {}
     for i, c in enumerate(ckpts):
         state.update({f"members.{i}.{k}": v for k, v in c["qnet"].items()})
-    out = dict(first)
-    out.update(qnet=state, ensemble=len(ckpts),
+    out = {k: v for k, v in first.items() if k not in TRAINING_KEYS}
+    out.update(qnet=state, ensemble=len(ckpts), memory={},
                members=[{"file": Path(p).name, "seed": int(c.get("seed", 0))} for p, c in zip(paths, ckpts)])
     return out
