@@ -126,12 +126,13 @@ def read_classical(path: Path) -> dict:
 
 
 def classical(args, maps) -> None:
+    out_md = ROOT / args.out if args.out else CLASSICAL_MD
     rows = []
     kept = None
     if args.keep_rows:  # rerun args.policies only; the other rows stay as the earlier full run wrote them
-        kept = read_classical(CLASSICAL_MD)
+        kept = read_classical(out_md)
         if (kept["maps"], kept["episodes"], kept["seed"]) != (list(args.maps), args.episodes, args.seed):
-            raise SystemExit(f"--keep-rows: {CLASSICAL_MD.name} was written with maps {kept['maps']}, "
+            raise SystemExit(f"--keep-rows: {out_md.name} was written with maps {kept['maps']}, "
                              f"{kept['episodes']} episodes, seed {kept['seed']}; rerun it whole for other settings")
     settings = [("return_to_base, 1.0 x n_free", dict(budget_factor=1.0)),
                 (f"recharge (max {args.charges}), 0.5 x n_free per charge",
@@ -174,8 +175,8 @@ def classical(args, maps) -> None:
         cells = [f"{fmt(r['coverage'], 2)} / {fmt(r['returned'], 2)} / {fmt(r.get('stranded'), 2)} / "
                  f"{fmt(r.get('charges'), 1)} / {fmt(r['steps_ratio'], 2)}" for r in res["per_map"]]
         text += f"| {label} | {pol} | " + " | ".join(cells) + " |\n"
-    write_atomic(CLASSICAL_MD, text)
-    bar_plot(rows, CLASSICAL_MD.with_suffix(".png"), ("coverage", "returned", "stranded"))
+    write_atomic(out_md, text)
+    bar_plot(rows, out_md.with_suffix(".png"), ("coverage", "returned", "stranded"))
     print(text)
 
 
@@ -367,6 +368,9 @@ def main(argv=None) -> None:
     p.add_argument("--keep-rows", action="store_true",
                    help="classical: rerun only --policies, keep the other rows of docs/missions-classical.md "
                         "(same maps, episodes and seed, checked)")
+    p.add_argument("--out", default=None,
+                   help="classical: the table to write, relative to the repository (default docs/missions-classical.md; "
+                        "e.g. docs/missions-berlin.md for a run on other maps)")
     p.add_argument("--ks", nargs="*", type=int, default=[0, 5, 20], help="dynamic: obstacle counts")
     p.add_argument("--policies", nargs="*", default=None,
                    help="default: frontier warnsdorff boustrophedon cnn (and cnn-mission, cnn-mission-guided in classical)")
