@@ -25,7 +25,7 @@ OUT_OF_RANGE = {
     "env.sensor_range": "0", "env.max_steps": "0", "env.high_cost_density": "1.0", "env.high_cost": "0",
     "env.dynamic_obstacles": "-1", "env.state_encoding": "grid", "env.obs_crop": "4", "env.obs_scales": "[0]",
     "env.cell_size": "0", "env.memory_limit_gb": "-1", "env.recharge": "-1", "env.charge_steps": "0",
-    "env.recharge_fraction": "1.5",
+    "env.recharge_fraction": "1.5", "env.home_spare_steps": "0",
     "reward.coverage_modulation": "sine", "reward.decay_factor": "0", "reward.period": "0",
     "reward.path_length_mode": "total", "reward.path_sign": ".inf", "reward.path_k": "0",
     "reward.energy_mode": "both", "reward.a1": "-1", "reward.b1": "-1", "reward.c2": "-1",
