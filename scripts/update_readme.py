@@ -305,12 +305,8 @@ def replace_block(text: str, begin: str, end: str, body: str) -> str:
     return head + begin + "\n" + body.rstrip("\n") + "\n" + end + tail
 
 
-def missions_section() -> list:
-    """The mission table of ``scripts/missions_study.py classical`` (docs/missions-classical.md) and its
-    pictures (``pictures``): copied from the files that script writes, never typed in."""
-    doc = ROOT / "docs" / "missions-classical.md"
-    if not doc.is_file():
-        return []
+def _mission_doc(doc: Path) -> tuple[str, list, str]:
+    """``(regenerate line, table lines, targets line)`` of a table ``missions_study.py classical`` wrote."""
     text = doc.read_text().splitlines()
     regen = next((ln for ln in text if ln.startswith("Regenerate:")), "")
     table = []
@@ -319,6 +315,16 @@ def missions_section() -> list:
             break
         table.append(ln)
     targets = next((ln for ln in text if ln.startswith("Targets (issue 10)")), "")
+    return regen, table, targets
+
+
+def missions_section() -> list:
+    """The mission table of ``scripts/missions_study.py classical`` (docs/missions-classical.md) and its
+    pictures (``pictures``): copied from the files that script writes, never typed in."""
+    doc = ROOT / "docs" / "missions-classical.md"
+    if not doc.is_file():
+        return []
+    regen, table, targets = _mission_doc(doc)
     out = ["### Energy missions", "",
            "A `dock` action (4) ends a `return_to_base` episode at the base or starts a charge with `recharge`; "
            "`permqn.safety.SafeReturn` wraps any policy and walks it home (and docks) when the energy left only "
@@ -327,6 +333,14 @@ def missions_section() -> list:
            "", *table, ""]
     if targets:
         out += [targets, ""]
+    berlin = ROOT / "docs" / "missions-berlin.md"
+    if berlin.is_file():  # the big shipped map, in a table of its own (CPU time)
+        b_regen, b_table, b_targets = _mission_doc(berlin)
+        out += ["The same missions on the shipped 256 x 256 map, `Berlin_1_256` "
+                "([docs/missions-berlin.md](docs/missions-berlin.md); " + b_regen.replace("Regenerate: ", "") + "):",
+                "", *b_table, ""]
+        if b_targets:
+            out += ["On `Berlin_1_256`: " + b_targets.split(". The shipped CNN")[0] + ".", ""]
     if (ROOT / "checkpoints" / "cnn-mission-guided.pt").is_file():
         from permqn.agents import read_checkpoint
 
