@@ -38,7 +38,7 @@ from permqn.world.cells import (ACTION_NAMES, CELL_CODES, FREE, MOVES, NEIGHBOUR
                                 neighbours)
 from permqn.world.core import World
 from permqn.world.guide import Guide
-from permqn.world.observation import ObservationBuilder, crop_neighbour_pixels, observation_channels, pool_from_scratch
+from permqn.world.observation import ObservationBuilder, observation_channels, pool_from_scratch
 
 __all__ = ["CoverageEnv", "make_env", "observation_channels", "UNKNOWN", "FREE", "OBSTACLE", "VISITED",
            "CELL_CODES", "ACTION_NAMES", "MOVES", "REWARD_PART_KEYS", "STAT_KEYS"]
@@ -167,8 +167,6 @@ class CoverageEnv(EnvBase):
         self.return_to_base, self.dock = self.missions.return_to_base, self.missions.dock
         self.obs_home = bool(obs_home)
         self.obs_home_guide = bool(obs_home_guide)
-        if not home_spare_steps > 0:
-            raise ValueError(f"home_spare_steps must be > 0, got {home_spare_steps}")
         self.home_spare_steps = float(home_spare_steps)
         if obs_home_closer and not self.obs_home_guide:
             raise ValueError("obs_home_closer needs obs_home_guide (it follows the home_guide and home_spare planes)")
@@ -224,10 +222,9 @@ class CoverageEnv(EnvBase):
                                         self.obs_home)
         self.guide = Guide(self.world)
         self.home = missions.HomeDistance(self.world) if self._track_home else None
-        self.channel_names = (list(self.views.channel_names) + (["home_guide", "home_spare"] if self.obs_home_guide else [])
-                              + (["home_closer"] if self.obs_home_closer else []))
-        self._home_px = torch.tensor(crop_neighbour_pixels(self.obs_crop), device=device)  # home_guide's pixels
-        self._home_closer = torch.zeros(self.B, dtype=torch.bool, device=device)  # the home_closer plane
+        self.home_planes = (missions.HomePlanes(self.home, self.obs_crop, self.home_spare_steps, self.obs_home_closer)
+                            if self.obs_home_guide else None)
+        self.channel_names = list(self.views.channel_names) + (self.home_planes.names if self.home_planes else [])
         self.n_channels = len(self.channel_names)
         rc = self.reward_cfg
         self._mission_reward = self.missions.active and (
@@ -344,7 +341,8 @@ class CoverageEnv(EnvBase):
         self.views.update(idx, cells - (idx * (self.H * self.W))[:, None], old, first)
         if self.home is not None:  # the home field from the base's first sensing
             self.home.reset(idx)
-        self._home_closer[idx] = False
+        if self.home_planes is not None:
+            self.home_planes.reset(idx)
         if self.random_maps is not None and not bool(inside.all()):
             self.views.rebuild(idx)
 
@@ -365,13 +363,13 @@ class CoverageEnv(EnvBase):
         B, w = self.B, self.world
         action = action.reshape(B).to(self.device).long()
         charges_before = w.charges.clone() if self._mission_reward else None
-        d_prev = self.home.distance() if self.obs_home_closer else None
+        if self.home_planes is not None:
+            self.home_planes.before_step()
         ev = w.step(action, self._gen)
         if self.home is not None:
             self.home.update(ev)
-        if d_prev is not None:
-            d = self.home.distance()
-            self._home_closer = (d_prev > 0) & (d >= 0) & (d == d_prev - 1)
+        if self.home_planes is not None:
+            self.home_planes.after_step()
         if observation and not self._views_stale:
             self.views.update(None, ev.touched, ev.touched_old, ev.touched_first)
         else:
@@ -440,7 +438,7 @@ class CoverageEnv(EnvBase):
             out["observation"] = self.views.observe(
                 guide_moves, home=self.home.fraction() if self.obs_home else None)
             if self.obs_home_guide:
-                out["observation"] = torch.cat([out["observation"], self._home_planes()], 1)
+                out["observation"] = torch.cat([out["observation"], self.home_planes.planes()], 1)
         out.update({
             "position": pos.clone(),
             "state": state,
@@ -471,19 +469,6 @@ class CoverageEnv(EnvBase):
         if self.home is not None:
             out["home_distance"] = self.home.distance().reshape(B, 1)
         return out
-
-    def _home_planes(self) -> torch.Tensor:
-        """uint8 ``[B, 2 or 3, L, L]``: ``home_guide`` (255 at the crop's 4-neighbours of the robot that
-        start a shortest known path home), ``home_spare`` (a constant plane) and, with
-        ``obs_home_closer``, ``home_closer`` (constant: 255 after a step one closer to home)."""
-        B, L = self.B, self.obs_crop
-        n = 3 if self.obs_home_closer else 2
-        planes = torch.zeros(B, n, L * L, dtype=torch.uint8, device=self.device)
-        planes[:, 0, self._home_px] = self.home.moves().to(torch.uint8) * 255
-        planes[:, 1] = (self.home.spare(self.home_spare_steps) * 255).round().to(torch.uint8)[:, None]
-        if self.obs_home_closer:
-            planes[:, 2] = self._home_closer.to(torch.uint8)[:, None] * 255
-        return planes.view(B, n, L, L)
 
     def _wrap(self, out: dict) -> TensorDict:
         # Every value is built here with the right batch shape and device: skip the validation.

@@ -34,12 +34,13 @@ The rules, per step:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Optional
 
 import torch
 
 from permqn.world.cells import DOCK, FREE, VISITED
 
-__all__ = ["DOCK", "NO_PATH", "HOME_MARGIN", "HOME_SPARE_SCALE", "home_deficit", "draw_budget_factors", "MissionRules", "HomeDistance", "dock_phase", "charge_energy", "mission_end",
+__all__ = ["DOCK", "NO_PATH", "HOME_MARGIN", "HOME_SPARE_SCALE", "home_deficit", "draw_budget_factors", "MissionRules", "HomeDistance", "HomePlanes", "dock_phase", "charge_energy", "mission_end",
            "mission_max_steps", "draw_charge_limits", "coverage_per_charge", "relax_home_distance", "home_distance_field",
            "update_home_distance", "distance_at"]
 
@@ -414,3 +415,57 @@ class HomeDistance:
         d = self.distance().float()
         spare = (self.world.energy - d - HOME_MARGIN) / scale
         return torch.where(d < 0, 1.0, spare).clamp(0, 1)
+
+
+class HomePlanes:
+    """The mission planes of the observation, a view on a :class:`HomeDistance` (ours, docs/missions.md).
+
+    ``home_guide`` (255 at the crop's 4-neighbours of the robot that start a shortest known path
+    home), ``home_spare`` (a constant plane: :meth:`HomeDistance.spare` at ``spare_steps``) and, with
+    ``closer``, ``home_closer`` (constant: 255 when the last move brought the robot one step closer
+    to the base along its known path, a one-step memory of having turned home). The env calls
+    :meth:`before_step` and :meth:`after_step` around each world step and :meth:`reset` for new
+    episodes; :meth:`planes` renders them.
+
+    Args:
+        home: the known path home of every robot.
+        crop: the observation's crop side ``L`` (odd).
+        spare_steps: steps of spare energy that fill ``home_spare``.
+        closer: add the ``home_closer`` plane.
+    """
+
+    def __init__(self, home: HomeDistance, crop: int, spare_steps: float = HOME_SPARE_SCALE, closer: bool = False):
+        from permqn.world.observation import crop_neighbour_pixels
+
+        if not spare_steps > 0:
+            raise ValueError(f"home_spare_steps must be > 0, got {spare_steps}")
+        self.home, self.crop = home, int(crop)
+        self.spare_steps, self.closer = float(spare_steps), bool(closer)
+        self.names = ["home_guide", "home_spare"] + (["home_closer"] if self.closer else [])
+        dev = home.world.device
+        self._px = torch.tensor(crop_neighbour_pixels(self.crop), device=dev)  # home_guide's pixels
+        self._closer = torch.zeros(home.world.B, dtype=torch.bool, device=dev)
+        self._d_prev: Optional[torch.Tensor] = None
+
+    def reset(self, idx: torch.Tensor) -> None:
+        self._closer[idx] = False
+
+    def before_step(self) -> None:
+        if self.closer:
+            self._d_prev = self.home.distance()
+
+    def after_step(self) -> None:
+        """After the world step and :meth:`HomeDistance.update`."""
+        if self.closer:
+            d, prev = self.home.distance(), self._d_prev
+            self._closer = (prev > 0) & (d >= 0) & (d == prev - 1)
+
+    def planes(self) -> torch.Tensor:
+        """uint8 ``[B, len(names), L, L]``."""
+        B, L = self.home.world.B, self.crop
+        planes = torch.zeros(B, len(self.names), L * L, dtype=torch.uint8, device=self._px.device)
+        planes[:, 0, self._px] = self.home.moves().to(torch.uint8) * 255
+        planes[:, 1] = (self.home.spare(self.spare_steps) * 255).round().to(torch.uint8)[:, None]
+        if self.closer:
+            planes[:, 2] = self._closer.to(torch.uint8)[:, None] * 255
+        return planes.view(B, len(self.names), L, L)
