@@ -4,9 +4,10 @@
 
 Every checkpoint runs ``recharge`` episodes (budget 0.5 x n_free per charge, at most 20 charges)
 on generated maps (``RandomMaps``, the env seeded ``--seed``: no shipped map), batched, with no
-shield. At every step the teacher it was trained on (Warnsdorff + :class:`permqn.safety.SafeReturn`
-at ``--margin``, :func:`permqn.agents.imitation.planner_teacher`) is asked what it would do; where
-it would head home (a *shield state*, the robot away from the base), the model's move counts as
+shield, by eval.py's episode loop (:func:`permqn.evaluation.run_episodes`). At every step the
+teacher it was trained on (Warnsdorff + :class:`permqn.safety.SafeReturn` at ``--margin``,
+:func:`permqn.agents.imitation.planner_teacher`) is asked what it would do; where it would head
+home (a *shield state*: the robot away from the base, its episode not over), the model's move counts as
 *off home* unless it is a move of a shortest known path home or the dock. Stranding is rare (a few
 episodes in a hundred); off-home moves at shield states are its precursor, frequent enough to
 compare models on a few thousand shield states. Prints one JSON line per checkpoint.
@@ -27,6 +28,7 @@ sys.path.insert(0, str(ROOT))
 from permqn.agents import checkpoint_policy  # noqa: E402
 from permqn.agents.imitation import planner_teacher  # noqa: E402
 from permqn.envs import CoverageEnv  # noqa: E402
+from permqn.evaluation import run_episodes  # noqa: E402
 from permqn.errors import cli_errors  # noqa: E402
 from permqn.maps import RandomMaps  # noqa: E402
 
@@ -34,40 +36,37 @@ from permqn.maps import RandomMaps  # noqa: E402
 def shield_check(path: Path, size: int, density: float, episodes: int, seed: int, margin: float,
                  charges: int = 20) -> dict:
     """Stranded episodes, shield states and off-home moves of checkpoint ``path`` (see the module)."""
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
-
     env_kwargs, make = checkpoint_policy(path)
     env_kwargs = dict(env_kwargs, dock=True, recharge=charges, charge_steps=1, include_known_map=True)
     env = CoverageEnv(RandomMaps(size, size, density), batch_size=[episodes], budget_factor=0.5,
                       return_to_base=True, seed=seed, **env_kwargs)
     policy, teach = make(env), planner_teacher("warnsdorff", margin)
-    B = env.B
-    td = env.reset()
-    done_before = torch.zeros(B, dtype=torch.bool)
-    shield_states = off_home = stranded = 0
-    coverage = []
-    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
-        for _ in range(int(env._max_steps.max()) + 1):
-            action = policy(td).get("action").reshape(B).long()
-            _, shielded = teach(env, td)
-            home = env.home.moves()
-            on_way = action == 4  # the dock
-            moving = (action < 4).nonzero().reshape(-1)
-            on_way[moving] = home[moving, action[moving]]
-            asked = ~done_before & shielded.cpu() & (td["home_distance"].reshape(B) > 0)
-            shield_states += int(asked.sum())
-            off_home += int((asked & ~on_way).sum())
-            td = env.fast_step(action, observation=True, reward=False)
-            done = td["done"].reshape(B)
-            ended = done & ~done_before
-            stranded += int((ended & td["stranded"].reshape(B)).sum())
-            coverage += td["coverage"].reshape(B)[ended].tolist()
-            done_before |= done
-            if bool(done_before.all()):
-                break
-    return {"checkpoint": str(path), "maps": f"{size}x{size}, density {density}", "episodes": B, "seed": seed,
-            "stranded": stranded, "coverage": sum(coverage) / max(len(coverage), 1),
-            "shield_states": shield_states, "off_home": off_home, "off_home_rate": off_home / max(shield_states, 1)}
+    count = {"shield_states": 0, "off_home": 0}
+    ended = torch.zeros(env.B, dtype=torch.bool)  # episodes over (the loop steps on until all are)
+
+    def track(env) -> None:
+        end = env.world.outcome()
+        ended.logical_or_((end.terminated | end.truncated).cpu())
+
+    def counted(td):
+        """The model's action, and the teacher's verdict on it (episodes not over, away from the base)."""
+        td = policy(td)
+        action = td.get("action").reshape(env.B).long()
+        _, shielded = teach(env, td)
+        home = env.home.moves()
+        on_way = action == 4  # the dock
+        moving = (action < 4).nonzero().reshape(-1)
+        on_way[moving] = home[moving, action[moving]]
+        asked = ~ended & shielded.cpu() & (td["home_distance"].reshape(env.B) > 0).cpu()
+        count["shield_states"] += int(asked.sum())
+        count["off_home"] += int((asked & ~on_way).sum())
+        return td
+
+    eps, _ = run_episodes(env, counted, on_step=track)
+    n = count["shield_states"]
+    return {"checkpoint": str(path), "maps": f"{size}x{size}, density {density}", "episodes": env.B, "seed": seed,
+            "stranded": int(sum(e["stranded"] for e in eps)), "coverage": sum(e["coverage"] for e in eps) / len(eps),
+            "shield_states": n, "off_home": count["off_home"], "off_home_rate": count["off_home"] / max(n, 1)}
 
 
 def main(argv=None) -> None:
