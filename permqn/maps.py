@@ -693,6 +693,15 @@ def _density_range(value: object) -> tuple[float, float]:
 _SAMPLE_CHUNK_CELLS = 1 << 21
 
 
+def _all_true(rows: torch.Tensor) -> torch.Tensor:
+    """``rows.all(dim=1)`` of a contiguous bool ``[n, k]``, read 8 cells at a time when ``k`` allows
+    (a row is all True when every int64 word of it is 0x0101010101010101)."""
+    n, k = rows.shape
+    if k % 8 or not rows.is_contiguous() or rows.device.type != "cpu":
+        return rows.all(dim=1)
+    return (rows.view(torch.uint8).view(torch.int64) == 0x0101010101010101).view(n, -1).all(dim=1)
+
+
 class RandomMaps:
     """A seeded source of random maps with independent Bernoulli obstacles.
 
@@ -785,7 +794,7 @@ class RandomMaps:
             torch.lt(u, density[i:j, None, None], out=part)
             if not one_size:
                 part |= ~inside[i:j]
-            full[i:j] = part.view(j - i, -1).all(dim=1)
+            full[i:j] = _all_true(part.view(j - i, -1))
 
         # Fallback cell for each map (drawn for all, used where a map came out all obstacle).
         fallback = torch.rand(count, 2, generator=generator, device=device, dtype=torch.float64)

@@ -48,17 +48,35 @@ def test_wavefront_hand_values():
     assert not moves.any() and dist.tolist() == [0]
 
 
-@pytest.mark.parametrize("cache", [False, True])
-def test_batched_bases_and_coverable_match_the_single_map_functions(cache):
-    grids = maps_lib.RandomMaps(20, 24, 0.3).sample(6, torch.Generator().manual_seed(3))
+@pytest.mark.parametrize("path", ["scipy", "cached", "fused"])
+@pytest.mark.parametrize("density", [0.3, 0.55])
+def test_batched_bases_and_coverable_match_the_single_map_functions(path, density, monkeypatch):
+    from permqn.world import fused
+
+    if path == "fused" and not fused.AVAILABLE:
+        pytest.skip("numba is not installed")
+    monkeypatch.setattr(fused, "AVAILABLE", path == "fused")
+    cache = path == "cached"
+    # dense maps have many components of equal size: the tie goes to the first in row-major order
+    grids = maps_lib.RandomMaps(20, 24, density).sample(40, torch.Generator().manual_seed(3))
+    grids[0] = True  # two free blocks of equal size, the second one's first cell earlier in row 10
+    grids[0, 10:15, 2:7] = False
+    grids[0, 2:7, 14:19] = False
     if cache:
         grids = torch.cat([grids, grids[:2]])  # repeated maps come from the cache
     rng_a, rng_b = np.random.default_rng(5), np.random.default_rng(5)
-    bases, cover = ComponentCache().bases_and_coverable(grids, None, rng_a, "test", cache=cache)
+    bases, cover, n_free = ComponentCache().bases_and_coverable(grids, None, rng_a, "test", cache=cache)
     for j, g in enumerate(grids.numpy()):
         base = maps_lib.pick_start(g, rng_b)
         assert tuple(bases[j].tolist()) == base
         assert np.array_equal(cover[j].numpy(), maps_lib.coverable_mask(g, base))
+        assert n_free[j] == cover[j].sum()
+    start = tuple(int(x) for x in bases[1])
+    ok = ~grids[:, start[0], start[1]]
+    bases, cover, _ = ComponentCache().bases_and_coverable(grids[ok], start, rng_a, "test", cache=cache)
+    for j, g in enumerate(grids[ok].numpy()):
+        assert tuple(bases[j].tolist()) == start
+        assert np.array_equal(cover[j].numpy(), maps_lib.coverable_mask(g, start))
 
 
 @pytest.mark.parametrize("shape", [(3, 4), (9, 9), (33, 41)])

@@ -3,9 +3,12 @@
 A base is a seeded uniformly random cell of the map's largest 4-connected free component (or the
 fixed ``start``), and the coverable mask is the component holding the base (SPEC section 1; the
 single-map versions are :func:`permqn.maps.pick_start` and :func:`permqn.maps.coverable_mask`, which
-this reproduces draw for draw). All maps of a reset are labelled by one ``scipy.ndimage.label`` call
-over ``[n, H, W]`` with an in-plane structure (no connection between maps); maps that come back (a
-fixed map, reset every episode) are labelled once and cached by their content.
+this reproduces draw for draw). New maps of a reset (generated ones) go through the fused
+union-find of :func:`permqn.world.fused.label_cover`, split over ``torch.get_num_threads()`` threads,
+which finds each map's component and its size in one pass; without numba, all maps of a reset are
+labelled by one ``scipy.ndimage.label`` call over ``[n, H, W]`` with an in-plane structure (no
+connection between maps). Maps that come back (a fixed map, reset every episode) are labelled once
+with scipy and cached by their content. Both give the same components, bases and masks (tested).
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ import torch
 from scipy import ndimage
 
 from permqn.errors import InputError
+from permqn.world import fused
 
 #: 4-connectivity within each map of a ``[n, H, W]`` stack, none across maps.
 _STRUCTURE = np.zeros((3, 3, 3), dtype=bool)
@@ -81,12 +85,15 @@ class ComponentCache:
 
     def bases_and_coverable(self, grids: torch.Tensor, start: Optional[tuple[int, int]],
                             rng: np.random.Generator, map_name: str, cache: bool = False
-                            ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Bases (long ``[n, 2]``) and coverable masks (bool ``[n, H, W]``) of the maps ``grids``.
+                            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Bases (long ``[n, 2]``), coverable masks (bool ``[n, H, W]``) and their cell counts (long
+        ``[n]``) of the maps ``grids``.
 
         Bases are drawn with one ``rng.integers`` call per map, in order (as :func:`pick_start`)."""
         g = grids.cpu().numpy().astype(bool, copy=False)
         n, H, W = g.shape
+        if not cache and fused.AVAILABLE:
+            return self._fused(g, start, rng, map_name)
         labelled, full = self._labelled(g, cache)
         bases = np.empty((n, 2), dtype=np.int64)
         if start is not None:
@@ -115,4 +122,28 @@ class ComponentCache:
                 else:
                     cells = np.flatnonzero(flat_cover[j])
                 bases[j] = divmod(int(cells[int(rng.integers(len(cells)))]), W)
-        return torch.from_numpy(bases), torch.from_numpy(np.ascontiguousarray(cover))
+        cover_t = torch.from_numpy(np.ascontiguousarray(cover))
+        n_free = cover_t.view(torch.uint8).flatten(1).sum(1, dtype=torch.int32).long()  # (a bool sum is 2x slower)
+        return torch.from_numpy(bases), cover_t, n_free
+
+    @staticmethod
+    def _fused(g: np.ndarray, start, rng: np.random.Generator, map_name: str):
+        """:meth:`bases_and_coverable` of new maps through :func:`permqn.world.fused.label_cover`."""
+        n, H, W = g.shape
+        if start is not None:
+            if g[:, start[0], start[1]].any():
+                raise InputError(map_name, f"start {start} is on an obstacle")
+            first = np.full(n, start[0] * W + start[1], dtype=np.int64)
+        else:
+            first = np.full(n, -1, dtype=np.int64)
+        cover, n_free = fused.label_cover(g, first, threads=torch.get_num_threads())
+        if start is not None:
+            bases = np.tile(np.asarray(start, dtype=np.int64), (n, 1))
+        else:
+            if (n_free == 0).any():
+                raise ValueError("the map has no free cell")
+            # one draw per map, in order, among the component's cells in row-major order (as pick_start)
+            ks = np.array([rng.integers(int(k)) for k in n_free], dtype=np.int64)
+            flat = fused.kth_cells(cover, ks)
+            bases = np.stack([flat // W, flat % W], 1)
+        return torch.from_numpy(bases), torch.from_numpy(cover), torch.from_numpy(n_free)

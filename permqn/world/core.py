@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from permqn import missions
+from permqn.world import fused
 from permqn.world.cells import ACTION_DELTAS, FREE, MOVES, OBSTACLE, VISITED
 from permqn.world.components import ComponentCache
 
@@ -157,6 +158,11 @@ class World:
         self._hw = torch.tensor([H, W], device=device)
         self._hw_max = self._hw - 1
         self._strides = torch.tensor([W, 1], device=device)
+        # The fused CPU kernels of the step (permqn.world.fused): the same state and events in one pass.
+        self.fused = fused.enabled_for(device, dock=rules.dock, n_dynamic=self.n_dynamic)
+        self._moves_np = MOVES.numpy().copy()
+        self._no_cost = torch.ones(1, 1, 1)
+        self._th90, self._th99 = np.float32(0.9 - 1e-9), np.float32(0.99 - 1e-9)  # as _update_t_marks compares
 
     # ------------------------------------------------------------------------------------------
     # reset
@@ -171,14 +177,14 @@ class World:
         labels are computed once and cached.
         """
         n = idx.numel()
-        bases, cover = self.components.bases_and_coverable(grids, self.start, np_rng, map_name, cache)
+        bases, cover, n_free = self.components.bases_and_coverable(grids, self.start, np_rng, map_name, cache)
         base_t = bases.to(self.device)
         cover_t = cover.to(self.device)
         rows = _row_writer(idx, self.B)
         rows(self.obstacle, grids)
         rows(self.inside, inside)
         rows(self.coverable, cover_t)
-        n_free = cover_t.view(torch.uint8).flatten(1).sum(1, dtype=torch.int32).long()  # (a bool sum is 2x slower)
+        n_free = n_free.to(self.device)
         self.n_free[idx] = n_free
         self.base[idx] = base_t
         self.pos[idx] = base_t
@@ -252,7 +258,10 @@ class World:
 
         With the dock option (:mod:`permqn.missions`) a dock (action 4) and every charging step hold
         the robot still: no move, no bump, the heading kept; docking and charging at the base cost
-        no energy and a charge refills the battery. ``gen`` drives the dynamic obstacles' random walk."""
+        no energy and a charge refills the battery. ``gen`` drives the dynamic obstacles' random walk.
+        Without those options, on the CPU, the step runs as one fused kernel (:mod:`permqn.world.fused`)."""
+        if self.fused:
+            return fused.world_step(self, action)
         p_prev = self.energy / self.budget
         dock = None
         if self.rules.dock:  # which robots hold still this step (a dock, or charging)

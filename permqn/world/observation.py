@@ -37,6 +37,7 @@ from typing import Optional, Sequence
 
 import torch
 
+from permqn.world import fused
 from permqn.world.cells import FREE, MOVES, OBSTACLE, UNKNOWN, VISITED
 
 
@@ -279,6 +280,16 @@ class ObservationBuilder:
         if obs_guide:
             self._guide_px = torch.tensor(crop_neighbour_pixels(L), device=dev)
         self._py_tables: Optional[dict] = None  # built by _py() on the first small-batch observe
+        # The fused CPU kernel of update() (permqn.world.fused) reads numpy copies of the lookup tables.
+        self._fused = fused.AVAILABLE and torch.device(dev).type == "cpu"
+        if self._fused:
+            self._cell_lut_np = self._cell_lut.numpy()
+            self._delta_lut_np = self._delta_lut.numpy()
+            self._chan3_np = self._chan3.numpy().copy()
+            self._lut_max_np = self.lut_max.numpy()
+            self._lut_off_np = self.lut_off.numpy()
+            self._k25_np = self._k25.numpy()
+            self._p5_np = self._p5.numpy()
 
     # ------------------------------------------------------------------------------------------
     # keeping the rendered views up to date
@@ -306,6 +317,9 @@ class ObservationBuilder:
         ``old`` holds their known-map codes before the change and ``first`` is False on repeats;
         ``idx`` (``None`` = all robots) names the robots of the rows. Flat ``take`` / ``put_`` only
         (no advanced indexing: its per-call cost dominates at these sizes)."""
+        if idx is None and self._fused:
+            fused.obs_update(self, cells, old, first)
+            return
         w = self.world
         W = w.W
         n, K = cells.shape
@@ -443,14 +457,20 @@ class ObservationBuilder:
                 g0 = ob + self.guide_channel * L * L
                 px += [g0 + p for p in t["guide_px"]]
                 vals += [255 if m else 0 for m in moves[b]]
-        starts = torch.tensor(T).index_select(1, self._group)[:, :, None] + self._const_roff
         if out is None:
             out = torch.empty(B, C, L, L, dtype=torch.uint8, device=self.device)
-        torch.index_select(self.rows, 0, starts.view(-1), out=out.view(B * C * L, L))
-        self._expand_s1(out)
+        self._gather(torch.tensor(T), out)
         if px:
             out.view(-1).put_(torch.tensor(px), torch.tensor(vals, dtype=torch.uint8))
         return out
+
+    def _gather(self, T: torch.Tensor, out: torch.Tensor) -> None:
+        """Every row of the observation from the rendered buffer (row starts ``T[b, group[c]] +
+        const_roff[c, i]``), then the ``s1`` key rows expanded."""
+        B, C, L = out.shape[0], self.n_channels, self.L
+        starts = T.index_select(1, self._group)[:, :, None] + self._const_roff  # [B, C, L]
+        torch.index_select(self.rows, 0, starts.view(-1), out=out.view(B * C * L, L))
+        self._expand_s1(out)
 
     def _expand_s1(self, out: torch.Tensor) -> None:
         """The key rows gathered into the ``s1`` free channel, expanded to its 4 planes in place."""
@@ -475,11 +495,9 @@ class ObservationBuilder:
         nc = 1 + len(self._centred)
         T = torch.cat([torch.zeros_like(rb), (battery * L)[:, None], (frac * L)[:, None], rb + at_pos[:, :1], rb,
                        rb + at_pos[:, 1:nc]] + ([(_to_byte(home).long() * L)[:, None]] if self.obs_home else []), 1)
-        starts = T.index_select(1, self._group)[:, :, None] + self._const_roff  # [B, C, L]
         if out is None:
             out = torch.empty(B, C, L, L, dtype=torch.uint8, device=self.device)
-        torch.index_select(self.rows, 0, starts.view(-1), out=out.view(B * C * L, L))
-        self._expand_s1(out)
+        self._gather(T, out)
         # Single pixels, all overlays at once: the base (every view), the robot (global view), the guide.
         flat = out.view(-1)
         if self._overlays:

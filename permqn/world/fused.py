@@ -1,0 +1,403 @@
+"""Fused CPU kernels of the world step and of the observation's incremental update (numba).
+
+The torch path of :meth:`permqn.world.core.World.step` and
+:meth:`permqn.world.observation.ObservationBuilder.update` is a fixed sequence of ~150 vectorized
+ops. On the CPU each op costs a few microseconds of dispatch before it touches a byte, so at one
+robot (``eval.py`` on a big map) the step is all overhead, and at B = 1024 the ops' passes over
+small ``[B]`` and ``[B, K]`` tensors still dominate. These kernels do the same work in one pass per
+robot, compiled by numba: same state, same events, same bytes (``tests/test_fused.py`` steps both
+paths side by side over random trajectories and compares every state tensor, event and
+observation).
+
+They cover the paper's task and the ``return_to_base`` mission: no dock action and no dynamic
+obstacles (those keep the torch path, as does every non-CPU device). ``PERMQN_FUSED=0`` in the
+environment turns them off; without numba installed they are off.
+
+The kernels take numpy views of the CPU tensors (``Tensor.numpy()`` shares memory) and write in
+place, so the world's tensors stay the same objects.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import torch
+
+try:  # numba is a dependency; the torch path still runs without it
+    import numba
+except ImportError:  # pragma: no cover - exercised only where numba is missing
+    numba = None
+
+from permqn.world.cells import FREE, OBSTACLE, UNKNOWN, VISITED
+
+#: Whether the fused kernels can run in this process (numba importable and not turned off).
+AVAILABLE = numba is not None and os.environ.get("PERMQN_FUSED", "1") != "0"
+
+
+def enabled_for(device, *, dock: bool, n_dynamic: int) -> bool:
+    """Whether a world with these options on ``device`` steps through the fused kernels."""
+    return AVAILABLE and torch.device(device).type == "cpu" and not dock and n_dynamic == 0
+
+
+def _np(t: torch.Tensor) -> np.ndarray:
+    return t.numpy()
+
+
+if numba is not None:
+    _jit = numba.njit(cache=True, nogil=True)
+
+    @_jit
+    def _world_step(action, pos, moves, obstacle, known, visited, codes, cost_map, varying, energy, budget,
+                    heading, steps, path, bumps, revisits, n_visited, n_free, t90, t99, th90, th99, R,
+                    moved, bump, new_cell, revisit, cost_out, p_prev, touched, touched_old, touched_first):
+        B, H, W = obstacle.shape
+        for b in range(B):
+            p_prev[b] = energy[b] / budget[b]
+            a = action[b]
+            r0, c0 = pos[b, 0], pos[b, 1]
+            tr, tc = r0 + moves[a, 0], c0 + moves[a, 1]
+            in_map = 0 <= tr < H and 0 <= tc < W
+            tr = min(max(tr, 0), H - 1)
+            tc = min(max(tc, 0), W - 1)
+            blocked = (not in_map) or obstacle[b, tr, tc]
+            mv = not blocked
+            kt, vt = known[b, tr, tc], visited[b, tr, tc]
+            touched[b, 0] = tr * W + tc
+            touched_old[b, 0] = VISITED if vt else kt
+            nc = mv and not vt
+            moved[b], bump[b], new_cell[b], revisit[b] = mv, blocked, nc, mv and vt
+            if blocked and in_map and not vt:
+                kt = OBSTACLE
+            elif nc:
+                kt = FREE
+            known[b, tr, tc] = kt
+            vn = vt or mv
+            visited[b, tr, tc] = vn
+            codes[b, tr, tc] = VISITED if vn else kt
+            if mv:
+                pos[b, 0], pos[b, 1] = tr, tc
+            heading[b] = a
+            c = cost_map[b, tr, tc] if (varying and mv) else np.float32(1.0)
+            cost_out[b] = c
+            e = energy[b] - c
+            energy[b] = e if e > 0 else np.float32(0.0)
+            steps[b] += 1
+            path[b] += mv
+            bumps[b] += blocked
+            revisits[b] += mv and vt
+            n_visited[b] += nc
+            # sensing ahead along the heading, stopping at the first obstacle
+            dr, dc = moves[a, 0], moves[a, 1]
+            r, cc = pos[b, 0], pos[b, 1]
+            alive = True
+            for k in range(1, R + 1):
+                sr, sc = r + k * dr, cc + k * dc
+                alive = alive and (0 <= sr < H and 0 <= sc < W)
+                sr = min(max(sr, 0), H - 1)
+                sc = min(max(sc, 0), W - 1)
+                blk = obstacle[b, sr, sc]
+                old = known[b, sr, sc]
+                vis = visited[b, sr, sc]
+                old_code = VISITED if vis else old
+                touched[b, k] = sr * W + sc
+                touched_old[b, k] = old_code
+                if alive and not vis:
+                    code = OBSTACLE if blk else FREE
+                    known[b, sr, sc] = code
+                    codes[b, sr, sc] = code
+                alive = alive and not blk
+            nf = np.float32(max(n_free[b], 1))
+            cov = np.float32(n_visited[b]) / nf
+            if t90[b] < 0 and cov >= th90:
+                t90[b] = steps[b]
+            if t99[b] < 0 and cov >= th99:
+                t99[b] = steps[b]
+            for j in range(R + 1):
+                first = True
+                for i in range(j):
+                    if touched[b, i] == touched[b, j]:
+                        first = False
+                touched_first[b, j] = first
+
+    @_jit
+    def _obs_update(cells, old, first, codes_flat, HW, cell_lut, delta_lut, chan3, counts, Rc, lut, lut_max,
+                    lut_off, src, R, kpad, Pk, k25, p5):
+        n, K = cells.shape
+        S = lut_max.shape[0]
+        for b in range(n):
+            # block counts of every pooled scale: all adds of this robot, then the renders
+            for k in range(K):
+                cell = cells[b, k]
+                new = codes_flat[b * HW + cell]
+                if S and first[b, k]:
+                    row = old[b, k] * 4 + new
+                    for ch in range(3):
+                        d = delta_lut[row, ch]
+                        if d != 0:
+                            for si in range(S):
+                                counts[b * Rc + cell_lut[cell, si] + chan3[ch, si]] += d
+            for k in range(K):
+                cell = cells[b, k]
+                for ch in range(3):
+                    for si in range(S):
+                        at = cell_lut[cell, si] + chan3[ch, si]
+                        cnt = counts[b * Rc + at]
+                        cnt = min(max(cnt, 0), lut_max[si])
+                        src[b * R + at] = lut[cnt + lut_off[si]]
+            # full resolution: the touched cells' codes, then each one's 5 pixels (itself, 4 neighbours)
+            for k in range(K):
+                cell = cells[b, k]
+                kpad[b * Pk + cell_lut[cell, S]] = codes_flat[b * HW + cell]
+            for k in range(K):
+                cell = cells[b, k]
+                kat = b * Pk + cell_lut[cell, S]
+                px = b * R + cell_lut[cell, S + 1]
+                for j in range(5):
+                    base = kat + k25[j * 5]
+                    unk = False
+                    for i in range(1, 5):
+                        if kpad[kat + k25[j * 5 + i]] == UNKNOWN:
+                            unk = True
+                    src[px + p5[j]] = kpad[base] + (4 if unk else 0)
+
+
+
+    @numba.njit(cache=True, nogil=True, inline="always")
+    def _find(parent, i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    @_jit
+    def _label_cover(obstacle, H, W, start, cover, n_free):
+        """Per map (rows of the flat ``obstacle`` ``[n, H * W]``): the 4-connected free component
+        holding ``start`` (flat; -1 = the largest, the first in row-major order on a tie), written to
+        ``cover``, and its size to ``n_free``. Union-find whose root is the component's first cell in
+        row-major order (a union keeps the smaller root)."""
+        n, HW = obstacle.shape
+        parent = np.empty(HW, dtype=np.int32)
+        size = np.zeros(HW, dtype=np.int32)
+        for m in range(n):
+            ob = obstacle[m]
+            for r in range(H):
+                for c in range(W):
+                    i = r * W + c
+                    if ob[i]:
+                        continue
+                    up = r > 0 and not ob[i - W]
+                    left = c > 0 and not ob[i - 1]
+                    if up and left:
+                        a = _find(parent, i - W)
+                        b = parent[i - 1]  # the left cell was just set to its root
+                        if a > b:
+                            a, b = b, a
+                        parent[b] = a
+                        parent[i] = a
+                    elif up:
+                        parent[i] = _find(parent, i - W)
+                    elif left:
+                        parent[i] = parent[i - 1]
+                    else:
+                        parent[i] = i
+            for i in range(HW):
+                if not ob[i]:
+                    root = _find(parent, i)
+                    parent[i] = root
+                    size[root] += 1
+            best, best_size = -1, 0
+            if start[m] >= 0:
+                best = parent[start[m]]
+                best_size = size[best]
+            else:
+                for i in range(HW):  # roots in row-major order: only a strictly larger size wins
+                    if size[i] > best_size:
+                        best, best_size = i, size[i]
+            cv = cover[m]
+            for i in range(HW):
+                cv[i] = (not ob[i]) and parent[i] == best
+                size[i] = 0
+            n_free[m] = best_size
+
+    @_jit
+    def _kth_cells(cover, ks, out):
+        """Per map (rows of the flat ``cover``) the flat index of its ``ks[m]``-th True cell."""
+        n, HW = cover.shape
+        for m in range(n):
+            k = ks[m]
+            cv = cover[m]
+            for i in range(HW):
+                if cv[i]:
+                    if k == 0:
+                        out[m] = i
+                        break
+                    k -= 1
+
+
+    @_jit
+    def _nearest_moves(known, visited, pos, moves_out, dist_out):
+        """Per robot, a breadth-first search over the known map (``known`` int8 and ``visited``
+        bool ``[B, H, W]``) to the nearest target, layer by layer, each reached cell carrying the bit
+        mask of the first moves of the shortest paths reaching it (:func:`permqn.planning.first_moves`)."""
+        B, H, W = known.shape
+        HW = H * W
+        stamp = np.zeros(HW, dtype=np.int32)  # == search id: reached in this search
+        bits = np.zeros(HW, dtype=np.uint8)
+        layer = np.empty(HW, dtype=np.int32)
+        nxt = np.empty(HW, dtype=np.int32)
+        in_next = np.zeros(HW, dtype=np.int32)  # == search id * ... : in the layer being built
+        sid = 0
+        for b in range(B):
+            sid += 1
+            kb, vb = known[b], visited[b]
+            r0, c0 = pos[b, 0], pos[b, 1]
+            stamp[r0 * W + c0] = sid
+            n = 0
+            for a in range(4):
+                rr = r0 + (-1 if a == 0 else (1 if a == 1 else 0))
+                cc = c0 + (-1 if a == 2 else (1 if a == 3 else 0))
+                if 0 <= rr < H and 0 <= cc < W and kb[rr, cc] != OBSTACLE:
+                    q = rr * W + cc
+                    stamp[q] = sid
+                    bits[q] = 1 << a
+                    layer[n] = q
+                    n += 1
+            dist, mask = 1, 0
+            while n > 0:
+                for t in range(n):
+                    q = layer[t]
+                    k = kb[q // W, q % W]
+                    if k == UNKNOWN or (k == FREE and not vb[q // W, q % W]):
+                        mask |= bits[q]
+                if mask:
+                    break
+                m = 0
+                for t in range(n):
+                    q = layer[t]
+                    r, c = q // W, q % W
+                    for j in range(4):
+                        if j == 0:
+                            if r == 0:
+                                continue
+                            nb = q - W
+                        elif j == 1:
+                            if r == H - 1:
+                                continue
+                            nb = q + W
+                        elif j == 2:
+                            if c == 0:
+                                continue
+                            nb = q - 1
+                        else:
+                            if c == W - 1:
+                                continue
+                            nb = q + 1
+                        if in_next[nb] == sid:
+                            bits[nb] |= bits[q]
+                        elif stamp[nb] != sid and kb[nb // W, nb % W] != OBSTACLE:
+                            stamp[nb] = sid
+                            in_next[nb] = sid
+                            bits[nb] = bits[q]
+                            nxt[m] = nb
+                            m += 1
+                for t in range(m):  # the new layer; its cells leave the "being built" set
+                    layer[t] = nxt[t]
+                    in_next[nxt[t]] = 0
+                n = m
+                dist += 1
+            for a in range(4):
+                moves_out[b, a] = (mask >> a) & 1
+            dist_out[b] = dist if mask else 0
+
+
+def nearest_moves(known: torch.Tensor, visited: torch.Tensor, pos: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`permqn.planning.nearest_target_moves` of CPU tensors (``known`` int8 and ``visited``
+    bool ``[B, H, W]``, ``pos`` long ``[B, 2]``), one exact breadth-first search per robot: a near
+    target costs a few cells whatever the map's size."""
+    B = known.shape[0]
+    moves = torch.empty(B, 4, dtype=torch.bool)
+    dist = torch.empty(B, dtype=torch.long)
+    _nearest_moves(_np(known), _np(visited), _np(pos.contiguous()), _np(moves), _np(dist))
+    return moves, dist
+
+
+def label_cover(obstacle: np.ndarray, start: np.ndarray, threads: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """``(cover, n_free)`` of every map of ``obstacle`` ``[n, H, W]`` (bool): the free component
+    holding ``start[m]`` (flat cell, -1 = the largest one; the first in row-major order on a tie,
+    as :func:`permqn.world.components.label_maps` picks it) and its size. ``threads`` split the maps."""
+    n, H, W = obstacle.shape
+    flat = np.ascontiguousarray(obstacle).reshape(n, H * W)
+    cover = np.empty((n, H * W), dtype=bool)
+    n_free = np.empty(n, dtype=np.int64)
+    start = np.ascontiguousarray(start, dtype=np.int64)
+    chunks = _chunks(n, threads)
+    if len(chunks) == 1:
+        _label_cover(flat, H, W, start, cover, n_free)
+    else:
+        _in_threads(lambda lo, hi: _label_cover(flat[lo:hi], H, W, start[lo:hi], cover[lo:hi], n_free[lo:hi]), chunks)
+    return cover.reshape(n, H, W), n_free
+
+
+def kth_cells(cover: np.ndarray, ks: np.ndarray) -> np.ndarray:
+    """Flat index of the ``ks[m]``-th True cell (row-major) of every map of ``cover``."""
+    out = np.full(cover.shape[0], -1, dtype=np.int64)
+    _kth_cells(cover.reshape(cover.shape[0], -1), np.ascontiguousarray(ks, dtype=np.int64), out)
+    return out
+
+
+def _chunks(n: int, threads: int) -> list[tuple[int, int]]:
+    threads = max(1, min(int(threads), n // 64 or 1))  # small batches: one call
+    step = -(-n // threads)
+    return [(lo, min(n, lo + step)) for lo in range(0, n, step)] or [(0, 0)]
+
+
+def _in_threads(fn, chunks) -> None:
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(len(chunks)) as pool:  # the kernels release the GIL
+        for f in [pool.submit(fn, lo, hi) for lo, hi in chunks]:
+            f.result()
+
+
+def world_step(world, action: torch.Tensor):
+    """:meth:`World.step` for a world without dock or dynamic obstacles on the CPU (see the module
+    docstring); returns the same :class:`permqn.world.core.Events`."""
+    from permqn.world.core import Events
+
+    w = world
+    B, K = w.B, 1 + w.sensor_range
+    flags = torch.empty(4, B, dtype=torch.bool)  # moved, bump, new_cell, revisit
+    floats = torch.empty(2, B, dtype=torch.float32)  # cost, p_prev
+    touched = torch.empty(B, K, dtype=torch.long)
+    touched_old = torch.empty(B, K, dtype=torch.int8)
+    touched_first = torch.empty(B, K, dtype=torch.bool)
+    f, x = _np(flags), _np(floats)
+    _world_step(_np(action.contiguous()), *_state_arrays(w), w._th90, w._th99, w.sensor_range,
+                f[0], f[1], f[2], f[3], x[0], x[1], _np(touched), _np(touched_old), _np(touched_first))
+    return Events(moved=flags[0], bump=flags[1], new_cell=flags[2], revisit=flags[3], cost=floats[0],
+                  p_prev=floats[1], touched=touched, touched_old=touched_old, touched_first=touched_first)
+
+
+def _state_arrays(w) -> tuple:
+    """The world-state arguments of ``_world_step``, as numpy views cached while the world keeps
+    the same tensors (a test or a reset that replaces one gets fresh views)."""
+    tensors = (w.pos, w.obstacle, w.known, w.visited, w.codes, w.cost if w.varying_cost else w._no_cost,
+               w.energy, w.budget, w.heading, w.steps, w.path, w.bumps, w.revisits, w.n_visited, w.n_free,
+               w.t90, w.t99)
+    cached = getattr(w, "_fused_views", None)
+    if cached is None or any(a is not b for a, b in zip(cached[0], tensors)):
+        arrays = [_np(t) for t in tensors]
+        arrays[1:1] = [w._moves_np]
+        arrays[7:7] = [w.varying_cost]
+        cached = w._fused_views = (tensors, tuple(arrays))
+    return cached[1]
+
+
+def obs_update(builder, cells: torch.Tensor, old: torch.Tensor, first: torch.Tensor) -> None:
+    """:meth:`ObservationBuilder.update` of every robot (``idx=None``) on the CPU."""
+    b = builder
+    w = b.world
+    _obs_update(_np(cells.contiguous()), _np(old.contiguous()), _np(first.contiguous()), _np(w.codes.view(-1)),
+                w.H * w.W, b._cell_lut_np, b._delta_lut_np, b._chan3_np, _np(b.counts), b.Rc, _np(b.lut),
+                b._lut_max_np, b._lut_off_np, _np(b.src), b.R, _np(b.kpad), b.Pk, b._k25_np, b._p5_np)
