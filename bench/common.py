@@ -50,6 +50,14 @@ def machine_info() -> dict:
         info["torchrl"] = torchrl.__version__
     except ImportError:
         pass
+    try:
+        import numba
+
+        from permqn.world import fused
+
+        info["numba"] = f"{numba.__version__} (fused CPU kernels {'on' if fused.AVAILABLE else 'off: PERMQN_FUSED=0'})"
+    except ImportError:
+        info["numba"] = "not installed (fused CPU kernels off)"
     if torch.cuda.is_available():
         info["cuda"] = f"{torch.cuda.get_device_name(0)} (CUDA {torch.version.cuda})"
     else:

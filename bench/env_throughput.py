@@ -1,6 +1,9 @@
 """Robot-steps per second of the batched ``CoverageEnv`` against one-robot numpy loops; reset and B = 1 times.
 
     python bench/env_throughput.py --guide --threads 1   # full run (several minutes on 2 CPU cores)
+    python bench/env_throughput.py --threads 1 --guide --batch 1 64 1024 4096 \
+        --big-map permqn/data/maps/Berlin_1_256.map --cnn checkpoints/cnn-default.pt checkpoints/cnn-guided.pt \
+        --out docs/bench-env.txt                        # the README's table
     python bench/env_throughput.py --quick --guide       # CI smoke: small maps/batches, a few steps
     python bench/env_throughput.py --maps 32 --batch 1024 --device cpu --steps 50 --threads 1
 
@@ -29,6 +32,7 @@ reads maps and writes float intermediates).
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import common  # noqa: F401  (puts the repository root on sys.path)
@@ -44,6 +48,7 @@ from bench.lean_numpy import LeanRobot
 from bench.numpy_reference import from_env
 from permqn.envs import CoverageEnv
 from permqn.maps import RandomMaps
+from permqn.world import fused
 
 
 def parse_args(argv=None):
@@ -69,7 +74,8 @@ def parse_args(argv=None):
     p.add_argument("--big-map", type=str, default=None,
                    help="map file of the single-robot episode timing (default: none; e.g. "
                         "permqn/data/maps/Berlin_1_256.map)")
-    p.add_argument("--cnn", type=str, default=None, help="checkpoint for the single-robot CNN timing")
+    p.add_argument("--cnn", type=str, nargs="+", default=None,
+                   help="checkpoints for the single-robot CNN timing (each one episode)")
     args = p.parse_args(argv)
     if args.quick:
         args.maps = args.maps or [16]
@@ -173,24 +179,28 @@ def bench_lean(env: CoverageEnv, args) -> dict:
     return dict(rate=n_envs * n / t, cpu_rate=n_envs * n / max(c, 1e-9), n_envs=n_envs, n_steps=n)
 
 
-def bench_reset(args, dev: str, sync) -> dict:
-    """Seconds of ``env.reset()`` (new maps, bases, components, views) at the reset batch and map size."""
+def bench_reset(args, dev: str, sync, threads: int) -> dict:
+    """Seconds of ``env.reset()`` (new maps, bases, components, views) at the reset batch and map
+    size, with ``threads`` torch threads (the reset's labelling threads follow that number)."""
     hw, B = args.reset_map, args.reset_batch
-    env = CoverageEnv(RandomMaps(hw, hw, args.density), batch_size=(B,), seed=args.seed, device=dev)
-    times, cpu = [], []
-    for _ in range(2):
-        sync()
-        t0, c0 = time.perf_counter(), time.process_time()
-        env.reset()
-        sync()
-        times.append(time.perf_counter() - t0)
-        cpu.append(time.process_time() - c0)
-    from permqn.maps import RandomMaps as RM
-
-    t0 = time.perf_counter()
-    RM(hw, hw, args.density).sample_with_inside(B, torch.Generator().manual_seed(0))
-    t_maps = time.perf_counter() - t0
-    return dict(first=times[0], second=times[1], cpu=cpu[1], maps=t_maps)
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        env = CoverageEnv(RandomMaps(hw, hw, args.density), batch_size=(B,), seed=args.seed, device=dev)
+        times, cpu = [], []
+        for _ in range(3):
+            sync()
+            t0, c0 = time.perf_counter(), time.process_time()
+            env.reset()
+            sync()
+            times.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
+        t0 = time.perf_counter()
+        RandomMaps(hw, hw, args.density).sample_with_inside(B, torch.Generator().manual_seed(0))
+        t_maps = time.perf_counter() - t0
+    finally:
+        torch.set_num_threads(before)
+    return dict(first=times[0], best=min(times[1:]), cpu=min(cpu[1:]), maps=t_maps)
 
 
 def count_ops(env: CoverageEnv, steps: int = 10, seed: int = 0) -> float:
@@ -243,12 +253,12 @@ def bench_big_map(args) -> list:
     row, t, c = timed_eval(lambda env: baselines.make_baseline("frontier", env))
     rows.append(["eval.py --policy frontier", int(row["steps"]), f"{row['coverage']:.3f}", f"{t:.1f}", f"{c:.1f}",
                  f"{t / t_loop:.2f}", f"{c / c_loop:.2f}"])
-    if args.cnn:
+    for cnn in args.cnn or []:
         from permqn.agents import checkpoint_policy
 
-        env_kwargs, make_policy = checkpoint_policy(args.cnn)
+        env_kwargs, make_policy = checkpoint_policy(cnn)
         row, t, c = timed_eval(make_policy, env_kwargs)
-        rows.append([f"eval.py --policy {args.cnn}", int(row["steps"]), f"{row['coverage']:.3f}", f"{t:.1f}",
+        rows.append([f"eval.py --policy {cnn}", int(row["steps"]), f"{row['coverage']:.3f}", f"{t:.1f}",
                      f"{c:.1f}", f"{t / t_loop:.2f}", f"{c / c_loop:.2f}"])
     return rows
 
@@ -301,6 +311,13 @@ def run(args) -> None:
                 rounds = [(bench_torch(env, args, sync), bench_lean(env, args), bench_numpy(env, args))
                           for _ in range(ROUNDS)]
                 res, lean, npr = (best([r[i] for r in rounds]) for i in range(3))
+                tres = None
+                if dev == "cpu" and env.world.fused:  # the same env through the torch ops, side by side
+                    tenv = CoverageEnv(RandomMaps(hw, hw, args.density), batch_size=(B,), seed=args.seed, device=dev)
+                    fused.set_enabled(tenv, False)
+                    tenv.reset()
+                    tres = best([bench_torch(tenv, args, sync) for _ in range(ROUNDS)])
+                    del tenv
                 obs_line[hw] = (res["obs_bytes"], res["td_bytes"])
                 extra = []
                 if args.guide:
@@ -315,7 +332,9 @@ def run(args) -> None:
                     f"{lean['rate']:,.0f}", f"{res['step_rate'] / lean['rate']:.2f}",
                     f"{npr['rate']:,.0f}", f"{res['step_rate'] / npr['rate']:.2f}", res["n_steps"],
                     f"{npr['n_envs']}x{npr['n_steps']}", f"{t_reset:.2f}",
-                    f"{res['obs_bytes'] * res['step_rate'] / 1e6:,.1f}", *extra,
+                    f"{res['obs_bytes'] * res['step_rate'] / 1e6:,.1f}",
+                    f"{tres['step_rate']:,.0f}" if tres else "-",
+                    f"{res['step_rate'] / tres['step_rate']:.2f}" if tres else "-", *extra,
                 ])
                 cpu_rows.append([f"{hw}x{hw}", dev, B, f"{res['cpu_rate']:,.0f}", f"{lean['cpu_rate']:,.0f}",
                                  f"{res['cpu_rate'] / lean['cpu_rate']:.2f}"])
@@ -324,7 +343,8 @@ def run(args) -> None:
     print()
     print(table(rows, ["device", "map", "B", "steps/s torch", "steps/s _step", "steps/s lean", "ratio lean",
                        "steps/s numpy", "ratio numpy", "torch steps", "numpy robots x steps", "reset s",
-                       "obs MB/s"] + (["steps/s +guide", "guide/plain"] if args.guide else [])))
+                       "obs MB/s", "steps/s torch ops", "fused/torch ops"]
+                + (["steps/s +guide", "guide/plain"] if args.guide else [])))
     print()
     print("the same env.step and lean loops in CPU seconds of this process (less disturbed by other jobs than wall time):")
     print(table(cpu_rows, ["map", "device", "B", "CPU steps/s torch", "CPU steps/s lean", "CPU ratio lean"]))
@@ -343,20 +363,25 @@ def run(args) -> None:
         print(f"{hw}x{hw}: observation {ob:,.0f} B per robot-step (uint8 [C, L, L]); the whole step "
               f"TensorDict of _step {tb:,.0f} B per robot-step")
     print("obs MB/s = observation bytes per robot-step x torch env.step rate (implied write bandwidth)")
+    print("steps/s torch ops: the same env with the fused CPU kernels off (permqn.world.fused.set_enabled: the "
+          "world step, observation update and guide as torch ops), in the same run; fused/torch ops = their ratio")
     print(f"every rate is the best of {ROUNDS} rounds, torch and numpy interleaved (other jobs share the machine)")
     print("steps/s lean: bench/lean_numpy.py, one robot at a time (move, bump, sensor, visited, 5-channel "
           "full-map observation); ratio lean = torch / lean. steps/s numpy: bench/numpy_reference.py (the "
           "full observation recomputed each step); ratio numpy = torch / numpy. Neither computes a reward.")
     if args.guide:
-        print("steps/s +guide: the same env with obs_guide=True (random actions). The guide's wavefront grows in "
-              "a window around each robot and widens only for robots whose nearest target is farther.")
+        print("steps/s +guide: the same env with obs_guide=True (random actions). On the CPU the guide is one compiled "
+              "breadth-first search per robot that stops at the nearest target (permqn.world.fused.nearest_moves); "
+              "elsewhere a wavefront grown in a window around each robot.")
     print()
     for dev in args.device:
         sync = (lambda: torch.cuda.synchronize()) if dev.startswith("cuda") else (lambda: None)
-        r = bench_reset(args, dev, sync)
-        print(f"reset {dev}: B = {args.reset_batch}, {args.reset_map}x{args.reset_map} RandomMaps: "
-              f"first reset {r['first']:.2f} s, second {r['second']:.2f} s wall ({r['cpu']:.2f} s CPU time of this process) "
-              f"(of which drawing the maps alone, RandomMaps.sample_with_inside: {r['maps']:.2f} s)")
+        for threads in sorted({1, os.cpu_count() or 1}):
+            r = bench_reset(args, dev, sync, threads)
+            print(f"reset {dev}, {threads} thread(s): B = {args.reset_batch}, {args.reset_map}x{args.reset_map} "
+                  f"RandomMaps: first reset {r['first']:.2f} s, then best of 2: {r['best']:.2f} s wall "
+                  f"({r['cpu']:.2f} s CPU time of this process) (of which drawing the maps alone, "
+                  f"RandomMaps.sample_with_inside: {r['maps']:.2f} s)")
     if args.big_map:
         print()
         print(f"single robot, one episode (budget 3 x n_free), {args.big_map}, seed {args.seed}, cpu:")

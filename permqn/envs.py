@@ -37,6 +37,8 @@ from permqn.rewards import reward_terms
 from permqn.world.cells import (ACTION_NAMES, CELL_CODES, FREE, MOVES, NEIGHBOUR_BITS, OBSTACLE, UNKNOWN, VISITED,
                                 neighbours)
 from permqn.world.core import World
+from permqn.world import fused
+from permqn.world.components import ChunkLabeller
 from permqn.world.guide import Guide
 from permqn.world.observation import ObservationBuilder, observation_channels, pool_from_scratch
 
@@ -298,13 +300,23 @@ class CoverageEnv(EnvBase):
     # reset
     # ------------------------------------------------------------------------------------------
 
-    def _new_maps(self, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Obstacle maps ``[n, H, W]`` for the envs ``idx`` being reset (with their in-map masks)."""
+    def _new_maps(self, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, Optional[ChunkLabeller]]:
+        """Obstacle maps ``[n, H, W]`` for the envs ``idx`` being reset, with their in-map masks and,
+        for generated maps with the fused kernels, their components labelled while they were drawn."""
         if self.random_maps is not None:
-            grids, inside = self.random_maps.sample_with_inside(idx.numel(), self._cpu_gen)
-            return grids.to(self.device), inside.to(self.device)
+            n, threads, labeller = idx.numel(), torch.get_num_threads(), None
+            if fused.AVAILABLE and threads > 1 and n * self.H * self.W > maps_lib.SAMPLE_CHUNK_CELLS:
+                # several chunks of cells: label each in a worker thread while the next is drawn
+                labeller = ChunkLabeller(n, self.H, self.W, self.world.start, threads)
+            try:
+                grids, inside = self.random_maps.sample_with_inside(n, self._cpu_gen, on_chunk=labeller)
+            except BaseException:
+                if labeller is not None:
+                    labeller.close()
+                raise
+            return grids.to(self.device), inside.to(self.device), labeller
         grids = self._fixed[idx]
-        return grids, torch.ones_like(grids)
+        return grids, torch.ones_like(grids), None
 
     def _reset(self, tensordict: Optional[TensorDictBase] = None, **kwargs) -> TensorDictBase:
         mask = None
@@ -331,9 +343,10 @@ class CoverageEnv(EnvBase):
 
     def _reset_envs(self, idx: torch.Tensor) -> None:
         """Draw maps, bases, budgets, terrain and dynamic obstacles for the envs ``idx``; render views."""
-        grids, inside = self._new_maps(idx)
+        grids, inside, labelled = self._new_maps(idx)
         w = self.world
-        w.reset(idx, grids, inside, self.map_name, self._np_rng, self._cpu_gen, cache=self.random_maps is None)
+        w.reset(idx, grids, inside, self.map_name, self._np_rng, self._cpu_gen, cache=self.random_maps is None,
+                labelled=labelled)
         self.views.reset(idx)
         base = (w.base[idx, 0] * self.W + w.base[idx, 1])[:, None]
         self.views.update(idx, base, torch.full_like(base, UNKNOWN), torch.ones_like(base, dtype=torch.bool))

@@ -63,7 +63,7 @@ import math
 import numbers
 import os
 from pathlib import Path
-from typing import Optional, Sequence, Union
+from typing import Callable, Optional, Sequence, Union
 
 import numpy as np
 import torch
@@ -690,7 +690,7 @@ def _density_range(value: object) -> tuple[float, float]:
 
 
 #: Cells drawn per chunk by :meth:`RandomMaps.sample_with_inside` (bounds its float64 scratch).
-_SAMPLE_CHUNK_CELLS = 1 << 21
+SAMPLE_CHUNK_CELLS = 1 << 21
 
 
 def _all_true(rows: torch.Tensor) -> torch.Tensor:
@@ -744,7 +744,8 @@ class RandomMaps:
         return self.sample_with_inside(count, generator)[0]
 
     def sample_with_inside(
-        self, count: int, generator: Optional[torch.Generator] = None
+        self, count: int, generator: Optional[torch.Generator] = None,
+        on_chunk: Optional[Callable[[int, int, torch.Tensor], None]] = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Draw ``count`` maps and their in-map masks.
 
@@ -754,6 +755,9 @@ class RandomMaps:
         Args:
             count: number of maps (>= 0).
             generator: the ``torch.Generator`` to draw from; ``None`` uses torch's global one.
+            on_chunk: called as ``on_chunk(i, j, maps[i:j])`` once the cells of maps ``i`` to ``j``
+                are drawn (the env labels them in other threads while the rest are drawn). Only a
+                map that came out all obstacle changes afterwards (one fallback cell freed).
 
         Returns:
             ``(maps, inside)``: ``torch.BoolTensor [count, Hmax, Wmax]`` each (on the generator's
@@ -786,7 +790,7 @@ class RandomMaps:
         maps = torch.empty(count, hmax, wmax, dtype=torch.bool, device=device)
         full = torch.empty(count, dtype=torch.bool, device=device)
         per_map = max(1, hmax * wmax)
-        chunk = max(1, _SAMPLE_CHUNK_CELLS // per_map) if device.type == "cpu" else max(1, count)
+        chunk = max(1, SAMPLE_CHUNK_CELLS // per_map) if device.type == "cpu" else max(1, count)
         for i in range(0, count, chunk):
             j = min(count, i + chunk)
             u = torch.rand(j - i, hmax, wmax, generator=generator, device=device, dtype=torch.float64)
@@ -795,6 +799,8 @@ class RandomMaps:
             if not one_size:
                 part |= ~inside[i:j]
             full[i:j] = _all_true(part.view(j - i, -1))
+            if on_chunk is not None:
+                on_chunk(i, j, part)
 
         # Fallback cell for each map (drawn for all, used where a map came out all obstacle).
         fallback = torch.rand(count, 2, generator=generator, device=device, dtype=torch.float64)

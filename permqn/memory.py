@@ -45,6 +45,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from permqn.errors import InputError
+from permqn.world import fused
 
 Number = Union[int, float]
 TensorOrNumber = Union[torch.Tensor, int, float]
@@ -563,6 +564,8 @@ class StagnationDetector:
                 f"StagnationDetector.update: expected {self.batch} values, got "
                 f"{new_cell.numel()} and {key.numel()}"
             )
+        if fused.AVAILABLE and self.keys.device.type == "cpu":  # the same in one compiled pass
+            return fused.stagnation_update(self, new_cell, key)
         self.since_new = torch.where(new_cell, torch.zeros_like(self.since_new), self.since_new + 1)
         self.keys[:, self.pointer] = key
         self.pointer = (self.pointer + 1) % self.window

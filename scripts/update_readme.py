@@ -71,30 +71,28 @@ def bench_summary(text: str) -> str:
     rows = {}
     for line in text.splitlines():
         f = line.split()
-        if len(f) >= 13 and f[0] == "cpu" and "x" in f[1] and f[2].isdigit():
+        if len(f) >= 15 and f[0] == "cpu" and "x" in f[1] and f[2].isdigit():
             rows[(f[1], int(f[2]))] = f
     lines = text.splitlines()
     obs = next((line.split("observation ")[1].split(" B")[0] for line in lines
                 if line.startswith("32x32: observation")), "?")
-    reset = next((line.split(": ", 1)[1] for line in lines if line.startswith("reset cpu")), None)
+    reset = "; ".join(line.split(", ", 1)[1] for line in lines if line.startswith("reset cpu")) or None
     big = [line for line in lines if line.strip().startswith("eval.py --policy")]
     ops = next((line.split(": ", 1)[1] for line in lines if line.startswith("torch ops per env.step (cpu, 32x32)")),
                None)
     r = lambda m, b, i: rows[(m, b)][i] if (m, b) in rows else "?"  # noqa: E731
-    out = (f"At B = 1024 the torch env makes {r('32x32', 1024, 3)} robot-steps/s on 32×32 and {r('128x128', 1024, 3)} "
+    out = (f"At B = 1024 the env makes {r('32x32', 1024, 3)} robot-steps/s on 32×32 and {r('128x128', 1024, 3)} "
            f"on 128×128, {r('32x32', 1024, 6)}× and {r('128x128', 1024, 6)}× the lean one-robot numpy loop of the same "
            "run (`bench/lean_numpy.py`: move, bump, sensor, visited, a 5-channel full-map observation; target: at "
-           "least 2×). What bounds it now is per-op overhead: a step is a few hundred small torch calls "
-           f"({ops or '?'}; about a fifth of them the reward terms, as many the read-outs and TensorDict packing "
-           "of the env glue, the rest the world's "
-           "writes and the views' incremental gathers and scatters over the cells the step touched), plus one row "
-           f"gather of the observation's C × L rows of L bytes per robot ({obs} bytes per robot-step); the map size "
-           "enters only through the memory these "
-           "touch. With the guide channel the rate is "
-           f"{r('32x32', 1024, 14)}× (32×32) and {r('128x128', 1024, 14)}× (128×128) the rate without it (target: at "
-           "least 0.5×): its wavefront grows in a window around each robot and is widened only for robots whose "
-           "nearest target is farther. At B = 1 the step is a few hundred small torch ops whose fixed overhead one "
-           "robot cannot amortise.")
+           "least 2× and 500,000 steps/s: not met). On the CPU the world step, the observation's incremental update "
+           "and the guide run as compiled kernels (`permqn.world.fused`, numba): "
+           f"{r('32x32', 1024, 14)}× and {r('128x128', 1024, 14)}× the rate of the same env through torch ops, and "
+           f"{r('32x32', 1, 14)}× / {r('128x128', 1, 14)}× at B = 1. What bounds the rate now is the row gather of the "
+           f"observation ({obs} bytes per robot-step, C × L rows of L bytes per robot, scattered over the rendered "
+           "views), the reward terms and the env glue's read-outs and TensorDict packing, a few hundred small torch "
+           f"calls ({ops or '?'}); the map size enters only through the memory these touch. With the guide channel "
+           f"the rate is {r('32x32', 1024, 16)}× (32×32) and {r('128x128', 1024, 16)}× (128×128) the rate without "
+           "it (target: at least 0.5×).")
     if reset:
         out += f" Reset: {reset}."
     if big:
@@ -285,7 +283,8 @@ def main() -> None:
         text = bench.read_text()
         lines += ["### Env throughput", "",
                   "`python bench/env_throughput.py --threads 1 --guide --batch 1 64 1024 4096 --big-map "
-                  "permqn/data/maps/Berlin_1_256.map --out docs/bench-env.txt` (robot-steps per second, random "
+                  "permqn/data/maps/Berlin_1_256.map --cnn checkpoints/cnn-default.pt checkpoints/cnn-guided.pt "
+                  "--out docs/bench-env.txt` (robot-steps per second, random "
                   "actions, torch `CoverageEnv` vs one-robot-at-a-time numpy loops, on the machine printed in the "
                   "header):", "",
                   "```", text.rstrip(), "```", ""]

@@ -16,11 +16,12 @@ def _run(*args, timeout=300):
 def test_env_throughput_quick_with_guide():
     text = _run("bench/env_throughput.py", "--quick", "--guide")
     header = next(line for line in text.splitlines() if line.startswith("device"))
-    assert "steps/s +guide" in header and "guide/plain" in header
+    assert "steps/s +guide" in header and "guide/plain" in header and "fused/torch ops" in header
     rows = [line.split() for line in text.splitlines()
             if line.strip().startswith("cpu") and "16x16" in line and "|" not in line]
     assert [r[2] for r in rows] == ["1", "8"]  # the two quick batch sizes
-    assert all(len(r) == 15 for r in rows)
+    assert all(len(r) == 17 for r in rows)
+    assert all(float(r[14]) > 0 for r in rows)  # the fused rate over the torch-ops rate, side by side
 
 
 def test_loop_breaker_table_on_one_map():

@@ -18,9 +18,8 @@ pytestmark = pytest.mark.skipif(not fused.AVAILABLE, reason="numba is not instal
 
 
 def _torch_path(env: CoverageEnv) -> CoverageEnv:
-    env.world.fused = False
-    env.views._fused = False
-    env.guide.fused = False
+    fused.set_enabled(env, False)
+    assert not (env.world.fused or env.views._fused or env.guide.fused)
     return env
 
 
@@ -49,6 +48,8 @@ def _compare(a: CoverageEnv, b: CoverageEnv, tda, tdb) -> None:
 
 MAPS = {
     "random": lambda batch: RandomMaps(13, 17, 0.25).sample(batch, torch.Generator().manual_seed(5)).numpy(),
+    # small maps: episodes end (success, the 90 % / 99 % marks, an empty battery) and auto-reset
+    "tiny": lambda batch: RandomMaps((2, 4), (3, 5), (0.0, 0.3)),
     "generated": lambda batch: RandomMaps((8, 20), (9, 16), (0.1, 0.3)),
     "lak307d": lambda batch: load_map("permqn/data/maps/lak307d.map"),
 }
@@ -66,22 +67,37 @@ def test_fused_step_is_the_torch_step(batch, maps, options):
     source = MAPS[maps](batch)
     if maps == "random" and batch == 1:
         source = source[0]
+    if maps == "tiny":
+        options = dict(options, budget_factor=6.0)
     a, b = _pair(source, batch, **options)
     tda, tdb = a.reset(), b.reset()
     _compare(a, b, tda, tdb)
     gen = torch.Generator().manual_seed(7)
     steps = 120 if batch < 64 else 40
+    ends, marks = 0, False
     for _ in range(steps):
         action = torch.randint(0, 4, (batch,), generator=gen)
+        # the world's events, field by field, then a whole env step on the same state
+        ev_a, ev_b = a.world.step(action.clone()), b.world.step(action.clone())
+        for field in ("moved", "bump", "new_cell", "revisit", "cost", "p_prev", "touched", "touched_old",
+                      "touched_first"):
+            assert torch.equal(getattr(ev_a, field), getattr(ev_b, field)), field
+        a.views.update(None, ev_a.touched, ev_a.touched_old, ev_a.touched_first)
+        b.views.update(None, ev_b.touched, ev_b.touched_old, ev_b.touched_first)
         tda = a.step(tda.set("action", action.clone()))
         tdb = b.step(tdb.set("action", action.clone()))
         _compare(a, b, tda, tdb)
+        marks |= bool((a.world.t90 >= 0).any())
         tda, tdb = tda["next"], tdb["next"]
         # episodes that end start again (the auto-reset of a collector)
         if bool(tda["done"].any()):
-            tda = a.reset(tda.clone())
-            tdb = b.reset(tdb.clone())
+            ends += int(tda["done"].sum())
+            mask = tda["done"].reshape(batch)
+            tda = a.reset(tda.clone().set("_reset", mask.clone()))
+            tdb = b.reset(tdb.clone().set("_reset", mask.clone()))
             _compare(a, b, tda, tdb)
+    if maps == "tiny":
+        assert ends > 0 and marks
 
 
 def test_fused_kernels_are_off_where_they_do_not_apply():
@@ -89,3 +105,92 @@ def test_fused_kernels_are_off_where_they_do_not_apply():
     assert not CoverageEnv(grid, batch_size=[1], dock=True, return_to_base=True).world.fused
     assert not CoverageEnv(grid, batch_size=[1], dynamic_obstacles=1).world.fused
     assert CoverageEnv(grid, batch_size=[1]).world.fused
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize("density,start", [((0.1, 0.4), None), ((0.9, 0.999), None), ((0.0, 0.3), (1, 2))])
+def test_reset_labelled_while_drawn_is_the_scipy_reset(threads, density, start, monkeypatch):
+    """Generated maps labelled chunk by chunk in threads as they are drawn (ChunkLabeller) give the
+    bases and coverable masks of the scipy labelling, all-obstacle maps (a fallback cell) included."""
+    import permqn.maps as maps_lib
+
+    monkeypatch.setattr(maps_lib, "SAMPLE_CHUNK_CELLS", 3 * 12 * 14)  # several chunks
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        worlds = []
+        for on in (True, False):
+            monkeypatch.setattr(fused, "AVAILABLE", on)
+            env = CoverageEnv(RandomMaps((6, 12), (5, 14), density), batch_size=[50], seed=4, start=start)
+            try:
+                env.reset()
+            except Exception as e:  # a start on an obstacle: the same one-line error either way
+                worlds.append(str(e))
+                continue
+            worlds.append(env.world)
+    finally:
+        torch.set_num_threads(previous)
+    if isinstance(worlds[0], str) or isinstance(worlds[1], str):
+        assert worlds[0] == worlds[1] and "start (1, 2) is on an obstacle" in worlds[0]
+        return
+    for key in ("obstacle", "coverable", "base", "pos", "n_free", "known", "codes"):
+        assert torch.equal(getattr(worlds[0], key), getattr(worlds[1], key)), key
+    assert (worlds[0].n_free == 1).any() or density[0] < 0.5
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_chunk_labeller_with_a_start_is_the_scipy_labelling(threads, monkeypatch):
+    from permqn.world.components import ChunkLabeller, ComponentCache
+
+    grids = RandomMaps(9, 11, 0.35).sample(40, torch.Generator().manual_seed(8))
+    start = (4, 5)
+    grids[:, start[0], start[1]] = False
+    labeller = ChunkLabeller(40, 9, 11, start, threads)
+    for i in range(0, 40, 7):  # the chunks sample_with_inside would hand over
+        labeller(i, min(40, i + 7), grids[i:i + 7])
+    bases, cover, n_free = ComponentCache().bases_and_coverable(grids, start, None, "test", labelled=labeller)
+    monkeypatch.setattr(fused, "AVAILABLE", False)
+    ref_bases, ref_cover, ref_n = ComponentCache().bases_and_coverable(grids, start, None, "test")
+    assert torch.equal(bases, ref_bases) and torch.equal(cover, ref_cover) and torch.equal(n_free, ref_n)
+    assert (n_free < (~grids).flatten(1).sum(1)).any()  # some start lies in a smaller component
+
+
+@pytest.mark.parametrize("batch,window,limit", [(1, 10, 2), (7, 5, 1), (64, 10, 3)])
+def test_fused_stagnation_update_is_the_torch_one(batch, window, limit, monkeypatch):
+    from permqn.memory import StagnationDetector
+
+    g = torch.Generator().manual_seed(batch)
+    a, b = StagnationDetector(batch, window, limit), StagnationDetector(batch, window, limit)
+    fired = 0
+    for t in range(200):
+        new_cell = torch.rand(batch, generator=g) < 0.3
+        key = torch.randint(-1, 6, (batch,), generator=g)
+        monkeypatch.setattr(fused, "AVAILABLE", True)
+        out_a = a.update(new_cell, key)
+        monkeypatch.setattr(fused, "AVAILABLE", False)
+        out_b = b.update(new_cell, key)
+        assert torch.equal(out_a, out_b) and torch.equal(a.keys, b.keys) and torch.equal(a.since_new, b.since_new)
+        assert a.pointer == b.pointer
+        fired += int(out_a.sum())
+        if t % 37 == 0:
+            mask = torch.rand(batch, generator=g) < 0.5
+            a.reset(mask)
+            b.reset(mask)
+    assert fired > 0
+
+
+@pytest.mark.parametrize("shape", [(1, 7), (3, 4), (9, 9), (33, 41)])
+def test_fused_search_is_the_wavefront(shape):
+    """The guide's compiled breadth-first search gives nearest_target_moves' moves and distances."""
+    from permqn.planning import nearest_target_moves
+    from permqn.world.cells import FREE, VISITED
+    from test_planning import _random_known
+
+    H, W = shape
+    codes, pos = _random_known(64, H, W, seed=H * W + 1)
+    visited = codes == VISITED
+    known = torch.where(visited, torch.tensor(FREE, dtype=torch.int8), codes).contiguous()
+    moves, dist = nearest_target_moves(known, pos, visited)
+    got_moves, got_dist = fused.nearest_moves(known, visited, pos)
+    assert torch.equal(got_moves, moves) and torch.equal(got_dist, dist)
+    assert (dist > 2).any() or H * W < 20

@@ -45,6 +45,7 @@ from permqn import checkpoint
 from permqn.config import Config, from_dict, to_dict
 from permqn.errors import InputError
 from permqn.missions import HOME_SPARE_SCALE
+from permqn.world.observation import crop_neighbour_pixels
 
 #: Keys a stored transition keeps (what DQNLoss needs, plus the replay priority).
 TRANSITION_KEYS = (
@@ -151,14 +152,15 @@ MASK_PENALTY = 1.0e4
 def neighbour_values(observation: torch.Tensor, channel: int) -> torch.Tensor:
     """``[*, 4]``: one channel of the full-resolution crop at the robot's 4-neighbours, in action
     order (up, down, left, right)."""
-    rows, cols = _neighbour_index(observation.shape[-1] // 2, observation.device)
-    return observation[..., channel, rows, cols]
+    L = observation.shape[-1]
+    # one index_select on the channel's flattened pixels (cheaper per call than advanced indexing)
+    return observation.select(-3, channel).flatten(-2).index_select(-1, _neighbour_index(L, observation.device))
 
 
 @functools.lru_cache(maxsize=16)
-def _neighbour_index(h: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
-    """Rows and columns of the crop centre's 4-neighbours (built once per crop size and device)."""
-    return (torch.tensor([h - 1, h + 1, h, h], device=device), torch.tensor([h, h, h - 1, h + 1], device=device))
+def _neighbour_index(L: int, device: torch.device) -> torch.Tensor:
+    """Flat pixel indices of the ``L x L`` crop centre's 4-neighbours (built once per crop size and device)."""
+    return torch.tensor(crop_neighbour_pixels(L), device=device)
 
 
 def blocked_moves(observation: torch.Tensor, obstacle_channel: int) -> torch.Tensor:

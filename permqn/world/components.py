@@ -84,16 +84,18 @@ class ComponentCache:
         return [self._cache[k] for k in keys], None
 
     def bases_and_coverable(self, grids: torch.Tensor, start: Optional[tuple[int, int]],
-                            rng: np.random.Generator, map_name: str, cache: bool = False
+                            rng: np.random.Generator, map_name: str, cache: bool = False,
+                            labelled: Optional["ChunkLabeller"] = None
                             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Bases (long ``[n, 2]``), coverable masks (bool ``[n, H, W]``) and their cell counts (long
         ``[n]``) of the maps ``grids``.
 
-        Bases are drawn with one ``rng.integers`` call per map, in order (as :func:`pick_start`)."""
+        Bases are drawn with one ``rng.integers`` call per map, in order (as :func:`pick_start`).
+        ``labelled`` holds the components of new maps already labelled while they were drawn."""
         g = grids.cpu().numpy().astype(bool, copy=False)
         n, H, W = g.shape
-        if not cache and fused.AVAILABLE:
-            return self._fused(g, start, rng, map_name)
+        if labelled is not None or (not cache and fused.AVAILABLE):
+            return self._fused(g, start, rng, map_name, labelled)
         labelled, full = self._labelled(g, cache)
         bases = np.empty((n, 2), dtype=np.int64)
         if start is not None:
@@ -127,16 +129,17 @@ class ComponentCache:
         return torch.from_numpy(bases), cover_t, n_free
 
     @staticmethod
-    def _fused(g: np.ndarray, start, rng: np.random.Generator, map_name: str):
+    def _fused(g: np.ndarray, start, rng: np.random.Generator, map_name: str, labelled=None):
         """:meth:`bases_and_coverable` of new maps through :func:`permqn.world.fused.label_cover`."""
         n, H, W = g.shape
-        if start is not None:
-            if g[:, start[0], start[1]].any():
-                raise InputError(map_name, f"start {start} is on an obstacle")
-            first = np.full(n, start[0] * W + start[1], dtype=np.int64)
+        if start is not None and g[:, start[0], start[1]].any():
+            if labelled is not None:
+                labelled.close()
+            raise InputError(map_name, f"start {start} is on an obstacle")
+        if labelled is not None:
+            cover, n_free = labelled.result(g)  # (after the start check: result() also ends its threads)
         else:
-            first = np.full(n, -1, dtype=np.int64)
-        cover, n_free = fused.label_cover(g, first, threads=torch.get_num_threads())
+            cover, n_free = fused.label_cover(g, _first_cells(start, n, W), threads=torch.get_num_threads())
         if start is not None:
             bases = np.tile(np.asarray(start, dtype=np.int64), (n, 1))
         else:
@@ -144,6 +147,63 @@ class ComponentCache:
                 raise ValueError("the map has no free cell")
             # one draw per map, in order, among the component's cells in row-major order (as pick_start)
             ks = np.array([rng.integers(int(k)) for k in n_free], dtype=np.int64)
-            flat = fused.kth_cells(cover, ks)
+            flat = fused.kth_cells(cover, ks, threads=torch.get_num_threads())
             bases = np.stack([flat // W, flat % W], 1)
         return torch.from_numpy(bases), torch.from_numpy(cover), torch.from_numpy(n_free)
+
+
+def _first_cells(start: Optional[tuple[int, int]], n: int, W: int) -> np.ndarray:
+    """The ``start`` argument of :func:`permqn.world.fused.label_cover`: the flat start, or -1."""
+    return np.full(n, -1 if start is None else start[0] * W + start[1], dtype=np.int64)
+
+
+class ChunkLabeller:
+    """Labels new maps chunk by chunk in worker threads while the next chunks are drawn.
+
+    Passed as ``on_chunk`` to :meth:`permqn.maps.RandomMaps.sample_with_inside` (by the env, for a
+    reset of more than one chunk of cells with more than one torch thread): each chunk is
+    labelled by :func:`permqn.world.fused.label_cover` in a pool of ``threads - 1`` threads (the
+    drawing thread is the other one), so the float64 draw of the cells and the labelling overlap. A
+    map that came out all obstacle gets a fallback cell after the chunks: :meth:`result` labels
+    such maps again (the kernel reads each cell once, so its first labelling saw either no free
+    cell, n_free 0, or already the fallback cell, which is right).
+    """
+
+    def __init__(self, n: int, H: int, W: int, start: Optional[tuple[int, int]], threads: int):
+        from concurrent.futures import ThreadPoolExecutor
+
+        self.H, self.W = H, W
+        self.cover = np.empty((n, H * W), dtype=bool)
+        self.n_free = np.empty(n, dtype=np.int64)
+        self.first = _first_cells(start, n, W)
+        self.pool = ThreadPoolExecutor(max(1, threads - 1)) if threads > 1 else None
+        self.futures: list = []
+
+    def __call__(self, i: int, j: int, part: torch.Tensor) -> None:
+        g = part.numpy().reshape(j - i, -1)
+        if self.pool is None:
+            self._label(i, j, g)
+        else:
+            self.futures.append(self.pool.submit(self._label, i, j, g))
+
+    def _label(self, i: int, j: int, g: np.ndarray) -> None:
+        fused.label_flat(g, self.H, self.W, self.first[i:j], self.cover[i:j], self.n_free[i:j])
+
+    def close(self) -> None:
+        """Wait for the chunks handed out and end the threads (idempotent)."""
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
+
+    def result(self, grids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(cover [n, H, W], n_free [n])`` of the final maps ``grids``, once every chunk is done."""
+        try:
+            for f in self.futures:
+                f.result()
+        finally:
+            self.close()
+        redo = np.flatnonzero(self.n_free == 0)
+        if redo.size:
+            cover, n_free = fused.label_cover(grids[redo], self.first[redo])
+            self.cover[redo] = cover.reshape(redo.size, -1)
+            self.n_free[redo] = n_free
+        return self.cover.reshape(-1, self.H, self.W), self.n_free

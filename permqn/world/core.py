@@ -169,15 +169,19 @@ class World:
     # ------------------------------------------------------------------------------------------
 
     def reset(self, idx: torch.Tensor, grids: torch.Tensor, inside: torch.Tensor, map_name: str,
-              np_rng: np.random.Generator, cpu_gen: torch.Generator, cache: bool = False) -> None:
+              np_rng: np.random.Generator, cpu_gen: torch.Generator, cache: bool = False,
+              labelled=None) -> None:
         """Start new episodes for the robots ``idx`` on obstacle maps ``grids`` ``[n, H, W]``.
 
         Bases are drawn with ``np_rng`` (one draw per robot, in order), terrain and dynamic obstacles
         with ``cpu_gen``. With ``cache`` the maps are ones that come back (fixed maps): their component
-        labels are computed once and cached.
+        labels are computed once and cached. ``labelled`` (a
+        :class:`permqn.world.components.ChunkLabeller`) holds new maps' components labelled while
+        they were drawn.
         """
         n = idx.numel()
-        bases, cover, n_free = self.components.bases_and_coverable(grids, self.start, np_rng, map_name, cache)
+        bases, cover, n_free = self.components.bases_and_coverable(grids, self.start, np_rng, map_name, cache,
+                                                                    labelled)
         base_t = bases.to(self.device)
         cover_t = cover.to(self.device)
         rows = _row_writer(idx, self.B)

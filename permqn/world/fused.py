@@ -40,12 +40,34 @@ def enabled_for(device, *, dock: bool, n_dynamic: int) -> bool:
     return AVAILABLE and torch.device(device).type == "cpu" and not dock and n_dynamic == 0
 
 
+def set_enabled(env, on: bool) -> None:
+    """Switch a :class:`permqn.envs.CoverageEnv`'s world step, observation update and guide
+    between the fused kernels and the torch ops (benchmarks and tests compare the two); ``on``
+    only takes where the kernels apply."""
+    dev = env.world.device
+    w = env.world
+    w.fused = bool(on) and enabled_for(dev, dock=w.rules.dock, n_dynamic=w.n_dynamic)
+    env.views._fused = bool(on) and AVAILABLE and torch.device(dev).type == "cpu"
+    env.guide.fused = env.views._fused
+
+
 def _np(t: torch.Tensor) -> np.ndarray:
     return t.numpy()
 
 
+def _njit(**options):
+    """``numba.njit`` with an on-disk cache where numba finds a writable place for one (else none).
+    ``error_model="numpy"``: a division by zero gives inf/NaN as torch does, not an exception."""
+    def wrap(fn):
+        try:
+            return numba.njit(cache=True, nogil=True, error_model="numpy", **options)(fn)
+        except RuntimeError:  # no cache locator (read-only install): compile on each start
+            return numba.njit(nogil=True, error_model="numpy", **options)(fn)
+    return wrap
+
+
 if numba is not None:
-    _jit = numba.njit(cache=True, nogil=True)
+    _jit = _njit()
 
     @_jit
     def _world_step(action, pos, moves, obstacle, known, visited, codes, cost_map, varying, energy, budget,
@@ -55,6 +77,8 @@ if numba is not None:
         for b in range(B):
             p_prev[b] = energy[b] / budget[b]
             a = action[b]
+            if a < 0 or a >= moves.shape[0]:
+                raise ValueError("action out of range (0-3: up, down, left, right)")
             r0, c0 = pos[b, 0], pos[b, 1]
             tr, tc = r0 + moves[a, 0], c0 + moves[a, 1]
             in_map = 0 <= tr < H and 0 <= tc < W
@@ -163,7 +187,7 @@ if numba is not None:
 
 
 
-    @numba.njit(cache=True, nogil=True, inline="always")
+    @_njit(inline="always")
     def _find(parent, i):
         while parent[i] != i:
             parent[i] = parent[parent[i]]
@@ -174,50 +198,63 @@ if numba is not None:
     def _label_cover(obstacle, H, W, start, cover, n_free):
         """Per map (rows of the flat ``obstacle`` ``[n, H * W]``): the 4-connected free component
         holding ``start`` (flat; -1 = the largest, the first in row-major order on a tie), written to
-        ``cover``, and its size to ``n_free``. Union-find whose root is the component's first cell in
-        row-major order (a union keeps the smaller root)."""
+        ``cover``, and its size to ``n_free``.
+
+        Two passes with provisional labels: a cell with no free neighbour above or to the left opens
+        a label, the union of two labels keeps the smaller one. A component's smallest label is the
+        one its first cell (in row-major order) opened, so ordering the roots by label orders the
+        components as ``scipy.ndimage.label`` numbers them."""
         n, HW = obstacle.shape
-        parent = np.empty(HW, dtype=np.int32)
-        size = np.zeros(HW, dtype=np.int32)
+        label = np.empty(HW, dtype=np.int32)
+        parent = np.empty(HW // 2 + 2, dtype=np.int32)
+        size = np.zeros(HW // 2 + 2, dtype=np.int32)
         for m in range(n):
             ob = obstacle[m]
+            nl = 0
             for r in range(H):
                 for c in range(W):
                     i = r * W + c
                     if ob[i]:
+                        label[i] = -1
                         continue
-                    up = r > 0 and not ob[i - W]
-                    left = c > 0 and not ob[i - 1]
-                    if up and left:
-                        a = _find(parent, i - W)
-                        b = parent[i - 1]  # the left cell was just set to its root
+                    up = label[i - W] if r > 0 else -1
+                    left = label[i - 1] if c > 0 else -1
+                    if up >= 0 and left >= 0:
+                        a = _find(parent, up)
+                        b = _find(parent, left)
                         if a > b:
                             a, b = b, a
                         parent[b] = a
-                        parent[i] = a
-                    elif up:
-                        parent[i] = _find(parent, i - W)
-                    elif left:
-                        parent[i] = parent[i - 1]
+                        label[i] = a
+                    elif up >= 0:
+                        label[i] = up
+                    elif left >= 0:
+                        label[i] = left
                     else:
-                        parent[i] = i
+                        parent[nl] = nl
+                        label[i] = nl
+                        nl += 1
+            for l in range(nl):  # roots have smaller labels than their members: one pass resolves all
+                parent[l] = parent[parent[l]]
             for i in range(HW):
-                if not ob[i]:
-                    root = _find(parent, i)
-                    parent[i] = root
-                    size[root] += 1
+                l = label[i]
+                if l >= 0:
+                    size[parent[l]] += 1
             best, best_size = -1, 0
             if start[m] >= 0:
-                best = parent[start[m]]
-                best_size = size[best]
+                if label[start[m]] >= 0:  # (a start on an obstacle covers nothing; the caller says so)
+                    best = parent[label[start[m]]]
+                    best_size = size[best]
             else:
-                for i in range(HW):  # roots in row-major order: only a strictly larger size wins
-                    if size[i] > best_size:
-                        best, best_size = i, size[i]
+                for l in range(nl):  # roots in label order: only a strictly larger size wins
+                    if size[l] > best_size:
+                        best, best_size = l, size[l]
             cv = cover[m]
             for i in range(HW):
-                cv[i] = (not ob[i]) and parent[i] == best
-                size[i] = 0
+                l = label[i]
+                cv[i] = l >= 0 and parent[l] == best
+            for l in range(nl):
+                size[l] = 0
             n_free[m] = best_size
 
     @_jit
@@ -311,6 +348,36 @@ if numba is not None:
             dist_out[b] = dist if mask else 0
 
 
+    @_jit
+    def _stagnation_update(keys, since_new, pointer, new_cell, key, window, repeat_limit, out):
+        B, Wn = keys.shape
+        for b in range(B):
+            since_new[b] = 0 if new_cell[b] else since_new[b] + 1
+            keys[b, pointer] = key[b]
+            best = 0
+            for i in range(Wn):
+                ki = keys[b, i]
+                if ki < 0:
+                    continue
+                cnt = 0
+                for j in range(Wn):
+                    if keys[b, j] == ki:
+                        cnt += 1
+                if cnt > best:
+                    best = cnt
+            out[b] = since_new[b] >= window or best > repeat_limit
+
+
+def stagnation_update(detector, new_cell: torch.Tensor, key: torch.Tensor) -> torch.Tensor:
+    """:meth:`permqn.memory.StagnationDetector.update` of CPU tensors in one pass, in place."""
+    d = detector
+    out = torch.empty(d.batch, dtype=torch.bool)
+    _stagnation_update(_np(d.keys), _np(d.since_new), d.pointer, _np(new_cell.contiguous()),
+                       _np(key.contiguous()), d.window, d.repeat_limit, _np(out))
+    d.pointer = (d.pointer + 1) % d.window
+    return out
+
+
 def nearest_moves(known: torch.Tensor, visited: torch.Tensor, pos: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """:func:`permqn.planning.nearest_target_moves` of CPU tensors (``known`` int8 and ``visited``
     bool ``[B, H, W]``, ``pos`` long ``[B, 2]``), one exact breadth-first search per robot: a near
@@ -339,16 +406,29 @@ def label_cover(obstacle: np.ndarray, start: np.ndarray, threads: int = 1) -> tu
     return cover.reshape(n, H, W), n_free
 
 
-def kth_cells(cover: np.ndarray, ks: np.ndarray) -> np.ndarray:
+def label_flat(obstacle: np.ndarray, H: int, W: int, start: np.ndarray, cover: np.ndarray,
+               n_free: np.ndarray) -> None:
+    """:func:`label_cover` of flat ``[n, H * W]`` maps into given output arrays, in this thread."""
+    _label_cover(obstacle, H, W, start, cover, n_free)
+
+
+def kth_cells(cover: np.ndarray, ks: np.ndarray, threads: int = 1) -> np.ndarray:
     """Flat index of the ``ks[m]``-th True cell (row-major) of every map of ``cover``."""
-    out = np.full(cover.shape[0], -1, dtype=np.int64)
-    _kth_cells(cover.reshape(cover.shape[0], -1), np.ascontiguousarray(ks, dtype=np.int64), out)
+    n = cover.shape[0]
+    out = np.full(n, -1, dtype=np.int64)
+    flat = cover.reshape(n, -1)
+    ks = np.ascontiguousarray(ks, dtype=np.int64)
+    chunks = _chunks(n, threads)
+    if len(chunks) == 1:
+        _kth_cells(flat, ks, out)
+    else:
+        _in_threads(lambda lo, hi: _kth_cells(flat[lo:hi], ks[lo:hi], out[lo:hi]), chunks)
     return out
 
 
 def _chunks(n: int, threads: int) -> list[tuple[int, int]]:
     threads = max(1, min(int(threads), n // 64 or 1))  # small batches: one call
-    step = -(-n // threads)
+    step = max(1, -(-n // threads))
     return [(lo, min(n, lo + step)) for lo in range(0, n, step)] or [(0, 0)]
 
 
@@ -386,7 +466,9 @@ def _state_arrays(w) -> tuple:
                w.energy, w.budget, w.heading, w.steps, w.path, w.bumps, w.revisits, w.n_visited, w.n_free,
                w.t90, w.t99)
     cached = getattr(w, "_fused_views", None)
-    if cached is None or any(a is not b for a, b in zip(cached[0], tensors)):
+    # identity, and the same memory (a deep copy keeps identities in its memo but not the memory)
+    if (cached is None or any(a is not b for a, b in zip(cached[0], tensors))
+            or cached[1][0].ctypes.data != tensors[0].data_ptr()):
         arrays = [_np(t) for t in tensors]
         arrays[1:1] = [w._moves_np]
         arrays[7:7] = [w.varying_cost]
