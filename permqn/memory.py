@@ -812,9 +812,9 @@ class MemoryRecallModule(TensorDictModuleBase):
                 self.memory, state, stagnating, free_unvisited, signatures, match=self.match
             )
         else:
-            recalled = torch.full((b,), -1, dtype=torch.long, device=device)
+            recalled = None
             fired = torch.zeros(b, dtype=torch.bool, device=device)
-        final = torch.where(fired, recalled, flat_action)
+        final = flat_action if recalled is None else torch.where(fired, recalled, flat_action)
         self.prev_key = (state * NUM_ACTIONS + final).to(det_dev)
         if one_hot:
             recalled_one_hot = F.one_hot(final, NUM_ACTIONS).to(action.dtype)

@@ -714,9 +714,12 @@ class StagnationEpsilon(TensorDictModuleBase):
         b = self.prev_key.numel()
         flat = action.reshape(-1).long().cpu()
         init = (td.get("step_count").reshape(-1) == 0).cpu()
-        self.detector.reset(init)
-        prev = torch.where(init, torch.full_like(self.prev_key, -1), self.prev_key)
-        new_cell = td.get("new_cell").reshape(-1).bool().cpu() | init
+        new_cell = td.get("new_cell").reshape(-1).bool().cpu()
+        prev = self.prev_key
+        if bool(init.any()):  # episodes that start: no history
+            self.detector.reset(init)
+            prev = torch.where(init, torch.full_like(self.prev_key, -1), self.prev_key)
+            new_cell = new_cell | init
         stag = self.detector.update(new_cell, prev)
         rand = torch.rand(b, generator=self.gen) < self.eps
         if self.spare_channel is not None:
