@@ -349,6 +349,28 @@ if numba is not None:
 
 
     @_jit
+    def _row_starts(T, group, const_roff, starts):
+        """``starts[b, c, i] = T[b, group[c]] + const_roff[c, i]`` (the observation's row gather)."""
+        B, C, L = starts.shape
+        for b in range(B):
+            for c in range(C):
+                t = T[b, group[c]]
+                for i in range(L):
+                    starts[b, c, i] = t + const_roff[c, i]
+
+    @_jit
+    def _expand_key(out, c1, tables, channels):
+        """The ``s1`` key plane of every robot expanded to the planes ``channels`` (the key's own
+        channel last) through the byte ``tables`` ``[4, 8]``."""
+        B, C, L, _ = out.shape
+        for b in range(B):
+            for i in range(L):
+                for j in range(L):
+                    key = out[b, c1, i, j]
+                    for p in range(4):
+                        out[b, channels[p], i, j] = tables[p, key]
+
+    @_jit
     def _stagnation_update(keys, since_new, pointer, new_cell, key, window, repeat_limit, out):
         B, Wn = keys.shape
         for b in range(B):
@@ -366,6 +388,16 @@ if numba is not None:
                 if cnt > best:
                     best = cnt
             out[b] = since_new[b] >= window or best > repeat_limit
+
+
+def row_starts(T: torch.Tensor, group: np.ndarray, const_roff: np.ndarray, starts: torch.Tensor) -> None:
+    """See ``_row_starts``: the row starts of the observation's gather, into ``starts`` ``[B, C, L]``."""
+    _row_starts(_np(T.contiguous()), group, const_roff, _np(starts))
+
+
+def expand_key(out: torch.Tensor, c1: int, tables: np.ndarray, channels: np.ndarray) -> None:
+    """See ``_expand_key``: :meth:`ObservationBuilder._expand_s1` in one pass, in place."""
+    _expand_key(_np(out), c1, tables, channels)
 
 
 def stagnation_update(detector, new_cell: torch.Tensor, key: torch.Tensor) -> torch.Tensor:
