@@ -276,11 +276,22 @@ def _map_results(task: dict, sources: list, workers: int, backend: Optional[str]
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
-    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context(_start_method()), initializer=_init_worker,
                              initargs=(payload,)) as pool:
         futures = {i: pool.submit(_worker_map, i, *sources[i]) for i in _largest_first(sources)}
         for i in range(len(sources)):
             yield futures[i].result()
+
+
+def _start_method() -> str:
+    """``fork`` on Linux while CUDA is not initialised (a worker starts in milliseconds with the
+    parent's imports and compiled kernels, instead of seconds importing torch, torchrl and permqn
+    again); ``spawn`` elsewhere (CUDA cannot be forked, macOS and Windows default to spawn)."""
+    import sys
+
+    if sys.platform.startswith("linux") and not torch.cuda.is_initialized():
+        return "fork"
+    return "spawn"
 
 
 def _largest_first(sources: list) -> list[int]:
