@@ -429,16 +429,19 @@ class CoverageEnv(EnvBase):
         B, w = self.B, self.world
         pos = w.pos
         p = w.battery()
-        nr, nc, nin = neighbours(pos, self.H, self.W)
-        flat = w._cell_offset[:, None] + nr * self.W + nc
-        ncode = w.codes.view(-1).take(flat)  # VISITED for visited cells
-        free_unvisited = nin & (ncode == FREE)
-        cell = pos[:, 0] * self.W + pos[:, 1]
-        if self.state_encoding == "position":
-            state = cell
+        if w.fused:  # the same read-outs in one compiled pass (permqn.world.fused)
+            free_unvisited, state = fused.neighbour_readouts(w, self.state_encoding != "position")
         else:
-            closed = ~nin | (ncode >= OBSTACLE)  # an obstacle or visited (OBSTACLE = 2, VISITED = 3)
-            state = cell * 16 + (closed.long() * self._bits).sum(-1)
+            nr, nc, nin = neighbours(pos, self.H, self.W)
+            flat = w._cell_offset[:, None] + nr * self.W + nc
+            ncode = w.codes.view(-1).take(flat)  # VISITED for visited cells
+            free_unvisited = nin & (ncode == FREE)
+            cell = pos[:, 0] * self.W + pos[:, 1]
+            if self.state_encoding == "position":
+                state = cell
+            else:
+                closed = ~nin | (ncode >= OBSTACLE)  # an obstacle or visited (OBSTACLE = 2, VISITED = 3)
+                state = cell * 16 + (closed.long() * self._bits).sum(-1)
         guide_moves = None
         if self.obs_guide:
             guide_moves = self._guide_now if self._guide_now is not None else self.guide_moves()

@@ -60,7 +60,7 @@ MAPS = {
 @pytest.mark.parametrize("options", [
     dict(),
     dict(sensor_range=3, obs_guide=True),
-    dict(obs_scales=(1, 3), obs_global=False, high_cost_density=0.3),
+    dict(obs_scales=(1, 3), obs_global=False, high_cost_density=0.3, state_encoding="position_neighbours"),
     dict(return_to_base=True, obs_home=True, obs_crop=7),
 ])
 def test_fused_step_is_the_torch_step(batch, maps, options):

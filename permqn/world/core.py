@@ -336,6 +336,10 @@ class World:
     def outcome(self) -> Outcome:
         """Episode end after a step, per robot: the one place termination is decided (with a
         mission, by :func:`permqn.missions.mission_end`: success, stranding, a dock at the base)."""
+        if self.fused and not self.rules.active:  # the same five masks in one compiled pass
+            full, at_base, empty, terminated, truncated = fused.outcome(self)
+            return Outcome(full=full, at_base=at_base, empty=empty, success=full, terminated=terminated,
+                           truncated=truncated, stranded=self._nobody)
         full = self.n_visited >= self.n_free
         at_base = (self.pos == self.base).all(-1)
         empty = self.energy <= 0

@@ -371,6 +371,37 @@ if numba is not None:
                         out[b, channels[p], i, j] = tables[p, key]
 
     @_jit
+    def _neighbour_readouts(pos, codes, moves, packed, free_unvisited, state):
+        """Per robot: which 4-neighbours are known free and unvisited, and the tabular state (the
+        cell, or with ``packed`` the cell * 16 + the bits of its closed neighbours)."""
+        B, H, W = codes.shape
+        for b in range(B):
+            r, c = pos[b, 0], pos[b, 1]
+            bits = 0
+            for a in range(4):
+                rr, cc = r + moves[a, 0], c + moves[a, 1]
+                inside = 0 <= rr < H and 0 <= cc < W
+                code = codes[b, min(max(rr, 0), H - 1), min(max(cc, 0), W - 1)]
+                free_unvisited[b, a] = inside and code == FREE
+                if (not inside) or code >= OBSTACLE:  # an obstacle or visited (OBSTACLE = 2, VISITED = 3)
+                    bits |= 1 << a
+            cell = r * W + c
+            state[b] = cell * 16 + bits if packed else cell
+
+    @_jit
+    def _outcome(n_visited, n_free, pos, base, energy, steps, max_steps, out):
+        """Rows of ``out`` [5, B]: full, at_base, empty, terminated, truncated (no mission)."""
+        for b in range(n_visited.shape[0]):
+            full = n_visited[b] >= n_free[b]
+            empty = energy[b] <= 0
+            term = full or empty
+            out[0, b] = full
+            out[1, b] = pos[b, 0] == base[b, 0] and pos[b, 1] == base[b, 1]
+            out[2, b] = empty
+            out[3, b] = term
+            out[4, b] = steps[b] >= max_steps[b] and not term
+
+    @_jit
     def _stagnation_update(keys, since_new, pointer, new_cell, key, window, repeat_limit, out):
         B, Wn = keys.shape
         for b in range(B):
@@ -398,6 +429,25 @@ def row_starts(T: torch.Tensor, group: np.ndarray, const_roff: np.ndarray, start
 def expand_key(out: torch.Tensor, c1: int, tables: np.ndarray, channels: np.ndarray) -> None:
     """See ``_expand_key``: :meth:`ObservationBuilder._expand_s1` in one pass, in place."""
     _expand_key(_np(out), c1, tables, channels)
+
+
+def neighbour_readouts(world, packed: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(free_unvisited bool [B, 4], state long [B])`` of the env glue's read-outs
+    (:meth:`permqn.envs.CoverageEnv._observe`) in one pass."""
+    w = world
+    free = torch.empty(w.B, 4, dtype=torch.bool)
+    state = torch.empty(w.B, dtype=torch.long)
+    _neighbour_readouts(_np(w.pos), _np(w.codes), w._moves_np, packed, _np(free), _np(state))
+    return free, state
+
+
+def outcome(world) -> tuple[torch.Tensor, ...]:
+    """``(full, at_base, empty, terminated, truncated)`` of :meth:`World.outcome` without a mission."""
+    w = world
+    out = torch.empty(5, w.B, dtype=torch.bool)
+    _outcome(_np(w.n_visited), _np(w.n_free), _np(w.pos), _np(w.base), _np(w.energy), _np(w.steps),
+             _np(w.max_steps), _np(out))
+    return out[0], out[1], out[2], out[3], out[4]
 
 
 def stagnation_update(detector, new_cell: torch.Tensor, key: torch.Tensor) -> torch.Tensor:
