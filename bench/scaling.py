@@ -1,6 +1,6 @@
 """Throughput scaling of DQN collection over the backends of permqn.collectors (learner excluded).
 
-    python bench/scaling.py [--batches 12] [--workers 2] [--no-ray] [--no-eval] [--no-write]
+    python bench/scaling.py [--batches 60] [--rounds 3] [--workers 2] [--no-ray] [--no-eval] [--no-write]
 
 With configs/dqn.yaml's policy (CNN, epsilon-greedy, trajectory memory and recall) and env (16
 robots per worker on mixed 16-48 maps), measures frames/s of collection alone, in one run:
@@ -115,7 +115,9 @@ def write_block(text: str, path: Path = DOC) -> None:
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--batches", type=int, default=12, help="timed batches per measurement")
+    p.add_argument("--batches", type=int, default=60,
+                   help="timed batches per measurement (with the fused env a batch takes ~0.1 s: fewer is noise)")
+    p.add_argument("--rounds", type=int, default=3, help="interleaved rounds; each rate is the best round's")
     p.add_argument("--workers", type=int, default=2, help="workers of the parallel measurements")
     p.add_argument("--no-ray", action="store_true", help="skip the Ray measurement")
     p.add_argument("--no-eval", action="store_true", help="skip the parallel-evaluation timing")
@@ -138,22 +140,30 @@ def main(argv=None) -> None:
         ray.init(num_cpus=args.workers, include_dashboard=False, log_to_driver=False)
         runs += [("ray", 1), ("ray", args.workers)]
     rows, base, one = [], None, {}
+    best: dict = {}
     try:
-        for backend, workers in runs:
-            fps = measure(backend, workers, args.batches, cfg)
-            base = fps if base is None else base
-            one.setdefault(backend, fps)  # the backend's own one-worker rate (runs list it first)
-            rows.append([backend, workers, workers * cfg.env.batch_size, f"{fps:,.0f}", f"{fps / base:.2f}x",
-                         f"{fps / one[backend]:.2f}x"])
-            print(f"{backend} x{workers}: {fps:,.0f} frames/s", file=sys.stderr)
+        # interleaved rounds, the best of each configuration: on a shared machine the fastest round
+        # is the least disturbed one, and every configuration sees the same spells of load
+        for r in range(args.rounds):
+            for backend, workers in runs:
+                fps = measure(backend, workers, args.batches, cfg)
+                best[backend, workers] = max(best.get((backend, workers), 0.0), fps)
+                print(f"round {r + 1}: {backend} x{workers}: {fps:,.0f} frames/s", file=sys.stderr)
     finally:
         if ray is not None:
             ray.shutdown()
+    for backend, workers in runs:
+        fps = best[backend, workers]
+        base = fps if base is None else base
+        one.setdefault(backend, fps)  # the backend's own one-worker rate (runs list it first)
+        rows.append([backend, workers, workers * cfg.env.batch_size, f"{fps:,.0f}", f"{fps / base:.2f}x",
+                     f"{fps / one[backend]:.2f}x"])
     load = os.getloadavg()[0]
-    text = f"""`python bench/scaling.py --batches {args.batches} --workers {args.workers}`: collection only
+    text = f"""`python bench/scaling.py --batches {args.batches} --rounds {args.rounds} --workers {args.workers}`: collection only
 (learner excluded), configs/dqn.yaml ({cfg.env.batch_size} robots per worker, maps 16-48, CNN
 {cfg.dqn.channels} + {cfg.dqn.hidden}, epsilon-greedy, trajectory memory), {cfg.dqn.frames_per_batch}
-frames per worker per batch, weights sent after every batch, 1 torch thread per process.
+frames per worker per batch, weights sent after every batch, 1 torch thread per process; each rate
+is the best of {args.rounds} interleaved rounds.
 
 ```
 {format_info(machine_info())}
