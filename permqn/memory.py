@@ -564,7 +564,7 @@ class StagnationDetector:
                 f"StagnationDetector.update: expected {self.batch} values, got "
                 f"{new_cell.numel()} and {key.numel()}"
             )
-        if fused.AVAILABLE and self.keys.device.type == "cpu":  # the same in one compiled pass
+        if fused.on(self.keys.device):  # the same in one compiled pass
             return fused.stagnation_update(self, new_cell, key)
         self.since_new = torch.where(new_cell, torch.zeros_like(self.since_new), self.since_new + 1)
         self.keys[:, self.pointer] = key

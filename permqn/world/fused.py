@@ -35,20 +35,23 @@ from permqn.world.cells import FREE, OBSTACLE, UNKNOWN, VISITED
 AVAILABLE = numba is not None and os.environ.get("PERMQN_FUSED", "1") != "0"
 
 
+def on(device) -> bool:
+    """Whether tensors on ``device`` go through the fused kernels (numba present, on, a CPU device)."""
+    return AVAILABLE and torch.device(device).type == "cpu"
+
+
 def enabled_for(device, *, dock: bool, n_dynamic: int) -> bool:
     """Whether a world with these options on ``device`` steps through the fused kernels."""
-    return AVAILABLE and torch.device(device).type == "cpu" and not dock and n_dynamic == 0
+    return on(device) and not dock and n_dynamic == 0
 
 
-def set_enabled(env, on: bool) -> None:
+def set_enabled(env, enabled: bool) -> None:
     """Switch a :class:`permqn.envs.CoverageEnv`'s world step, observation update and guide
-    between the fused kernels and the torch ops (benchmarks and tests compare the two); ``on``
+    between the fused kernels and the torch ops (benchmarks and tests compare the two); ``enabled``
     only takes where the kernels apply."""
-    dev = env.world.device
     w = env.world
-    w.fused = bool(on) and enabled_for(dev, dock=w.rules.dock, n_dynamic=w.n_dynamic)
-    env.views._fused = bool(on) and AVAILABLE and torch.device(dev).type == "cpu"
-    env.guide.fused = env.views._fused
+    w.fused = bool(enabled) and enabled_for(w.device, dock=w.rules.dock, n_dynamic=w.n_dynamic)
+    env.views._fused = env.guide.fused = bool(enabled) and on(w.device)
 
 
 def _np(t: torch.Tensor) -> np.ndarray:

@@ -31,7 +31,7 @@ class Guide:
     def __init__(self, world, radii: Sequence[int] = DEFAULT_RADII):
         self.world = world
         self.radii = tuple(radii)
-        self.fused = fused.AVAILABLE and torch.device(world.device).type == "cpu"
+        self.fused = fused.on(world.device)
 
     def __call__(self) -> tuple[torch.Tensor, torch.Tensor]:
         """``(moves, dist)``: bool ``[B, 4]`` in action order and long ``[B]`` (0 when nothing is left)."""

@@ -282,7 +282,7 @@ class ObservationBuilder:
             self._guide_px = torch.tensor(crop_neighbour_pixels(L), device=dev)
         self._py_tables: Optional[dict] = None  # built by _py() on the first small-batch observe
         # The fused CPU kernel of update() (permqn.world.fused) reads numpy copies of the lookup tables.
-        self._fused = fused.AVAILABLE and torch.device(dev).type == "cpu"
+        self._fused = fused.on(dev)
         if self._fused:
             self._cell_lut_np = self._cell_lut.numpy()
             self._delta_lut_np = self._delta_lut.numpy()
