@@ -33,7 +33,7 @@ from permqn import maps as maps_lib
 from permqn import missions
 from permqn.config import RewardConfig
 from permqn.errors import InputError
-from permqn.rewards import reward_terms
+from permqn.rewards import check_config, reward_terms
 from permqn.world.cells import (ACTION_NAMES, CELL_CODES, FREE, MOVES, NEIGHBOUR_BITS, OBSTACLE, UNKNOWN, VISITED,
                                 neighbours)
 from permqn.world.core import World
@@ -232,6 +232,12 @@ class CoverageEnv(EnvBase):
         self._mission_reward = self.missions.active and (
             rc.stranded_penalty > 0 or rc.dock_bonus > 0)
         self._home_shaping = self.home is not None and rc.home_shaping > 0
+        check_config(rc)
+        # The reward terms in one compiled pass where the kernels apply and no mission term is paid
+        # (fused.reward_terms: the same equations in float64, equal to float32 rounding).
+        self._reward_consts = (fused.reward_constants(rc) if fused.on(device) and not self._mission_reward
+                               and not self._home_shaping else None)
+        self._fused_reward = True  # fused.set_enabled switches it
         self._deficit = torch.zeros(self.B, device=device)  # home_shaping's potential
         self._fixed = None if fixed is None else fixed.to(device).clone()
         self._fixed_same = fixed is not None and _all_same(fixed)
@@ -398,6 +404,15 @@ class CoverageEnv(EnvBase):
             done=(end.terminated | end.truncated).reshape(B, 1),
         )
         if not reward:
+            return self._wrap(out)
+        if self._reward_consts is not None and self._fused_reward:
+            parts = fused.reward_terms(
+                self.reward_cfg, self._reward_consts, new_cell=ev.new_cell, revisit=ev.revisit, bump=ev.bump,
+                steps=w.steps, path=w.path, p=w.energy / w.budget, p_prev=ev.p_prev, full=end.full,
+                at_base=end.at_base, empty=end.empty, guide_dist_prev=gdist_prev, guide_dist=self._gdist)
+            for k, key in enumerate(REWARD_PART_KEYS):
+                out[key] = parts[k].view(B, 1)
+            out["reward"] = parts[len(REWARD_PART_KEYS)].view(B, 1)
             return self._wrap(out)
         parts = reward_terms(
             self.reward_cfg, new_cell=ev.new_cell, revisit=ev.revisit, bump=ev.bump, step_count=w.steps.float(),

@@ -353,7 +353,8 @@ _CHOICES = {
 }
 
 
-def _check(cfg) -> None:
+def check_config(cfg) -> None:
+    """Raise :class:`permqn.errors.InputError` for an unknown mode or a ``constant_weights`` not 3 long."""
     for key, allowed in _CHOICES.items():
         value = getattr(cfg, key)
         if value not in allowed:
@@ -440,7 +441,7 @@ def reward_terms(
     Raises:
         InputError: a mode field of ``cfg`` has an unknown value, or ``constant_weights`` is not 3 long.
     """
-    _check(cfg)
+    check_config(cfg)
     dt = torch.float32
     p = p_battery.to(dt)
     s = step_count.to(dt)

@@ -9,7 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from permqn.envs import CoverageEnv
+from permqn.config import RewardConfig
+from permqn.envs import REWARD_PART_KEYS, CoverageEnv
+from permqn.rewards import reward_terms
 from permqn.maps import RandomMaps, load_map
 from permqn.world import fused
 from permqn.world.core import World
@@ -17,9 +19,12 @@ from permqn.world.core import World
 pytestmark = pytest.mark.skipif(not fused.AVAILABLE, reason="numba is not installed (or PERMQN_FUSED=0)")
 
 
+REWARD_KEYS = set(REWARD_PART_KEYS) | {"reward"}
+
+
 def _torch_path(env: CoverageEnv) -> CoverageEnv:
     fused.set_enabled(env, False)
-    assert not (env.world.fused or env.views._fused or env.guide.fused)
+    assert not (env.world.fused or env.views._fused or env.guide.fused or env._fused_reward)
     return env
 
 
@@ -43,7 +48,11 @@ def _compare(a: CoverageEnv, b: CoverageEnv, tda, tdb) -> None:
         assert torch.equal(getattr(a.views, buf), getattr(b.views, buf)), buf
     assert set(tda.keys(True, True)) == set(tdb.keys(True, True))
     for key in tda.keys(True, True):
-        assert torch.equal(tda[key], tdb[key]), key
+        if key in REWARD_KEYS or (isinstance(key, tuple) and key[-1] in REWARD_KEYS):
+            # fused.reward_terms computes in float64, the torch function in float32
+            torch.testing.assert_close(tda[key], tdb[key], rtol=1e-5, atol=2e-6, msg=str(key))
+        else:
+            assert torch.equal(tda[key], tdb[key]), key
 
 
 MAPS = {
@@ -194,3 +203,36 @@ def test_fused_search_is_the_wavefront(shape):
     got_moves, got_dist = fused.nearest_moves(known, visited, pos)
     assert torch.equal(got_moves, moves) and torch.equal(got_dist, dist)
     assert (dist > 2).any() or H * W < 20
+
+
+@pytest.mark.parametrize("options", [
+    dict(), dict(coverage_modulation="periodic"), dict(path_length_mode="cumulative"), dict(energy_mode="delta"),
+    dict(energy_aware=False, constant_weights=[0.9, 0.2, 0.3]),
+    dict(guide_shaping=0.3, coverage_bonus=2.0, return_bonus=1.0, empty_battery_penalty=3.0, bump_penalty=0.7),
+])
+def test_fused_reward_terms_are_the_equations(options):
+    """fused.reward_terms against permqn.rewards.reward_terms (Eqs 2-10) on random inputs, the
+    battery threshold n and its float32 neighbour below it, empty and full batteries included."""
+    cfg = RewardConfig(**options)
+    g = torch.Generator().manual_seed(0)
+    B = 2000
+    new_cell = torch.rand(B, generator=g) < 0.5
+    revisit = ~new_cell & (torch.rand(B, generator=g) < 0.5)
+    bump = torch.rand(B, generator=g) < 0.2
+    steps, path = torch.randint(0, 70000, (B,), generator=g), torch.randint(0, 70000, (B,), generator=g)
+    p = torch.rand(B, generator=g)
+    p[:10], p[20:30], p[30:40] = cfg.n, 0.0, 1.0
+    p[10:20] = torch.nextafter(torch.tensor(cfg.n), torch.tensor(0.0))
+    p_prev = (p + 0.01 * torch.rand(B, generator=g)).clamp(max=1)
+    full, at_base = torch.rand(B, generator=g) < 0.1, torch.rand(B, generator=g) < 0.3
+    gd_prev, gd = torch.randint(0, 50, (B,), generator=g), torch.randint(0, 50, (B,), generator=g)
+    ref = reward_terms(cfg, new_cell=new_cell, revisit=revisit, bump=bump, step_count=steps.float(),
+                       path_length=path, p_battery=p, p_battery_prev=p_prev, full_coverage=full, at_base=at_base,
+                       battery_empty=p == 0, guide_dist_prev=gd_prev, guide_dist=gd)
+    out = fused.reward_terms(cfg, fused.reward_constants(cfg), new_cell=new_cell, revisit=revisit, bump=bump,
+                             steps=steps, path=path, p=p, p_prev=p_prev, full=full, at_base=at_base, empty=p == 0,
+                             guide_dist_prev=gd_prev, guide_dist=gd)
+    for k, key in enumerate(list(REWARD_PART_KEYS) + ["reward"]):
+        torch.testing.assert_close(out[k], ref[key], rtol=1e-5, atol=2e-6, msg=key)
+    # the branch of Eq 4 at p = n exactly (the first, as printed) and just below it
+    assert torch.equal(out[1][:10] > out[1][10:20], ref["r_energy"][:10] > ref["r_energy"][10:20])

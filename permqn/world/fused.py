@@ -46,12 +46,12 @@ def enabled_for(device, *, dock: bool, n_dynamic: int) -> bool:
 
 
 def set_enabled(env, enabled: bool) -> None:
-    """Switch a :class:`permqn.envs.CoverageEnv`'s world step, observation update and guide
+    """Switch a :class:`permqn.envs.CoverageEnv`'s world step, observation, guide and reward terms
     between the fused kernels and the torch ops (benchmarks and tests compare the two); ``enabled``
     only takes where the kernels apply."""
     w = env.world
     w.fused = bool(enabled) and enabled_for(w.device, dock=w.rules.dock, n_dynamic=w.n_dynamic)
-    env.views._fused = env.guide.fused = bool(enabled) and on(w.device)
+    env.views._fused = env.guide.fused = env._fused_reward = bool(enabled) and on(w.device)
 
 
 def _np(t: torch.Tensor) -> np.ndarray:
@@ -70,6 +70,28 @@ def _njit(**options):
 
 
 if numba is not None:
+    from numba.core import cgutils
+    from numba.extending import intrinsic
+
+    @intrinsic
+    def _copy_bytes(typingctx, dst, dst_at, src, src_at, n):
+        """``dst[dst_at: dst_at + n] = src[src_at: src_at + n]`` of flat uint8 arrays as one memcpy
+        (an element loop over a crop row of ~11 bytes runs at a quarter of its speed)."""
+        def codegen(context, builder, sig, args):
+            d = context.make_array(sig.args[0])(context, builder, args[0])
+            s_ = context.make_array(sig.args[2])(context, builder, args[2])
+            cgutils.raw_memcpy(builder, builder.gep(d.data, [args[1]]), builder.gep(s_.data, [args[3]]), args[4], 1)
+        return numba.types.void(dst, dst_at, src, src_at, n), codegen
+
+    @intrinsic
+    def _fill_bytes(typingctx, dst, dst_at, value, n):
+        """``dst[dst_at: dst_at + n] = value`` of a flat uint8 array as one memset."""
+        def codegen(context, builder, sig, args):
+            d = context.make_array(sig.args[0])(context, builder, args[0])
+            v = builder.trunc(args[2], cgutils.int8_t)
+            cgutils.memset(builder, builder.gep(d.data, [args[1]]), args[3], v)
+        return numba.types.void(dst, dst_at, value, n), codegen
+
     _jit = _njit()
 
     @_jit
@@ -374,6 +396,121 @@ if numba is not None:
                         out[b, channels[p], i, j] = tables[p, key]
 
     @_jit
+    def _observe(src, R, pos, base, W, pos_lut, nc, cbytes, n_groups, group, const_roff, kind, c1, key_tables,
+                 key_channels, ov_a, ov_b, ov_h, chan_px, guide_ch, guide_px, moves, out):
+        """The whole observation of every robot in one pass, as ``ObservationBuilder._observe_batched``
+        builds it: each channel's rows copied from the rendered buffer (row start ``T[group[c]] +
+        const_roff[c, i]``), channels of ``kind`` 1 zero-filled and of ``kind`` 2 skipped (the ``s1``
+        expansion writes them), the ``s1`` key expanded, then the overlay and guide pixels."""
+        B, C, L, _ = out.shape
+        LL = L * L
+        flat = out.reshape(-1)
+        O = ov_a.shape[0]
+        S = nc - 1
+        T = np.empty(n_groups, dtype=np.int64)
+        for b in range(B):
+            rb = b * R
+            ob = b * C * LL
+            at = pos[b, 0] * W + pos[b, 1]
+            # the row start of every source group (see ObservationBuilder: zero row, battery, step
+            # fraction, s1, global, centred scales, then the home plane)
+            T[0] = 0
+            T[1] = cbytes[b, 0] * L
+            T[2] = cbytes[b, 1] * L
+            T[3] = rb + pos_lut[at, 0]
+            T[4] = rb
+            for k in range(S):
+                T[5 + k] = rb + pos_lut[at, 1 + k]
+            if n_groups > 5 + S:
+                T[5 + S] = cbytes[b, 2] * L
+            for c in range(C):
+                kd = kind[c]
+                if kd == 1:
+                    _fill_bytes(flat, ob + c * LL, 0, LL)
+                elif kd == 0:
+                    t = T[group[c]]
+                    for i in range(L):
+                        _copy_bytes(flat, ob + c * LL + i * L, src, t + const_roff[c, i], L)
+            if c1 >= 0:
+                k0 = ob + c1 * LL
+                d0, d1, d2 = ob + key_channels[0] * LL, ob + key_channels[1] * LL, ob + key_channels[2] * LL
+                for q in range(LL):
+                    key = flat[k0 + q]
+                    flat[d0 + q] = key_tables[0, key]
+                    flat[d1 + q] = key_tables[1, key]
+                    flat[d2 + q] = key_tables[2, key]
+                    flat[k0 + q] = key_tables[3, key]
+            if O:
+                bt = base[b, 0] * W + base[b, 1]
+                for k in range(O):
+                    i = ov_a[k] * pos_lut[bt, nc + 2 * k] + ov_b[k] * pos_lut[at, nc + 2 * k] + ov_h[k]
+                    j = ov_a[k] * pos_lut[bt, nc + 2 * k + 1] + ov_b[k] * pos_lut[at, nc + 2 * k + 1] + ov_h[k]
+                    ok = 0 <= i < L and 0 <= j < L
+                    i = min(max(i, 0), L - 1)
+                    j = min(max(j, 0), L - 1)
+                    flat[ob + chan_px[k] * LL + i * L + j] = 255 if ok else 0
+            if guide_ch >= 0:
+                for a in range(4):
+                    flat[ob + guide_ch * LL + guide_px[a]] = 255 if moves[b, a] else 0
+
+    @_jit
+    def _reward_terms(new_cell, revisit, bump, steps, path, p, p_prev, full, at_base, empty, gd_prev, gd, c,
+                      periodic, cumulative, delta, energy_aware, shaping, out):
+        """:func:`permqn.rewards.reward_terms` without mission terms, one pass per robot in float64
+        (the torch function computes in float32, so the two agree to float32 rounding). ``c`` holds
+        the config's constants rounded to float32 first, as torch rounds them: decay, period, path
+        sign, path K, a1, b1, c2, energy k, n, k1, k2, gamma, epsilon, eta1-3, the three constant
+        weights, the penalties, bonuses and the guide-shaping scale. ``out`` rows: the
+        ``REWARD_PART_KEYS`` order (r_coverage, r_energy, r_path, r_penalty, r_terminal, r_shaping,
+        w1, w2, w3), then the reward."""
+        decay, period, path_sign, path_k, a1, b1, c2, ek, n = c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7], c[8]
+        B = p.shape[0]
+        for b in range(B):
+            st = float(steps[b])
+            # Eq 2 (literal: sin(pi s) with exact reduction is 0 at integers; periodic: sin(2 pi s / T))
+            x = 2.0 * st / period if periodic else st
+            r = x - 2.0 * np.rint(x / 2.0)
+            if r > 0.5:
+                r = 1.0 - r
+            elif r < -0.5:
+                r = -1.0 - r
+            sn = np.sin(np.pi * r)
+            mod = 1.0 + 0.5 * sn if periodic else 1.0 + sn / period
+            rc = decay ** st * mod if new_cell[b] else 0.0
+            # Eqs 4-6, or their change
+            pb = float(p[b])
+            re = 0.0
+            for k in range(2 if delta else 1):
+                q = pb if k == 0 else float(p_prev[b])
+                base = np.exp(-3.0 * (1.0 - q))
+                if q >= n:
+                    e = base + (a1 * q + b1) * q * q
+                else:
+                    e = base - c2 / (1.0 + np.exp(-ek * (q - n))) * (1.0 - q) ** 3
+                re = re + e if k == 0 else re - e
+            # Eq 3
+            length = float(path[b]) if cumulative else (1.0 if (new_cell[b] or revisit[b]) else 0.0)
+            rp = length * (1.0 + st / (path_k + st))
+            # Eqs 8-10, or the constant weights
+            if energy_aware:
+                w1 = 1.0 / (1.0 + np.exp(-c[9] * (pb - n)) + c[13])
+                w2 = c[10] / (1.0 + np.exp(-pb) + c[14])
+                w3 = c[11] / (pb + c[12] + c[15])
+            else:
+                w1, w2, w3 = c[16], c[17], c[18]
+            pen = -(c[19] if revisit[b] else 0.0) - (c[20] if bump[b] else 0.0)
+            term = ((c[21] if full[b] else 0.0) + (c[22] if (full[b] and at_base[b]) else 0.0)
+                    - (c[23] if empty[b] else 0.0))
+            sh = c[24] * (float(gd_prev[b]) - float(gd[b])) if shaping else 0.0
+            out[0, b], out[1, b], out[2, b], out[3, b], out[4, b] = rc, re, rp, pen, term
+            out[5, b], out[6, b], out[7, b], out[8, b] = sh, w1, w2, w3
+            # Eq 7 plus the extra terms, from the float32-rounded parts as torch sums them
+            rp32 = np.float64(np.float32(path_sign * np.float64(out[2, b])))
+            tot = (np.float64(out[6, b]) * np.float64(out[0, b]) + np.float64(out[7, b]) * np.float64(out[1, b])
+                   + np.float64(out[8, b]) * rp32)
+            out[9, b] = tot + np.float64(out[3, b]) + np.float64(out[4, b]) + np.float64(out[5, b])
+
+    @_jit
     def _neighbour_readouts(pos, codes, moves, packed, free_unvisited, state):
         """Per robot: which 4-neighbours are known free and unvisited, and the tabular state (the
         cell, or with ``packed`` the cell * 16 + the bits of its closed neighbours)."""
@@ -432,6 +569,45 @@ def row_starts(T: torch.Tensor, group: np.ndarray, const_roff: np.ndarray, start
 def expand_key(out: torch.Tensor, c1: int, tables: np.ndarray, channels: np.ndarray) -> None:
     """See ``_expand_key``: :meth:`ObservationBuilder._expand_s1` in one pass, in place."""
     _expand_key(_np(out), c1, tables, channels)
+
+
+def observe(builder, cbytes: torch.Tensor, guide_moves, out: torch.Tensor) -> None:
+    """See ``_observe``: :meth:`ObservationBuilder.observe` of CPU tensors into ``out`` (contiguous
+    uint8 ``[B, C, L, L]``); ``cbytes`` long ``[B, 3]`` holds the battery, step-fraction and home bytes."""
+    b = builder
+    w = b.world
+    moves = b._no_moves_np if guide_moves is None else _np(guide_moves.contiguous())
+    _observe(_np(b.src), b.R, _np(w.pos), _np(w.base), w.W, b._pos_lut_np, 1 + len(b._centred), _np(cbytes),
+             b._n_groups, b._group_np, b._const_roff_np, b._kind_np, b._c1, b._key_tables_np, b._key_channels_np,
+             b._ov_a_np, b._ov_b_np, b._ov_h_np, b._ov_chan_np, -1 if guide_moves is None else b._guide_ch,
+             b._guide_px_np, moves, _np(out))
+
+
+def reward_constants(cfg) -> np.ndarray:
+    """The constants ``_reward_terms`` reads, from a :class:`permqn.config.RewardConfig`, each rounded
+    to float32 as torch rounds a Python number it multiplies a float32 tensor by."""
+    w = list(cfg.constant_weights) if not cfg.energy_aware else [0.0, 0.0, 0.0]
+    vals = [cfg.decay_factor, cfg.period, cfg.path_sign, cfg.path_k, cfg.a1, cfg.b1, cfg.c2, cfg.energy_k, cfg.n,
+            cfg.k1, cfg.k2, cfg.weight_gamma, cfg.weight_epsilon, cfg.eta1, cfg.eta2, cfg.eta3, *w,
+            cfg.revisit_penalty, cfg.bump_penalty, cfg.coverage_bonus, cfg.return_bonus, cfg.empty_battery_penalty,
+            cfg.guide_shaping]
+    return np.asarray(vals, dtype=np.float32).astype(np.float64)
+
+
+def reward_terms(cfg, consts: np.ndarray, *, new_cell, revisit, bump, steps, path, p, p_prev, full, at_base,
+                 empty, guide_dist_prev=None, guide_dist=None) -> torch.Tensor:
+    """See ``_reward_terms``: float32 ``[10, B]``, the rows of ``REWARD_PART_KEYS`` then the reward."""
+    B = p.shape[0]
+    out = torch.empty(10, B, dtype=torch.float32)
+    shaping = cfg.guide_shaping > 0
+    gp = _np(guide_dist_prev.contiguous()) if shaping else _np(steps)
+    gd = _np(guide_dist.contiguous()) if shaping else _np(steps)
+    c = lambda t: _np(t.contiguous())  # noqa: E731
+    _reward_terms(c(new_cell), c(revisit), c(bump), c(steps), c(path), c(p), c(p_prev), c(full), c(at_base),
+                  c(empty), gp, gd, consts, cfg.coverage_modulation == "periodic",
+                  cfg.path_length_mode == "cumulative", cfg.energy_mode == "delta", bool(cfg.energy_aware), shaping,
+                  _np(out))
+    return out
 
 
 def neighbour_readouts(world, packed: bool) -> tuple[torch.Tensor, torch.Tensor]:

@@ -297,6 +297,22 @@ class ObservationBuilder:
             self._key_tables_np = torch.stack([self._key_planes[p] for p in (1, 2, 3, 0)]).numpy()
             c1 = -1 if self._s1_channel is None else self._s1_channel
             self._key_channels_np = np.array([c1 + 1, c1 + 2, c1 + 4, c1], dtype=np.int64)
+            # the whole-observation kernel (fused.observe): per channel 0 = rows copied, 1 = zero
+            # filled, 2 = left to the s1 expansion
+            kind = (self._group == 0).to(torch.int8)
+            if self._s1_channel is not None:
+                kind[self._key_channels_np[:3]] = 2
+            self._kind_np = kind.numpy()
+            self._c1 = c1
+            self._n_groups = 5 + len(self._centred) + int(self.obs_home)
+            self._pos_lut_np = self._pos_lut.numpy()
+            self._ov_a_np, self._ov_b_np, self._ov_h_np = (self._ov_a.numpy(), self._ov_b.numpy(),
+                                                           self._ov_h.numpy())
+            self._ov_chan_np = np.array([c for _, _, c in overlays], dtype=np.int64)
+            self._guide_ch = -1 if self.guide_channel is None else self.guide_channel
+            self._guide_px_np = (self._guide_px.numpy() if obs_guide
+                                 else np.zeros(4, dtype=np.int64))
+            self._no_moves_np = np.zeros((B, 4), dtype=np.bool_)
 
     # ------------------------------------------------------------------------------------------
     # keeping the rendered views up to date
@@ -420,6 +436,13 @@ class ObservationBuilder:
         """The uint8 observation ``[B, C, L, L]`` of the current state (written into ``out`` if given);
         ``home`` is the ``home_distance`` fraction ``[B]`` (with ``obs_home``)."""
         w = self.world
+        if self._fused and (out is None or out.is_contiguous()):  # one compiled pass (fused.observe)
+            if out is None:
+                out = torch.empty(w.B, self.n_channels, self.L, self.L, dtype=torch.uint8)
+            frac = (w.steps.float() / w.max_steps.clamp(min=1).float()).clamp(0, 1)
+            parts = [w.battery(), frac] + ([home] if self.obs_home else [])
+            fused.observe(self, _to_byte(torch.stack(parts, 1)).long(), guide_moves, out)
+            return out
         if w.small_batch:  # row starts and single pixels in plain Python (World.PYTHON_MAX_BATCH)
             return self._observe_small(guide_moves, out, home)
         return self._observe_batched(guide_moves, out, home)
