@@ -236,3 +236,15 @@ def test_fused_reward_terms_are_the_equations(options):
         torch.testing.assert_close(out[k], ref[key], rtol=1e-5, atol=2e-6, msg=key)
     # the branch of Eq 4 at p = n exactly (the first, as printed) and just below it
     assert torch.equal(out[1][:10] > out[1][10:20], ref["r_energy"][:10] > ref["r_energy"][10:20])
+
+
+def test_s1_key_expansion_is_the_key_tables():
+    """The observation kernel expands 8 key bytes at once with bit operations; they must give the
+    builder's key tables (free, obstacle, visited, frontier) for every key."""
+    env = CoverageEnv(RandomMaps(8, 8, 0.2), batch_size=[1], seed=0)
+    keys = np.arange(8, dtype=np.uint64)
+    word = np.uint64(sum(int(k) << (8 * i) for i, k in enumerate(keys)))
+    planes = fused._expand_key8(word)
+    for p, plane in zip((0, 1, 2, 3), planes):  # the kernel's return order: free, obstacle, visited, frontier
+        got = [(int(plane) >> (8 * i)) & 0xFF for i in range(8)]
+        assert got == env.views._key_planes[p].tolist(), p

@@ -92,6 +92,24 @@ if numba is not None:
             cgutils.memset(builder, builder.gep(d.data, [args[1]]), args[3], v)
         return numba.types.void(dst, dst_at, value, n), codegen
 
+    @intrinsic
+    def _load8(typingctx, arr, at):
+        """The 8 bytes ``arr[at: at + 8]`` of a flat uint8 array as one unaligned uint64 load."""
+        def codegen(context, builder, sig, args):
+            a = context.make_array(sig.args[0])(context, builder, args[0])
+            i64 = cgutils.ir.IntType(64)
+            return builder.load(builder.bitcast(builder.gep(a.data, [args[1]]), i64.as_pointer()), align=1)
+        return numba.types.uint64(arr, at), codegen
+
+    @intrinsic
+    def _store8(typingctx, arr, at, value):
+        """``arr[at: at + 8] = value``'s 8 bytes (a flat uint8 array, one unaligned uint64 store)."""
+        def codegen(context, builder, sig, args):
+            a = context.make_array(sig.args[0])(context, builder, args[0])
+            i64 = cgutils.ir.IntType(64)
+            builder.store(args[2], builder.bitcast(builder.gep(a.data, [args[1]]), i64.as_pointer()), align=1)
+        return numba.types.void(arr, at, value), codegen
+
     _jit = _njit()
 
     @_jit
@@ -373,31 +391,24 @@ if numba is not None:
             dist_out[b] = dist if mask else 0
 
 
-    @_jit
-    def _row_starts(T, group, const_roff, starts):
-        """``starts[b, c, i] = T[b, group[c]] + const_roff[c, i]`` (the observation's row gather)."""
-        B, C, L = starts.shape
-        for b in range(B):
-            for c in range(C):
-                t = T[b, group[c]]
-                for i in range(L):
-                    starts[b, c, i] = t + const_roff[c, i]
+    _LANES = np.uint64(0x0101010101010101)
+
+    @_njit(inline="always")
+    def _expand_key8(x):
+        """The ``s1`` planes (free, obstacle, visited, frontier: 255 or 0 per byte) of 8 key bytes at
+        once. A key is ``code + 4 * frontier`` with the cell codes UNKNOWN 0, FREE 1, OBSTACLE 2,
+        VISITED 3, so free = bit 0 (FREE or VISITED), obstacle = bit 1 without bit 0, visited = bits 0
+        and 1, frontier = bit 2 and bit 0; ``tests/test_fused.py`` checks this against the
+        observation's key tables."""
+        b0 = x & _LANES
+        b1 = (x >> np.uint64(1)) & _LANES
+        b2 = (x >> np.uint64(2)) & _LANES
+        ff = np.uint64(255)
+        return b0 * ff, (b1 & ~b0) * ff, (b0 & b1) * ff, (b0 & b2) * ff
 
     @_jit
-    def _expand_key(out, c1, tables, channels):
-        """The ``s1`` key plane of every robot expanded to the planes ``channels`` (the key's own
-        channel last) through the byte ``tables`` ``[4, 8]``."""
-        B, C, L, _ = out.shape
-        for b in range(B):
-            for i in range(L):
-                for j in range(L):
-                    key = out[b, c1, i, j]
-                    for p in range(4):
-                        out[b, channels[p], i, j] = tables[p, key]
-
-    @_jit
-    def _observe(src, R, pos, base, W, pos_lut, nc, cbytes, n_groups, group, const_roff, kind, c1, key_tables,
-                 key_channels, ov_a, ov_b, ov_h, chan_px, guide_ch, guide_px, moves, out):
+    def _observe(src, R, pos, base, W, pos_lut, nc, cbytes, n_groups, group, const_roff, kind, c1, key_channels,
+                 ov_a, ov_b, ov_h, chan_px, guide_ch, guide_px, moves, out):
         """The whole observation of every robot in one pass, as ``ObservationBuilder._observe_batched``
         builds it: each channel's rows copied from the rendered buffer (row start ``T[group[c]] +
         const_roff[c, i]``), channels of ``kind`` 1 zero-filled and of ``kind`` 2 skipped (the ``s1``
@@ -408,6 +419,8 @@ if numba is not None:
         O = ov_a.shape[0]
         S = nc - 1
         T = np.empty(n_groups, dtype=np.int64)
+        n_words = (LL + 7) // 8
+        words = np.empty(n_words, dtype=np.uint64)
         for b in range(B):
             rb = b * R
             ob = b * C * LL
@@ -429,17 +442,27 @@ if numba is not None:
                     _fill_bytes(flat, ob + c * LL, 0, LL)
                 elif kd == 0:
                     t = T[group[c]]
-                    for i in range(L):
-                        _copy_bytes(flat, ob + c * LL + i * L, src, t + const_roff[c, i], L)
-            if c1 >= 0:
+                    if 8 <= L <= 16:  # a crop row as two overlapping 8-byte moves (memcpy's own trick, inline)
+                        for i in range(L):
+                            s0, d0 = t + const_roff[c, i], ob + c * LL + i * L
+                            head, tail = _load8(src, s0), _load8(src, s0 + L - 8)
+                            _store8(flat, d0, head)
+                            _store8(flat, d0 + L - 8, tail)
+                    else:
+                        for i in range(L):
+                            _copy_bytes(flat, ob + c * LL + i * L, src, t + const_roff[c, i], L)
+            if c1 >= 0:  # 8 pixels at a time (_expand_key8); the key plane is read whole before it is overwritten
                 k0 = ob + c1 * LL
                 d0, d1, d2 = ob + key_channels[0] * LL, ob + key_channels[1] * LL, ob + key_channels[2] * LL
-                for q in range(LL):
-                    key = flat[k0 + q]
-                    flat[d0 + q] = key_tables[0, key]
-                    flat[d1 + q] = key_tables[1, key]
-                    flat[d2 + q] = key_tables[2, key]
-                    flat[k0 + q] = key_tables[3, key]
+                for q in range(n_words):
+                    words[q] = _load8(flat, k0 + min(8 * q, LL - 8))
+                for q in range(n_words):
+                    at8 = min(8 * q, LL - 8)
+                    free, obstacle, visited, frontier = _expand_key8(words[q])
+                    _store8(flat, d0 + at8, obstacle)
+                    _store8(flat, d1 + at8, visited)
+                    _store8(flat, d2 + at8, frontier)
+                    _store8(flat, k0 + at8, free)
             if O:
                 bt = base[b, 0] * W + base[b, 1]
                 for k in range(O):
@@ -561,16 +584,6 @@ if numba is not None:
             out[b] = since_new[b] >= window or best > repeat_limit
 
 
-def row_starts(T: torch.Tensor, group: np.ndarray, const_roff: np.ndarray, starts: torch.Tensor) -> None:
-    """See ``_row_starts``: the row starts of the observation's gather, into ``starts`` ``[B, C, L]``."""
-    _row_starts(_np(T.contiguous()), group, const_roff, _np(starts))
-
-
-def expand_key(out: torch.Tensor, c1: int, tables: np.ndarray, channels: np.ndarray) -> None:
-    """See ``_expand_key``: :meth:`ObservationBuilder._expand_s1` in one pass, in place."""
-    _expand_key(_np(out), c1, tables, channels)
-
-
 def observe(builder, cbytes: torch.Tensor, guide_moves, out: torch.Tensor) -> None:
     """See ``_observe``: :meth:`ObservationBuilder.observe` of CPU tensors into ``out`` (contiguous
     uint8 ``[B, C, L, L]``); ``cbytes`` long ``[B, 3]`` holds the battery, step-fraction and home bytes."""
@@ -578,7 +591,7 @@ def observe(builder, cbytes: torch.Tensor, guide_moves, out: torch.Tensor) -> No
     w = b.world
     moves = b._no_moves_np if guide_moves is None else _np(guide_moves.contiguous())
     _observe(_np(b.src), b.R, _np(w.pos), _np(w.base), w.W, b._pos_lut_np, 1 + len(b._centred), _np(cbytes),
-             b._n_groups, b._group_np, b._const_roff_np, b._kind_np, b._c1, b._key_tables_np, b._key_channels_np,
+             b._n_groups, b._group_np, b._const_roff_np, b._kind_np, b._c1, b._key_channels_np,
              b._ov_a_np, b._ov_b_np, b._ov_h_np, b._ov_chan_np, -1 if guide_moves is None else b._guide_ch,
              b._guide_px_np, moves, _np(out))
 

@@ -293,8 +293,7 @@ class ObservationBuilder:
             self._p5_np = self._p5.numpy()
             self._group_np = self._group.numpy()
             self._const_roff_np = self._const_roff.numpy()
-            # _expand_s1's tables and planes, in its order (the key's own channel last)
-            self._key_tables_np = torch.stack([self._key_planes[p] for p in (1, 2, 3, 0)]).numpy()
+            # the s1 expansion's planes: obstacle, visited, frontier, then the key's own (free) channel
             c1 = -1 if self._s1_channel is None else self._s1_channel
             self._key_channels_np = np.array([c1 + 1, c1 + 2, c1 + 4, c1], dtype=np.int64)
             # the whole-observation kernel (fused.observe): per channel 0 = rows copied, 1 = zero
@@ -498,13 +497,6 @@ class ObservationBuilder:
         """Every row of the observation from the rendered buffer (row starts ``T[b, group[c]] +
         const_roff[c, i]``), then the ``s1`` key rows expanded."""
         B, C, L = out.shape[0], self.n_channels, self.L
-        if self._fused and out.is_contiguous():  # the row starts and the expansion compiled, one pass each
-            starts = torch.empty(B, C, L, dtype=torch.long)
-            fused.row_starts(T, self._group_np, self._const_roff_np, starts)
-            torch.index_select(self.rows, 0, starts.view(-1), out=out.view(B * C * L, L))
-            if self._s1_channel is not None:
-                fused.expand_key(out, self._s1_channel, self._key_tables_np, self._key_channels_np)
-            return
         starts = T.index_select(1, self._group)[:, :, None] + self._const_roff  # [B, C, L]
         torch.index_select(self.rows, 0, starts.view(-1), out=out.view(B * C * L, L))
         self._expand_s1(out)
