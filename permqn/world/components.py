@@ -163,7 +163,8 @@ class ChunkLabeller:
     Passed as ``on_chunk`` to :meth:`permqn.maps.RandomMaps.sample_with_inside` (by the env, for a
     reset of more than one chunk of cells with more than one torch thread): each chunk is
     labelled by :func:`permqn.world.fused.label_cover` in a pool of ``threads - 1`` threads (the
-    drawing thread is the other one), so the float64 draw of the cells and the labelling overlap. A
+    drawing thread is the other one, and labels the chunks still waiting once the draw is done), so
+    the float64 draw of the cells and the labelling overlap. A
     map that came out all obstacle gets a fallback cell after the chunks: :meth:`result` labels
     such maps again (the kernel reads each cell once, so its first labelling saw either no free
     cell, n_free 0, or already the fallback cell, which is right).
@@ -184,7 +185,7 @@ class ChunkLabeller:
         if self.pool is None:
             self._label(i, j, g)
         else:
-            self.futures.append(self.pool.submit(self._label, i, j, g))
+            self.futures.append((self.pool.submit(self._label, i, j, g), (i, j, g)))
 
     def _label(self, i: int, j: int, g: np.ndarray) -> None:
         fused.label_flat(g, self.H, self.W, self.first[i:j], self.cover[i:j], self.n_free[i:j])
@@ -197,8 +198,14 @@ class ChunkLabeller:
     def result(self, grids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(cover [n, H, W], n_free [n])`` of the final maps ``grids``, once every chunk is done."""
         try:
-            for f in self.futures:
-                f.result()
+            # the drawing thread is free now: it labels the chunks no worker has started, from the
+            # last one back, while the workers finish theirs from the front
+            for f, chunk in reversed(self.futures):
+                if f.cancel():
+                    self._label(*chunk)
+            for f, _ in self.futures:
+                if not f.cancelled():
+                    f.result()
         finally:
             self.close()
         redo = np.flatnonzero(self.n_free == 0)

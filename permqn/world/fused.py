@@ -243,60 +243,87 @@ if numba is not None:
         holding ``start`` (flat; -1 = the largest, the first in row-major order on a tie), written to
         ``cover``, and its size to ``n_free``.
 
-        Two passes with provisional labels: a cell with no free neighbour above or to the left opens
-        a label, the union of two labels keeps the smaller one. A component's smallest label is the
-        one its first cell (in row-major order) opened, so ordering the roots by label orders the
+        Union-find over the runs of free cells of each row (a random 128 x 128 map at density 0.2 has
+        ~2,600 runs for ~13,000 free cells): a row's runs are found without a branch per cell (from
+        the positions where a cell differs from the one before it) and each is joined to the runs it
+        overlaps in the row above; a union keeps the smaller index. Runs are numbered in row-major
+        order, so a component's root is its first run, and taking the roots in index order orders the
         components as ``scipy.ndimage.label`` numbers them."""
         n, HW = obstacle.shape
-        label = np.empty(HW, dtype=np.int32)
-        parent = np.empty(HW // 2 + 2, dtype=np.int32)
-        size = np.zeros(HW // 2 + 2, dtype=np.int32)
+        cap = HW // 2 + H + 1
+        rs = np.empty(cap, dtype=np.int32)  # run starts (column)
+        re = np.empty(cap, dtype=np.int32)  # run ends (column, exclusive)
+        row0 = np.empty(H + 1, dtype=np.int32)  # index of each row's first run
+        parent = np.empty(cap, dtype=np.int32)
+        size = np.zeros(cap, dtype=np.int64)
+        trans = np.empty(W + 2, dtype=np.int32)
         for m in range(n):
             ob = obstacle[m]
-            nl = 0
+            nr = 0
             for r in range(H):
+                row0[r] = nr
+                at = r * W
+                k = 0
+                prev = True  # off the row counts as obstacle: transitions alternate start, end, ...
                 for c in range(W):
-                    i = r * W + c
-                    if ob[i]:
-                        label[i] = -1
-                        continue
-                    up = label[i - W] if r > 0 else -1
-                    left = label[i - 1] if c > 0 else -1
-                    if up >= 0 and left >= 0:
-                        a = _find(parent, up)
-                        b = _find(parent, left)
-                        if a > b:
-                            a, b = b, a
-                        parent[b] = a
-                        label[i] = a
-                    elif up >= 0:
-                        label[i] = up
-                    elif left >= 0:
-                        label[i] = left
-                    else:
-                        parent[nl] = nl
-                        label[i] = nl
-                        nl += 1
-            for l in range(nl):  # roots have smaller labels than their members: one pass resolves all
+                    cur = ob[at + c]
+                    trans[k] = c
+                    k += cur != prev
+                    prev = cur
+                if not prev:
+                    trans[k] = W
+                    k += 1
+                for q in range(0, k, 2):
+                    rs[nr] = trans[q]
+                    re[nr] = trans[q + 1]
+                    parent[nr] = nr
+                    nr += 1
+                if r > 0:  # join the overlapping runs of the row above (both lists sorted by column)
+                    i, i1, j, j1 = row0[r - 1], row0[r], row0[r], nr
+                    while i < i1 and j < j1:
+                        if rs[i] < re[j] and rs[j] < re[i]:
+                            a = _find(parent, i)
+                            b = _find(parent, j)
+                            if a < b:
+                                parent[b] = a
+                            elif b < a:
+                                parent[a] = b
+                        if re[i] < re[j]:
+                            i += 1
+                        else:
+                            j += 1
+            row0[H] = nr
+            total = 0
+            for l in range(nr):  # roots have smaller indices than their members: one pass resolves all
                 parent[l] = parent[parent[l]]
-            for i in range(HW):
-                l = label[i]
-                if l >= 0:
-                    size[parent[l]] += 1
+                size[parent[l]] += re[l] - rs[l]
+                total += re[l] - rs[l]
             best, best_size = -1, 0
             if start[m] >= 0:
-                if label[start[m]] >= 0:  # (a start on an obstacle covers nothing; the caller says so)
-                    best = parent[label[start[m]]]
-                    best_size = size[best]
+                r, c = start[m] // W, start[m] % W
+                for l in range(row0[r], row0[r + 1]):  # (a start on an obstacle covers nothing)
+                    if rs[l] <= c < re[l]:
+                        best = parent[l]
+                        best_size = size[best]
             else:
-                for l in range(nl):  # roots in label order: only a strictly larger size wins
-                    if size[l] > best_size:
+                for l in range(nr):  # roots in index order: only a strictly larger size wins
+                    if parent[l] == l and size[l] > best_size:
                         best, best_size = l, size[l]
-            cv = cover[m]
-            for i in range(HW):
-                l = label[i]
-                cv[i] = l >= 0 and parent[l] == best
-            for l in range(nl):
+            cv = cover[m].view(np.uint8)
+            if 2 * best_size > total:  # most free cells: start from "free" and clear the other runs
+                for q in range(HW):
+                    cv[q] = not ob[q]
+                for r in range(H):
+                    for l in range(row0[r], row0[r + 1]):
+                        if parent[l] != best:
+                            _fill_bytes(cv, r * W + rs[l], 0, re[l] - rs[l])
+            else:
+                _fill_bytes(cv, 0, 0, HW)
+                for r in range(H):
+                    for l in range(row0[r], row0[r + 1]):
+                        if best >= 0 and parent[l] == best:
+                            _fill_bytes(cv, r * W + rs[l], 1, re[l] - rs[l])
+            for l in range(nr):
                 size[l] = 0
             n_free[m] = best_size
 
