@@ -111,6 +111,7 @@ if numba is not None:
         return numba.types.void(arr, at, value), codegen
 
     _jit = _njit()
+    _LANES = np.uint64(0x0101010101010101)  # one in every byte of a word
 
     @_jit
     def _world_step(action, pos, moves, obstacle, known, visited, codes, cost_map, varying, energy, budget,
@@ -329,17 +330,26 @@ if numba is not None:
 
     @_jit
     def _kth_cells(cover, ks, out):
-        """Per map (rows of the flat ``cover``) the flat index of its ``ks[m]``-th True cell."""
+        """Per map (rows of the flat ``cover``) the flat index of its ``ks[m]``-th True cell: whole
+        8-cell words are skipped by their count of True bytes."""
         n, HW = cover.shape
         for m in range(n):
             k = ks[m]
-            cv = cover[m]
-            for i in range(HW):
+            cv = cover[m].view(np.uint8)
+            i = 0
+            while i + 8 <= HW:
+                cnt = np.int64((_load8(cv, i) * _LANES) >> np.uint64(56))  # bytes of 0 / 1: their sum, in the top byte
+                if k < cnt:
+                    break
+                k -= cnt
+                i += 8
+            while i < HW:
                 if cv[i]:
                     if k == 0:
                         out[m] = i
                         break
                     k -= 1
+                i += 1
 
 
     @_jit
@@ -417,8 +427,6 @@ if numba is not None:
                 moves_out[b, a] = (mask >> a) & 1
             dist_out[b] = dist if mask else 0
 
-
-    _LANES = np.uint64(0x0101010101010101)
 
     @_njit(inline="always")
     def _expand_key8(x):
