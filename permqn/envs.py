@@ -443,10 +443,11 @@ class CoverageEnv(EnvBase):
                  observation: bool = True, stranded: Optional[torch.Tensor] = None) -> dict:
         B, w = self.B, self.world
         pos = w.pos
-        p = w.battery()
+        readouts = None
         if w.fused:  # the same read-outs in one compiled pass (permqn.world.fused)
-            free_unvisited, state = fused.neighbour_readouts(w, self.state_encoding != "position")
+            readouts = fused.readouts(w, self.state_encoding != "position")
         else:
+            p = w.battery()
             nr, nc, nin = neighbours(pos, self.H, self.W)
             flat = w._cell_offset[:, None] + nr * self.W + nc
             ncode = w.codes.view(-1).take(flat)  # VISITED for visited cells
@@ -470,27 +471,37 @@ class CoverageEnv(EnvBase):
                 guide_moves, home=self.home.fraction() if self.obs_home else None)
             if self.obs_home_guide:
                 out["observation"] = torch.cat([out["observation"], self.home_planes.planes()], 1)
-        out.update({
-            "position": pos.clone(),
-            "state": state,
-            "battery": p.reshape(B, 1),
-            "energy": one(w.energy),
-            "base": w.base.clone(),
-            "coverage": w.coverage().reshape(B, 1),
-            "free_unvisited": free_unvisited,
-            "new_cell": new_cell.reshape(B, 1),
-            "bump": bump.reshape(B, 1),
-            "energy_used": (1 - p).reshape(B, 1),
-            "at_base": ((pos == w.base).all(-1) if at_base is None else at_base).reshape(B, 1),
-            "step_count": one(w.steps),
-            "path_length": one(w.path),
-            "bumps": one(w.bumps),
-            "revisits": one(w.revisits),
-            "n_visited": one(w.n_visited),
-            "n_free": one(w.n_free),
-            "t90": one(w.t90),
-            "t99": one(w.t99),
-        })
+        at_base = ((pos == w.base).all(-1) if at_base is None else at_base).reshape(B, 1)
+        if readouts is not None:
+            r = readouts
+            out.update({
+                "position": r["position"], "state": r["state"], "battery": r["battery"], "energy": r["energy"],
+                "base": r["base"], "coverage": r["coverage"], "free_unvisited": r["free_unvisited"],
+                "new_cell": new_cell.reshape(B, 1), "bump": bump.reshape(B, 1), "energy_used": r["energy_used"],
+                "at_base": at_base, **{key: r[key] for key in fused.READOUT_STATS},
+            })
+        else:
+            out.update({
+                "position": pos.clone(),
+                "state": state,
+                "battery": p.reshape(B, 1),
+                "energy": one(w.energy),
+                "base": w.base.clone(),
+                "coverage": w.coverage().reshape(B, 1),
+                "free_unvisited": free_unvisited,
+                "new_cell": new_cell.reshape(B, 1),
+                "bump": bump.reshape(B, 1),
+                "energy_used": (1 - p).reshape(B, 1),
+                "at_base": at_base,
+                "step_count": one(w.steps),
+                "path_length": one(w.path),
+                "bumps": one(w.bumps),
+                "revisits": one(w.revisits),
+                "n_visited": one(w.n_visited),
+                "n_free": one(w.n_free),
+                "t90": one(w.t90),
+                "t99": one(w.t99),
+            })
         if self.include_known_map:
             out["known_map"] = self.known_map()
         if self.missions.active:  # stranded only at the step it happens (a reset is never stranded)

@@ -569,9 +569,14 @@ if numba is not None:
             out[9, b] = tot + np.float64(out[3, b]) + np.float64(out[4, b]) + np.float64(out[5, b])
 
     @_jit
-    def _neighbour_readouts(pos, codes, moves, packed, free_unvisited, state):
-        """Per robot: which 4-neighbours are known free and unvisited, and the tabular state (the
-        cell, or with ``packed`` the cell * 16 + the bits of its closed neighbours)."""
+    def _readouts(pos, base, codes, moves, packed, energy, budget, steps, path, bumps, revisits, n_visited, n_free,
+                  t90, t99, free_unvisited, ints, floats, where):
+        """Per robot, what the env glue reports besides the observation: which 4-neighbours are
+        known free and unvisited; ``ints`` rows: the tabular state (the cell, or with ``packed`` the
+        cell * 16 + the bits of its closed neighbours) then the counters of ``stats``; ``floats``
+        rows: battery fraction, energy, coverage, energy used (float32 as torch computes them: one
+        rounding of an exact quotient or difference); ``where`` ``[2, B, 2]``: position and base.
+        The counters are copied in the order of :data:`READOUT_STATS`."""
         B, H, W = codes.shape
         for b in range(B):
             r, c = pos[b, 0], pos[b, 1]
@@ -584,7 +589,16 @@ if numba is not None:
                 if (not inside) or code >= OBSTACLE:  # an obstacle or visited (OBSTACLE = 2, VISITED = 3)
                     bits |= 1 << a
             cell = r * W + c
-            state[b] = cell * 16 + bits if packed else cell
+            ints[0, b] = cell * 16 + bits if packed else cell
+            ints[1, b], ints[2, b], ints[3, b], ints[4, b] = steps[b], path[b], bumps[b], revisits[b]
+            ints[5, b], ints[6, b], ints[7, b], ints[8, b] = n_visited[b], n_free[b], t90[b], t99[b]
+            p = np.float32(min(max(np.float64(energy[b]) / np.float64(budget[b]), 0.0), 1.0))
+            floats[0, b] = p
+            floats[1, b] = energy[b]
+            floats[2, b] = np.float64(np.float32(n_visited[b])) / np.float64(np.float32(max(n_free[b], 1)))
+            floats[3, b] = np.float64(1.0) - np.float64(p)
+            where[0, b, 0], where[0, b, 1] = r, c
+            where[1, b, 0], where[1, b, 1] = base[b, 0], base[b, 1]
 
     @_jit
     def _outcome(n_visited, n_free, pos, base, energy, steps, max_steps, out):
@@ -658,14 +672,30 @@ def reward_terms(cfg, consts: np.ndarray, *, new_cell, revisit, bump, steps, pat
     return out
 
 
-def neighbour_readouts(world, packed: bool) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(free_unvisited bool [B, 4], state long [B])`` of the env glue's read-outs
-    (:meth:`permqn.envs.CoverageEnv._observe`) in one pass."""
+#: The counters :func:`readouts` copies, in the order of its ``ints`` rows after the state.
+READOUT_STATS = ("step_count", "path_length", "bumps", "revisits", "n_visited", "n_free", "t90", "t99")
+
+
+def readouts(world, packed: bool) -> dict:
+    """The env glue's read-outs (:meth:`permqn.envs.CoverageEnv._observe`) in one pass: ``free_unvisited``
+    ``[B, 4]``, ``state`` ``[B]``, ``position`` and ``base`` ``[B, 2]``, ``battery``, ``energy``,
+    ``coverage``, ``energy_used`` and the :data:`READOUT_STATS` counters ``[B, 1]``, each a
+    contiguous row of one of three blocks."""
     w = world
-    free = torch.empty(w.B, 4, dtype=torch.bool)
-    state = torch.empty(w.B, dtype=torch.long)
-    _neighbour_readouts(_np(w.pos), _np(w.codes), w._moves_np, packed, _np(free), _np(state))
-    return free, state
+    B = w.B
+    free = torch.empty(B, 4, dtype=torch.bool)
+    ints = torch.empty(1 + len(READOUT_STATS), B, dtype=torch.long)
+    floats = torch.empty(4, B, dtype=torch.float32)
+    where = torch.empty(2, B, 2, dtype=torch.long)
+    counters = (w.steps, w.path, w.bumps, w.revisits, w.n_visited, w.n_free, w.t90, w.t99)
+    _readouts(_np(w.pos), _np(w.base), _np(w.codes), w._moves_np, packed, _np(w.energy), _np(w.budget),
+              *[_np(t) for t in counters], _np(free), _np(ints), _np(floats), _np(where))
+    out = {"free_unvisited": free, "state": ints[0], "position": where[0], "base": where[1]}
+    for k, key in enumerate(("battery", "energy", "coverage", "energy_used")):
+        out[key] = floats[k].view(B, 1)
+    for k, key in enumerate(READOUT_STATS):
+        out[key] = ints[1 + k].view(B, 1)
+    return out
 
 
 def outcome(world) -> tuple[torch.Tensor, ...]:
