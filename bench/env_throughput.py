@@ -16,7 +16,11 @@ A robot-step is one robot taking one action, so the torch rate is ``B * env.step
 every (device, map size, batch) the env gets random maps (``RandomMaps``, obstacle density 0.2),
 is reset (reset time is reported but not counted), and is stepped with pre-generated random
 actions, first through the public ``env.step`` (torchrl's spec checks and ``"next"`` nesting are real
-cost) and then through the raw ``env._step``. The numpy reference (``bench/numpy_reference.py``,
+cost) and then through the raw ``env._step``. Both reuse one input TensorDict whose ``"next"`` each
+step replaces, so the previous step's output is freed (as in a collector's loop or
+``td = step_mdp(env.step(td))``): keeping every step's 2.6 MB of output alive instead (a list of
+TensorDicts, this bench until 2026-12-16) makes every step's allocation fresh pages, about 0.3 ms a
+step at B = 1024. The numpy reference (``bench/numpy_reference.py``,
 one robot per object, Python loop over robots) and the lean numpy loop (``bench/lean_numpy.py``: move,
 bump, sensor, visited, a 5-channel full-map observation; the strongest simple alternative) step copies
 of a few of the same maps; their rate
@@ -130,12 +134,19 @@ def bench_torch(env: CoverageEnv, args, sync) -> dict:
     g = torch.Generator(device="cpu").manual_seed(args.seed)
     n_pre = args.steps + 2
     actions = torch.randint(0, 4, (n_pre, B), generator=g).to(dev)
-    tds = [TensorDict({"action": actions[i]}, batch_size=[B], device=dev) for i in range(n_pre)]
-    env.step(tds[-1])  # warm-up (allocator, first-call paths)
-    env.step(tds[-2])
-    n_pub, t_pub, c_pub = timed_loop(lambda i: env.step(tds[i]), args.steps, args.seconds, sync)
-    out = env._step(tds[0])
-    n_raw, t_raw, _ = timed_loop(lambda i: env._step(tds[i]), args.steps, args.seconds, sync)
+    # One input TensorDict, its "next" replaced by every step (the previous step's output is freed, as
+    # in a collector's loop, which copies each step into its buffer, or td = step_mdp(env.step(td)))
+    td = TensorDict({"action": actions[-1]}, batch_size=[B], device=dev)
+
+    def step(i):
+        td.set("action", actions[i])
+        env.step(td)
+
+    step(-1)  # warm-up (allocator, first-call paths)
+    step(-2)
+    n_pub, t_pub, c_pub = timed_loop(step, args.steps, args.seconds, sync)
+    out = env._step(td)
+    n_raw, t_raw, _ = timed_loop(lambda i: env._step(td.set("action", actions[i])), args.steps, args.seconds, sync)
     td_bytes = sum(v.numel() * v.element_size() for v in out.values(True, True)) / B
     obs = out["observation"]
     return dict(

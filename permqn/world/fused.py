@@ -1,13 +1,14 @@
-"""Fused CPU kernels of the world step and of the observation's incremental update (numba).
+"""Fused CPU kernels of the step: world, observation, reward terms, read-outs; and of the reset (numba).
 
-The torch path of :meth:`permqn.world.core.World.step` and
-:meth:`permqn.world.observation.ObservationBuilder.update` is a fixed sequence of ~150 vectorized
-ops. On the CPU each op costs a few microseconds of dispatch before it touches a byte, so at one
+The torch path of :meth:`permqn.world.core.World.step`,
+:meth:`permqn.world.observation.ObservationBuilder.update` and ``observe``,
+:func:`permqn.rewards.reward_terms` and the env's read-outs is a fixed sequence of a few hundred
+vectorized ops. On the CPU each op costs a few microseconds of dispatch before it touches a byte, so at one
 robot (``eval.py`` on a big map) the step is all overhead, and at B = 1024 the ops' passes over
 small ``[B]`` and ``[B, K]`` tensors still dominate. These kernels do the same work in one pass per
 robot, compiled by numba: same state, same events, same bytes (``tests/test_fused.py`` steps both
 paths side by side over random trajectories and compares every state tensor, event and
-observation).
+observation; the reward terms, computed here in float64, agree with torch's float32 to rounding).
 
 They cover the paper's task and the ``return_to_base`` mission: no dock action and no dynamic
 obstacles (those keep the torch path, as does every non-CPU device). ``PERMQN_FUSED=0`` in the
@@ -429,6 +430,12 @@ if numba is not None:
 
 
     @_njit(inline="always")
+    def _byte(fraction):
+        """``ObservationBuilder``'s ``_to_byte`` of one fraction in [0, 1]: rounded to float32 (torch's
+        float32 quotient: one rounding of the exact one), times 255 in float32, rounded half to even."""
+        return np.int64(np.rint(np.float64(np.float32(np.float64(np.float32(fraction)) * 255.0))))
+
+    @_njit(inline="always")
     def _expand_key8(x):
         """The ``s1`` planes (free, obstacle, visited, frontier: 255 or 0 per byte) of 8 key bytes at
         once. A key is ``code + 4 * frontier`` with the cell codes UNKNOWN 0, FREE 1, OBSTACLE 2,
@@ -442,8 +449,8 @@ if numba is not None:
         return b0 * ff, (b1 & ~b0) * ff, (b0 & b1) * ff, (b0 & b2) * ff
 
     @_jit
-    def _observe(src, R, pos, base, W, pos_lut, nc, cbytes, n_groups, group, const_roff, kind, c1, key_channels,
-                 ov_a, ov_b, ov_h, chan_px, guide_ch, guide_px, moves, out):
+    def _observe(src, R, pos, base, W, pos_lut, nc, energy, budget, steps, max_steps, home, n_groups, group,
+                 const_roff, kind, c1, key_channels, ov_a, ov_b, ov_h, chan_px, guide_ch, guide_px, moves, out):
         """The whole observation of every robot in one pass, as ``ObservationBuilder._observe_batched``
         builds it: each channel's rows copied from the rendered buffer (row start ``T[group[c]] +
         const_roff[c, i]``), channels of ``kind`` 1 zero-filled and of ``kind`` 2 skipped (the ``s1``
@@ -463,14 +470,15 @@ if numba is not None:
             # the row start of every source group (see ObservationBuilder: zero row, battery, step
             # fraction, s1, global, centred scales, then the home plane)
             T[0] = 0
-            T[1] = cbytes[b, 0] * L
-            T[2] = cbytes[b, 1] * L
+            T[1] = _byte(min(max(np.float64(energy[b]) / np.float64(budget[b]), 0.0), 1.0)) * L
+            T[2] = _byte(min(max(np.float64(np.float32(steps[b])) / np.float64(np.float32(max(max_steps[b], 1))),
+                                 0.0), 1.0)) * L
             T[3] = rb + pos_lut[at, 0]
             T[4] = rb
             for k in range(S):
                 T[5 + k] = rb + pos_lut[at, 1 + k]
             if n_groups > 5 + S:
-                T[5 + S] = cbytes[b, 2] * L
+                T[5 + S] = _byte(home[b]) * L
             for c in range(C):
                 kd = kind[c]
                 if kd == 1:
@@ -633,15 +641,16 @@ if numba is not None:
             out[b] = since_new[b] >= window or best > repeat_limit
 
 
-def observe(builder, cbytes: torch.Tensor, guide_moves, out: torch.Tensor) -> None:
+def observe(builder, home, guide_moves, out: torch.Tensor) -> None:
     """See ``_observe``: :meth:`ObservationBuilder.observe` of CPU tensors into ``out`` (contiguous
-    uint8 ``[B, C, L, L]``); ``cbytes`` long ``[B, 3]`` holds the battery, step-fraction and home bytes."""
+    uint8 ``[B, C, L, L]``); ``home`` is the ``home_distance`` fraction (float32 ``[B]``) or None."""
     b = builder
     w = b.world
     moves = b._no_moves_np if guide_moves is None else _np(guide_moves.contiguous())
-    _observe(_np(b.src), b.R, _np(w.pos), _np(w.base), w.W, b._pos_lut_np, 1 + len(b._centred), _np(cbytes),
-             b._n_groups, b._group_np, b._const_roff_np, b._kind_np, b._c1, b._key_channels_np,
-             b._ov_a_np, b._ov_b_np, b._ov_h_np, b._ov_chan_np, -1 if guide_moves is None else b._guide_ch,
+    home = _np(w.energy) if home is None else _np(home.float().contiguous())  # (read only with obs_home)
+    _observe(_np(b.src), b.R, _np(w.pos), _np(w.base), w.W, b._pos_lut_np, 1 + len(b._centred), _np(w.energy),
+             _np(w.budget), _np(w.steps), _np(w.max_steps), home, b._n_groups, b._group_np, b._const_roff_np,
+             b._kind_np, b._c1, b._key_channels_np, b._ov_a_np, b._ov_b_np, b._ov_h_np, b._ov_chan_np, -1 if guide_moves is None else b._guide_ch,
              b._guide_px_np, moves, _np(out))
 
 

@@ -24,8 +24,10 @@ observation), and re-renders the full-resolution planes (free, obstacle, visited
 touched cells and their neighbours. The observation of a step is then *one* row gather: each of its
 ``C x L`` rows is ``L`` consecutive bytes of that buffer (a crop row of a rendered view, a row of a
 constant byte for the battery and step planes, or a zero row), read by one ``index_select`` into the
-output; the few single pixels (base, robot, guide) are set by one scatter. The cost of a step is
-independent of the map's size.
+output; the few single pixels (base, robot, guide) are set by one scatter. On the CPU
+:func:`permqn.world.fused.observe` writes the same bytes in one compiled pass per robot (the rows by
+8-byte moves, the zero planes by ``memset``, the ``s1`` key expanded 8 pixels at a time). The cost of
+a step is independent of the map's size.
 
 Coarse views use world-aligned blocks (block ``(r // s, c // s)``).
 """
@@ -438,9 +440,7 @@ class ObservationBuilder:
         if self._fused and (out is None or out.is_contiguous()):  # one compiled pass (fused.observe)
             if out is None:
                 out = torch.empty(w.B, self.n_channels, self.L, self.L, dtype=torch.uint8)
-            frac = (w.steps.float() / w.max_steps.clamp(min=1).float()).clamp(0, 1)
-            parts = [w.battery(), frac] + ([home] if self.obs_home else [])
-            fused.observe(self, _to_byte(torch.stack(parts, 1)).long(), guide_moves, out)
+            fused.observe(self, home if self.obs_home else None, guide_moves, out)
             return out
         if w.small_batch:  # row starts and single pixels in plain Python (World.PYTHON_MAX_BATCH)
             return self._observe_small(guide_moves, out, home)
