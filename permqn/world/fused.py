@@ -206,8 +206,12 @@ if numba is not None:
                         if d != 0:
                             for si in range(S):
                                 counts[b * Rc + cell_lut[cell, si] + chan3[ch, si]] += d
+            # A block's byte changes only with its count, i.e. where a touched cell's code changed (a
+            # revisit or a re-sensed cell renders nothing; the buffer's bytes stay lut[count]).
             for k in range(K):
                 cell = cells[b, k]
+                if codes_flat[b * HW + cell] == old[b, k]:
+                    continue
                 for ch in range(3):
                     for si in range(S):
                         at = cell_lut[cell, si] + chan3[ch, si]
