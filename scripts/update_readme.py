@@ -81,18 +81,30 @@ def bench_summary(text: str) -> str:
     ops = next((line.split(": ", 1)[1] for line in lines if line.startswith("torch ops per env.step (cpu, 32x32)")),
                None)
     r = lambda m, b, i: rows[(m, b)][i] if (m, b) in rows else "?"  # noqa: E731
+
+    def num(m, b, i):
+        try:
+            return float(r(m, b, i).replace(",", ""))
+        except ValueError:
+            return float("nan")
+
+    met = all(num(m, 1024, 3) >= 500_000 and num(m, 1024, 6) >= 2.0 for m in ("32x32", "128x128"))
+    miss = [m for m in ("32x32", "128x128") if not (num(m, 1024, 3) >= 500_000 and num(m, 1024, 6) >= 2.0)]
+    status = "met" if met else "not met at " + " and ".join(miss)
     out = (f"At B = 1024 the env makes {r('32x32', 1024, 3)} robot-steps/s on 32×32 and {r('128x128', 1024, 3)} "
            f"on 128×128, {r('32x32', 1024, 6)}× and {r('128x128', 1024, 6)}× the lean one-robot numpy loop of the same "
-           "run (`bench/lean_numpy.py`: move, bump, sensor, visited, a 5-channel full-map observation; target: at "
-           "least 2× and 500,000 steps/s: not met). On the CPU the world step, the observation's incremental update "
-           "and the guide run as compiled kernels (`permqn.world.fused`, numba): "
+           "run (`bench/lean_numpy.py`: move, bump, sensor, visited, a 5-channel full-map observation; target at both "
+           f"sizes: at least 2× and 500,000 steps/s: {status}). On the CPU the world step, the observation (its "
+           "incremental update and the whole uint8 output), the reward terms, the read-outs and the guide run as "
+           "compiled kernels (`permqn.world.fused`, numba): "
            f"{r('32x32', 1024, 14)}× and {r('128x128', 1024, 14)}× the rate of the same env through torch ops, and "
-           f"{r('32x32', 1, 14)}× / {r('128x128', 1, 14)}× at B = 1. What bounds the rate now is the row gather of the "
-           f"observation ({obs} bytes per robot-step, C × L rows of L bytes per robot, scattered over the rendered "
-           "views), the reward terms and the env glue's read-outs and TensorDict packing, a few hundred small torch "
-           f"calls ({ops or '?'}); the map size enters only through the memory these touch. With the guide channel "
-           f"the rate is {r('32x32', 1024, 16)}× (32×32) and {r('128x128', 1024, 16)}× (128×128) the rate without "
-           "it (target: at least 0.5×).")
+           f"{r('32x32', 1, 14)}× / {r('128x128', 1, 14)}× at B = 1. What bounds the rate now is memory: the "
+           f"observation's {obs} bytes per robot-step are C × L crop rows copied from the rendered views (at "
+           "128×128 about 80 cache lines per robot from a 30 KB segment, so it misses the caches), the count "
+           "updates' scattered writes, and torchrl's step wrapping and the TensorDict packing "
+           f"({ops or '?'} torch calls per step); the map size enters only through the memory these touch. With the "
+           f"guide channel the rate is {r('32x32', 1024, 16)}× (32×32) and {r('128x128', 1024, 16)}× (128×128) the "
+           "rate without it (target: at least 0.5×).")
     if reset:
         out += f" Reset: {reset}."
     if big:
