@@ -375,7 +375,8 @@ def run(args) -> None:
               f"TensorDict of _step {tb:,.0f} B per robot-step")
     print("obs MB/s = observation bytes per robot-step x torch env.step rate (implied write bandwidth)")
     print("steps/s torch ops: the same env with the fused CPU kernels off (permqn.world.fused.set_enabled: the "
-          "world step, observation update and guide as torch ops), in the same run; fused/torch ops = their ratio")
+          "world step, the observation, the guide, the reward terms and the read-outs as torch ops), in the same run; "
+          "fused/torch ops = their ratio")
     print(f"every rate is the best of {ROUNDS} rounds, torch and numpy interleaved (other jobs share the machine)")
     print("steps/s lean: bench/lean_numpy.py, one robot at a time (move, bump, sensor, visited, 5-channel "
           "full-map observation); ratio lean = torch / lean. steps/s numpy: bench/numpy_reference.py (the "
