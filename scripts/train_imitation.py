@@ -1,7 +1,7 @@
 """Pretrain the CNN by imitation of the known-map reference (DAgger; permqn.agents.imitation).
 
     python scripts/train_imitation.py [--config configs/dqn-fast.yaml] [--iterations 10] [--steps 600]
-        [--init CHECKPOINT] [--teacher known-map|known-map-warnsdorff|frontier|warnsdorff|boustrophedon]
+        [--init CHECKPOINT] [--teacher known-map|known-map-warnsdorff|frontier|warnsdorff|boustrophedon|rollout]
         [--safe-return MARGIN [--focus SHARE] [--monotone-spare]] [--out checkpoints/cnn-imitation.pt] [group.key=value ...]
 
 The env, observation and network come from the config (a DQN config); the trajectory memory and
@@ -32,9 +32,11 @@ def main(argv=None) -> None:
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--init", type=Path, help="start from this checkpoint's weights (beta 0)")
     p.add_argument("--teacher", default="known-map", choices=["known-map", "known-map-warnsdorff", "frontier", "warnsdorff",
-                                                          "boustrophedon"],
+                                                          "boustrophedon", "rollout"],
                    help="known-map: the privileged reference's moves; known-map-warnsdorff: the privileged tour "
-                        "with Warnsdorff's tie-break; else a classical planner's move")
+                        "with Warnsdorff's tie-break; rollout: at a tie of the guide's moves, those whose "
+                        "simulated completion on the true map is shortest (permqn.agents.rollout, privileged); "
+                        "else a classical planner's move")
     p.add_argument("--safe-return", type=float, default=None, metavar="MARGIN",
                    help="wrap the planner teacher in the safe-return shield with this margin (a mission "
                         "teacher: it heads home and docks; the config needs the dock, e.g. env.return_to_base)")
@@ -58,7 +60,7 @@ def main(argv=None) -> None:
     if args.monotone_spare and args.safe_return is None:
         raise InputError("--monotone-spare", "needs --safe-return (it redraws the spare energy of the shield's steps)")
     if args.safe_return is not None:
-        if args.teacher == "known-map":
+        if args.teacher in ("known-map", "rollout"):
             raise InputError("--safe-return", "needs a planner teacher (--teacher warnsdorff, ...)")
         if not args.safe_return >= 0:
             raise InputError("--safe-return", f"must be >= 0, got {args.safe_return}")
@@ -74,15 +76,21 @@ def main(argv=None) -> None:
         raise InputError(args.config, "--monotone-spare needs env.obs_home_guide: true (the home_spare plane)")
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.dqn.threads)
-    planner = args.teacher != "known-map"
+    planner = args.teacher not in ("known-map", "rollout")
     env = make_env(cfg.env, cfg.reward, seed=cfg.seed + 123, include_known_map=planner)
     qnet = dqn.make_qnet(cfg, env.n_channels)
     if args.init is not None:
         qnet.load_state_dict(dqn.single_network_state(checkpoint.load(args.init), args.init))
+    if args.teacher == "rollout":
+        from permqn.agents.rollout import rollout_teacher
+
+        teacher = rollout_teacher()
+    else:
+        teacher = imitation.planner_teacher(args.teacher, args.safe_return) if planner else None
     history = imitation.dagger(qnet, env, iterations=args.iterations, steps=args.steps, buffer=args.buffer,
                                lr=args.lr, focus=args.focus, monotone_spare=args.monotone_spare, beta0=0.0 if args.init is not None else 1.0, seed=cfg.seed,
                                log=lambda line: print(line, file=sys.stderr, flush=True),
-                               teacher=imitation.planner_teacher(args.teacher, args.safe_return) if planner else None)
+                               teacher=teacher)
     name = args.teacher if args.safe_return is None else f"{args.teacher} + safe return (margin {args.safe_return:g})"
     imitation.save_student(args.out, cfg, qnet, env, history, teacher=name)
     print(f"wrote {args.out}; evaluate it with: python eval.py --policy {args.out} --maps permqn/data/maps "

@@ -1,0 +1,151 @@
+"""A rollout teacher: one step of policy improvement over a Warnsdorff-like planner (issue 9).
+
+The guide-restricted student of ``configs/dqn-guided.yaml`` picks one of the guide's moves (the first
+moves of the shortest known paths to the nearest unknown or unvisited cell). Imitating Warnsdorff's
+tie-break makes it as good as Warnsdorff and no better. This teacher instead *tries* every
+candidate: for each robot with two or more guide moves, and each of them, it simulates the rest of
+the episode on the robot's true map, taking that move first and then following the base planner,
+and labels the moves whose completion takes the fewest steps. That is the rollout algorithm
+(Bertsekas' one-step lookahead over a base policy): the rollout policy is never worse than its base
+in the simulated world. The simulation reads the true map, so the teacher is privileged; the
+student sees only its own observation and learns which choice tends to pay off.
+
+The base planner of the rollouts (ours, in one compiled kernel): an adjacent cell still to cover
+(unknown, or known free and unvisited) is taken at once, the one with the fewest such neighbours of
+its own first (Warnsdorff's rule, as :class:`permqn.baselines.WarnsdorffPolicy`), then the current
+heading, then action order; otherwise the first move, in action order, of a shortest known path to
+the nearest such cell (:func:`permqn.world.fused.nearest_moves`' search). The simulated world is the
+env's: a move into an obstacle or off the map bumps (and marks a known obstacle), a move visits, the
+forward sensor marks up to ``sensor_range`` cells ahead and stops at the first obstacle, every
+action costs one unit of energy. A rollout that runs out of energy before covering everything
+costs its steps plus ``2 x`` the cells it left.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from permqn.world import fused
+from permqn.world.cells import FREE, OBSTACLE, UNKNOWN
+
+if fused.numba is not None:
+    _nearest = fused._nearest_moves
+
+    @fused._njit()
+    def _is_open(known, visited, r, c, H, W):
+        return 0 <= r < H and 0 <= c < W and not visited[r, c] and (known[r, c] == UNKNOWN or known[r, c] == FREE)
+
+    @fused._njit()
+    def _rollout_costs(obstacle, known0, visited0, pos0, heading0, remaining0, energy0, first, sensor_range, moves,
+                       robot, out):
+        """``out[j]``: the steps rollout ``j`` needs to cover every cell left, starting with the move
+        ``first[j]`` from the state of robot ``robot[j]`` (its true ``obstacle`` map, ``known0`` /
+        ``visited0``, ``pos0``, ``heading0``, ``remaining0`` cells to cover, ``energy0`` left)."""
+        n = first.shape[0]
+        _, H, W = obstacle.shape
+        known = np.empty((H, W), dtype=np.int8)
+        visited = np.empty((H, W), dtype=np.bool_)
+        p1 = np.empty((1, 2), dtype=np.int64)
+        mv = np.empty((1, 4), dtype=np.bool_)
+        dist = np.empty(1, dtype=np.int64)
+        for j in range(n):
+            b = robot[j]
+            known[:, :] = known0[b]
+            visited[:, :] = visited0[b]
+            r, c = pos0[b, 0], pos0[b, 1]
+            heading = heading0[b]
+            remaining = remaining0[b]
+            energy = energy0[b]
+            steps = 0
+            while remaining > 0 and steps < energy:
+                if steps == 0:
+                    a = first[j]
+                else:
+                    a, best = -1, 1 << 30
+                    for q in range(4):
+                        rr, cc = r + moves[q, 0], c + moves[q, 1]
+                        if _is_open(known, visited, rr, cc, H, W):
+                            on = 0
+                            for e in range(4):
+                                if _is_open(known, visited, rr + moves[e, 0], cc + moves[e, 1], H, W):
+                                    on += 1
+                            key = 2 * on + (1 if q != heading else 0)
+                            if key < best:
+                                a, best = q, key
+                    if a < 0:
+                        p1[0, 0], p1[0, 1] = r, c
+                        _nearest(known.reshape(1, H, W), visited.reshape(1, H, W), p1, mv, dist)
+                        for q in range(4):
+                            if mv[0, q]:
+                                a = q
+                                break
+                        if a < 0:  # nothing reachable left to cover
+                            break
+                tr, tc = r + moves[a, 0], c + moves[a, 1]
+                steps += 1
+                heading = a
+                if not (0 <= tr < H and 0 <= tc < W) or obstacle[b, tr, tc]:
+                    if 0 <= tr < H and 0 <= tc < W:
+                        known[tr, tc] = OBSTACLE
+                else:
+                    r, c = tr, tc
+                    if not visited[r, c]:
+                        visited[r, c] = True
+                        remaining -= 1
+                    known[r, c] = FREE
+                for k in range(1, sensor_range + 1):  # the forward sensor, stopping at the first obstacle
+                    sr, sc = r + k * moves[a, 0], c + k * moves[a, 1]
+                    if not (0 <= sr < H and 0 <= sc < W):
+                        break
+                    if not visited[sr, sc]:
+                        known[sr, sc] = OBSTACLE if obstacle[b, sr, sc] else FREE
+                    if obstacle[b, sr, sc]:
+                        break
+            out[j] = steps + 2 * remaining
+
+
+def rollout_costs(world, robots: torch.Tensor, first: torch.Tensor) -> torch.Tensor:
+    """Steps (long ``[n]``) to cover what robot ``robots[j]`` of ``world`` (a CPU
+    :class:`permqn.world.core.World`) has left when it moves ``first[j]`` now and then follows the
+    rollout base planner (see the module docstring) on its true map."""
+    w = world
+    out = np.empty(len(first), dtype=np.int64)
+    remaining = (w.n_free - w.n_visited).numpy()
+    energy = torch.floor(w.energy).long().numpy()
+    _rollout_costs(w.obstacle.numpy(), w.known.numpy(), w.visited.numpy(), w.pos.numpy(), w.heading.numpy(),
+                   remaining, energy, np.ascontiguousarray(first.numpy(), dtype=np.int64), w.sensor_range,
+                   w._moves_np, np.ascontiguousarray(robots.numpy(), dtype=np.int64), out)
+    return torch.from_numpy(out)
+
+
+def rollout_teacher(every: int = 1):
+    """``teach(env, td) -> (moves, flag)`` for :func:`permqn.agents.imitation.dagger`: at a robot with
+    two or more guide moves, the guide moves whose rollout (:func:`rollout_costs`) is shortest; at
+    one with a single guide move, that move; none where nothing is left. With ``every`` > 1 only
+    every ``every``-th call runs rollouts (the others label all guide moves of a tie as equally
+    good and are not flagged). ``flag`` marks the rollout-labelled ties."""
+    calls = [0]
+
+    def teach(env, td):
+        w = env.world
+        B = env.B
+        moves, _ = fused.nearest_moves(w.known, w.visited, w.pos)
+        labels = moves.clone()
+        flag = torch.zeros(B, dtype=torch.bool)
+        calls[0] += 1
+        tie = moves.sum(-1) >= 2
+        if bool(tie.any()) and (calls[0] - 1) % max(1, every) == 0:
+            robots, first = (moves & tie[:, None]).nonzero(as_tuple=True)
+            cost = rollout_costs(w, robots, first)
+            best = torch.full((B,), 1 << 60, dtype=torch.long).scatter_reduce(0, robots, cost, "amin")
+            labels[tie] = False
+            keep = cost == best[robots]
+            labels[robots[keep], first[keep]] = True
+            flag = tie
+        n_actions = env.missions.n_actions
+        if labels.shape[1] < n_actions:
+            labels = torch.nn.functional.pad(labels, (0, n_actions - labels.shape[1]))
+        return labels, flag
+
+    return teach
