@@ -37,6 +37,12 @@ def main(argv=None) -> None:
                         "with Warnsdorff's tie-break; rollout: at a tie of the guide's moves, those whose "
                         "simulated completion on the true map is shortest (permqn.agents.rollout, privileged); "
                         "else a classical planner's move")
+    p.add_argument("--rollout-samples", type=int, default=0,
+                   help="with --teacher rollout: simulate on this many sampled completions of the unknown cells "
+                        "(not privileged) instead of the true map (0)")
+    p.add_argument("--rollout-margin", type=float, default=-1,
+                   help="with --teacher rollout: keep the base planner's pick at a tie unless a rollout beats it "
+                        "by more than this many steps (-1: always the shortest rollouts)")
     p.add_argument("--safe-return", type=float, default=None, metavar="MARGIN",
                    help="wrap the planner teacher in the safe-return shield with this margin (a mission "
                         "teacher: it heads home and docks; the config needs the dock, e.g. env.return_to_base)")
@@ -84,7 +90,7 @@ def main(argv=None) -> None:
     if args.teacher == "rollout":
         from permqn.agents.rollout import rollout_teacher
 
-        teacher = rollout_teacher()
+        teacher = rollout_teacher(margin=args.rollout_margin, samples=args.rollout_samples, seed=cfg.seed)
     else:
         teacher = imitation.planner_teacher(args.teacher, args.safe_return) if planner else None
     history = imitation.dagger(qnet, env, iterations=args.iterations, steps=args.steps, buffer=args.buffer,

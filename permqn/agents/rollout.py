@@ -105,6 +105,37 @@ if fused.numba is not None:
             out[j] = steps + 2 * remaining
 
 
+    @fused._njit()
+    def _base_choice(known, visited, pos, heading, cand, moves, out):
+        """Per robot, the base planner's pick among its candidate moves ``cand`` ``[B, 4]``: the
+        target cell with the fewest open neighbours, then the heading, then action order (-1: none)."""
+        B, H, W = known.shape
+        for b in range(B):
+            a_best, best = -1, 1 << 30
+            r, c = pos[b, 0], pos[b, 1]
+            for q in range(4):
+                if not cand[b, q]:
+                    continue
+                rr, cc = r + moves[q, 0], c + moves[q, 1]
+                on = 0
+                for e in range(4):
+                    if _is_open(known[b], visited[b], rr + moves[e, 0], cc + moves[e, 1], H, W):
+                        on += 1
+                key = 2 * on + (1 if q != heading[b] else 0)
+                if key < best:
+                    a_best, best = q, key
+            out[b] = a_best
+
+
+def base_choice(world, cand: torch.Tensor) -> torch.Tensor:
+    """The rollout base planner's pick (long ``[B]``, -1 where ``cand`` is empty) among ``cand``."""
+    w = world
+    out = np.empty(w.B, dtype=np.int64)
+    _base_choice(w.known.numpy(), w.visited.numpy(), w.pos.numpy(), w.heading.numpy(),
+                 np.ascontiguousarray(cand.numpy()), w._moves_np, out)
+    return torch.from_numpy(out)
+
+
 def rollout_costs(world, robots: torch.Tensor, first: torch.Tensor) -> torch.Tensor:
     """Steps (long ``[n]``) to cover what robot ``robots[j]`` of ``world`` (a CPU
     :class:`permqn.world.core.World`) has left when it moves ``first[j]`` now and then follows the
@@ -119,13 +150,50 @@ def rollout_costs(world, robots: torch.Tensor, first: torch.Tensor) -> torch.Ten
     return torch.from_numpy(out)
 
 
-def rollout_teacher(every: int = 1):
+def sampled_rollout_costs(world, robots: torch.Tensor, first: torch.Tensor, samples: int,
+                          gen: torch.Generator) -> torch.Tensor:
+    """:func:`rollout_costs` averaged (float ``[n]``) over ``samples`` completions of what robot
+    ``robots[j]`` has not seen: each unknown cell inside its map an obstacle with the probability
+    it has measured (the share of obstacles among its known cells inside the map), the known cells
+    as it knows them, the coverable cells those of the sampled map reachable from it. Nothing of the
+    true map is read: the choice is the best in expectation under an independent-cell prior (the
+    generated maps' own), so a student can learn it from what it sees."""
+    w = world
+    uniq, inv = torch.unique(robots, return_inverse=True)
+    known, visited, inside = w.known[uniq], w.visited[uniq], w.inside[uniq]
+    n_known = (inside & (known != UNKNOWN)).flatten(1).sum(1).clamp(min=1)
+    rho = ((inside & (known == OBSTACLE)).flatten(1).sum(1).float() / n_known.float())
+    S, U = int(samples), len(uniq)
+    unknown = (inside & (known == UNKNOWN)).repeat(S, 1, 1)
+    draw = torch.rand(unknown.shape, generator=gen) < rho.repeat(S)[:, None, None]
+    obstacle = (~inside | (known == OBSTACLE)).repeat(S, 1, 1) | (unknown & draw)
+    pos = w.pos[uniq].repeat(S, 1)
+    start = (pos[:, 0] * w.W + pos[:, 1]).numpy()
+    _, n_free = fused.label_cover(obstacle.numpy(), start)
+    remaining = torch.from_numpy(n_free) - w.n_visited[uniq].repeat(S)
+    out = np.empty(S * len(first), dtype=np.int64)
+    energy = torch.floor(w.energy[uniq]).long().repeat(S)
+    rows = (torch.arange(S)[:, None] * U + inv[None, :]).reshape(-1)  # sample s of robot j's state
+    _rollout_costs(obstacle.numpy(), known.repeat(S, 1, 1).numpy(), visited.repeat(S, 1, 1).numpy(),
+                   pos.numpy(), w.heading[uniq].repeat(S).numpy(), remaining.numpy(), energy.numpy(),
+                   np.ascontiguousarray(first.repeat(S).numpy(), dtype=np.int64), w.sensor_range, w._moves_np,
+                   np.ascontiguousarray(rows.numpy(), dtype=np.int64), out)
+    return torch.from_numpy(out).view(S, len(first)).float().mean(0)
+
+
+def rollout_teacher(every: int = 1, margin: float = -1, samples: int = 0, seed: int = 0):
     """``teach(env, td) -> (moves, flag)`` for :func:`permqn.agents.imitation.dagger`: at a robot with
     two or more guide moves, the guide moves whose rollout (:func:`rollout_costs`) is shortest; at
     one with a single guide move, that move; none where nothing is left. With ``every`` > 1 only
     every ``every``-th call runs rollouts (the others label all guide moves of a tie as equally
-    good and are not flagged). ``flag`` marks the rollout-labelled ties."""
+    good and are not flagged). With ``margin`` >= 0 a tie is labelled with the base planner's own
+    pick (:func:`base_choice`, Warnsdorff's rule) unless a rollout beats that pick's by more than
+    ``margin`` steps: the student then learns the planner's rule and only the decisive exceptions.
+    With ``samples`` > 0 the rollouts run on that many sampled completions of the robot's
+    unknown cells (:func:`sampled_rollout_costs`, not privileged) instead of its true map.
+    ``flag`` marks the rollout-labelled ties."""
     calls = [0]
+    gen = torch.Generator().manual_seed(int(seed))
 
     def teach(env, td):
         w = env.world
@@ -137,10 +205,20 @@ def rollout_teacher(every: int = 1):
         tie = moves.sum(-1) >= 2
         if bool(tie.any()) and (calls[0] - 1) % max(1, every) == 0:
             robots, first = (moves & tie[:, None]).nonzero(as_tuple=True)
-            cost = rollout_costs(w, robots, first)
-            best = torch.full((B,), 1 << 60, dtype=torch.long).scatter_reduce(0, robots, cost, "amin")
+            if samples > 0:
+                cost = sampled_rollout_costs(w, robots, first, samples, gen)
+            else:
+                cost = rollout_costs(w, robots, first).float()
+            best = torch.full((B,), float("inf")).scatter_reduce(0, robots, cost, "amin")
             labels[tie] = False
             keep = cost == best[robots]
+            if margin >= 0:  # the base pick stands unless the best rollout beats it by more than margin
+                pick = base_choice(w, moves & tie[:, None])
+                mine = robots[first == pick[robots]]
+                own = torch.full((B,), -1.0)
+                own[mine] = cost[first == pick[robots]]
+                stands = own[robots] - best[robots] <= margin
+                keep = torch.where(stands, first == pick[robots], keep)
             labels[robots[keep], first[keep]] = True
             flag = tie
         n_actions = env.missions.n_actions

@@ -1,0 +1,95 @@
+"""The rollout teacher (permqn.agents.rollout) on hand-made maps with hand-computed costs."""
+
+import numpy as np
+import pytest
+import torch
+
+from permqn.envs import CoverageEnv
+from permqn.maps import RandomMaps
+from permqn.world import fused
+
+pytestmark = pytest.mark.skipif(not fused.AVAILABLE, reason="numba is not installed (or PERMQN_FUSED=0)")
+
+UP, DOWN, LEFT, RIGHT = 0, 1, 2, 3
+
+
+def _corridor(start_col: int, length: int = 7, **kwargs) -> CoverageEnv:
+    env = CoverageEnv(np.zeros((1, length), dtype=bool), batch_size=(1,), seed=0, start=(0, start_col), **kwargs)
+    env.reset()
+    return env
+
+
+def test_corridor_costs_are_the_hand_computed_walks():
+    from permqn.agents.rollout import rollout_costs
+
+    env = _corridor(2)  # cells 0..6, the robot at 2: 6 cells left to visit
+    # left first: cells 1, 0 (2 steps), then back right to 6 (6 steps) = 8; right first: 3..6 (4 steps),
+    # then back to 0 (6 steps) = 10; up first: a bump (1 step), then the Warnsdorff choice: 1 then 0
+    # (cell 1 has one open neighbour, cell 3 has one too: the tie goes to the current heading, up,
+    # then action order: left), then back to 6: 1 + 8 = 9
+    cost = rollout_costs(env.world, torch.tensor([0, 0, 0]), torch.tensor([LEFT, RIGHT, UP]))
+    assert cost.tolist() == [8, 10, 9]
+
+
+def test_rollout_that_runs_out_of_energy_pays_for_the_cells_left():
+    from permqn.agents.rollout import rollout_costs
+
+    env = _corridor(2, energy_budget=3.0)  # 3 steps of energy: left, left, then one step right
+    cost = rollout_costs(env.world, torch.tensor([0]), torch.tensor([LEFT]))
+    assert cost.tolist() == [3 + 2 * 4]  # cells 3..6 never visited
+
+
+def test_nothing_left_costs_nothing():
+    from permqn.agents.rollout import rollout_costs
+
+    env = CoverageEnv(np.zeros((1, 1), dtype=bool), batch_size=(1,), seed=0, start=(0, 0))
+    env.reset()
+    assert rollout_costs(env.world, torch.tensor([0]), torch.tensor([LEFT])).tolist() == [0]
+
+
+def test_teacher_keeps_the_shorter_of_tied_guide_moves():
+    from permqn.agents.rollout import rollout_teacher
+
+    env = _corridor(2, obs_guide=True)
+    td = env.fast_step(torch.tensor([UP]))  # a bump: the robot stays at 2 and both sides are open
+    labels, flag = rollout_teacher()(env, td)
+    assert flag.tolist() == [True]
+    assert labels[0, :4].tolist() == [False, False, True, False]  # left (8) beats right (10)
+
+
+@pytest.mark.parametrize("batch", [1, 16])
+def test_teacher_labels_are_guide_moves(batch):
+    """Every label is one of the guide's moves; a robot with one guide move gets exactly it."""
+    from permqn.agents.rollout import rollout_teacher
+
+    env = CoverageEnv(RandomMaps((6, 12), (6, 12), (0.0, 0.3)), batch_size=(batch,), seed=1, obs_guide=True)
+    td = env.reset()
+    teach = rollout_teacher()
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(30):
+        labels, flag = teach(env, td)
+        guide = env.guide_moves()
+        assert not bool((labels[:, :4] & ~guide).any())
+        single = guide.sum(-1) == 1
+        assert torch.equal(labels[single, :4], guide[single])
+        assert torch.equal(flag, guide.sum(-1) >= 2)
+        assert bool(labels[guide.any(-1)].any(-1).all())
+        td = env.fast_step(torch.randint(0, 4, (batch,), generator=gen))
+        done = td["done"].reshape(batch)
+        if bool(done.any()):
+            from tensordict import TensorDict
+
+            td = env._reset(TensorDict({"_reset": done.reshape(batch, 1)}, batch_size=[batch]))
+
+
+@pytest.mark.parametrize("margin, expected", [(-1, LEFT), (1, LEFT), (2, RIGHT), (5, RIGHT)])
+def test_margin_keeps_the_base_pick_unless_a_rollout_beats_it_by_more(margin, expected):
+    from permqn.agents.rollout import base_choice, rollout_teacher
+
+    env = _corridor(2, obs_guide=True)
+    td = env.fast_step(torch.tensor([UP]))
+    env.world.heading[0] = RIGHT  # Warnsdorff's rule now picks right (same open counts, the heading)
+    guide = env.guide_moves()
+    assert base_choice(env.world, guide).tolist() == [RIGHT]
+    labels, _ = rollout_teacher(margin=margin)(env, td)  # rollouts: left 8 steps, right 10
+    assert labels[0, :4].nonzero().flatten().tolist() == [expected]
