@@ -71,6 +71,7 @@ MAPS = {
     dict(sensor_range=3, obs_guide=True),
     dict(obs_scales=(1, 3), obs_global=False, high_cost_density=0.3, state_encoding="position_neighbours"),
     dict(return_to_base=True, obs_home=True, obs_crop=7),
+    dict(obs_crop=19, obs_scales=(1, 5)),  # crop rows longer than the kernel's two 8-byte moves
 ])
 def test_fused_step_is_the_torch_step(batch, maps, options):
     source = MAPS[maps](batch)
