@@ -129,6 +129,7 @@ if fused.numba is not None:
 
 def base_choice(world, cand: torch.Tensor) -> torch.Tensor:
     """The rollout base planner's pick (long ``[B]``, -1 where ``cand`` is empty) among ``cand``."""
+    _need_numba()
     w = world
     out = np.empty(w.B, dtype=np.int64)
     _base_choice(w.known.numpy(), w.visited.numpy(), w.pos.numpy(), w.heading.numpy(),
@@ -136,10 +137,16 @@ def base_choice(world, cand: torch.Tensor) -> torch.Tensor:
     return torch.from_numpy(out)
 
 
+def _need_numba() -> None:
+    if fused.numba is None:
+        raise RuntimeError("the rollout teacher's simulator is compiled by numba, which is not installed")
+
+
 def rollout_costs(world, robots: torch.Tensor, first: torch.Tensor) -> torch.Tensor:
     """Steps (long ``[n]``) to cover what robot ``robots[j]`` of ``world`` (a CPU
     :class:`permqn.world.core.World`) has left when it moves ``first[j]`` now and then follows the
     rollout base planner (see the module docstring) on its true map."""
+    _need_numba()
     w = world
     out = np.empty(len(first), dtype=np.int64)
     remaining = (w.n_free - w.n_visited).numpy()
@@ -158,6 +165,7 @@ def sampled_rollout_costs(world, robots: torch.Tensor, first: torch.Tensor, samp
     as it knows them, the coverable cells those of the sampled map reachable from it. Nothing of the
     true map is read: the choice is the best in expectation under an independent-cell prior (the
     generated maps' own), so a student can learn it from what it sees."""
+    _need_numba()
     w = world
     uniq, inv = torch.unique(robots, return_inverse=True)
     known, visited, inside = w.known[uniq], w.visited[uniq], w.inside[uniq]
