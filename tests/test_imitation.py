@@ -166,3 +166,18 @@ def test_monotone_spare_needs_the_home_spare_plane(tmp_path):
     assert run.returncode == 2 and run.stderr.strip().endswith(
         "--monotone-spare needs env.obs_home_guide: true (the home_spare plane)")
     assert len(run.stderr.strip().splitlines()) == 1 and not (tmp_path / "x.pt").exists()
+
+
+@pytest.mark.parametrize("extra", [[], ["--rollout-samples", "2", "--rollout-margin", "1"]])
+def test_tiny_rollout_teacher_run(tmp_path, extra):
+    """``--teacher rollout`` end to end on the guided config (tiny): it trains and writes a checkpoint."""
+    out = tmp_path / "student.pt"
+    cmd = [sys.executable, "scripts/train_imitation.py", "--config", "configs/dqn-guided.yaml", "--teacher", "rollout",
+           *extra, "--iterations", "1", "--steps", "5", "--out", str(out),
+           "env.batch_size=4", "env.random_height=[8,12]", "env.random_width=[8,12]"]
+    run = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    assert "iteration 0: beta 1.000, 20 samples" in run.stderr
+    from permqn import checkpoint
+
+    assert checkpoint.load(out)["kind"] == "dqn"
