@@ -46,6 +46,8 @@ __all__ = ["CoverageEnv", "make_env", "observation_channels", "UNKNOWN", "FREE",
            "CELL_CODES", "ACTION_NAMES", "MOVES", "REWARD_PART_KEYS", "STAT_KEYS"]
 
 REWARD_PART_KEYS = ("r_coverage", "r_energy", "r_path", "r_penalty", "r_terminal", "r_shaping", "w1", "w2", "w3")
+# the World attributes behind fused.READOUT_STATS, in its order
+_STAT_ATTRS = ("steps", "path", "bumps", "revisits", "n_visited", "n_free", "t90", "t99")
 STAT_KEYS = (
     "step_count", "path_length", "bumps", "revisits", "n_visited", "n_free",
     "t90", "t99", "energy_used", "at_base",
@@ -443,26 +445,28 @@ class CoverageEnv(EnvBase):
                  observation: bool = True, stranded: Optional[torch.Tensor] = None) -> dict:
         B, w = self.B, self.world
         pos = w.pos
-        readouts = None
+        one = lambda t: t.reshape(B, 1).clone()  # noqa: E731
         if w.fused:  # the same read-outs in one compiled pass (permqn.world.fused)
-            readouts = fused.readouts(w, self.state_encoding != "position")
+            r = fused.readouts(w, self.state_encoding != "position")
         else:
             p = w.battery()
             nr, nc, nin = neighbours(pos, self.H, self.W)
             flat = w._cell_offset[:, None] + nr * self.W + nc
             ncode = w.codes.view(-1).take(flat)  # VISITED for visited cells
-            free_unvisited = nin & (ncode == FREE)
             cell = pos[:, 0] * self.W + pos[:, 1]
             if self.state_encoding == "position":
                 state = cell
             else:
                 closed = ~nin | (ncode >= OBSTACLE)  # an obstacle or visited (OBSTACLE = 2, VISITED = 3)
                 state = cell * 16 + (closed.long() * self._bits).sum(-1)
+            r = {"position": pos.clone(), "state": state, "battery": p.reshape(B, 1), "energy": one(w.energy),
+                 "base": w.base.clone(), "coverage": w.coverage().reshape(B, 1),
+                 "free_unvisited": nin & (ncode == FREE), "energy_used": (1 - p).reshape(B, 1),
+                 **{key: one(getattr(w, attr)) for key, attr in zip(fused.READOUT_STATS, _STAT_ATTRS)}}
         guide_moves = None
         if self.obs_guide:
             guide_moves = self._guide_now if self._guide_now is not None else self.guide_moves()
             self._guide_now = None
-        one = lambda t: t.reshape(B, 1).clone()  # noqa: E731
         out = {}
         if observation:
             if self._views_stale:
@@ -472,36 +476,12 @@ class CoverageEnv(EnvBase):
             if self.obs_home_guide:
                 out["observation"] = torch.cat([out["observation"], self.home_planes.planes()], 1)
         at_base = ((pos == w.base).all(-1) if at_base is None else at_base).reshape(B, 1)
-        if readouts is not None:
-            r = readouts
-            out.update({
-                "position": r["position"], "state": r["state"], "battery": r["battery"], "energy": r["energy"],
-                "base": r["base"], "coverage": r["coverage"], "free_unvisited": r["free_unvisited"],
-                "new_cell": new_cell.reshape(B, 1), "bump": bump.reshape(B, 1), "energy_used": r["energy_used"],
-                "at_base": at_base, **{key: r[key] for key in fused.READOUT_STATS},
-            })
-        else:
-            out.update({
-                "position": pos.clone(),
-                "state": state,
-                "battery": p.reshape(B, 1),
-                "energy": one(w.energy),
-                "base": w.base.clone(),
-                "coverage": w.coverage().reshape(B, 1),
-                "free_unvisited": free_unvisited,
-                "new_cell": new_cell.reshape(B, 1),
-                "bump": bump.reshape(B, 1),
-                "energy_used": (1 - p).reshape(B, 1),
-                "at_base": at_base,
-                "step_count": one(w.steps),
-                "path_length": one(w.path),
-                "bumps": one(w.bumps),
-                "revisits": one(w.revisits),
-                "n_visited": one(w.n_visited),
-                "n_free": one(w.n_free),
-                "t90": one(w.t90),
-                "t99": one(w.t99),
-            })
+        out.update({
+            "position": r["position"], "state": r["state"], "battery": r["battery"], "energy": r["energy"],
+            "base": r["base"], "coverage": r["coverage"], "free_unvisited": r["free_unvisited"],
+            "new_cell": new_cell.reshape(B, 1), "bump": bump.reshape(B, 1), "energy_used": r["energy_used"],
+            "at_base": at_base, **{key: r[key] for key in fused.READOUT_STATS},
+        })
         if self.include_known_map:
             out["known_map"] = self.known_map()
         if self.missions.active:  # stranded only at the step it happens (a reset is never stranded)

@@ -88,9 +88,8 @@ def bench_summary(text: str) -> str:
         except ValueError:
             return float("nan")
 
-    met = all(num(m, 1024, 3) >= 500_000 and num(m, 1024, 6) >= 2.0 for m in ("32x32", "128x128"))
     miss = [m for m in ("32x32", "128x128") if not (num(m, 1024, 3) >= 500_000 and num(m, 1024, 6) >= 2.0)]
-    status = "met" if met else "not met at " + " and ".join(miss)
+    status = "not met at " + " and ".join(miss) if miss else "met"
     out = (f"At B = 1024 the env makes {r('32x32', 1024, 3)} robot-steps/s on 32×32 and {r('128x128', 1024, 3)} "
            f"on 128×128, {r('32x32', 1024, 6)}× and {r('128x128', 1024, 6)}× the lean one-robot numpy loop of the same "
            "run (`bench/lean_numpy.py`: move, bump, sensor, visited, a 5-channel full-map observation; target at both "
