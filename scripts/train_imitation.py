@@ -32,11 +32,12 @@ def main(argv=None) -> None:
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--init", type=Path, help="start from this checkpoint's weights (beta 0)")
     p.add_argument("--teacher", default="known-map", choices=["known-map", "known-map-warnsdorff", "frontier", "warnsdorff",
-                                                          "boustrophedon", "rollout"],
+                                                          "boustrophedon", "rollout", "rollout-cost"],
                    help="known-map: the privileged reference's moves; known-map-warnsdorff: the privileged tour "
                         "with Warnsdorff's tie-break; rollout: at a tie of the guide's moves, those whose "
                         "simulated completion on the true map is shortest (permqn.agents.rollout, privileged); "
-                        "else a classical planner's move")
+                        "rollout-cost: the same rollouts' costs, fitted by least squares (the student learns the "
+                        "expected cost of each tied move); else a classical planner's move")
     p.add_argument("--rollout-samples", type=int, default=0,
                    help="with --teacher rollout: simulate on this many sampled completions of the unknown cells "
                         "(not privileged) instead of the true map (0)")
@@ -66,7 +67,7 @@ def main(argv=None) -> None:
     if args.monotone_spare and args.safe_return is None:
         raise InputError("--monotone-spare", "needs --safe-return (it redraws the spare energy of the shield's steps)")
     if args.safe_return is not None:
-        if args.teacher in ("known-map", "rollout"):
+        if args.teacher in ("known-map", "rollout", "rollout-cost"):
             raise InputError("--safe-return", "needs a planner teacher (--teacher warnsdorff, ...)")
         if not args.safe_return >= 0:
             raise InputError("--safe-return", f"must be >= 0, got {args.safe_return}")
@@ -82,7 +83,7 @@ def main(argv=None) -> None:
         raise InputError(args.config, "--monotone-spare needs env.obs_home_guide: true (the home_spare plane)")
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.dqn.threads)
-    planner = args.teacher not in ("known-map", "rollout")
+    planner = args.teacher not in ("known-map", "rollout", "rollout-cost")
     env = make_env(cfg.env, cfg.reward, seed=cfg.seed + 123, include_known_map=planner)
     qnet = dqn.make_qnet(cfg, env.n_channels)
     if args.init is not None:
@@ -91,6 +92,10 @@ def main(argv=None) -> None:
         from permqn.agents.rollout import rollout_teacher
 
         teacher = rollout_teacher(margin=args.rollout_margin, samples=args.rollout_samples, seed=cfg.seed)
+    elif args.teacher == "rollout-cost":
+        from permqn.agents.rollout import rollout_cost_teacher
+
+        teacher = rollout_cost_teacher(samples=args.rollout_samples, seed=cfg.seed)
     else:
         teacher = imitation.planner_teacher(args.teacher, args.safe_return) if planner else None
     history = imitation.dagger(qnet, env, iterations=args.iterations, steps=args.steps, buffer=args.buffer,

@@ -40,3 +40,20 @@ def test_gpu_check_runs_on_cpu_quick():
     rows = [line.split() for line in text.splitlines()
             if line.strip().startswith("cpu") and "16x16" in line and "|" not in line]
     assert [r[2] for r in rows] == ["8", "64"]
+
+
+def test_tie_signal_quick():
+    import pytest
+
+    from permqn.world import fused
+
+    if not fused.AVAILABLE:
+        pytest.skip("the rollouts are compiled by numba, which is not installed (or PERMQN_FUSED=0)")
+    text = _run("bench/tie_signal.py", "--steps", "4", "checkpoints/cnn-guided.pt")
+    ties = int(next(line for line in text.splitlines() if line.startswith("tie states:")).split()[-1])
+    assert ties > 0
+    line = next(line for line in text.splitlines() if line.startswith("a uniform pick"))
+    assert 0.25 <= float(line.split()[-1]) <= 1.0
+    student = next(line for line in text.splitlines() if line.startswith("checkpoints/cnn-guided.pt"))
+    # the actor itself as the student: its greedy pick is what it just did, Warnsdorff's in most ties
+    assert float(student.split()[-1]) > 0.5

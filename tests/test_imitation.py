@@ -51,6 +51,18 @@ def test_set_nll_by_hand():
                         -math.log(3 / 6), rel_tol=1e-6)
 
 
+
+def test_cost_regression_by_hand():
+    """Only the labelled moves count, q and costs both centred over them, costs in tens of steps:
+    q = [1, 3] against costs [-5, +5] (centred q [-1, 1], targets [0.5, -0.5]): (1.5^2 + 1.5^2) = 4.5."""
+    nan = float("nan")
+    q = torch.tensor([[1.0, 3.0, 7.0, -2.0], [0.0, 0.0, 0.0, 0.0]])
+    costs = torch.tensor([[-5.0, 5.0, nan, nan], [nan, nan, nan, nan]])
+    assert math.isclose(float(imitation.cost_regression(q, costs)), 4.5, rel_tol=1e-6)
+    # a q that orders the moves as the costs do, at the costs' scale, fits exactly
+    assert float(imitation.cost_regression(torch.tensor([[10.5, 9.5, 0.0, 0.0]]), costs[:1])) < 1e-10
+    assert float(imitation.cost_regression(q[1:], costs[1:])) == 0.0
+
 def test_tiny_dagger_run_writes_a_checkpoint_eval_loads(tmp_path):
     out = tmp_path / "student.pt"
     cmd = [sys.executable, "scripts/train_imitation.py", "--iterations", "2", "--steps", "6", "--out", str(out),

@@ -93,3 +93,38 @@ def test_margin_keeps_the_base_pick_unless_a_rollout_beats_it_by_more(margin, ex
     assert base_choice(env.world, guide).tolist() == [RIGHT]
     labels, _ = rollout_teacher(margin=margin)(env, td)  # rollouts: left 8 steps, right 10
     assert labels[0, :4].nonzero().flatten().tolist() == [expected]
+
+
+def test_cost_teacher_gives_centred_costs_of_the_tied_moves():
+    """The corridor: left 8 steps, right 10; centred over the two guide moves: -1 and +1."""
+    from permqn.agents.rollout import rollout_cost_teacher
+
+    env = _corridor(2, obs_guide=True)
+    td = env.fast_step(torch.tensor([UP]))
+    costs, flag = rollout_cost_teacher()(env, td)
+    assert flag.tolist() == [True]
+    assert costs[0, LEFT].item() == -1.0 and costs[0, RIGHT].item() == 1.0
+    assert torch.isnan(costs[0, [UP, DOWN]]).all()
+
+
+@pytest.mark.parametrize("batch", [1, 16])
+def test_cost_teacher_labels_exactly_the_ties(batch):
+    from permqn.agents.rollout import rollout_cost_teacher
+
+    env = CoverageEnv(RandomMaps((6, 12), (6, 12), (0.0, 0.3)), batch_size=(batch,), seed=3, obs_guide=True)
+    td = env.reset()
+    teach = rollout_cost_teacher()
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(20):
+        costs, flag = teach(env, td)
+        guide = env.guide_moves()
+        assert torch.equal(flag, guide.sum(-1) >= 2)
+        labelled = ~torch.isnan(costs[:, :4])
+        assert torch.equal(labelled, guide & flag[:, None])
+        assert torch.allclose(torch.nan_to_num(costs).sum(-1), torch.zeros(batch), atol=1e-4)  # centred
+        td = env.fast_step(torch.randint(0, 4, (batch,), generator=gen))
+        done = td["done"].reshape(batch)
+        if bool(done.any()):
+            from tensordict import TensorDict
+
+            td = env._reset(TensorDict({"_reset": done.reshape(batch, 1)}, batch_size=[batch]))

@@ -101,6 +101,21 @@ def set_nll(q: torch.Tensor, moves: torch.Tensor) -> torch.Tensor:
     return -torch.logsumexp(logp.masked_fill(~moves, -1e9), -1)[valid].mean()
 
 
+def cost_regression(q: torch.Tensor, costs: torch.Tensor, scale: float = 10.0) -> torch.Tensor:
+    """Least squares of ``q`` against the negated rollout costs (``costs``: NaN where unlabelled,
+    centred per row over its labelled moves) in units of ``scale`` steps, both centred over each
+    row's labelled moves so that only differences between a robot's candidates are fitted; the mean
+    over the rows with a label. The greedy move then has the least expected cost."""
+    lab = ~torch.isnan(costs)
+    rows = lab.any(-1)
+    if not bool(rows.any()):
+        return q.sum() * 0.0
+    q, lab, y = q[rows], lab[rows], -torch.nan_to_num(costs[rows]) / scale
+    k = lab.sum(-1, keepdim=True).float()
+    qc = q - (q * lab).sum(-1, keepdim=True) / k
+    return (((qc - y) ** 2) * lab).sum(-1).mean()
+
+
 def dagger(qnet: torch.nn.Module, env, *, iterations: int, steps: int, buffer: int = 120_000,
            batch_size: int = 256, lr: float = 1e-3, beta0: float = 1.0, seed: int = 0,
            log: Optional[Callable[[str], None]] = None, teacher: Optional[Callable] = None,
@@ -146,7 +161,7 @@ def dagger(qnet: torch.nn.Module, env, *, iterations: int, steps: int, buffer: i
     guide_ch = getattr(qnet, "guide_mask_channel", None)
     B = env.B
     obs = torch.zeros(buffer, *env.observation_spec["observation"].shape[1:], dtype=torch.uint8)
-    tgt = torch.zeros(buffer, n_actions, dtype=torch.bool)
+    tgt = None  # bool teacher sets, or float rollout costs (the regression form), by the first answer
     flag = torch.zeros(buffer, dtype=torch.bool)
     spare_ch = env.channel_names.index("home_spare") if monotone_spare else None
     n = ptr = 0
@@ -166,14 +181,27 @@ def dagger(qnet: torch.nn.Module, env, *, iterations: int, steps: int, buffer: i
             teach = teach.to(o.device)
             if teach.shape[-1] < n_actions:  # a 4-move teacher in a dock env: it never docks
                 teach = F.pad(teach, (0, n_actions - teach.shape[-1]))
-            if guide_ch is not None:  # a guide-restricted student learns only the teacher's guide moves
-                teach = teach & ~off_guide(o, guide_ch, n_actions, home_ch)
-            rows = (torch.arange(B) + ptr) % buffer
-            obs[rows], tgt[rows], flag[rows] = o.cpu(), teach.cpu(), flagged.cpu()
-            ptr, n = (ptr + B) % buffer, min(buffer, n + B)
+            regress = teach.is_floating_point()
+            if tgt is None:
+                tgt = torch.zeros(buffer, n_actions, dtype=torch.float32 if regress else torch.bool)
+            if regress:  # only the labelled robots carry a loss: keep only them
+                keep = flagged.nonzero().reshape(-1)
+                best = torch.nan_to_num(teach, nan=float("inf"))
+                best = (best == best.min(-1, keepdim=True).values) & ~torch.isnan(teach)
+                # the expert: the cheapest rollout at a tie, elsewhere any guide move
+                some = best if guide_ch is None else torch.where(
+                    flagged.to(o.device)[:, None], best, ~off_guide(o, guide_ch, n_actions, home_ch))
+            else:
+                if guide_ch is not None:  # a guide-restricted student learns only the teacher's guide moves
+                    teach = teach & ~off_guide(o, guide_ch, n_actions, home_ch)
+                keep = torch.arange(B)
+                some = teach
+            rows = (torch.arange(len(keep)) + ptr) % buffer
+            obs[rows], tgt[rows], flag[rows] = o.cpu()[keep], teach.cpu()[keep], flagged.cpu()[keep]
+            ptr, n = (ptr + len(keep)) % buffer, min(buffer, n + len(keep))
             with torch.no_grad():
                 student = qnet(o).argmax(-1)
-            some = teach | ~teach.any(-1, keepdim=True)
+            some = some | ~some.any(-1, keepdim=True)
             expert = torch.multinomial(some.float(), 1, generator=gen).reshape(B).to(student.device)
             act = torch.where(torch.rand(B, generator=gen).to(student.device) < beta, expert, student)
             nxt = env.fast_step(act, reward=False)
@@ -187,20 +215,21 @@ def dagger(qnet: torch.nn.Module, env, *, iterations: int, steps: int, buffer: i
         losses = []
         focused = flag[:n].nonzero().reshape(-1)
         k = int(round(focus * batch_size)) if len(focused) else 0
-        for _ in range(max(1, n // batch_size)):
+        for _ in range(max(1, n // batch_size) if n else 0):
             idx = torch.randint(0, n, (batch_size - k,), generator=gen)
             if k:
                 idx = torch.cat([idx, focused[torch.randint(0, len(focused), (k,), generator=gen)]])
             x = obs[idx]
             if spare_ch is not None:
                 x = _redraw_spare(x, flag[idx], spare_ch, gen)
-            loss = set_nll(qnet(x.to(o.device)), tgt[idx].to(o.device))
+            fit = cost_regression if tgt.is_floating_point() else set_nll
+            loss = fit(qnet(x.to(o.device)), tgt[idx].to(o.device))
             opt.zero_grad()
             loss.backward()
             opt.step()
             losses.append(float(loss.detach()))
         qnet.eval()
-        tail = losses[-50:]
+        tail = losses[-50:] or [float("nan")]
         row = {"beta": beta, "samples": n, "loss": sum(tail) / len(tail), "episodes": len(covered),
                "coverage": sum(covered) / len(covered) if covered else None,
                "seconds": time.perf_counter() - t0}

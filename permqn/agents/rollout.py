@@ -235,3 +235,37 @@ def rollout_teacher(every: int = 1, margin: float = -1, samples: int = 0, seed: 
         return labels, flag
 
     return teach
+
+
+def rollout_cost_teacher(samples: int = 0, seed: int = 0):
+    """``teach(env, td) -> (costs, flag)`` for :func:`permqn.agents.imitation.dagger`'s regression
+    form: at a robot with two or more guide moves, float ``costs[b, a]`` is the rollout cost of each
+    guide move ``a`` (:func:`rollout_costs` on the true map, or :func:`sampled_rollout_costs` with
+    ``samples`` > 0) minus the mean over that robot's guide moves; NaN elsewhere (no label).
+    ``flag`` marks the labelled robots.
+
+    Why a regression: a privileged label "this move was best" depends on cells the robot has not
+    seen, and a classifier fitted to it learns how often a move is best, not by how much. Fitted by
+    least squares to the true map's costs, the student learns the *expected* cost difference given
+    what it sees, the quantity a one-step lookahead over the base planner needs (the conditional
+    mean over the training maps), and the unseen cells only add noise that averages out."""
+    gen = torch.Generator().manual_seed(int(seed))
+
+    def teach(env, td):
+        w = env.world
+        B = env.B
+        moves, _ = fused.nearest_moves(w.known, w.visited, w.pos)
+        n_actions = env.missions.n_actions
+        costs = torch.full((B, n_actions), float("nan"))
+        tie = moves.sum(-1) >= 2
+        if bool(tie.any()):
+            robots, first = (moves & tie[:, None]).nonzero(as_tuple=True)
+            if samples > 0:
+                cost = sampled_rollout_costs(w, robots, first, samples, gen)
+            else:
+                cost = rollout_costs(w, robots, first).float()
+            mean = torch.zeros(B).index_add_(0, robots, cost) / moves.sum(-1).clamp(min=1).float()
+            costs[robots, first] = cost - mean[robots]
+        return costs, tie
+
+    return teach
