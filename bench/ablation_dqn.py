@@ -1,6 +1,11 @@
 """Ablations of the neural agent at one small, equal training budget, 3 seeds, real maps.
 
     python bench/ablation_dqn.py [--frames 15000] [--seeds 0 1 2] [--jobs 2] [--no-write]
+        [--config configs/dqn.yaml] [--recipe]
+
+``--recipe`` keeps the config's own settings (robots, batch, replay, schedules) and changes only the
+number of frames and the evaluation: the paper's components measured with the recipe that ships,
+at its own budget, instead of the small shrunk one.
 
 Variants (everything else is configs/dqn.yaml, shrunk to the same small budget for all):
 
@@ -50,8 +55,18 @@ VARIANTS = {
 }
 
 
-def budget(frames: int, maps: list = MAPS) -> list:
-    """The same small budget for every variant (ours; sized for a shared 2-core CPU)."""
+def _eval_at_end(frames: int, maps: list) -> list:
+    return [f"train.total_frames={frames}", "train.eval_every=0", "train.checkpoint_every=0", "train.eval_episodes=1",
+            "dqn.eval_random=[]", "train.eval_maps=[" + ", ".join(str(ROOT / "permqn/data/maps" / m) for m in maps) + "]",
+            "logging.progress=false", "dqn.threads=1", "train.keep_best=false"]
+
+
+def budget(frames: int, maps: list = MAPS, recipe: bool = False) -> list:
+    """The same budget for every variant: with ``recipe`` the config's own settings for ``frames``
+    frames, else a small shrunk one (ours; sized for a shared 2-core CPU). The final weights are
+    evaluated on ``maps``."""
+    if recipe:
+        return _eval_at_end(frames, maps)
     return [
         "env.random_height=[12, 28]", "env.random_width=[12, 28]", "env.batch_size=8",
         "dqn.frames_per_batch=128", "dqn.updates_per_batch=4", "dqn.warmup_frames=2000",
@@ -70,8 +85,8 @@ def run_one(job: tuple) -> dict:
     from permqn.config import load_config
     from permqn.logging import RunLogger
 
-    variant, seed, frames, maps = job
-    cfg = load_config(ROOT / "configs/dqn.yaml", budget(frames, maps) + VARIANTS[variant] + [f"seed={seed}"])
+    variant, seed, frames, maps, config, recipe = job
+    cfg = load_config(config, budget(frames, maps, recipe) + VARIANTS[variant] + [f"seed={seed}"])
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         res = dqn.train(cfg, Path(tmp), RunLogger(Path(tmp), "abl", enabled=False))
@@ -133,6 +148,9 @@ def main(argv=None) -> None:
     p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     p.add_argument("--jobs", type=int, default=1, help="runs in parallel (processes)")
     p.add_argument("--maps", nargs="+", default=MAPS, help="shipped map files (names) to evaluate on")
+    p.add_argument("--config", type=Path, default=ROOT / "configs" / "dqn.yaml", help="the recipe the variants change")
+    p.add_argument("--recipe", action="store_true",
+                   help="keep the config's own robots, batch, replay and schedules (only the frames and the evaluation change)")
     p.add_argument("--no-write", action="store_true")
     p.add_argument("--from-json", type=Path, default=None,
                    help="only re-render the table from a saved bench/ablation_dqn.json (same other flags)")
@@ -148,7 +166,7 @@ def main(argv=None) -> None:
 
         publish("model", model_table(*args.model_table, note=args.note), write=not args.no_write)
         return
-    jobs = [(v, s, args.frames, args.maps) for v in args.variants for s in args.seeds]
+    jobs = [(v, s, args.frames, args.maps, str(args.config), args.recipe) for v in args.variants for s in args.seeds]
     t0 = time.perf_counter()
     if args.jobs > 1:
         with get_context("spawn").Pool(args.jobs) as pool:
@@ -165,7 +183,9 @@ def main(argv=None) -> None:
             print(f"{r['variant']} seed {r['seed']}: coverage {r['coverage']:.3f}, steps_ratio "
                   f"{r['steps_ratio']:.3f} ({r['wall_s']:.0f} s)", file=sys.stderr, flush=True)
     wall = time.perf_counter() - t0
-    (ROOT / "bench" / "ablation_dqn.json").write_text(json.dumps({"rows": rows, "wall_s": wall}, indent=2))
+    if not args.no_write:
+        out = ROOT / "bench" / ("ablation_dqn_recipe.json" if args.recipe else "ablation_dqn.json")
+        out.write_text(json.dumps({"rows": rows, "wall_s": wall, "config": str(args.config), "frames": args.frames}, indent=2))
     write_table(rows, wall, args)
 
 
@@ -179,13 +199,34 @@ def separated(rows: list, variant: str, base: str, key: str) -> bool:
     return abs(statistics.mean(a) - statistics.mean(b)) > sd
 
 
+def _ratio(r: float) -> str:
+    inv = 1.0 / r
+    return f"1/{round(inv)}" if abs(inv - round(inv)) < 1e-6 else f"{r:.4g}"
+
+
 def write_table(rows: list, wall: float, args) -> None:
     """Render the ablation block of docs/results.md from the run rows (also used by --from-json)."""
+    from permqn.config import load_config
+
+    cfg = load_config(args.config)
+    rel = Path(args.config).resolve().relative_to(ROOT) if Path(args.config).resolve().is_relative_to(ROOT) else args.config
+    if args.recipe:
+        d = cfg.dqn
+        ratio = d.replay_ratio if d.replay_ratio > 0 else d.updates_per_batch / d.frames_per_batch
+        how = (f"`{rel}` as it is ({cfg.env.batch_size} robots, {d.frames_per_batch} frames per batch, "
+               f"{_ratio(ratio)} updates of {cfg.replay.batch_size} per frame, learning rate {d.lr:g}"
+               + (f" falling linearly to {d.lr_end:g}" if d.lr_end is not None else "") + "), the final weights")
+        title = "### Ablations (the shipped recipe at its budget, 3 seeds, real maps)"
+        cmd_extra = f" --config {rel} --recipe"
+    else:
+        how = f"`{rel}` shrunk (8 robots, generated maps 12-28, 4 updates of 128 per 128 frames)"
+        title = "### Ablations (equal small budget, 3 seeds, real maps)"
+        cmd_extra = "" if str(rel) == "configs/dqn.yaml" else f" --config {rel}"
     lines = [
-        "### Ablations (equal small budget, 3 seeds, real maps)",
+        title,
         "",
-        f"`python bench/ablation_dqn.py --frames {args.frames} --jobs {args.jobs} --maps {' '.join(args.maps)}`: each variant trained for "
-        f"{args.frames:,} env frames (8 robots, generated maps 12-28, 4 updates of 128 per 128 frames), seeds "
+        f"`python bench/ablation_dqn.py --frames {args.frames} --jobs {args.jobs} --maps {' '.join(args.maps)}{cmd_extra}`: each variant trained for "
+        f"{args.frames:,} env frames with {how}, seeds "
         f"{' '.join(map(str, args.seeds))}, then evaluated greedily (1 episode per map, energy budget "
         f"3 x n_free) on {', '.join(m[:-4] for m in args.maps)} (never seen in training). Mean ± std over seeds of "
         f"the per-seed mean over maps. Total wall {wall / 60:.1f} min.",
@@ -197,9 +238,7 @@ def write_table(rows: list, wall: float, args) -> None:
         rs = [r for r in rows if r["variant"] == v]
         lines.append(f"| {v} | {fmt([r['coverage'] for r in rs])} | {fmt([r['steps_ratio'] for r in rs])} | "
                      f"{fmt([r['success'] for r in rs])} | {statistics.mean(r['wall_s'] for r in rs):.0f} |")
-    from permqn.config import load_config
-
-    full = load_config(ROOT / "configs/dqn.yaml").train.total_frames
+    full = cfg.train.total_frames
     base = "uniform"
     sep = [f"{v} ({', '.join(k for k in ('coverage', 'steps_ratio') if separated(rows, v, base, k))})"
            for v in args.variants if v != base and any(separated(rows, v, base, k) for k in ("coverage", "steps_ratio"))]

@@ -509,6 +509,9 @@ class DQNConfig:
             target, no loop breaker is needed for coverage. Ours (issue 9); needs ``env.obs_guide``.
             With ``env.obs_home_guide`` (a mission model) the moves of a shortest known path home
             are allowed too, so the network decides when to turn home (issue 10).
+        lr_end: the learning rate falls linearly from ``lr`` at frame 0 to this at
+            ``train.total_frames`` (``None``: constant ``lr``). Ours (issue 9): with a constant rate
+            the held-out quality of a long run drifts once epsilon is at its floor.
     """
 
     channels: list = field(default_factory=lambda: [32, 64, 64])
@@ -540,6 +543,7 @@ class DQNConfig:
     init_from: Optional[str] = None
     ignore_channels: list = field(default_factory=list)
     guide_actions: bool = False
+    lr_end: Optional[float] = None
 
 
 @dataclass
@@ -819,6 +823,7 @@ RULES: dict = {
     "dqn.n_step": at_least(1), "dqn.fused_forward": ANY, "dqn.dueling": ANY,
     "dqn.eval_missions": eval_missions_list, "dqn.init_from": optional(checkpoint_path),
     "dqn.ignore_channels": channel_name_list, "dqn.guide_actions": ANY,
+    "dqn.lr_end": optional(at_least(0)),
     # train
     "train.episodes": at_least(1), "train.total_frames": at_least(1), "train.eval_every": at_least(0),
     "train.eval_episodes": at_least(1), "train.eval_maps": eval_maps_list,

@@ -110,3 +110,24 @@ def test_replay_ratio_and_n_step_run(tmp_path):
     ckpt = read_checkpoint(run_dir / "checkpoint.pt")
     assert ckpt["frames"] == 384 and ckpt["updates"] == 7
     assert ckpt["update_debt"] == pytest.approx(384 * 0.02 - 7)
+
+
+def test_learning_rate_falls_linearly_to_lr_end(tmp_path):
+    from permqn.agents.dqn import learning_rate_at
+
+    assert learning_rate_at(1e-3, None, 500, 1000) == 1e-3
+    assert learning_rate_at(1e-3, 0.0, 250, 1000) == pytest.approx(7.5e-4)
+    assert learning_rate_at(1e-3, 1e-4, 2000, 1000) == pytest.approx(1e-4)  # held at lr_end after the total
+    # a run: the last update happens at 384 frames of 384, so the optimizer ends at lr_end
+    run_dir = tmp_path / "lr"
+    train.main(["--config", str(ROOT / "configs/dqn.yaml"), "--run-dir", str(run_dir), *TINY,
+                "dqn.lr=0.001", "dqn.lr_end=0.0002", "train.eval_every=0"])
+    ckpt = read_checkpoint(run_dir / "checkpoint.pt")
+    assert ckpt["optimizer"]["param_groups"][0]["lr"] == pytest.approx(2e-4)
+
+
+def test_negative_lr_end_is_an_input_error(tmp_path):
+    from permqn.errors import InputError
+
+    with pytest.raises(InputError, match="dqn.lr_end"):
+        load_config(ROOT / "configs/dqn.yaml", ["dqn.lr_end=-0.1"])

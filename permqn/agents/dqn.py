@@ -1038,6 +1038,13 @@ def _epsilon_at(cfg: Config, frames: int) -> float:
     return d.eps_start + (d.eps_end - d.eps_start) * frac
 
 
+def learning_rate_at(lr: float, lr_end: Optional[float], frames: int, total: int) -> float:
+    """``lr`` falling linearly to ``lr_end`` over ``total`` frames (constant when ``lr_end`` is None)."""
+    if lr_end is None:
+        return float(lr)
+    return float(lr + (lr_end - lr) * min(1.0, frames / max(1, total)))
+
+
 def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
     """Train the CNN Q-network (``mode: dqn``); writes ``checkpoint.pt`` and ``metrics.json``.
 
@@ -1217,6 +1224,9 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
         # ---- learning -------------------------------------------------------------------------
         tu = time.perf_counter()
         if frames >= cfg.dqn.warmup_frames and len(rb) >= cfg.replay.batch_size:
+            lr = learning_rate_at(cfg.dqn.lr, cfg.dqn.lr_end, frames, total)
+            for group in learner.optimizer.param_groups:
+                group["lr"] = lr
             n_updates = updates_due(cfg.dqn, n, update_debt)
             update_debt += n * cfg.dqn.replay_ratio - n_updates if cfg.dqn.replay_ratio > 0 else 0.0
             for _ in range(n_updates):
@@ -1240,7 +1250,8 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
             "train/loss": float(np.mean(loss_hist)) if loss_hist else None,
             "train/epsilon": float(egreedy.eps), "train/buffer_size": len(rb),
             "train/recalls": memory.recalls, "train/memory_size": len(memory), "train/episodes": episodes,
-            "train/updates": updates, "train/recall_rate": float(data["recalled"].float().mean()) if "recalled" in data.keys() else None,
+            "train/updates": updates, "train/lr": float(learner.optimizer.param_groups[0]["lr"]),
+            "train/recall_rate": float(data["recalled"].float().mean()) if "recalled" in data.keys() else None,
             "time/env_steps_per_s": (frames - frames_start) / max(wall, 1e-9),
             "time/collect_s": t_collect, "time/update_s": t_update,
             "time/collect_ms_per_frame": 1e3 * t_collect / max(frames - frames_start, 1),
