@@ -23,6 +23,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--policy", required=True, help="random | frontier | warnsdorff | boustrophedon | known-map (privileged reference: sees the true map) | PATH/TO/checkpoint.pt")
     p.add_argument("--maps", nargs="*", default=[], help="map files or directories")
     p.add_argument("--random", nargs=4, metavar=("H", "W", "DENSITY", "COUNT"), help="also generated maps")
+    p.add_argument("--random-style", choices=["iid", "rooms", "mixed"], default="iid",
+                   help="--random maps: independent cells (iid), floor plans with DENSITY as clutter (rooms), or half "
+                        "and half (default iid)")
     p.add_argument("--start", nargs=2, type=int, metavar=("ROW", "COL"), help="base cell (default: seeded random)")
     p.add_argument("--budget-factor", type=float, default=3.0, help="energy budget = F x n_free (default 3)")
     p.add_argument("--return-to-base", action="store_true", help="success needs the robot back at the base")
@@ -102,7 +105,7 @@ def check_args(args: argparse.Namespace) -> None:
 def main(argv=None) -> None:
     args = parse_args(argv)
     check_args(args)  # before the heavy imports: a typo is reported at once
-    random_maps = parse_random(args.random) if args.random else None
+    random_maps = (*parse_random(args.random), args.random_style) if args.random else None
     import torch
 
     from permqn import baselines, checkpoint

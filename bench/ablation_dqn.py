@@ -248,7 +248,7 @@ def write_table(rows: list, wall: float, args) -> None:
               "within the seed-to-seed spread."]
     from train_throughput import publish
 
-    publish("ablation", "\n".join(lines), write=not args.no_write)
+    publish("ablation_recipe" if args.recipe else "ablation", "\n".join(lines), write=not args.no_write)
 
 
 if __name__ == "__main__":

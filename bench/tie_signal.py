@@ -1,6 +1,7 @@
 """How much a student could learn about the guide's ties from rollouts (issue 9, docs/neural.md).
 
-    python bench/tie_signal.py [--steps 300] [--seed 77] [--actor checkpoints/cnn-guided.pt] [STUDENT.pt ...]
+    python bench/tie_signal.py [--steps 300] [--seed 77] [--style iid|rooms|mixed] [--actor checkpoints/cnn-guided.pt]
+        [STUDENT.pt ...]
 
 Robots of ``configs/dqn-guided.yaml``'s training distribution (64 on generated 16-48 maps) act with
 ``--actor`` (greedy). At every robot whose guide offers two or more moves, each candidate's rollout
@@ -40,6 +41,7 @@ def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--steps", type=int, default=300)
     p.add_argument("--seed", type=int, default=77)
+    p.add_argument("--style", default="iid", choices=["iid", "rooms", "mixed"], help="env.map_style of the maps")
     p.add_argument("--actor", type=Path, default=ROOT / "checkpoints" / "cnn-guided.pt")
     p.add_argument("students", nargs="*", type=Path)
     args = p.parse_args(argv)
@@ -53,7 +55,7 @@ def main(argv=None) -> None:
 
     torch.set_num_threads(1)
     cfg = load_config(ROOT / "configs" / "dqn-guided.yaml",
-                      ["memory.enabled=false", "dqn.eval_epsilon=0", f"seed={args.seed}"])
+                      ["memory.enabled=false", "dqn.eval_epsilon=0", f"seed={args.seed}", f"env.map_style={args.style}"])
     env = make_env(cfg.env, cfg.reward, seed=args.seed + 123, include_known_map=False)
 
     def load(path):
@@ -107,7 +109,7 @@ def main(argv=None) -> None:
         return m, math.sqrt(max(sq / n - m * m, 0.0) / n)
 
     print(f"# tie signal: {platform.processor() or platform.machine()}, torch {torch.__version__}, "
-          f"configs/dqn-guided.yaml env ({B} robots), actor {args.actor}, {args.steps} steps, seed {args.seed}, "
+          f"configs/dqn-guided.yaml env ({B} robots, {args.style} maps), actor {args.actor}, {args.steps} steps, seed {args.seed}, "
           f"{time.perf_counter() - t0:.0f} s")
     print(f"tie states: {n}")
     print(f"zero predictor (all tied moves equal): least-squares loss {zero / n:.3f} "

@@ -1,4 +1,4 @@
-# configs/dqn-fast.yaml (64 robots per batch) at the replay ratio of configs/dqn.yaml (1/64 updates per
+# configs/dqn.yaml (64 robots per batch) at the replay ratio of configs/dqn-v1.yaml (1/64 updates per
 # frame) with a 4x cheaper network (conv 16-32-32, hidden 128: half the update time on CPU), 3-step
 # targets and a 200k replay: the candidate for 3x frames/s at the same updates per frame. Trained
 # once (seed 0) in issue 9, under heavy machine load: see docs/neural.md before using it.

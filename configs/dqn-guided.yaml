@@ -1,4 +1,4 @@
-# The learned explorer of issue 9 (docs/neural.md, "Guide actions"): configs/dqn-fast.yaml with the
+# The learned explorer of issue 9 (docs/neural.md, "Guide actions"): configs/dqn.yaml (then without dqn.lr_end) with the
 # network choosing only among the guide's moves (dqn.guide_actions: the moves that start a shortest
 # known path to the nearest unknown or unvisited cell, frontier's candidates). The planner proposes,
 # the network picks which of the tied moves to take: it learns the tie-break that frontier leaves to

@@ -1,5 +1,5 @@
 # A learned agent that manages its own energy (issue 10, point 4; docs/missions.md "The mission
-# DQN"). configs/dqn-fast.yaml with:
+# DQN"). configs/dqn.yaml (then without dqn.lr_end) with:
 #  * the return_to_base mission with the dock action (action 4), over a range of budgets: a budget
 #    factor drawn per episode in [0.5, 3.0] x n_free (seeded);
 #  * what the network needs to come home: the home_distance plane (the known path home / battery),

@@ -1,7 +1,12 @@
 # Neural PERM-QN: CNN Q-network (torchrl DQNLoss), the paper's priority as a replay Sampler,
 # trajectory memory as a policy module. Every value here is ours (the paper's tables are missing);
 # docs/neural.md gives the reasons. The shipped checkpoints/cnn-default.pt was trained with this
-# file by scripts/train_default_model.sh.
+# file by scripts/train_default_model.sh (best.pt: the best periodic held-out evaluation).
+# Issue 9's training loop: 64 robots and 1024 frames per batch with a replay ratio of 1/256 (~3.5x
+# the env frames/s of the first recipe, configs/dqn-v1.yaml, on 2 cores), and a learning rate that
+# falls linearly to 0 over the run (dqn.lr_end): with a constant rate the held-out quality drifted
+# and spiked after the epsilon floor; with the decay it is flat from 100k frames to the end
+# (3 seeds, docs/neural.md).
 name: dqn
 seed: 0
 device: cpu
@@ -11,7 +16,7 @@ env:
   random_height: [16, 48]      # mixed sizes ...
   random_width: [16, 48]
   obstacle_density: [0.0, 0.3] # ... and densities
-  batch_size: 16               # robots stepped together by the collector
+  batch_size: 64               # robots stepped together by the collector
   budget_factor: 3.0           # energy budget 3 x n_free, as eval.py
   obs_crop: 11
   obs_scales: [1, 3, 9]
@@ -54,6 +59,7 @@ dqn:
   channels: [32, 64, 64]
   hidden: 256
   lr: 0.00025                  # 5e-4 learned as fast but its held-out quality swung more (docs/neural.md)
+  lr_end: 0.0                  # ... falling linearly to 0 at train.total_frames (ours; docs/neural.md)
   gamma: 0.98
   double_dqn: true
   loss: smooth_l1
@@ -63,8 +69,10 @@ dqn:
   eps_start: 1.0
   eps_end: 0.05
   eps_frames: 150000
-  frames_per_batch: 256
+  frames_per_batch: 1024
   updates_per_batch: 4
+  replay_ratio: 0.00390625     # gradient updates per env frame (1/256: 4 updates of 128 per 1024 frames)
+  n_step: 1
   warmup_frames: 5000
   eval_random: [[24, 24, 0.1, 4], [32, 32, 0.2, 4]]   # 8 held-out generated maps
   eval_epsilon: 0.2
@@ -73,7 +81,7 @@ dqn:
   mask_known_obstacles: true   # moves into known obstacles are masked (ours; docs/neural.md)
 train:
   total_frames: 300000
-  eval_every: 50000
+  eval_every: 25000
   eval_episodes: 1
   checkpoint_every: 50000
   keep_best: true              # best.pt = the best periodic held-out evaluation (what ships)

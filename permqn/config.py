@@ -39,6 +39,9 @@ class EnvConfig:
         random_height: height of generated maps, an int or ``[lo, hi]`` (inclusive).
         random_width: width of generated maps, an int or ``[lo, hi]``.
         obstacle_density: obstacle density of generated maps, a float or ``[lo, hi]``.
+        map_style: generated maps are ``iid`` (independent cells), ``rooms`` (floor plans: rooms,
+            walls with doorways, the density as clutter inside the rooms;
+            :func:`permqn.maps.room_map`) or ``mixed`` (half and half). Ours (issue 9).
         batch_size: number of robots stepped together (0 = an unbatched env).
         start: base cell ``[row, col]``; ``None`` = seeded random cell of the largest free component.
         budget_factor: energy budget = ``budget_factor * n_free`` (used when ``energy_budget`` is None);
@@ -87,6 +90,7 @@ class EnvConfig:
     random_height: Union[int, list] = 16
     random_width: Union[int, list] = 16
     obstacle_density: Union[float, list] = 0.2
+    map_style: Literal["iid", "rooms", "mixed"] = "iid"
     batch_size: int = 0
     start: Optional[list] = None
     budget_factor: Union[float, list] = 3.0
@@ -775,7 +779,7 @@ RULES: dict = {
     "name": run_name, "seed": within(0, 2**63 - 1), "device": device_name, "mode": ANY,
     # env
     "env.map": map_source, "env.random_height": int_or_range(2), "env.random_width": int_or_range(2),
-    "env.obstacle_density": density_or_range, "env.batch_size": at_least(0), "env.start": optional(cell),
+    "env.obstacle_density": density_or_range, "env.map_style": ANY, "env.batch_size": at_least(0), "env.start": optional(cell),
     "env.budget_factor": positive_or_range, "env.energy_budget": optional(above(0)), "env.sensor_range": at_least(1),
     "env.return_to_base": ANY, "env.max_steps": optional(at_least(1)),
     "env.high_cost_density": within(0.0, 1.0, hi_open=True), "env.high_cost": above(0),

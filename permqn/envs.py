@@ -597,7 +597,7 @@ def make_env(
     if env_cfg.map == "random":
         size = lambda v: tuple(v) if isinstance(v, (list, tuple)) else v  # noqa: E731
         source = maps_lib.RandomMaps(size(env_cfg.random_height), size(env_cfg.random_width),
-                                     size(env_cfg.obstacle_density))
+                                     size(env_cfg.obstacle_density), style=env_cfg.map_style)
         shape, name = source.max_shape, "env.random_height"
     else:
         # loaded here (not by the env) so that cell_size applies and the size is checked first

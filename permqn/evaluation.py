@@ -117,7 +117,9 @@ def evaluate_maps(
         start: base cell for every episode, else seeded random cells of the largest component.
         budget_factor: energy budget = ``budget_factor * n_free``.
         return_to_base: episodes only succeed back at the base.
-        random_maps: ``(H, W, density, count)``: also evaluate on ``count`` generated maps.
+        random_maps: ``(H, W, density, count)`` or ``(H, W, density, count, style)``: also evaluate
+            on ``count`` generated maps (``style`` of :class:`permqn.maps.RandomMaps`, ``iid`` by
+            default; other styles are named ``rooms-H-W-...``).
         reward: reward config (only affects the logged reward parts).
         plot_dir: if set, a PNG per map is rendered (returned, written by the caller).
         device: torch device.
@@ -146,10 +148,12 @@ def evaluate_maps(
     env_kwargs.setdefault("include_known_map", True)
     sources: list = [(maps_lib.map_name(p), str(p)) for p in map_paths]
     if random_maps is not None:
-        h, w, density, count = random_maps
+        h, w, density, count, *rest = random_maps
+        style = rest[0] if rest else "iid"
         gen = torch.Generator().manual_seed(seed)
-        grids = maps_lib.RandomMaps(int(h), int(w), float(density)).sample(int(count), gen)
-        sources += [(f"random-{h}-{w}-{density}-{i}", grids[i].numpy()) for i in range(int(count))]
+        grids = maps_lib.RandomMaps(int(h), int(w), float(density), style=style).sample(int(count), gen)
+        prefix = "random" if style == "iid" else style
+        sources += [(f"{prefix}-{h}-{w}-{density}-{i}", grids[i].numpy()) for i in range(int(count))]
     task = dict(make_policy=make_policy, episodes=episodes, seed=seed, start=start, budget_factor=budget_factor,
                 return_to_base=return_to_base, reward=reward, plot=plot_dir is not None, animate=animate,
                 device=device, env_kwargs=env_kwargs, cell_size=cell_size, memory_limit_gb=memory_limit_gb)

@@ -702,8 +702,54 @@ def _all_true(rows: torch.Tensor) -> torch.Tensor:
     return (rows.view(torch.uint8).view(torch.int64) == 0x0101010101010101).view(n, -1).all(dim=1)
 
 
+MAP_STYLES = ("iid", "rooms", "mixed")
+
+
+def room_map(height: int, width: int, clutter: float, rng: np.random.Generator,
+             min_room: int = 3, max_room: int = 10) -> np.ndarray:
+    """A floor plan (bool ``[height, width]``, True = obstacle): the map split recursively into
+    rooms by one-cell walls (binary space partition), each wall with one or two doorways, the cells
+    on both sides of a doorway kept free, and ``clutter`` (the share of obstacle cells, furniture)
+    drawn independently inside the rooms.
+
+    Why (ours, issue 9): real maps have structure, corridors and rooms that an explorer can learn
+    to expect; the independent-cell maps have none, so nothing there rewards a learned prior.
+    Rooms are ``min_room``-``max_room`` cells a side, or larger when a split would leave one
+    thinner than ``min_room`` (a split stops with probability 1/2 once a region fits ``max_room``)."""
+    grid = np.zeros((height, width), dtype=bool)
+    doors: list = []
+    stack = [(0, 0, height, width)]
+    while stack:
+        r0, c0, r1, c1 = stack.pop()
+        hh, ww = r1 - r0, c1 - c0
+        can_h, can_v = hh >= 2 * min_room + 1, ww >= 2 * min_room + 1
+        if not (can_h or can_v) or (max(hh, ww) <= max_room and rng.random() < 0.5):
+            continue
+        horizontal = can_h and (not can_v or hh > ww or (hh == ww and rng.random() < 0.5))
+        if horizontal:
+            r = int(rng.integers(r0 + min_room, r1 - min_room))
+            grid[r, c0:c1] = True
+            for _ in range(int(rng.integers(1, 3))):
+                doors.append((r, int(rng.integers(c0, c1)), True))
+            stack += [(r0, c0, r, c1), (r + 1, c0, r1, c1)]
+        else:
+            c = int(rng.integers(c0 + min_room, c1 - min_room))
+            grid[r0:r1, c] = True
+            for _ in range(int(rng.integers(1, 3))):
+                doors.append((int(rng.integers(r0, r1)), c, False))
+            stack += [(r0, c0, r1, c), (r0, c + 1, r1, c1)]
+    if clutter > 0:
+        grid |= rng.random((height, width)) < clutter
+    for r, c, horizontal in doors:  # the doorway and the cells on both sides of it stay free
+        grid[r, c] = False
+        for dr, dc in (((-1, 0), (1, 0)) if horizontal else ((0, -1), (0, 1))):
+            if 0 <= r + dr < height and 0 <= c + dc < width:
+                grid[r + dr, c + dc] = False
+    return grid
+
+
 class RandomMaps:
-    """A seeded source of random maps with independent Bernoulli obstacles.
+    """A seeded source of random maps with independent Bernoulli obstacles (or floor plans).
 
     Each of ``height``, ``width`` and ``obstacle_density`` is a single value or a ``(lo, hi)``
     pair: sizes are then drawn uniformly from the inclusive integer range and the density
@@ -717,6 +763,10 @@ class RandomMaps:
         width: map width (columns), an int >= 2 or an inclusive ``(lo, hi)`` range.
         obstacle_density: probability that a cell is an obstacle, in ``[0, 1)``, or a ``(lo, hi)``
             range.
+        style: ``iid`` (the default: independent cells), ``rooms`` (floor plans,
+            :func:`room_map`, with the drawn density as the clutter inside the rooms) or ``mixed``
+            (each map one or the other with probability 1/2). The size and density draws are the
+            same for every style, so ``iid`` maps are what they always were.
 
     Raises:
         InputError: (a ``ValueError``) on a size below 2, a density outside ``[0, 1)``, or a
@@ -728,7 +778,11 @@ class RandomMaps:
         height: Union[int, Sequence[int]],
         width: Union[int, Sequence[int]],
         obstacle_density: Union[float, Sequence[float]],
+        style: str = "iid",
     ):
+        if style not in MAP_STYLES:
+            raise InputError("style", f"must be one of {', '.join(MAP_STYLES)}, got {style!r}")
+        self.style = style
         self._height_arg, self._width_arg, self._density_arg = height, width, obstacle_density
         self.height_range = _int_range("height", height)
         self.width_range = _int_range("width", width)
@@ -785,6 +839,8 @@ class RandomMaps:
             inside = (rows[None, :, None] < heights[:, None, None]) & (
                 cols[None, None, :] < widths[:, None, None]
             )
+        if self.style != "iid":
+            return self._plans(count, generator, heights, widths, density, inside, on_chunk)
         # On the CPU the cells are drawn in chunks of maps and compared at once: the same stream as one
         # big draw, without a float64 array of every cell (0.5 GB at 4096 maps of 128x128).
         maps = torch.empty(count, hmax, wmax, dtype=torch.bool, device=device)
@@ -811,10 +867,33 @@ class RandomMaps:
             maps[idx, fr[idx], fc[idx]] = False
         return maps, inside
 
+    def _plans(self, count, generator, heights, widths, density, inside, on_chunk):
+        """``rooms`` / ``mixed`` maps: each drawn by numpy from a seed taken off ``generator``."""
+        device = inside.device
+        hmax, wmax = self.max_shape
+        seeds = torch.randint(0, 2 ** 62, (count,), generator=generator, device=device).tolist()
+        coin = torch.rand(count, generator=generator, device=device, dtype=torch.float64).tolist()
+        maps = np.ones((count, hmax, wmax), dtype=bool)
+        for i in range(count):
+            h, w, d = int(heights[i]), int(widths[i]), float(density[i])
+            rng = np.random.default_rng(seeds[i])
+            if self.style == "rooms" or coin[i] < 0.5:
+                grid = room_map(h, w, d, rng)
+            else:
+                grid = rng.random((h, w)) < d
+            if grid.all():
+                grid[int(rng.integers(h)), int(rng.integers(w))] = False
+            maps[i, :h, :w] = grid
+        out = torch.from_numpy(maps).to(device)
+        if on_chunk is not None:
+            on_chunk(0, count, out)
+        return out, inside
+
     def __repr__(self) -> str:
+        extra = "" if self.style == "iid" else f", style={self.style!r}"
         return (
             f"RandomMaps(height={self._height_arg!r}, width={self._width_arg!r}, "
-            f"obstacle_density={self._density_arg!r})"
+            f"obstacle_density={self._density_arg!r}{extra})"
         )
 
 

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Train the shipped neural model (checkpoints/cnn-default.pt) and its learning curve.
-# About 10-15 minutes on 2 CPU cores (one torch thread; dqn.threads=1 in configs/dqn.yaml).
+# About 4 minutes on 2 CPU cores (one torch thread; dqn.threads=1 in configs/dqn.yaml).
 #   bash scripts/train_default_model.sh [RUN_DIR]
 # The shipped weights are the run's best.pt (train.keep_best: the best periodic evaluation on
 # held-out generated maps), falling back to the final checkpoint.pt.

@@ -1,6 +1,6 @@
 """Pretrain the CNN by imitation of the known-map reference (DAgger; permqn.agents.imitation).
 
-    python scripts/train_imitation.py [--config configs/dqn-fast.yaml] [--iterations 10] [--steps 600]
+    python scripts/train_imitation.py [--config configs/dqn.yaml] [--iterations 10] [--steps 600]
         [--init CHECKPOINT] [--teacher known-map|known-map-warnsdorff|frontier|warnsdorff|boustrophedon|rollout]
         [--safe-return MARGIN [--focus SHARE] [--monotone-spare]] [--out checkpoints/cnn-imitation.pt] [group.key=value ...]
 
@@ -25,7 +25,7 @@ from permqn.errors import InputError, cli_errors  # noqa: E402
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--config", type=Path, default=ROOT / "configs" / "dqn-fast.yaml")
+    p.add_argument("--config", type=Path, default=ROOT / "configs" / "dqn.yaml")
     p.add_argument("--iterations", type=int, default=10)
     p.add_argument("--steps", type=int, default=600, help="env steps per iteration (all robots at once)")
     p.add_argument("--buffer", type=int, default=120_000)

@@ -548,3 +548,74 @@ def test_list_maps(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(InputError, match="empty: directory has no map file"):
         list_maps([tmp_path / "empty"])
+
+
+# ---- floor plans (RandomMaps style rooms / mixed) -----------------------------------------------
+
+def test_room_map_walls_doorways_and_connectivity():
+    """Without clutter a floor plan has straight one-cell walls, every doorway's two sides are free,
+    and all free cells form one component (every room is reachable)."""
+    from scipy import ndimage
+
+    from permqn.maps import room_map
+
+    for seed in range(20):
+        grid = room_map(30, 40, 0.0, np.random.default_rng(seed))
+        assert grid.shape == (30, 40) and grid.dtype == bool
+        assert 0 < grid.mean() < 0.3  # walls, but mostly rooms
+        labels, n = ndimage.label(~grid)
+        assert n == 1, f"seed {seed}: {n} components"
+        # no 2x2 block of wall cells: walls are one cell thick
+        blocks = grid[:-1, :-1] & grid[1:, :-1] & grid[:-1, 1:] & grid[1:, 1:]
+        assert not blocks.any()
+
+
+def test_room_map_clutter_and_small_maps():
+    from permqn.maps import room_map
+
+    plain = room_map(40, 40, 0.0, np.random.default_rng(1))
+    cluttered = room_map(40, 40, 0.2, np.random.default_rng(1))
+    assert cluttered.sum() > plain.sum() + 100  # about 0.2 of the rooms' cells more
+    assert not room_map(5, 5, 0.0, np.random.default_rng(0)).any()  # too small to split: one room
+
+
+@pytest.mark.parametrize("style", ["rooms", "mixed"])
+def test_styled_random_maps_reproducible_padded_and_free(style):
+    src = RandomMaps((10, 30), (12, 36), (0.0, 0.2), style=style)
+    a, ia = src.sample_with_inside(16, torch.Generator().manual_seed(3))
+    b, ib = src.sample_with_inside(16, torch.Generator().manual_seed(3))
+    assert torch.equal(a, b) and torch.equal(ia, ib)
+    assert a.shape == (16, 30, 36)
+    assert bool(a[~ia].all())  # padding is obstacle
+    assert bool((~a & ia).flatten(1).any(1).all())  # every map has a free cell
+    assert "style=" in repr(src)
+
+
+def test_iid_style_is_the_old_stream_and_mixed_has_both():
+    g = lambda: torch.Generator().manual_seed(7)  # noqa: E731
+    assert torch.equal(RandomMaps(20, 20, 0.2).sample(8, g()), RandomMaps(20, 20, 0.2, style="iid").sample(8, g()))
+    from permqn.maps import room_map  # noqa: F401
+
+    mixed = RandomMaps(24, 24, 0.0, style="mixed").sample(32, g())
+    # at density 0 an iid map is all free; a floor plan has walls
+    walled = mixed.flatten(1).any(1)
+    assert 0 < int(walled.sum()) < 32
+
+
+def test_bad_style_is_an_input_error():
+    from permqn.errors import InputError
+
+    with pytest.raises(InputError, match="style"):
+        RandomMaps(8, 8, 0.1, style="caves")
+
+
+def test_env_draws_floor_plans_from_config():
+    from permqn.config import load_config
+    from permqn.envs import make_env
+
+    cfg = load_config(None, ["env.map_style=rooms", "env.random_height=[20, 24]", "env.random_width=[20, 24]",
+                             "env.obstacle_density=0.0", "env.batch_size=4"])
+    env = make_env(cfg.env, cfg.reward, seed=0)
+    env.reset()
+    assert env.random_maps.style == "rooms"
+    assert bool((env.world.obstacle & env.world.inside).flatten(1).any(1).all())  # walls inside every map

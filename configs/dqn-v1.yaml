@@ -1,11 +1,8 @@
-# configs/dqn.yaml with the training throughput settings of issue 9 (docs/neural.md, "Training
-# throughput"): 64 robots per batch, 1024 frames per batch, replay ratio 1/256 gradient updates per
-# frame (4 updates of 128 per 1024 frames). ~3x the env frames/s of configs/dqn.yaml on 2 CPU cores
-# (bench/train_throughput.py), but a quarter of the updates per frame: a slower start (held-out
-# steps_ratio 2.43 at 50k frames against 1.53), then 1.49 at 100k and 1.52 at 150k, where
-# configs/dqn.yaml has begun its decline (1.59 at 150k, 1.93 at 300k). Seed 0 only; the candidate
-# for the new default, not yet the shipped recipe (docs/neural.md, issue 9 runs).
-name: dqn-fast
+# The first neural recipe (configs/dqn.yaml until 2026-12-16): 16 robots, 256 frames per batch,
+# replay ratio 1/64, a constant learning rate. Its held-out quality peaked at 50k frames and fell
+# to 1.93 at 300k (docs/neural.md, "Why the held-out quality falls"); kept for the side-by-side
+# training throughput of bench/train_throughput.py and as the recipe of the earlier tables.
+name: dqn-v1
 seed: 0
 device: cpu
 mode: dqn
@@ -14,7 +11,7 @@ env:
   random_height: [16, 48]      # mixed sizes ...
   random_width: [16, 48]
   obstacle_density: [0.0, 0.3] # ... and densities
-  batch_size: 64               # robots stepped together by the collector
+  batch_size: 16               # robots stepped together by the collector
   budget_factor: 3.0           # energy budget 3 x n_free, as eval.py
   obs_crop: 11
   obs_scales: [1, 3, 9]
@@ -66,10 +63,8 @@ dqn:
   eps_start: 1.0
   eps_end: 0.05
   eps_frames: 150000
-  frames_per_batch: 1024
+  frames_per_batch: 256
   updates_per_batch: 4
-  replay_ratio: 0.00390625     # gradient updates per env frame (1/256; configs/dqn.yaml: 4 per 256 = 1/64)
-  n_step: 1
   warmup_frames: 5000
   eval_random: [[24, 24, 0.1, 4], [32, 32, 0.2, 4]]   # 8 held-out generated maps
   eval_epsilon: 0.2
