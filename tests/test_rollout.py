@@ -57,29 +57,42 @@ def test_teacher_keeps_the_shorter_of_tied_guide_moves():
     assert labels[0, :4].tolist() == [False, False, True, False]  # left (8) beats right (10)
 
 
-@pytest.mark.parametrize("batch", [1, 16])
-def test_teacher_labels_are_guide_moves(batch):
-    """Every label is one of the guide's moves; a robot with one guide move gets exactly it."""
-    from permqn.agents.rollout import rollout_teacher
+def _random_walk(batch: int, seed: int, steps: int):
+    """``(env, td)`` along a random walk of ``batch`` robots on small generated maps, episodes reset
+    as they end."""
+    from tensordict import TensorDict
 
-    env = CoverageEnv(RandomMaps((6, 12), (6, 12), (0.0, 0.3)), batch_size=(batch,), seed=1, obs_guide=True)
+    env = CoverageEnv(RandomMaps((6, 12), (6, 12), (0.0, 0.3)), batch_size=(batch,), seed=seed, obs_guide=True)
     td = env.reset()
-    teach = rollout_teacher()
     gen = torch.Generator().manual_seed(0)
-    for _ in range(30):
-        labels, flag = teach(env, td)
-        guide = env.guide_moves()
-        assert not bool((labels[:, :4] & ~guide).any())
-        single = guide.sum(-1) == 1
-        assert torch.equal(labels[single, :4], guide[single])
-        assert torch.equal(flag, guide.sum(-1) >= 2)
-        assert bool(labels[guide.any(-1)].any(-1).all())
+    for _ in range(steps):
+        yield env, td
         td = env.fast_step(torch.randint(0, 4, (batch,), generator=gen))
         done = td["done"].reshape(batch)
         if bool(done.any()):
-            from tensordict import TensorDict
-
             td = env._reset(TensorDict({"_reset": done.reshape(batch, 1)}, batch_size=[batch]))
+
+
+@pytest.mark.parametrize("batch", [1, 16])
+def test_teachers_label_the_guide_moves(batch):
+    """The label teacher: every label is one of the guide's moves, a robot with one guide move gets
+    exactly it. The cost teacher: exactly the tied guide moves carry a cost, centred over them."""
+    from permqn.agents.rollout import rollout_cost_teacher, rollout_teacher
+
+    teach, cost_teach = rollout_teacher(), rollout_cost_teacher()
+    for env, td in _random_walk(batch, seed=1, steps=30):
+        labels, flag = teach(env, td)
+        guide = env.guide_moves()
+        tie = guide.sum(-1) >= 2
+        assert not bool((labels[:, :4] & ~guide).any())
+        single = guide.sum(-1) == 1
+        assert torch.equal(labels[single, :4], guide[single])
+        assert torch.equal(flag, tie)
+        assert bool(labels[guide.any(-1)].any(-1).all())
+        costs, cflag = cost_teach(env, td)
+        assert torch.equal(cflag, tie)
+        assert torch.equal(~torch.isnan(costs[:, :4]), guide & tie[:, None])
+        assert torch.allclose(torch.nan_to_num(costs).sum(-1), torch.zeros(batch), atol=1e-4)
 
 
 @pytest.mark.parametrize("margin, expected", [(-1, LEFT), (1, LEFT), (2, RIGHT), (5, RIGHT)])
@@ -105,26 +118,3 @@ def test_cost_teacher_gives_centred_costs_of_the_tied_moves():
     assert flag.tolist() == [True]
     assert costs[0, LEFT].item() == -1.0 and costs[0, RIGHT].item() == 1.0
     assert torch.isnan(costs[0, [UP, DOWN]]).all()
-
-
-@pytest.mark.parametrize("batch", [1, 16])
-def test_cost_teacher_labels_exactly_the_ties(batch):
-    from permqn.agents.rollout import rollout_cost_teacher
-
-    env = CoverageEnv(RandomMaps((6, 12), (6, 12), (0.0, 0.3)), batch_size=(batch,), seed=3, obs_guide=True)
-    td = env.reset()
-    teach = rollout_cost_teacher()
-    gen = torch.Generator().manual_seed(0)
-    for _ in range(20):
-        costs, flag = teach(env, td)
-        guide = env.guide_moves()
-        assert torch.equal(flag, guide.sum(-1) >= 2)
-        labelled = ~torch.isnan(costs[:, :4])
-        assert torch.equal(labelled, guide & flag[:, None])
-        assert torch.allclose(torch.nan_to_num(costs).sum(-1), torch.zeros(batch), atol=1e-4)  # centred
-        td = env.fast_step(torch.randint(0, 4, (batch,), generator=gen))
-        done = td["done"].reshape(batch)
-        if bool(done.any()):
-            from tensordict import TensorDict
-
-            td = env._reset(TensorDict({"_reset": done.reshape(batch, 1)}, batch_size=[batch]))
