@@ -149,7 +149,7 @@ def test_train_with_multi_backend(tmp_path):
             "dqn.updates_per_batch=2", "dqn.eps_frames=256", "dqn.eval_random=[[7, 7, 0.1, 1]]",
             "replay.capacity=2000", "replay.batch_size=16", "train.total_frames=256", "train.eval_every=0",
             "train.eval_episodes=1", "logging.progress=false", "logging.tensorboard=false", "memory.window=4",
-            "collector.backend=multi", "collector.workers=2"]
+            "collector.backend=multi", "collector.workers=2", "dqn.replay_ratio=0"]
     train.main(["--config", "configs/dqn.yaml", "--run-dir", str(tmp_path / "run"), *tiny])
     ckpt = read_checkpoint(tmp_path / "run" / "checkpoint.pt")
     assert ckpt["frames"] == 256 and ckpt["updates"] == 2 * 4 and ckpt["final"]
