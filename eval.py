@@ -105,6 +105,8 @@ def check_args(args: argparse.Namespace) -> None:
 def main(argv=None) -> None:
     args = parse_args(argv)
     check_args(args)  # before the heavy imports: a typo is reported at once
+    if args.random_style != "iid" and not args.random:
+        raise InputError("--random-style", "needs --random H W DENSITY COUNT (it styles the generated maps)")
     random_maps = (*parse_random(args.random), args.random_style) if args.random else None
     import torch
 

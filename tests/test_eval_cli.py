@@ -74,6 +74,9 @@ def _cases(root: Path, files: dict) -> dict:
         "err_corrupt_ckpt": ["--policy", str(files["corrupt"]), "--maps", small],
         "err_foreign_ckpt": ["--policy", str(files["foreign"]), "--maps", small],
         "err_missing_map": ["--policy", "frontier", "--maps", str(root / "missing.map")],
+        "err_style_alone": ["--policy", "frontier", "--maps", small, "--random-style", "rooms"],
+        "rooms": ["--policy", "warnsdorff", "--random", "14", "14", "0.0", "2", "--random-style", "rooms",
+                  "--episodes", "1", "--seed", "4"],
     }
 
 
@@ -157,6 +160,7 @@ def test_random_policy_depends_on_seed(runs):
         ("err_corrupt_ckpt", "corrupt.pt", "checkpoint"),
         ("err_foreign_ckpt", "foreign.pt", "not a permqn checkpoint"),
         ("err_missing_map", "missing.map", "no such file"),
+        ("err_style_alone", "--random-style", "needs --random"),
     ],
 )
 def test_bad_input_exits_2_with_one_line(runs, case, named, problem):
@@ -169,6 +173,12 @@ def test_bad_input_exits_2_with_one_line(runs, case, named, problem):
     assert not (run["dir"] / "out.json").exists()
     plots = run["dir"] / "plots"
     assert not plots.exists() or not any(plots.iterdir())
+
+
+def test_random_style_rooms_names_and_covers_floor_plans(runs):
+    result = _json(runs["rooms"])
+    assert [r["map"] for r in result["per_map"]] == ["rooms-14-14-0.0-0", "rooms-14-14-0.0-1"]
+    assert all(r["coverage"] == 1.0 for r in result["per_map"])
 
 
 def test_input_error_survives_pickling():
