@@ -56,6 +56,8 @@ VARIANTS = {
 
 
 def _eval_at_end(frames: int, maps: list) -> list:
+    """Train ``frames`` frames without periodic evaluations or checkpoints, then evaluate the final
+    weights greedily on ``maps`` (one episode each)."""
     return [f"train.total_frames={frames}", "train.eval_every=0", "train.checkpoint_every=0", "train.eval_episodes=1",
             "dqn.eval_random=[]", "train.eval_maps=[" + ", ".join(str(ROOT / "permqn/data/maps" / m) for m in maps) + "]",
             "logging.progress=false", "dqn.threads=1", "train.keep_best=false"]
@@ -65,16 +67,12 @@ def budget(frames: int, maps: list = MAPS, recipe: bool = False) -> list:
     """The same budget for every variant: with ``recipe`` the config's own settings for ``frames``
     frames, else a small shrunk one (ours; sized for a shared 2-core CPU). The final weights are
     evaluated on ``maps``."""
-    if recipe:
-        return _eval_at_end(frames, maps)
-    return [
+    shrunk = [] if recipe else [
         "env.random_height=[12, 28]", "env.random_width=[12, 28]", "env.batch_size=8",
-        "dqn.frames_per_batch=128", "dqn.updates_per_batch=4", "dqn.warmup_frames=2000",
-        f"dqn.eps_frames={int(frames * 0.6)}", f"train.total_frames={frames}", "train.eval_every=0",
-        "train.checkpoint_every=0", "train.eval_episodes=1", "dqn.eval_random=[]",
-        "train.eval_maps=[" + ", ".join(str(ROOT / "permqn/data/maps" / m) for m in maps) + "]",
-        "logging.progress=false", "dqn.threads=1", "replay.capacity=20000",
+        "dqn.frames_per_batch=128", "dqn.updates_per_batch=4", "dqn.replay_ratio=0", "dqn.lr_end=null",
+        "dqn.warmup_frames=2000", f"dqn.eps_frames={int(frames * 0.6)}", "replay.capacity=20000",
     ]
+    return shrunk + _eval_at_end(frames, maps)
 
 
 def run_one(job: tuple) -> dict:

@@ -592,10 +592,13 @@ def test_styled_random_maps_reproducible_padded_and_free(style):
 
 
 def test_iid_style_is_the_old_stream_and_mixed_has_both():
-    g = lambda: torch.Generator().manual_seed(7)  # noqa: E731
-    assert torch.equal(RandomMaps(20, 20, 0.2).sample(8, g()), RandomMaps(20, 20, 0.2, style="iid").sample(8, g()))
-    from permqn.maps import room_map  # noqa: F401
+    import hashlib
 
+    g = lambda: torch.Generator().manual_seed(7)  # noqa: E731
+    maps, inside = RandomMaps((10, 20), (10, 20), (0.0, 0.3), style="iid").sample_with_inside(8, g())
+    # the digest of the same draw before styles existed (commit e6ac27f)
+    digest = hashlib.sha1(maps.numpy().tobytes() + inside.numpy().tobytes()).hexdigest()
+    assert digest == "d1b51a9958607d6e95ed098bf1d24406513fad37"
     mixed = RandomMaps(24, 24, 0.0, style="mixed").sample(32, g())
     # at density 0 an iid map is all free; a floor plan has walls
     walled = mixed.flatten(1).any(1)

@@ -215,6 +215,7 @@ def dagger(qnet: torch.nn.Module, env, *, iterations: int, steps: int, buffer: i
         losses = []
         focused = flag[:n].nonzero().reshape(-1)
         k = int(round(focus * batch_size)) if len(focused) else 0
+        fit = cost_regression if tgt is not None and tgt.is_floating_point() else set_nll
         for _ in range(max(1, n // batch_size) if n else 0):
             idx = torch.randint(0, n, (batch_size - k,), generator=gen)
             if k:
@@ -222,7 +223,6 @@ def dagger(qnet: torch.nn.Module, env, *, iterations: int, steps: int, buffer: i
             x = obs[idx]
             if spare_ch is not None:
                 x = _redraw_spare(x, flag[idx], spare_ch, gen)
-            fit = cost_regression if tgt.is_floating_point() else set_nll
             loss = fit(qnet(x.to(o.device)), tgt[idx].to(o.device))
             opt.zero_grad()
             loss.backward()

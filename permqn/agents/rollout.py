@@ -189,6 +189,23 @@ def sampled_rollout_costs(world, robots: torch.Tensor, first: torch.Tensor, samp
     return torch.from_numpy(out).view(S, len(first)).float().mean(0)
 
 
+def _tie_costs(world, samples: int, gen: torch.Generator):
+    """``(moves, tie, robots, first, cost)``: the guide's moves (bool ``[B, 4]``), the robots with two
+    or more (``tie``), and for each of their candidate moves (``robots[j]``, ``first[j]``) the rollout
+    cost (float; :func:`sampled_rollout_costs` with ``samples`` > 0, else :func:`rollout_costs`).
+    ``robots`` etc. are empty where no robot ties."""
+    moves, _ = fused.nearest_moves(world.known, world.visited, world.pos)
+    tie = moves.sum(-1) >= 2
+    robots, first = (moves & tie[:, None]).nonzero(as_tuple=True)
+    if len(first) == 0:
+        cost = torch.zeros(0)
+    elif samples > 0:
+        cost = sampled_rollout_costs(world, robots, first, samples, gen)
+    else:
+        cost = rollout_costs(world, robots, first).float()
+    return moves, tie, robots, first, cost
+
+
 def rollout_teacher(every: int = 1, margin: float = -1, samples: int = 0, seed: int = 0):
     """``teach(env, td) -> (moves, flag)`` for :func:`permqn.agents.imitation.dagger`: at a robot with
     two or more guide moves, the guide moves whose rollout (:func:`rollout_costs`) is shortest; at
@@ -206,17 +223,15 @@ def rollout_teacher(every: int = 1, margin: float = -1, samples: int = 0, seed: 
     def teach(env, td):
         w = env.world
         B = env.B
-        moves, _ = fused.nearest_moves(w.known, w.visited, w.pos)
+        calls[0] += 1
+        if (calls[0] - 1) % max(1, every) == 0:
+            moves, tie, robots, first, cost = _tie_costs(w, samples, gen)
+        else:
+            moves, _ = fused.nearest_moves(w.known, w.visited, w.pos)
+            tie = torch.zeros(B, dtype=torch.bool)
         labels = moves.clone()
         flag = torch.zeros(B, dtype=torch.bool)
-        calls[0] += 1
-        tie = moves.sum(-1) >= 2
-        if bool(tie.any()) and (calls[0] - 1) % max(1, every) == 0:
-            robots, first = (moves & tie[:, None]).nonzero(as_tuple=True)
-            if samples > 0:
-                cost = sampled_rollout_costs(w, robots, first, samples, gen)
-            else:
-                cost = rollout_costs(w, robots, first).float()
+        if bool(tie.any()):
             best = torch.full((B,), float("inf")).scatter_reduce(0, robots, cost, "amin")
             labels[tie] = False
             keep = cost == best[robots]
@@ -252,18 +267,10 @@ def rollout_cost_teacher(samples: int = 0, seed: int = 0):
     gen = torch.Generator().manual_seed(int(seed))
 
     def teach(env, td):
-        w = env.world
         B = env.B
-        moves, _ = fused.nearest_moves(w.known, w.visited, w.pos)
-        n_actions = env.missions.n_actions
-        costs = torch.full((B, n_actions), float("nan"))
-        tie = moves.sum(-1) >= 2
+        moves, tie, robots, first, cost = _tie_costs(env.world, samples, gen)
+        costs = torch.full((B, env.missions.n_actions), float("nan"))
         if bool(tie.any()):
-            robots, first = (moves & tie[:, None]).nonzero(as_tuple=True)
-            if samples > 0:
-                cost = sampled_rollout_costs(w, robots, first, samples, gen)
-            else:
-                cost = rollout_costs(w, robots, first).float()
             mean = torch.zeros(B).index_add_(0, robots, cost) / moves.sum(-1).clamp(min=1).float()
             costs[robots, first] = cost - mean[robots]
         return costs, tie
