@@ -77,13 +77,15 @@ def run_episodes(env: CoverageEnv, policy: Policy, record_paths: bool = False,
 
 
 def _reads_observation(policy) -> bool:
-    """False only for the classical baselines (and wrappers of them), which never read ``"observation"``."""
+    """False for the classical baselines, a policy that says so (``reads_observation = False``, as
+    :class:`permqn.agents.window.WindowPolicy`) and wrappers of them: they never read ``"observation"``."""
     from permqn import baselines
     from permqn.safety import SafeReturn
 
     while isinstance(policy, SafeReturn):
         policy = policy.policy
-    return not isinstance(policy, (baselines.RandomPolicy, baselines._PlannerPolicy))
+    return getattr(policy, "reads_observation", True) and not isinstance(
+        policy, (baselines.RandomPolicy, baselines._PlannerPolicy))
 
 
 def evaluate_maps(

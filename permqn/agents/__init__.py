@@ -1,5 +1,6 @@
-"""Agents: the exact tabular PERM-QN (:mod:`permqn.agents.tabular`) and the neural one
-(:mod:`permqn.agents.dqn`), and loading either from a checkpoint for evaluation."""
+"""Agents: the exact tabular PERM-QN (:mod:`permqn.agents.tabular`), the neural one
+(:mod:`permqn.agents.dqn`) and the window scorer trained on whole episodes
+(:mod:`permqn.agents.window`), and loading any of them from a checkpoint for evaluation."""
 
 from __future__ import annotations
 
@@ -14,8 +15,8 @@ def read_checkpoint(path: str | Path) -> dict:
     from permqn import checkpoint
 
     ckpt = checkpoint.load(path)
-    if ckpt.get("kind") not in ("tabular", "dqn"):
-        raise InputError(path, "not a permqn checkpoint (no 'kind' of tabular or dqn)")
+    if ckpt.get("kind") not in ("tabular", "dqn", "window"):
+        raise InputError(path, "not a permqn checkpoint (no 'kind' of tabular, dqn or window)")
     return ckpt
 
 
@@ -27,6 +28,10 @@ def checkpoint_policy(path: str | Path) -> tuple[dict, Callable]:
         from permqn.agents import tabular
 
         return tabular.policy_from_checkpoint(ckpt, Path(path))
+    if ckpt["kind"] == "window":
+        from permqn.agents import window
+
+        return window.policy_from_checkpoint(ckpt, Path(path))
     from permqn.agents import dqn
 
     return dqn.policy_from_checkpoint(ckpt, Path(path))

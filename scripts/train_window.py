@@ -1,0 +1,111 @@
+"""Train the window scorer by evolution strategies on whole episodes (permqn.agents.window; issue 9).
+
+    python scripts/train_window.py [--radius 2] [--far] [--generations 300] [--population 16]
+        [--sigma 0.3] [--lr 0.03] [--robots 256] [--holdout 512] [--size 16 48] [--density 0 0.3]
+        [--style iid|rooms|mixed] [--seed 0] [--out checkpoints/window.pt] [--run-dir runs/window]
+
+Starts from Warnsdorff's rule (``window.warnsdorff_weights``) and follows the ES gradient of the
+mean steps_ratio on generated maps (fresh ``--robots`` maps every generation, sizes ``--size``
+cells a side, obstacle density in ``--density``, energy budget 3 x n_free). Every 10 generations
+the weights are scored on ``--holdout`` fixed generated maps (another seed; never trained on) and
+logged to TensorBoard under ``--run-dir`` (``train/steps_ratio``, ``eval/steps_ratio``,
+``eval/ratio_to_start``: against Warnsdorff's rule on the same maps, ``time/seconds``). The shipped
+maps are never seen. The output is a ``kind: window`` checkpoint for ``eval.py --policy``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from permqn.errors import InputError, cli_errors  # noqa: E402
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--radius", type=int, default=2, help="window radius R: (2R+1) x (2R+1) cells per candidate")
+    p.add_argument("--far", action="store_true", help="also learn the choice among the far moves (a second block)")
+    p.add_argument("--generations", type=int, default=300)
+    p.add_argument("--population", type=int, default=16, help="antithetic pairs per generation")
+    p.add_argument("--sigma", type=float, default=0.3, help="perturbation scale")
+    p.add_argument("--lr", type=float, default=0.03, help="Adam step size")
+    p.add_argument("--robots", type=int, default=256, help="maps (one robot each) per generation")
+    p.add_argument("--holdout", type=int, default=512, help="fixed held-out maps")
+    p.add_argument("--size", type=int, nargs=2, default=[16, 48], metavar=("MIN", "MAX"))
+    p.add_argument("--density", type=float, nargs=2, default=[0.0, 0.3], metavar=("MIN", "MAX"))
+    p.add_argument("--style", default="iid", choices=["iid", "rooms", "mixed"], help="generated map style (docs/maps.md)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=0, help="numba threads (0: all cores)")
+    p.add_argument("--out", type=Path, default=ROOT / "checkpoints" / "window.pt")
+    p.add_argument("--run-dir", type=Path, default=ROOT / "runs" / "window")
+    args = p.parse_args(argv)
+    for name in ("radius", "generations", "population", "robots", "holdout"):
+        if getattr(args, name) < 1:
+            raise InputError(f"--{name}", f"must be >= 1, got {getattr(args, name)}")
+    if args.sigma <= 0 or args.lr <= 0:
+        raise InputError("--sigma" if args.sigma <= 0 else "--lr", "must be > 0")
+    if not (3 <= args.size[0] <= args.size[1]):
+        raise InputError("--size", f"needs 3 <= MIN <= MAX, got {args.size}")
+    if not (0.0 <= args.density[0] <= args.density[1] < 1.0):
+        raise InputError("--density", f"needs 0 <= MIN <= MAX < 1, got {args.density}")
+
+    import torch
+
+    from permqn import checkpoint
+    from permqn.agents import window
+    from permqn.envs import CoverageEnv
+    from permqn.logging import RunLogger
+    from permqn.maps import RandomMaps
+    from permqn.world import fused
+
+    torch.set_num_threads(1)
+    if args.threads > 0:
+        fused.numba.set_num_threads(args.threads)
+    source = RandomMaps(tuple(args.size), tuple(args.size), tuple(args.density), style=args.style)
+
+    def world_state(batch: int, seed: int) -> "window.WorldState":
+        env = CoverageEnv(source, batch_size=[batch], seed=seed, budget_factor=3.0, obs_crop=3, obs_scales=(1,),
+                          obs_global=False)
+        env.reset()
+        return window.WorldState(env.world)
+
+    train_env = CoverageEnv(source, batch_size=[args.robots], seed=args.seed, budget_factor=3.0, obs_crop=3,
+                            obs_scales=(1,), obs_global=False)
+
+    def draw(generation: int) -> "window.WorldState":
+        train_env.reset()  # fresh maps and bases every generation
+        return window.WorldState(train_env.world)
+
+    holdout = world_state(args.holdout, 1_000_003 + args.seed)
+    start = window.warnsdorff_weights(args.radius, args.far)
+    base = float(window.simulate(holdout, start, args.radius).mean())
+    print(f"{window.n_weights(args.radius, args.far)} weights; held-out maps: {args.holdout}; "
+          f"Warnsdorff's rule (the start) {base:.4f}", flush=True)
+    logger = RunLogger(args.run_dir, "window")
+    logger.hparams({k: str(v) for k, v in vars(args).items()})
+
+    def log(g: int, row: dict) -> None:
+        row["ratio_to_start"] = row["holdout"] / base
+        print(f"gen {g:4d}  train {row['train']:.4f}  held-out {row['holdout']:.4f} "
+              f"({row['ratio_to_start']:.4f}x the start)  {row['seconds']:.0f} s", flush=True)
+        logger.scalars({"train/steps_ratio": row["train"], "eval/steps_ratio": row["holdout"],
+                        "eval/ratio_to_start": row["ratio_to_start"], "time/seconds": row["seconds"]}, g)
+
+    weights, history = window.evolve(draw, start, args.radius, generations=args.generations,
+                                     population=args.population, sigma=args.sigma, lr=args.lr, seed=args.seed,
+                                     holdout=holdout, log=log)
+    logger.close()
+    train = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
+    train["start_holdout"] = base
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    checkpoint.save(window.to_checkpoint(weights, args.radius, train, history), args.out)
+    print(f"wrote {args.out}; try: python eval.py --policy {args.out} --maps permqn/data/maps --episodes 3 --seed 0")
+
+
+if __name__ == "__main__":
+    with cli_errors():
+        main()
