@@ -1,7 +1,8 @@
 """Pretrain the CNN by imitation of the known-map reference (DAgger; permqn.agents.imitation).
 
     python scripts/train_imitation.py [--config configs/dqn.yaml] [--iterations 10] [--steps 600]
-        [--init CHECKPOINT] [--teacher known-map|known-map-warnsdorff|frontier|warnsdorff|boustrophedon|rollout]
+        [--init CHECKPOINT] [--teacher known-map|known-map-warnsdorff|frontier|warnsdorff|boustrophedon|rollout|rollout-cost|window]
+        [--teacher-checkpoint WINDOW.pt]
         [--safe-return MARGIN [--focus SHARE] [--monotone-spare]] [--out checkpoints/cnn-imitation.pt] [group.key=value ...]
 
 The env, observation and network come from the config (a DQN config); the trajectory memory and
@@ -32,12 +33,14 @@ def main(argv=None) -> None:
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--init", type=Path, help="start from this checkpoint's weights (beta 0)")
     p.add_argument("--teacher", default="known-map", choices=["known-map", "known-map-warnsdorff", "frontier", "warnsdorff",
-                                                          "boustrophedon", "rollout", "rollout-cost"],
+                                                          "boustrophedon", "rollout", "rollout-cost", "window"],
                    help="known-map: the privileged reference's moves; known-map-warnsdorff: the privileged tour "
                         "with Warnsdorff's tie-break; rollout: at a tie of the guide's moves, those whose "
                         "simulated completion on the true map is shortest (permqn.agents.rollout, privileged); "
                         "rollout-cost: the same rollouts' costs, fitted by least squares (the student learns the "
-                        "expected cost of each tied move); else a classical planner's move")
+                        "expected cost of each tied move); window: the ES-trained window scorer of "
+                        "--teacher-checkpoint (permqn.agents.window); else a classical planner's move")
+    p.add_argument("--teacher-checkpoint", type=Path, help="with --teacher window: its kind: window checkpoint")
     p.add_argument("--rollout-samples", type=int, default=0,
                    help="with --teacher rollout: simulate on this many sampled completions of the unknown cells "
                         "(not privileged) instead of the true map (0)")
@@ -66,8 +69,10 @@ def main(argv=None) -> None:
         raise InputError("--focus", "needs --safe-return (it over-samples the shield's steps)")
     if args.monotone_spare and args.safe_return is None:
         raise InputError("--monotone-spare", "needs --safe-return (it redraws the spare energy of the shield's steps)")
+    if (args.teacher == "window") != (args.teacher_checkpoint is not None):
+        raise InputError("--teacher-checkpoint", "is needed with --teacher window, and only there")
     if args.safe_return is not None:
-        if args.teacher in ("known-map", "rollout", "rollout-cost"):
+        if args.teacher in ("known-map", "rollout", "rollout-cost", "window"):
             raise InputError("--safe-return", "needs a planner teacher (--teacher warnsdorff, ...)")
         if not args.safe_return >= 0:
             raise InputError("--safe-return", f"must be >= 0, got {args.safe_return}")
@@ -96,6 +101,8 @@ def main(argv=None) -> None:
         from permqn.agents.rollout import rollout_cost_teacher
 
         teacher = rollout_cost_teacher(samples=args.rollout_samples, seed=cfg.seed)
+    elif args.teacher == "window":
+        teacher = imitation.window_teacher(args.teacher_checkpoint)
     else:
         teacher = imitation.planner_teacher(args.teacher, args.safe_return) if planner else None
     history = imitation.dagger(qnet, env, iterations=args.iterations, steps=args.steps, buffer=args.buffer,
@@ -103,6 +110,8 @@ def main(argv=None) -> None:
                                log=lambda line: print(line, file=sys.stderr, flush=True),
                                teacher=teacher)
     name = args.teacher if args.safe_return is None else f"{args.teacher} + safe return (margin {args.safe_return:g})"
+    if args.teacher == "window":
+        name = f"window ({args.teacher_checkpoint.name}: an ES-trained window scorer)"
     imitation.save_student(args.out, cfg, qnet, env, history, teacher=name)
     print(f"wrote {args.out}; evaluate it with: python eval.py --policy {args.out} --maps permqn/data/maps "
           "--episodes 3 --seed 0")

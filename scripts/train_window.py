@@ -7,10 +7,11 @@
 Starts from Warnsdorff's rule (``window.warnsdorff_weights``) and follows the ES gradient of the
 mean steps_ratio on generated maps (fresh ``--robots`` maps every generation, sizes ``--size``
 cells a side, obstacle density in ``--density``, energy budget 3 x n_free). Every 10 generations
-the weights are scored on ``--holdout`` fixed generated maps (another seed; never trained on) and
+(and at the first and last) the weights are scored on ``--holdout`` fixed generated maps (another seed; never trained on) and
 logged to TensorBoard under ``--run-dir`` (``train/steps_ratio``, ``eval/steps_ratio``,
 ``eval/ratio_to_start``: against Warnsdorff's rule on the same maps, ``time/seconds``). The shipped
-maps are never seen. The output is a ``kind: window`` checkpoint for ``eval.py --policy``.
+maps are never seen. The output is a ``kind: window`` checkpoint for ``eval.py --policy``, rewritten
+at every evaluation (the last weights; a stopped run keeps the latest).
 """
 
 from __future__ import annotations
@@ -88,20 +89,24 @@ def main(argv=None) -> None:
     logger = RunLogger(args.run_dir, "window")
     logger.hparams({k: str(v) for k, v in vars(args).items()})
 
-    def log(g: int, row: dict) -> None:
+    train = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
+    train["start_holdout"] = base
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    history: list = []
+
+    def log(g: int, row: dict, weights) -> None:
         row["ratio_to_start"] = row["holdout"] / base
         print(f"gen {g:4d}  train {row['train']:.4f}  held-out {row['holdout']:.4f} "
               f"({row['ratio_to_start']:.4f}x the start)  {row['seconds']:.0f} s", flush=True)
         logger.scalars({"train/steps_ratio": row["train"], "eval/steps_ratio": row["holdout"],
                         "eval/ratio_to_start": row["ratio_to_start"], "time/seconds": row["seconds"]}, g)
+        history.append(row)  # the checkpoint is rewritten (atomically) at every evaluation: a stopped run keeps it
+        checkpoint.save(window.to_checkpoint(weights, args.radius, train, history), args.out)
 
-    weights, history = window.evolve(draw, start, args.radius, generations=args.generations,
+    weights, _ = window.evolve(draw, start, args.radius, generations=args.generations,
                                      population=args.population, sigma=args.sigma, lr=args.lr, seed=args.seed,
                                      holdout=holdout, log=log)
     logger.close()
-    train = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
-    train["start_holdout"] = base
-    args.out.parent.mkdir(parents=True, exist_ok=True)
     checkpoint.save(window.to_checkpoint(weights, args.radius, train, history), args.out)
     print(f"wrote {args.out}; try: python eval.py --policy {args.out} --maps permqn/data/maps --episodes 3 --seed 0")
 

@@ -187,3 +187,21 @@ def test_train_window_cli_and_eval(tmp_path):
     r = subprocess.run([sys.executable, "scripts/train_window.py", "--size", "10", "2"], cwd=ROOT,
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "--size" in r.stderr
+
+
+def test_window_teacher_uses_the_robots_heading(tmp_path):
+    """The DAgger teacher of a window checkpoint reads the heading off the world (the last move made,
+    whoever chose it): a heading-only scorer then keeps the robot's actual heading."""
+    from permqn.agents import imitation, window
+
+    w = torch.zeros(window.block_size(1), dtype=torch.float64)
+    w[-1] = 1.0  # only the heading counts; ties: action order
+    path = checkpoint.save(window.to_checkpoint(w, 1, {}, []), tmp_path / "h.pt")
+    env = CoverageEnv(np.zeros((1, 7), dtype=bool), batch_size=(1,), seed=0, start=(0, 3), include_known_map=True,
+                      obs_crop=3, obs_scales=(1,), obs_global=False)
+    td = env.reset()
+    teach = imitation.window_teacher(path)
+    assert teach(env, td)[0].reshape(-1).nonzero().reshape(-1).tolist() == [LEFT]  # heading up: action order
+    td = env.step(td.set("action", torch.tensor([RIGHT])))["next"]  # someone else moved right
+    moves, flag = teach(env, td)
+    assert moves.reshape(-1).nonzero().reshape(-1).tolist() == [RIGHT] and not bool(flag.any())

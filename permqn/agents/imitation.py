@@ -41,6 +41,7 @@ from tensordict import TensorDict
 
 from permqn import checkpoint
 from permqn.config import Config, to_dict
+from permqn.errors import InputError
 from permqn.planning import nearest_target_moves
 from permqn.world.cells import FREE, OBSTACLE, VISITED
 
@@ -88,6 +89,29 @@ def planner_teacher(name: str, safe_margin: Optional[float] = None) -> Callable:
         moves = F.one_hot(out.get("action").reshape(env.B).long(), env.missions.n_actions).bool()
         shielded = out.get("shield").reshape(env.B) if safe_margin is not None else torch.zeros(env.B, dtype=torch.bool)
         return moves, shielded
+
+    return teach
+
+
+def window_teacher(path: Path) -> Callable:
+    """``teach(env, td) -> (moves, flag)``: the move of the window scorer of a ``kind: window``
+    checkpoint (:mod:`permqn.agents.window`, trained by ES on whole episodes) in the student's
+    state, one-hot over the env's actions; read off the robot's known map (not privileged). Its
+    heading is the robot's own (``World.heading``: the last move made, whoever chose it), so the
+    teacher's tie-break is right when the student acts. ``flag`` is all false."""
+    from permqn.agents import read_checkpoint, window
+
+    ckpt = read_checkpoint(path)
+    if ckpt["kind"] != window.KIND:
+        raise InputError(path, f"a window teacher needs a kind: window checkpoint, not {ckpt['kind']!r}")
+    _, make = window.policy_from_checkpoint(ckpt, Path(path))
+    policy = make(None)
+
+    def teach(env, td):
+        policy._heading = env.world.heading.cpu().numpy().astype("int64").copy()
+        out = policy(td.select("known_map", "position").clone(False))
+        moves = F.one_hot(out.get("action").reshape(env.B).long(), env.missions.n_actions).bool()
+        return moves, torch.zeros(env.B, dtype=torch.bool)
 
     return teach
 

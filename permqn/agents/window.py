@@ -126,8 +126,15 @@ def window_score(classes: torch.Tensor, weights: torch.Tensor, radius: int) -> f
 
 
 if fused.numba is not None:
-    _nearest = fused._nearest_moves
+    _nearest_one = fused._nearest_one
     _njit = fused._njit
+
+    @_njit()
+    def _scratch(HW):
+        """The search's scratch arrays (see :func:`permqn.world.fused._nearest_one`) and a search id."""
+        return (np.zeros(HW, dtype=np.int32), np.zeros(HW, dtype=np.uint8), np.empty(HW, dtype=np.int32),
+                np.empty(HW, dtype=np.int32), np.zeros(HW, dtype=np.int32), np.zeros(1, dtype=np.int64),
+                np.empty(4, dtype=np.bool_))
 
     @_njit()
     def _cls(known, visited, r, c, H, W):
@@ -151,7 +158,7 @@ if fused.numba is not None:
         return s
 
     @_njit()
-    def _choose(known, visited, r, c, heading, w, R, moves, p1, mv, dist):
+    def _choose(known, visited, r, c, heading, w, R, moves, sc):
         """The policy's move from ``(r, c)`` (-1: nothing reachable left to cover)."""
         H, W = known.shape
         nb = (2 * R + 1) * (R + 1) * 3 + 1
@@ -167,10 +174,11 @@ if fused.numba is not None:
                     a, best = q, s
         if a >= 0:
             return a
-        p1[0, 0], p1[0, 1] = r, c
-        _nearest(known.reshape(1, H, W), visited.reshape(1, H, W), p1, mv, dist)
+        stamp, bits, layer, nxt, in_next, sid, mv = sc
+        sid[0] += 1
+        _nearest_one(known, visited, r, c, sid[0], stamp, bits, layer, nxt, in_next, mv)
         for q in range(4):
-            if mv[0, q]:
+            if mv[q]:
                 if w.shape[0] == nb:  # no far block: the first in action order
                     return q
                 s = _score(known, visited, r + moves[q, 0], c + moves[q, 1], moves[q, 0], moves[q, 1], H, W, w, nb, R)
@@ -181,63 +189,54 @@ if fused.numba is not None:
         return a
 
     @_njit()
-    def _choose_batch(codes, pos, heading, w, R, moves, out):
-        """``out[b]``: the move of robot ``b`` from its known-map codes (UNKNOWN/FREE/OBSTACLE/VISITED)."""
-        B, H, W = codes.shape
-        known = np.empty((H, W), dtype=np.int8)
-        visited = np.empty((H, W), dtype=np.bool_)
-        p1 = np.empty((1, 2), dtype=np.int64)
-        mv = np.empty((1, 4), dtype=np.bool_)
-        dist = np.empty(1, dtype=np.int64)
+    def _choose_batch(known, visited, pos, heading, w, R, moves, out):
+        """``out[b]``: the move of robot ``b`` (``known`` int8 UNKNOWN/FREE/OBSTACLE and ``visited``
+        bool ``[B, H, W]``)."""
+        B, H, W = known.shape
+        sc = _scratch(H * W)
         for b in range(B):
-            for r in range(H):
-                for c in range(W):
-                    k = codes[b, r, c]
-                    visited[r, c] = k == VISITED
-                    known[r, c] = FREE if k == VISITED else k
-            out[b] = _choose(known, visited, pos[b, 0], pos[b, 1], heading[b], w, R, moves, p1, mv, dist)
+            out[b] = _choose(known[b], visited[b], pos[b, 0], pos[b, 1], heading[b], w, R, moves, sc)
+
+    @_njit()
+    def _episode(obstacle, known, visited, r, c, heading, remaining, energy, sensor_range, moves, w, R):
+        """Steps (plus 2 per cell left) the policy ``w`` needs from one robot's state (its true
+        ``obstacle`` map, ``known`` / ``visited``, modified in place, ``remaining`` cells to cover)."""
+        H, W = obstacle.shape
+        sc = _scratch(H * W)
+        steps = 0
+        while remaining > 0 and steps < energy:
+            a = _choose(known, visited, r, c, heading, w, R, moves, sc)
+            if a < 0:
+                break
+            tr, tc = r + moves[a, 0], c + moves[a, 1]
+            steps += 1
+            heading = a
+            if not (0 <= tr < H and 0 <= tc < W) or obstacle[tr, tc]:
+                if 0 <= tr < H and 0 <= tc < W:
+                    known[tr, tc] = OBSTACLE
+            else:
+                r, c = tr, tc
+                if not visited[r, c]:
+                    visited[r, c] = True
+                    remaining -= 1
+                known[r, c] = FREE
+            for k in range(1, sensor_range + 1):  # the forward sensor, stopping at the first obstacle
+                sr, sc_ = r + k * moves[a, 0], c + k * moves[a, 1]
+                if not (0 <= sr < H and 0 <= sc_ < W):
+                    break
+                if not visited[sr, sc_]:
+                    known[sr, sc_] = OBSTACLE if obstacle[sr, sc_] else FREE
+                if obstacle[sr, sc_]:
+                    break
+        return steps + 2 * remaining
 
     @_njit(parallel=True)
     def _episodes(obstacle, known0, visited0, pos0, heading0, remaining0, energy0, sensor_range, moves, w, R, out):
-        """``out[b]``: steps (plus 2 per cell left) the policy ``w`` needs to cover robot ``b``'s map
-        from its state (true ``obstacle`` map, ``known0`` / ``visited0``, ``pos0``, ``heading0``,
-        ``remaining0`` cells to cover, ``energy0`` steps of energy)."""
-        B, H, W = obstacle.shape
-        for b in fused.numba.prange(B):
-            known = known0[b].copy()
-            visited = visited0[b].copy()
-            p1 = np.empty((1, 2), dtype=np.int64)
-            mv = np.empty((1, 4), dtype=np.bool_)
-            dist = np.empty(1, dtype=np.int64)
-            r, c = pos0[b, 0], pos0[b, 1]
-            heading = heading0[b]
-            remaining = remaining0[b]
-            steps = 0
-            while remaining > 0 and steps < energy0[b]:
-                a = _choose(known, visited, r, c, heading, w, R, moves, p1, mv, dist)
-                if a < 0:
-                    break
-                tr, tc = r + moves[a, 0], c + moves[a, 1]
-                steps += 1
-                heading = a
-                if not (0 <= tr < H and 0 <= tc < W) or obstacle[b, tr, tc]:
-                    if 0 <= tr < H and 0 <= tc < W:
-                        known[tr, tc] = OBSTACLE
-                else:
-                    r, c = tr, tc
-                    if not visited[r, c]:
-                        visited[r, c] = True
-                        remaining -= 1
-                    known[r, c] = FREE
-                for k in range(1, sensor_range + 1):  # the forward sensor, stopping at the first obstacle
-                    sr, sc = r + k * moves[a, 0], c + k * moves[a, 1]
-                    if not (0 <= sr < H and 0 <= sc < W):
-                        break
-                    if not visited[sr, sc]:
-                        known[sr, sc] = OBSTACLE if obstacle[b, sr, sc] else FREE
-                    if obstacle[b, sr, sc]:
-                        break
-            out[b] = steps + 2 * remaining
+        """``out[b]``: :func:`_episode` of robot ``b`` from its state (``pos0``, ``heading0``,
+        ``remaining0`` cells to cover, ``energy0`` steps of energy; the arrays are not modified)."""
+        for b in fused.numba.prange(obstacle.shape[0]):
+            out[b] = _episode(obstacle[b], known0[b].copy(), visited0[b].copy(), pos0[b, 0], pos0[b, 1], heading0[b],
+                              remaining0[b], energy0[b], sensor_range, moves, w, R)
 
 
 def _need_numba() -> None:
@@ -312,8 +311,10 @@ class WindowPolicy(TensorDictModuleBase):
             self._heading = np.zeros(B, dtype=np.int64)
         if "step_count" in td.keys():
             self._heading[td.get("step_count").reshape(-1).cpu().numpy() == 0] = 0
+        visited = codes == VISITED
+        known = np.where(visited, np.int8(FREE), codes)
         out = np.empty(B, dtype=np.int64)
-        _choose_batch(codes, pos, self._heading, self._w, self.radius, MOVES_NP, out)
+        _choose_batch(known, visited, pos, self._heading, self._w, self.radius, MOVES_NP, out)
         stay = out < 0
         if stay.any():  # nothing reachable left to cover: bump into a blocked side (no move)
             from permqn.baselines import stay_action
@@ -328,7 +329,8 @@ class WindowPolicy(TensorDictModuleBase):
 
 def evolve(draw: Callable[[int], WorldState], weights: torch.Tensor, radius: int, *, generations: int,
            population: int, sigma: float, lr: float, seed: int, holdout: Optional[WorldState] = None,
-           eval_every: int = 10, log: Optional[Callable[[int, dict], None]] = None) -> tuple[torch.Tensor, list]:
+           eval_every: int = 10, log: Optional[Callable[[int, dict, torch.Tensor], None]] = None
+           ) -> tuple[torch.Tensor, list]:
     """Evolution strategies (antithetic pairs, common maps per generation, Adam on the estimated
     gradient; ours: the settings of ``scripts/train_window.py``) minimising the mean steps_ratio.
 
@@ -338,7 +340,7 @@ def evolve(draw: Callable[[int], WorldState], weights: torch.Tensor, radius: int
     Every ``eval_every`` generations (and the first and last) the current weights are scored on
     ``holdout`` (fixed maps, never trained on). Returns the final weights and the history (one dict
     per logged generation: ``generation``, ``train``, ``holdout``, ``seconds``); ``log`` is called
-    with each.
+    with each and the weights of that generation.
     """
     rng = np.random.default_rng(seed)
     w = _check_weights(weights, radius).copy()
@@ -362,7 +364,7 @@ def evolve(draw: Callable[[int], WorldState], weights: torch.Tensor, radius: int
                    "seconds": time.perf_counter() - t0}
             history.append(row)
             if log is not None:
-                log(g, row)
+                log(g, row, torch.from_numpy(w.copy()))
     return torch.from_numpy(w), history
 
 

@@ -358,6 +358,72 @@ if numba is not None:
 
 
     @_jit
+    def _nearest_one(kb, vb, r0, c0, sid, stamp, bits, layer, nxt, in_next, moves_row):
+        """One robot's search of :func:`_nearest_moves` (``kb`` / ``vb`` ``[H, W]``) with the caller's
+        scratch arrays (``HW`` long; ``stamp`` and ``in_next`` hold no value equal to ``sid`` > 0, so
+        they need no clearing between searches): writes the first-move mask into ``moves_row`` and
+        returns the distance to the nearest target (0: none reachable)."""
+        H, W = kb.shape
+        stamp[r0 * W + c0] = sid
+        n = 0
+        for a in range(4):
+            rr = r0 + (-1 if a == 0 else (1 if a == 1 else 0))
+            cc = c0 + (-1 if a == 2 else (1 if a == 3 else 0))
+            if 0 <= rr < H and 0 <= cc < W and kb[rr, cc] != OBSTACLE:
+                q = rr * W + cc
+                stamp[q] = sid
+                bits[q] = 1 << a
+                layer[n] = q
+                n += 1
+        dist, mask = 1, 0
+        while n > 0:
+            for t in range(n):
+                q = layer[t]
+                k = kb[q // W, q % W]
+                if k == UNKNOWN or (k == FREE and not vb[q // W, q % W]):
+                    mask |= bits[q]
+            if mask:
+                break
+            m = 0
+            for t in range(n):
+                q = layer[t]
+                r, c = q // W, q % W
+                for j in range(4):
+                    if j == 0:
+                        if r == 0:
+                            continue
+                        nb = q - W
+                    elif j == 1:
+                        if r == H - 1:
+                            continue
+                        nb = q + W
+                    elif j == 2:
+                        if c == 0:
+                            continue
+                        nb = q - 1
+                    else:
+                        if c == W - 1:
+                            continue
+                        nb = q + 1
+                    if in_next[nb] == sid:
+                        bits[nb] |= bits[q]
+                    elif stamp[nb] != sid and kb[nb // W, nb % W] != OBSTACLE:
+                        stamp[nb] = sid
+                        in_next[nb] = sid
+                        bits[nb] = bits[q]
+                        nxt[m] = nb
+                        m += 1
+            for t in range(m):  # the new layer; its cells leave the "being built" set
+                layer[t] = nxt[t]
+                in_next[nxt[t]] = 0
+            n = m
+            dist += 1
+        for a in range(4):
+            moves_row[a] = (mask >> a) & 1
+        return dist if mask else 0
+
+
+    @_jit
     def _nearest_moves(known, visited, pos, moves_out, dist_out):
         """Per robot, a breadth-first search over the known map (``known`` int8 and ``visited``
         bool ``[B, H, W]``) to the nearest target, layer by layer, each reached cell carrying the bit
@@ -369,68 +435,9 @@ if numba is not None:
         layer = np.empty(HW, dtype=np.int32)
         nxt = np.empty(HW, dtype=np.int32)
         in_next = np.zeros(HW, dtype=np.int32)  # == search id * ... : in the layer being built
-        sid = 0
         for b in range(B):
-            sid += 1
-            kb, vb = known[b], visited[b]
-            r0, c0 = pos[b, 0], pos[b, 1]
-            stamp[r0 * W + c0] = sid
-            n = 0
-            for a in range(4):
-                rr = r0 + (-1 if a == 0 else (1 if a == 1 else 0))
-                cc = c0 + (-1 if a == 2 else (1 if a == 3 else 0))
-                if 0 <= rr < H and 0 <= cc < W and kb[rr, cc] != OBSTACLE:
-                    q = rr * W + cc
-                    stamp[q] = sid
-                    bits[q] = 1 << a
-                    layer[n] = q
-                    n += 1
-            dist, mask = 1, 0
-            while n > 0:
-                for t in range(n):
-                    q = layer[t]
-                    k = kb[q // W, q % W]
-                    if k == UNKNOWN or (k == FREE and not vb[q // W, q % W]):
-                        mask |= bits[q]
-                if mask:
-                    break
-                m = 0
-                for t in range(n):
-                    q = layer[t]
-                    r, c = q // W, q % W
-                    for j in range(4):
-                        if j == 0:
-                            if r == 0:
-                                continue
-                            nb = q - W
-                        elif j == 1:
-                            if r == H - 1:
-                                continue
-                            nb = q + W
-                        elif j == 2:
-                            if c == 0:
-                                continue
-                            nb = q - 1
-                        else:
-                            if c == W - 1:
-                                continue
-                            nb = q + 1
-                        if in_next[nb] == sid:
-                            bits[nb] |= bits[q]
-                        elif stamp[nb] != sid and kb[nb // W, nb % W] != OBSTACLE:
-                            stamp[nb] = sid
-                            in_next[nb] = sid
-                            bits[nb] = bits[q]
-                            nxt[m] = nb
-                            m += 1
-                for t in range(m):  # the new layer; its cells leave the "being built" set
-                    layer[t] = nxt[t]
-                    in_next[nxt[t]] = 0
-                n = m
-                dist += 1
-            for a in range(4):
-                moves_out[b, a] = (mask >> a) & 1
-            dist_out[b] = dist if mask else 0
+            dist_out[b] = _nearest_one(known[b], visited[b], pos[b, 0], pos[b, 1], b + 1, stamp, bits, layer, nxt,
+                                       in_next, moves_out[b])
 
 
     @_njit(inline="always")
