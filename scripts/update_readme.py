@@ -22,6 +22,8 @@ BIG = "Berlin_1_256"
 MODEL = ROOT / "checkpoints" / "cnn-default.pt"
 #: The learned explorer of issue 9 (configs/dqn-guided.yaml, docs/neural.md "Guide actions").
 GUIDED = ROOT / "checkpoints" / "cnn-guided.pt"
+#: The learned explorer trained on whole episodes (permqn.agents.window, docs/neural.md "Whole episodes").
+WINDOW = ROOT / "checkpoints" / "window-es.pt"
 #: The classical planners every learned model is compared with.
 PLANNERS = ("frontier", "warnsdorff", "boustrophedon")
 
@@ -144,6 +146,27 @@ def model_parts(ckpt_path: Path) -> str:
     return ", ".join(parts)
 
 
+def window_parts(ckpt_path: Path) -> str:
+    """What the window model uses and how it was trained, read off its checkpoint (not typed in)."""
+    from permqn.agents import read_checkpoint, window
+
+    ckpt = read_checkpoint(ckpt_path)
+    R, t = int(ckpt["radius"]), ckpt["train"]
+    n = window.n_weights(R, bool(ckpt["far"]))
+    return (f"a linear scorer over the {2 * R + 1}×{2 * R + 1} egocentric window of the robot's known map around "
+            f"each candidate move ({n} weights: one per window cell, mirrored, and cell class, and one for keeping "
+            "the heading" + (", in two blocks: the adjacent open cells, and the first moves of the shortest known "
+                             "paths to the nearest open cell when none is adjacent" if ckpt["far"] else "") +
+            f"), fitted by evolution strategies to the mean steps_ratio of whole episodes ({t['generations']} "
+            f"generations of {t['population']} antithetic pairs on {t['robots']} fresh generated maps each, "
+            f"{t['size'][0]}-{t['size'][1]} cells a side, style `{t['style']}`, density {t['density'][0]}-"
+            f"{t['density'][1]}; seed {t['seed']}; `bash scripts/train_window_model.sh`), starting from Warnsdorff's "
+            "rule. None of the paper's parts (no Q-learning, replay, reward or trajectory memory); no network "
+            "observation, no guide channel, no loop breaker; it reads only the robot's own known map. When no "
+            "adjacent cell is open it moves along a shortest known path to the nearest open cell (frontier's "
+            "candidates), so it always reaches the next target.")
+
+
 def tabular_run(config: str, overrides: tuple = (), tag: str = "") -> dict:
     """``metrics.json`` of ``train.py --config configs/{config}.yaml [overrides]`` (seed 0), cached in
     docs/eval/ as ``{config}{tag}__metrics.json``."""
@@ -198,6 +221,8 @@ def main() -> None:
              "random seeded bases). Maps: the shipped MovingAI maps.", ""]
     frontier = run_eval("frontier", MAPS, EPISODES)
     policies = [("frontier", frontier)] + [(n, run_eval(n, MAPS, EPISODES)) for n in PLANNERS[1:]]
+    if WINDOW.is_file():
+        policies.append(("window-es", run_eval(str(WINDOW.relative_to(ROOT)), MAPS, EPISODES)))
     if GUIDED.is_file():
         policies.append(("cnn-guided", run_eval(str(GUIDED.relative_to(ROOT)), MAPS, EPISODES)))
     if MODEL.is_file():
@@ -219,7 +244,8 @@ def main() -> None:
     lines.append("")
     lines.append(f"Every policy runs on the same maps, bases, budget and number of episodes ({EPISODES} per map). "
                  f"Commands: `python eval.py --policy POLICY --maps permqn/data/maps/{{map}}.map --episodes {EPISODES} "
-                 "--seed 0` with POLICY = `frontier`, `warnsdorff`, `boustrophedon`, `checkpoints/cnn-guided.pt`, "
+                 "--seed 0` with POLICY = `frontier`, `warnsdorff`, `boustrophedon`, `checkpoints/window-es.pt`, "
+                 "`checkpoints/cnn-guided.pt`, "
                  "`checkpoints/cnn-default.pt`, `known-map`. "
                  "`known-map` is the privileged lower anchor ([permqn/reference.py](permqn/reference.py)): the "
                  "nearest-unvisited-cell tour of a robot that is given the true map; it is no competitor, it shows "
@@ -228,7 +254,7 @@ def main() -> None:
     by = {n: r["aggregate"]["steps_ratio"] for n, r in policies}
     per = {n: [r["steps_ratio"] for r in res["per_map"]] for n, res in policies}
     best = min(PLANNERS, key=lambda n: by[n])
-    for model in ("cnn-guided", "cnn-default"):
+    for model in ("window-es", "cnn-guided", "cnn-default"):
         if model not in by:
             continue
         worst = max(c / b for c, b in zip(per[model], per[best]))
@@ -244,7 +270,11 @@ def main() -> None:
                       " The margin over warnsdorff is smaller than the spread of the training seeds and of the "
                       "bases (three seeds and a second set of bases in [docs/neural.md](docs/neural.md), "
                       "\"Guide actions\"): the model is as good as the planner it imitates, not reliably "
-                      "better." if model == "cnn-guided" else ""), ""]
+                      "better." if model == "cnn-guided" else "") + (
+                      " Three training seeds and the generated selection sets: [docs/neural.md](docs/neural.md), "
+                      "\"Whole episodes\"." if model == "window-es" else ""), ""]
+    if WINDOW.is_file():
+        lines += [f"What `checkpoints/window-es.pt` uses (read off its checkpoint): {window_parts(WINDOW)}", ""]
     if GUIDED.is_file():
         lines += [f"What `checkpoints/cnn-guided.pt` uses (read off its config): {model_parts(GUIDED)}. It chooses only "
                   "among the guide's moves (the first moves of the shortest known paths to the nearest unknown or "
@@ -268,6 +298,8 @@ def main() -> None:
         big_runs = [("cnn-default", str(MODEL.relative_to(ROOT)))]
         if GUIDED.is_file():
             big_runs.insert(0, ("cnn-guided", str(GUIDED.relative_to(ROOT))))
+        if WINDOW.is_file():
+            big_runs.insert(0, ("window-es", str(WINDOW.relative_to(ROOT))))
         big_runs += [(n, n) for n in PLANNERS]
         bigs = [(n, run_eval(p, [BIG], 1)["per_map"][0]) for n, p in big_runs]
         mb = env_state_mb(ROOT / "permqn" / "data" / "maps" / f"{BIG}.map")
