@@ -106,9 +106,9 @@ def model_table(model_json: Path, frontier_json: Path, note: str = "") -> str:
     model = json.loads(Path(model_json).read_text())
     front = {r["map"]: r for r in json.loads(Path(frontier_json).read_text())["per_map"]}
     lines = [
-        "### The shipped model on real maps (checkpoints/cnn-default.pt vs frontier)",
+        "### The shipped model on real maps (checkpoints/cnn-dqn.pt vs frontier)",
         "",
-        "`python eval.py --policy checkpoints/cnn-default.pt --maps permqn/data/maps --episodes 2 --seed 0 "
+        "`python eval.py --policy checkpoints/cnn-dqn.pt --maps permqn/data/maps --episodes 2 --seed 0 "
         "--json out.json` and the same with `--policy frontier`; energy budget 3 x n_free; none of these maps "
         "was seen in training. Means over the 2 episodes.",
         "",

@@ -1,6 +1,6 @@
 """The shipped model's loop breaker, measured: pure greedy vs random vs guide moves on stagnation.
 
-    python bench/loop_breaker.py [--model checkpoints/cnn-default.pt] [--episodes 2] [--seed 0] [--no-write]
+    python bench/loop_breaker.py [--model checkpoints/cnn-dqn.pt] [--episodes 2] [--seed 0] [--no-write]
 
 The evaluated neural policy is the greedy Q-network followed by a loop breaker
 (``permqn.agents.dqn.StagnationEpsilon``): only while the robot stagnates (no new cell for
@@ -68,7 +68,7 @@ def main(argv=None) -> None:
     import torch
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--model", type=Path, default=ROOT / "checkpoints/cnn-default.pt")
+    p.add_argument("--model", type=Path, default=ROOT / "checkpoints/cnn-dqn.pt")
     p.add_argument("--episodes", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--maps", nargs="+", default=MAPS)

@@ -121,7 +121,7 @@ def main(argv=None) -> None:
     p.add_argument("--workers", type=int, default=2, help="workers of the parallel measurements")
     p.add_argument("--no-ray", action="store_true", help="skip the Ray measurement")
     p.add_argument("--no-eval", action="store_true", help="skip the parallel-evaluation timing")
-    p.add_argument("--eval-policy", nargs="+", default=["frontier", "checkpoints/cnn-default.pt"],
+    p.add_argument("--eval-policy", nargs="+", default=["frontier", "checkpoints/cnn-dqn.pt"],
                    help="policies of the parallel-evaluation timing (each serial, then parallel)")
     p.add_argument("--no-write", action="store_true", help="print only, do not touch docs/scaling.md")
     args = p.parse_args(argv)

@@ -4,7 +4,7 @@
 
 For each weighting and seed it trains the mission DQN of ``configs/dqn-mission.yaml`` (stage 1:
 ``return_to_base`` with the dock, budgets drawn in ``[0.5, 2.0]`` x n_free per episode, the warm
-start from ``checkpoints/cnn-default.pt``) for ``--frames`` frames with ``reward.energy_aware`` on
+start from ``checkpoints/cnn-dqn.pt``) for ``--frames`` frames with ``reward.energy_aware`` on
 or off (the constant weights are the config's ``[1.0, 0.1, 0.1]``; every other reward term, the
 mission terms included, is the same in both), one run per seed. Each final model is then evaluated
 with ``return_to_base`` at every budget of ``--budgets`` on the same shipped maps, bases and
@@ -96,7 +96,7 @@ def main(argv=None) -> None:
         res.setdefault((budget, label), []).append(row)
     cmd = " ".join(["python", "scripts/fig3_neural.py", *(argv if argv is not None else sys.argv[1:])])
     md = ["# Fig. 3 study (neural): energy-aware weights vs constant weights", "",
-          f"Regenerate: `{cmd}`. `configs/dqn-mission.yaml` (warm start from `checkpoints/cnn-default.pt`, "
+          f"Regenerate: `{cmd}`. `configs/dqn-mission.yaml` (warm start from `checkpoints/cnn-dqn.pt`, "
           f"budgets drawn in [0.5, 2.0] x n_free, `return_to_base` with the dock) trained for {args.frames:,} "
           f"frames with `reward.energy_aware` true or false, {args.seeds} seeds; each final model evaluated "
           f"(greedy, the config's breaker, no shield) with `return_to_base` at each budget on "

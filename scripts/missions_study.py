@@ -32,7 +32,7 @@ from permqn.safety import SafeReturn  # noqa: E402
 
 MAP_DIR = ROOT / "permqn" / "data" / "maps"
 DEFAULT_MAPS = ["empty-32-32", "random-32-32-10", "random-32-32-20", "random-64-64-20", "empty-64-64", "lak307d"]
-CNN = ROOT / "checkpoints" / "cnn-default.pt"
+CNN = ROOT / "checkpoints" / "cnn-dqn.pt"
 #: The mission-trained model (configs/dqn-mission.yaml; docs/missions.md, "The mission DQN").
 CNN_MISSION = ROOT / "checkpoints" / "cnn-mission.pt"
 #: The guided mission model (configs/dqn-mission-guided.yaml, scripts/train_mission_model.sh;

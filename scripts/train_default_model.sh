@@ -1,15 +1,17 @@
 #!/usr/bin/env bash
-# Train the shipped neural model (checkpoints/cnn-default.pt) and its learning curve.
-# About 4 minutes on 2 CPU cores (one torch thread; dqn.threads=1 in configs/dqn.yaml).
-#   bash scripts/train_default_model.sh [RUN_DIR]
-# The shipped weights are the run's best.pt (train.keep_best: the best periodic evaluation on
-# held-out generated maps), falling back to the final checkpoint.pt.
+# Train the default learned explorer (issue 9) from scratch, in two stages (docs/neural.md, "Whole
+# episodes"), about 36 minutes on an idle 2-core CPU:
+#   1. checkpoints/window-es.pt: the window scorer fitted by evolution strategies to the length of
+#      whole episodes (scripts/train_window_model.sh, ~31 min);
+#   2. checkpoints/cnn-default.pt: the guide-restricted CNN of configs/dqn-guided.yaml taught by it
+#      (DAgger, 8 x 500 steps of 64 robots on generated 16-64 maps, half floor plans, ~4 min).
+# Both see generated maps only: no shipped map is used for training or selection.
+#   bash scripts/train_default_model.sh [SEED]
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python}
-RUN=${1:-runs/cnn-default}
-"$PY" train.py --config configs/dqn.yaml --run-dir "$RUN"
-SRC="$RUN/best.pt"
-[ -f "$SRC" ] || SRC="$RUN/checkpoint.pt"
-"$PY" -c "from permqn.agents.dqn import export_checkpoint; export_checkpoint('$SRC', 'checkpoints/cnn-default.pt')"
-"$PY" -c "from permqn.agents.dqn import plot_learning_curve; plot_learning_curve('$RUN', 'docs/dqn-learning-curve.png')"
+SEED=${1:-2}
+bash scripts/train_window_model.sh checkpoints/window-es.pt 0
+"$PY" scripts/train_imitation.py --config configs/dqn-guided.yaml --teacher window \
+    --teacher-checkpoint checkpoints/window-es.pt --iterations 8 --steps 500 --out checkpoints/cnn-default.pt \
+    seed="$SEED" env.map_style=mixed "env.random_height=[16,64]" "env.random_width=[16,64]"

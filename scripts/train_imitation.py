@@ -111,7 +111,7 @@ def main(argv=None) -> None:
                                teacher=teacher)
     name = args.teacher if args.safe_return is None else f"{args.teacher} + safe return (margin {args.safe_return:g})"
     if args.teacher == "window":
-        name = f"window ({args.teacher_checkpoint.name}: an ES-trained window scorer)"
+        name = str(args.teacher_checkpoint)  # the ES-trained window scorer (permqn.agents.window)
     imitation.save_student(args.out, cfg, qnet, env, history, teacher=name)
     print(f"wrote {args.out}; evaluate it with: python eval.py --policy {args.out} --maps permqn/data/maps "
           "--episodes 3 --seed 0")

@@ -19,11 +19,13 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 MAPS = ["empty-32-32", "random-32-32-10", "random-32-32-20", "empty-64-64", "random-64-64-20", "lak307d"]
 BIG = "Berlin_1_256"
-MODEL = ROOT / "checkpoints" / "cnn-default.pt"
+MODEL = ROOT / "checkpoints" / "cnn-dqn.pt"
 #: The learned explorer of issue 9 (configs/dqn-guided.yaml, docs/neural.md "Guide actions").
 GUIDED = ROOT / "checkpoints" / "cnn-guided.pt"
 #: The learned explorer trained on whole episodes (permqn.agents.window, docs/neural.md "Whole episodes").
 WINDOW = ROOT / "checkpoints" / "window-es.pt"
+#: The default learned explorer: the guide-restricted CNN distilled from WINDOW by DAgger.
+DEFAULT = ROOT / "checkpoints" / "cnn-default.pt"
 #: The classical planners every learned model is compared with.
 PLANNERS = ("frontier", "warnsdorff", "boustrophedon")
 
@@ -221,12 +223,14 @@ def main() -> None:
              "random seeded bases). Maps: the shipped MovingAI maps.", ""]
     frontier = run_eval("frontier", MAPS, EPISODES)
     policies = [("frontier", frontier)] + [(n, run_eval(n, MAPS, EPISODES)) for n in PLANNERS[1:]]
+    if DEFAULT.is_file():
+        policies.append(("cnn-default", run_eval(str(DEFAULT.relative_to(ROOT)), MAPS, EPISODES)))
     if WINDOW.is_file():
         policies.append(("window-es", run_eval(str(WINDOW.relative_to(ROOT)), MAPS, EPISODES)))
     if GUIDED.is_file():
         policies.append(("cnn-guided", run_eval(str(GUIDED.relative_to(ROOT)), MAPS, EPISODES)))
     if MODEL.is_file():
-        policies.append(("cnn-default", run_eval(str(MODEL.relative_to(ROOT)), MAPS, EPISODES)))
+        policies.append(("cnn-dqn", run_eval(str(MODEL.relative_to(ROOT)), MAPS, EPISODES)))
     policies.append(("known-map", run_eval("known-map", MAPS, EPISODES)))
     header = "| map | n_free | " + " | ".join(f"{n} coverage | {n} steps_ratio" for n, _ in policies) + " |"
     lines += [header, "| --- | --- |" + " --- | --- |" * len(policies)]
@@ -244,9 +248,10 @@ def main() -> None:
     lines.append("")
     lines.append(f"Every policy runs on the same maps, bases, budget and number of episodes ({EPISODES} per map). "
                  f"Commands: `python eval.py --policy POLICY --maps permqn/data/maps/{{map}}.map --episodes {EPISODES} "
-                 "--seed 0` with POLICY = `frontier`, `warnsdorff`, `boustrophedon`, `checkpoints/window-es.pt`, "
+                 "--seed 0` with POLICY = `frontier`, `warnsdorff`, `boustrophedon`, `checkpoints/cnn-default.pt`, "
+                 "`checkpoints/window-es.pt`, "
                  "`checkpoints/cnn-guided.pt`, "
-                 "`checkpoints/cnn-default.pt`, `known-map`. "
+                 "`checkpoints/cnn-dqn.pt`, `known-map`. "
                  "`known-map` is the privileged lower anchor ([permqn/reference.py](permqn/reference.py)): the "
                  "nearest-unvisited-cell tour of a robot that is given the true map; it is no competitor, it shows "
                  "how much of the online planners' excess is the price of not knowing the map.")
@@ -254,7 +259,7 @@ def main() -> None:
     by = {n: r["aggregate"]["steps_ratio"] for n, r in policies}
     per = {n: [r["steps_ratio"] for r in res["per_map"]] for n, res in policies}
     best = min(PLANNERS, key=lambda n: by[n])
-    for model in ("window-es", "cnn-guided", "cnn-default"):
+    for model in ("cnn-default", "window-es", "cnn-guided", "cnn-dqn"):
         if model not in by:
             continue
         worst = max(c / b for c, b in zip(per[model], per[best]))
@@ -272,7 +277,13 @@ def main() -> None:
                       "\"Guide actions\"): the model is as good as the planner it imitates, not reliably "
                       "better." if model == "cnn-guided" else "") + (
                       " Three training seeds and the generated selection sets: [docs/neural.md](docs/neural.md), "
-                      "\"Whole episodes\"." if model == "window-es" else ""), ""]
+                      "\"Whole episodes\"." if model in ("window-es", "cnn-default") else ""), ""]
+    if DEFAULT.is_file():
+        lines += [f"What the default learned explorer `checkpoints/cnn-default.pt` uses (read off its config): "
+                  f"{model_parts(DEFAULT)}. It is the neural mode's CNN over the robot's observation, choosing "
+                  "among the guide's moves (the first moves of the shortest known paths to the nearest unknown or "
+                  "unvisited cell), taught by `window-es` below (`bash scripts/train_default_model.sh` trains both). "
+                  "No loop breaker.", ""]
     if WINDOW.is_file():
         lines += [f"What `checkpoints/window-es.pt` uses (read off its checkpoint): {window_parts(WINDOW)}", ""]
     if GUIDED.is_file():
@@ -282,24 +293,26 @@ def main() -> None:
                   "fine-tuning (it made the model worse: [docs/neural.md](docs/neural.md), \"Guide actions\"). "
                   "No loop breaker.", ""]
     if MODEL.is_file():
-        lines += [f"What the shipped model `checkpoints/cnn-default.pt` uses (read off its config): "
+        lines += [f"What the DQN `checkpoints/cnn-dqn.pt` (the paper's method with our additions, `configs/dqn.yaml`) uses (read off its config): "
                   f"{model_parts(MODEL)}. Its numbers are those of this combination, not of the paper's method alone."
                   + recipe_ablation_sentence(), ""]
     if MODEL.is_file():
-        cnn = dict(policies)["cnn-default"]["aggregate"]
+        cnn = dict(policies)["cnn-dqn"]["aggregate"]
         met = cnn["coverage"] >= 0.95 and cnn["steps_ratio"] <= 2.0
         lines += [f"Neural targets (mean coverage >= 0.95 and mean steps_ratio <= 2.0 on these real maps, none seen in training, "
-                  f"energy budget 3 × n_free): cnn-default mean coverage {fmt(cnn['coverage'])}, mean steps_ratio "
+                  f"energy budget 3 × n_free): cnn-dqn mean coverage {fmt(cnn['coverage'])}, mean steps_ratio "
                   f"{fmt(cnn['steps_ratio'])}: **{'met' if met else 'not met'}**. The evaluated policy is the "
                   "Q-network plus its loop breaker (a guide move with probability 0.2 while stagnating); "
                   "`bench/loop_breaker.py` measures the share of steps the breaker takes and the network "
                   "alone ([docs/results.md](docs/results.md)).", ""]
         # 256x256, full budget (3 x n_free), one episode each.
-        big_runs = [("cnn-default", str(MODEL.relative_to(ROOT)))]
+        big_runs = [("cnn-dqn", str(MODEL.relative_to(ROOT)))]
         if GUIDED.is_file():
             big_runs.insert(0, ("cnn-guided", str(GUIDED.relative_to(ROOT))))
         if WINDOW.is_file():
             big_runs.insert(0, ("window-es", str(WINDOW.relative_to(ROOT))))
+        if DEFAULT.is_file():
+            big_runs.insert(0, ("cnn-default", str(DEFAULT.relative_to(ROOT))))
         big_runs += [(n, n) for n in PLANNERS]
         bigs = [(n, run_eval(p, [BIG], 1)["per_map"][0]) for n, p in big_runs]
         mb = env_state_mb(ROOT / "permqn" / "data" / "maps" / f"{BIG}.map")
@@ -347,7 +360,7 @@ def main() -> None:
         text = bench.read_text()
         lines += ["### Env throughput", "",
                   "`python bench/env_throughput.py --threads 1 --guide --batch 1 64 1024 4096 --big-map "
-                  "permqn/data/maps/Berlin_1_256.map --cnn checkpoints/cnn-default.pt checkpoints/cnn-guided.pt "
+                  "permqn/data/maps/Berlin_1_256.map --cnn checkpoints/cnn-dqn.pt checkpoints/cnn-guided.pt "
                   "--out docs/bench-env.txt` (robot-steps per second, random "
                   "actions, torch `CoverageEnv` vs one-robot-at-a-time numpy loops, on the machine printed in the "
                   "header):", "",

@@ -247,7 +247,7 @@ def test_eval_policy_chain_matches_the_torchrl_actor(batch):
     from permqn.maps import RandomMaps
 
     grid = RandomMaps(20, 20, 0.2).sample(1, torch.Generator().manual_seed(4))[0].numpy()
-    env_kwargs, make = checkpoint_policy("checkpoints/cnn-default.pt")
+    env_kwargs, make = checkpoint_policy("checkpoints/cnn-dqn.pt")
 
     def run(torchrl_actor):
         env = CoverageEnv(grid, batch_size=[batch], seed=7, max_steps=300, **env_kwargs)

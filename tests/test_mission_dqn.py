@@ -223,9 +223,9 @@ def test_init_from_copies_by_channel_and_action():
                                                            "env.random_width=[8, 8]"])
     env = make_env(cfg.env, cfg.reward, seed=0)
     learner = build_learner(cfg, env)
-    done = init_from_checkpoint(learner.qnet, ROOT / "checkpoints/cnn-default.pt", env.channel_names)
+    done = init_from_checkpoint(learner.qnet, ROOT / "checkpoints/cnn-dqn.pt", env.channel_names)
     assert "features.0.weight" in done["partial"] and "head.3.weight" in done["partial"]
-    src = read_checkpoint(ROOT / "checkpoints/cnn-default.pt")
+    src = read_checkpoint(ROOT / "checkpoints/cnn-dqn.pt")
     names = list(src["channel_names"])
     w = learner.qnet.features[0].weight
     for j, name in enumerate(env.channel_names):
@@ -258,7 +258,7 @@ def test_ignored_channel_does_not_change_the_values():
 def test_four_action_checkpoint_runs_in_a_dock_env(tmp_path):
     out, grid = tmp_path / "out.json", tmp_path / "m.npy"
     np.save(grid, np.zeros((6, 6), dtype=bool))
-    eval_cli.main(["--policy", str(ROOT / "checkpoints/cnn-default.pt"), "--maps", str(grid), "--return-to-base",
+    eval_cli.main(["--policy", str(ROOT / "checkpoints/cnn-dqn.pt"), "--maps", str(grid), "--return-to-base",
                    "--budget-factor", "1.0", "--json", str(out)])
     assert json.loads(out.read_text())["aggregate"]["charges"] == 0  # it never docks (4 outputs)
 

@@ -31,7 +31,7 @@ def test_workers_give_the_serial_result(policy):
 
 
 def test_eval_cli_workers(tmp_path, capsys):
-    args = ["--policy", "checkpoints/cnn-default.pt", "--maps", *map(str, MAPS), "--episodes", "2", "--seed", "1",
+    args = ["--policy", "checkpoints/cnn-dqn.pt", "--maps", *map(str, MAPS), "--episodes", "2", "--seed", "1",
             "--budget-factor", "0.3"]
     eval_cli.main([*args, "--json", str(tmp_path / "serial.json")])
     eval_cli.main([*args, "--workers", "2", "--json", str(tmp_path / "parallel.json")])

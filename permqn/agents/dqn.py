@@ -924,7 +924,7 @@ def selection_score(aggregate: dict) -> float:
 
 def export_checkpoint(src: str | Path, dst: str | Path) -> dict:
     """Copy a training checkpoint without its training-only state (optimizer, loss/target
-    parameters): what ``checkpoints/cnn-default.pt`` ships. Returns the exported dict."""
+    parameters): what ``checkpoints/cnn-dqn.pt`` ships. Returns the exported dict."""
     ckpt = torch.load(Path(src), map_location="cpu", weights_only=True)
     slim = {k: v for k, v in ckpt.items() if k not in ("optimizer", "loss")}
     Path(dst).parent.mkdir(parents=True, exist_ok=True)
