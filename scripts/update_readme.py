@@ -270,7 +270,8 @@ def main() -> None:
                   f"more than 2% worse, coverage 1.000 on every map): {model} {fmt(by[model])} against {best}'s "
                   f"{fmt(by[best])} (worst map {worst:.3f}× it, lowest coverage {fmt(cov)}): "
                   f"**{'met' if met else 'not met'}**; against the better of the first two planners ({old}, "
-                  f"{fmt(by[old])}): **{'met' if by[model] < by[old] else 'not met'}**. The known-map reference "
+                  f"{fmt(by[old])}, {by[model] / by[old]:.3f}× it; the issue aims at 0.95×): "
+                  f"**{'met' if by[model] < by[old] else 'not met'}**. The known-map reference "
                   f"gets {fmt(by['known-map'])}." + (
                       " The margin over warnsdorff is smaller than the spread of the training seeds and of the "
                       "bases (three seeds and a second set of bases in [docs/neural.md](docs/neural.md), "

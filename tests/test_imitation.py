@@ -193,3 +193,26 @@ def test_tiny_rollout_teacher_run(tmp_path, extra):
     from permqn import checkpoint
 
     assert checkpoint.load(out)["kind"] == "dqn"
+
+
+def test_tiny_window_teacher_run(tmp_path):
+    """``--teacher window`` end to end: DAgger of the shipped ES window scorer by the guided CNN (tiny)."""
+    out = tmp_path / "student.pt"
+    cmd = [sys.executable, "scripts/train_imitation.py", "--config", "configs/dqn-guided.yaml", "--teacher", "window",
+           "--teacher-checkpoint", "checkpoints/window-es.pt", "--iterations", "1", "--steps", "5", "--out", str(out),
+           "env.batch_size=4", "env.random_height=[8,12]", "env.random_width=[8,12]"]
+    run = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    from permqn import checkpoint
+
+    ckpt = checkpoint.load(out)
+    assert ckpt["kind"] == "dqn" and ckpt["teacher"] == "checkpoints/window-es.pt"
+
+
+@pytest.mark.parametrize("args", [["--teacher", "window"], ["--teacher-checkpoint", "checkpoints/window-es.pt"],
+                                  ["--teacher", "window", "--teacher-checkpoint", "checkpoints/cnn-guided.pt"]])
+def test_window_teacher_arguments(tmp_path, args):
+    run = subprocess.run([sys.executable, "scripts/train_imitation.py", *args, "--out", str(tmp_path / "x.pt")],
+                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert run.returncode == 2 and len(run.stderr.strip().splitlines()) == 1 and not (tmp_path / "x.pt").exists()
+    assert "teacher" in run.stderr
