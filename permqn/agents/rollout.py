@@ -31,6 +31,7 @@ from permqn.world.cells import FREE, OBSTACLE, UNKNOWN
 
 if fused.numba is not None:
     _nearest = fused._nearest_moves
+    _move = fused._simulate_move
 
     @fused._njit()
     def _is_open(known, visited, r, c, H, W):
@@ -82,26 +83,10 @@ if fused.numba is not None:
                                 break
                         if a < 0:  # nothing reachable left to cover
                             break
-                tr, tc = r + moves[a, 0], c + moves[a, 1]
                 steps += 1
                 heading = a
-                if not (0 <= tr < H and 0 <= tc < W) or obstacle[b, tr, tc]:
-                    if 0 <= tr < H and 0 <= tc < W:
-                        known[tr, tc] = OBSTACLE
-                else:
-                    r, c = tr, tc
-                    if not visited[r, c]:
-                        visited[r, c] = True
-                        remaining -= 1
-                    known[r, c] = FREE
-                for k in range(1, sensor_range + 1):  # the forward sensor, stopping at the first obstacle
-                    sr, sc = r + k * moves[a, 0], c + k * moves[a, 1]
-                    if not (0 <= sr < H and 0 <= sc < W):
-                        break
-                    if not visited[sr, sc]:
-                        known[sr, sc] = OBSTACLE if obstacle[b, sr, sc] else FREE
-                    if obstacle[b, sr, sc]:
-                        break
+                r, c, gained = _move(obstacle[b], known, visited, r, c, a, sensor_range, moves)
+                remaining -= gained
             out[j] = steps + 2 * remaining
 
 

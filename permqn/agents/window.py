@@ -208,26 +208,10 @@ if fused.numba is not None:
             a = _choose(known, visited, r, c, heading, w, R, moves, sc)
             if a < 0:
                 break
-            tr, tc = r + moves[a, 0], c + moves[a, 1]
             steps += 1
             heading = a
-            if not (0 <= tr < H and 0 <= tc < W) or obstacle[tr, tc]:
-                if 0 <= tr < H and 0 <= tc < W:
-                    known[tr, tc] = OBSTACLE
-            else:
-                r, c = tr, tc
-                if not visited[r, c]:
-                    visited[r, c] = True
-                    remaining -= 1
-                known[r, c] = FREE
-            for k in range(1, sensor_range + 1):  # the forward sensor, stopping at the first obstacle
-                sr, sc_ = r + k * moves[a, 0], c + k * moves[a, 1]
-                if not (0 <= sr < H and 0 <= sc_ < W):
-                    break
-                if not visited[sr, sc_]:
-                    known[sr, sc_] = OBSTACLE if obstacle[sr, sc_] else FREE
-                if obstacle[sr, sc_]:
-                    break
+            r, c, gained = fused._simulate_move(obstacle, known, visited, r, c, a, sensor_range, moves)
+            remaining -= gained
         return steps + 2 * remaining
 
     @_njit(parallel=True)

@@ -424,6 +424,37 @@ if numba is not None:
 
 
     @_jit
+    def _simulate_move(obstacle, known, visited, r, c, a, sensor_range, moves):
+        """One move ``a`` of a simulated robot at ``(r, c)`` by the env's rules (the simulators of
+        :mod:`permqn.agents.rollout` and :mod:`permqn.agents.window`): into a true obstacle
+        (``obstacle`` ``[H, W]``) or off the map it bumps (and marks a known obstacle), else it moves,
+        visits and marks the cell free; then the forward sensor marks up to ``sensor_range`` cells
+        ahead, stopping at the first obstacle. Updates ``known`` / ``visited`` in place and returns
+        ``(r, c, 1 if a cell was visited for the first time else 0)``."""
+        H, W = obstacle.shape
+        tr, tc = r + moves[a, 0], c + moves[a, 1]
+        gained = 0
+        if not (0 <= tr < H and 0 <= tc < W) or obstacle[tr, tc]:
+            if 0 <= tr < H and 0 <= tc < W:
+                known[tr, tc] = OBSTACLE
+        else:
+            r, c = tr, tc
+            if not visited[r, c]:
+                visited[r, c] = True
+                gained = 1
+            known[r, c] = FREE
+        for k in range(1, sensor_range + 1):
+            sr, sc = r + k * moves[a, 0], c + k * moves[a, 1]
+            if not (0 <= sr < H and 0 <= sc < W):
+                break
+            if not visited[sr, sc]:
+                known[sr, sc] = OBSTACLE if obstacle[sr, sc] else FREE
+            if obstacle[sr, sc]:
+                break
+        return r, c, gained
+
+
+    @_jit
     def _nearest_moves(known, visited, pos, moves_out, dist_out):
         """Per robot, a breadth-first search over the known map (``known`` int8 and ``visited``
         bool ``[B, H, W]``) to the nearest target, layer by layer, each reached cell carrying the bit
