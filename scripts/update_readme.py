@@ -361,7 +361,7 @@ def main() -> None:
         text = bench.read_text()
         lines += ["### Env throughput", "",
                   "`python bench/env_throughput.py --threads 1 --guide --batch 1 64 1024 4096 --big-map "
-                  "permqn/data/maps/Berlin_1_256.map --cnn checkpoints/cnn-dqn.pt checkpoints/cnn-guided.pt "
+                  "permqn/data/maps/Berlin_1_256.map --cnn checkpoints/cnn-default.pt checkpoints/window-es.pt checkpoints/cnn-dqn.pt "
                   "--out docs/bench-env.txt` (robot-steps per second, random "
                   "actions, torch `CoverageEnv` vs one-robot-at-a-time numpy loops, on the machine printed in the "
                   "header):", "",
