@@ -68,20 +68,19 @@ def main(argv=None) -> None:
         fused.numba.set_num_threads(args.threads)
     source = RandomMaps(tuple(args.size), tuple(args.size), tuple(args.density), style=args.style)
 
-    def world_state(batch: int, seed: int) -> "window.WorldState":
-        env = CoverageEnv(source, batch_size=[batch], seed=seed, budget_factor=3.0, obs_crop=3, obs_scales=(1,),
-                          obs_global=False)
-        env.reset()
-        return window.WorldState(env.world)
+    def maps(batch: int, seed: int) -> CoverageEnv:
+        # the simulator reads only the world's state: the smallest observation the env allows
+        return CoverageEnv(source, batch_size=[batch], seed=seed, budget_factor=3.0, obs_crop=3, obs_scales=(1,),
+                           obs_global=False)
 
-    train_env = CoverageEnv(source, batch_size=[args.robots], seed=args.seed, budget_factor=3.0, obs_crop=3,
-                            obs_scales=(1,), obs_global=False)
+    train_env, holdout_env = maps(args.robots, args.seed), maps(args.holdout, 1_000_003 + args.seed)
 
     def draw(generation: int) -> "window.WorldState":
         train_env.reset()  # fresh maps and bases every generation
         return window.WorldState(train_env.world)
 
-    holdout = world_state(args.holdout, 1_000_003 + args.seed)
+    holdout_env.reset()
+    holdout = window.WorldState(holdout_env.world)
     start = window.warnsdorff_weights(args.radius, args.far)
     base = float(window.simulate(holdout, start, args.radius).mean())
     print(f"{window.n_weights(args.radius, args.far)} weights; held-out maps: {args.holdout}; "

@@ -92,7 +92,7 @@ def test_warnsdorff_weights_make_the_warnsdorff_planner_local_choice(B):
     for _ in range(60):
         a_plan = planner(td.clone()).get("action")
         a_win = scorer(td.clone()).get("action")
-        scorer._heading[:] = a_plan.reshape(-1).numpy()  # the heading is the last move: the env runs the planner's
+        scorer.set_heading(a_plan.reshape(-1).numpy())  # the heading is the last move: the env runs the planner's
         known = td.get("known_map").reshape(B, *td.get("known_map").shape[-2:]).to(torch.int8).numpy()
         pos = td.get("position").reshape(B, 2).tolist()
         for b in range(B):

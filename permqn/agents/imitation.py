@@ -108,7 +108,7 @@ def window_teacher(path: Path) -> Callable:
     policy = make(None)
 
     def teach(env, td):
-        policy._heading = env.world.heading.cpu().numpy().astype("int64").copy()
+        policy.set_heading(env.world.heading.cpu().numpy())
         out = policy(td.select("known_map", "position").clone(False))
         moves = F.one_hot(out.get("action").reshape(env.B).long(), env.missions.n_actions).bool()
         return moves, torch.zeros(env.B, dtype=torch.bool)

@@ -283,6 +283,11 @@ class WindowPolicy(TensorDictModuleBase):
         self._w = _check_weights(weights, self.radius)
         self._heading = np.zeros(0, dtype=np.int64)
 
+    def set_heading(self, heading: np.ndarray) -> None:
+        """Set every robot's heading (the last move made): for a caller whose robots were moved by
+        someone else, as the DAgger teacher's are when the student acts."""
+        self._heading = np.ascontiguousarray(heading, dtype=np.int64).copy()
+
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         if "known_map" not in td.keys():
             raise KeyError("the window policy reads 'known_map': build the env with include_known_map=True")
