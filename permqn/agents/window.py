@@ -7,8 +7,8 @@ backtracking a hundred steps later. What decides an episode's length is the *sum
 choices, so this model is fitted to that sum directly: the objective is the mean steps_ratio of
 whole episodes on generated maps, and the optimiser is evolution strategies (Salimans et al.,
 2017), which needs only episode lengths. For ES to be cheap enough on two cores the policy is
-small and the simulator compiled: a generation of 2 x 16 perturbed policies on 256 generated maps
-takes about 3 s.
+small and the simulator compiled: a generation of the shipped recipe (12 antithetic pairs, 64
+generated maps of 24-96 cells a side) takes about 7.5 s.
 
 The policy (ours). Every step, each adjacent cell still to cover (unknown, or known free and not
 visited) is a candidate; the robot takes the candidate with the highest score. The score is linear
