@@ -34,20 +34,28 @@ def main(argv=None) -> None:
     from permqn import checkpoint
     from permqn.agents import read_checkpoint
 
-    curves = {}
+    curves, recipes = {}, set()
     for path in args.checkpoints:
         ckpt = read_checkpoint(path)
         if ckpt["kind"] != "window" or not ckpt.get("history"):
             raise InputError(path, "not a window checkpoint with a training history")
-        seed = ckpt["train"].get("seed", "?")
-        curves[f"seed {seed} ({path.name})"] = [(r["generation"], r["ratio_to_start"]) for r in ckpt["history"]]
+        train = ckpt.get("train") or {}
+        try:
+            pts = [(int(r["generation"]), float(r["ratio_to_start"])) for r in ckpt["history"]]
+        except (KeyError, TypeError, ValueError) as e:
+            raise InputError(path, f"its history has no held-out ratio per generation ({e}): written by an older "
+                                   "train_window.py?") from None
+        curves[f"seed {train.get('seed', '?')} ({path.name})"] = pts
+        recipes.add((train.get("robots", "?"), train.get("population", "?"), train.get("holdout", "?")))
+    # the labels name the runs' recipe when they share one, read off their checkpoints
+    robots, pairs, holdout = recipes.pop() if len(recipes) == 1 else ("various",) * 3
     fig, ax = plt.subplots(figsize=(6.4, 3.6))
     for label, pts in curves.items():
         ax.plot([g for g, _ in pts], [v for _, v in pts], marker=".", label=label)
     ax.axhline(1.0, color="grey", lw=0.8, ls="--", label="Warnsdorff's rule (the start)")
-    ax.set_xlabel("ES generation (64 generated maps, 12 antithetic pairs each)")
+    ax.set_xlabel(f"ES generation ({robots} generated maps, {pairs} antithetic pairs each)")
     ax.set_ylabel("held-out steps_ratio / Warnsdorff's")
-    ax.set_title("window scorer: held-out curve (128 generated maps per run)")
+    ax.set_title(f"window scorer: held-out curve ({holdout} generated maps per run)")
     ax.legend(fontsize=8)
     fig.tight_layout()
     args.out.parent.mkdir(parents=True, exist_ok=True)

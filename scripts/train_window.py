@@ -54,6 +54,14 @@ def main(argv=None) -> None:
     if not (0.0 <= args.density[0] <= args.density[1] < 1.0):
         raise InputError("--density", f"needs 0 <= MIN <= MAX < 1, got {args.density}")
 
+    from permqn.world import fused
+
+    if fused.numba is None:
+        raise InputError("scripts/train_window.py", "needs numba (pip install numba): the simulator is compiled")
+    cores = fused.numba.config.NUMBA_NUM_THREADS
+    if not (0 <= args.threads <= cores):
+        raise InputError("--threads", f"must be 0 (all cores) to {cores} on this machine, got {args.threads}")
+
     import torch
 
     from permqn import checkpoint
@@ -61,7 +69,6 @@ def main(argv=None) -> None:
     from permqn.envs import CoverageEnv
     from permqn.logging import RunLogger
     from permqn.maps import RandomMaps
-    from permqn.world import fused
 
     torch.set_num_threads(1)
     if args.threads > 0:

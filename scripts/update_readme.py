@@ -11,6 +11,7 @@ the section is typed in by hand.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import subprocess
 import sys
@@ -38,18 +39,31 @@ EPISODES = 3
 LAST_EPISODES = 10
 
 
+def policy_digest(policy: str) -> str | None:
+    """SHA-256 of a checkpoint policy's file (None for a planner's name): a cached evaluation is
+    reused only for the very checkpoint it was run with, not for a later file of the same name."""
+    path = ROOT / policy
+    return hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else None
+
+
 def run_eval(policy: str, maps: list[str], episodes: int, extra: tuple = ()) -> dict:
-    """eval.py's JSON for ``policy`` on ``maps`` (one file per map, cached in docs/eval/)."""
+    """eval.py's JSON for ``policy`` on ``maps`` (one file per map, cached in docs/eval/ with the
+    checkpoint's digest, and rerun when the episodes or the checkpoint differ)."""
+    from permqn.checkpoint import write_json
+
+    digest = policy_digest(policy)
     rows = []
     for m in maps:
         tag = Path(policy).stem + "__" + m + "".join(extra).replace("--", "__").replace(" ", "")
         out = EVAL_DIR / f"{tag}.json"
-        stale = out.is_file() and json.loads(out.read_text()).get("episodes") != episodes
-        if RERUN or stale or not out.is_file():
+        cached = json.loads(out.read_text()) if out.is_file() else None
+        stale = cached is None or cached.get("episodes") != episodes or cached.get("policy_sha256") != digest
+        if RERUN or stale:
             EVAL_DIR.mkdir(parents=True, exist_ok=True)
             cmd = [sys.executable, "eval.py", "--policy", policy, "--maps", f"permqn/data/maps/{m}.map",
                    "--episodes", str(episodes), "--seed", "0", "--json", str(out), *extra]
             subprocess.run(cmd, cwd=ROOT, check=True, stdout=subprocess.DEVNULL)
+            write_json(out, {**json.loads(out.read_text()), "policy_sha256": digest})
         rows.append(json.loads(out.read_text()))
     per_map = [r["per_map"][0] for r in rows]
     agg = {k: (sum(r[k] for r in per_map if r[k] is not None) / max(1, sum(r[k] is not None for r in per_map)))

@@ -1,6 +1,7 @@
 """The window scorer trained by ES (permqn.agents.window): features on hand-made maps, Warnsdorff's
 rule as a point of the family, the simulator against the env, ES, the checkpoint and its CLI."""
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -184,9 +185,24 @@ def test_train_window_cli_and_eval(tmp_path):
                         "--episodes", "1", "--seed", "0"], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "empty-32-32" in r.stdout and "1.000" in r.stdout
-    r = subprocess.run([sys.executable, "scripts/train_window.py", "--size", "10", "2"], cwd=ROOT,
-                       capture_output=True, text=True, timeout=120)
-    assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "--size" in r.stderr
+    # the run's curve and weights, read back by the two reading scripts
+    fig = tmp_path / "curves.png"
+    r = subprocess.run([sys.executable, "scripts/plot_window_curves.py", str(out), "--out", str(fig)], cwd=ROOT,
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    history = torch.load(out, weights_only=True)["history"]
+    curve = json.loads(fig.with_suffix(".json").read_text())
+    assert fig.stat().st_size > 0 and [[h["generation"], h["ratio_to_start"]] for h in history] == next(iter(curve.values()))
+    r = subprocess.run([sys.executable, "scripts/window_weights.py", str(out)], cwd=ROOT, capture_output=True,
+                       text=True, timeout=300)
+    w = torch.load(out, weights_only=True)["weights"]
+    assert r.returncode == 0 and f"heading: {float(w[-1]):+.2f}" in r.stdout and "far moves" not in r.stdout
+    for argv in (["scripts/train_window.py", "--size", "10", "2"], ["scripts/train_window.py", "--threads", "9999"],
+                 ["scripts/plot_window_curves.py", "checkpoints/cnn-guided.pt", "--out", str(tmp_path / "x.png")],
+                 ["scripts/window_weights.py", "checkpoints/cnn-guided.pt"]):
+        r = subprocess.run([sys.executable, *argv], cwd=ROOT, capture_output=True, text=True, timeout=120)
+        assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and r.stderr.startswith("error: "), (argv, r.stderr)
+    assert not (tmp_path / "x.png").exists()
 
 
 def test_window_teacher_uses_the_robots_heading(tmp_path):
@@ -197,13 +213,15 @@ def test_window_teacher_uses_the_robots_heading(tmp_path):
     w = torch.zeros(window.block_size(1), dtype=torch.float64)
     w[-1] = 1.0  # only the heading counts; ties: action order
     path = checkpoint.save(window.to_checkpoint(w, 1, {}, []), tmp_path / "h.pt")
-    env = CoverageEnv(np.zeros((1, 7), dtype=bool), batch_size=(1,), seed=0, start=(0, 3), include_known_map=True,
+    # an open 5 x 7 room: every neighbour stays open, so only the heading decides
+    env = CoverageEnv(np.zeros((5, 7), dtype=bool), batch_size=(1,), seed=0, start=(2, 3), include_known_map=True,
                       obs_crop=3, obs_scales=(1,), obs_global=False)
     td = env.reset()
     teach = imitation.window_teacher(path)
-    assert teach(env, td)[0].reshape(-1).nonzero().reshape(-1).tolist() == [LEFT]  # heading up: action order
+    assert teach(env, td)[0].reshape(-1).nonzero().reshape(-1).tolist() == [UP]  # the reset's heading
     td = env.step(td.set("action", torch.tensor([RIGHT])))["next"]  # someone else moved right
     moves, flag = teach(env, td)
+    # a teacher that kept its own last proposal (up) as the heading would say up again
     assert moves.reshape(-1).nonzero().reshape(-1).tolist() == [RIGHT] and not bool(flag.any())
 
 

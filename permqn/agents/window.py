@@ -131,10 +131,10 @@ if fused.numba is not None:
 
     @_njit()
     def _scratch(HW):
-        """The search's scratch arrays (see :func:`permqn.world.fused._nearest_one`) and a search id."""
-        return (np.zeros(HW, dtype=np.int32), np.zeros(HW, dtype=np.uint8), np.empty(HW, dtype=np.int32),
-                np.empty(HW, dtype=np.int32), np.zeros(HW, dtype=np.int32), np.zeros(1, dtype=np.int64),
-                np.empty(4, dtype=np.bool_))
+        """The search's scratch arrays (:func:`permqn.world.fused._bfs_scratch`), a search id and the
+        first-move mask."""
+        stamp, bits, layer, nxt, in_next = fused._bfs_scratch(HW)
+        return stamp, bits, layer, nxt, in_next, np.zeros(1, dtype=np.int64), np.empty(4, dtype=np.bool_)
 
     @_njit()
     def _cls(known, visited, r, c, H, W):
@@ -373,5 +373,7 @@ def policy_from_checkpoint(ckpt: dict, path: Path) -> tuple[dict, Callable]:
         _check_weights(weights, radius)
     except (KeyError, TypeError, ValueError) as e:
         raise InputError(path, f"window checkpoint is malformed ({e})") from None
+    if fused.numba is None:
+        raise InputError(path, "a window checkpoint runs on compiled kernels: install numba (pip install numba)")
     env_kwargs = dict(obs_crop=3, obs_scales=(1,), obs_global=False)
     return env_kwargs, lambda env: WindowPolicy(weights, radius)

@@ -455,17 +455,20 @@ if numba is not None:
 
 
     @_jit
+    def _bfs_scratch(HW):
+        """The scratch arrays of :func:`_nearest_one` for a map of ``HW`` cells: ``stamp`` (== search
+        id: reached in this search), ``bits`` (first-move masks), ``layer`` and ``nxt`` (the frontier
+        layers), ``in_next`` (== search id: in the layer being built)."""
+        return (np.zeros(HW, dtype=np.int32), np.zeros(HW, dtype=np.uint8), np.empty(HW, dtype=np.int32),
+                np.empty(HW, dtype=np.int32), np.zeros(HW, dtype=np.int32))
+
+    @_jit
     def _nearest_moves(known, visited, pos, moves_out, dist_out):
         """Per robot, a breadth-first search over the known map (``known`` int8 and ``visited``
         bool ``[B, H, W]``) to the nearest target, layer by layer, each reached cell carrying the bit
         mask of the first moves of the shortest paths reaching it (:func:`permqn.planning.first_moves`)."""
         B, H, W = known.shape
-        HW = H * W
-        stamp = np.zeros(HW, dtype=np.int32)  # == search id: reached in this search
-        bits = np.zeros(HW, dtype=np.uint8)
-        layer = np.empty(HW, dtype=np.int32)
-        nxt = np.empty(HW, dtype=np.int32)
-        in_next = np.zeros(HW, dtype=np.int32)  # == search id * ... : in the layer being built
+        stamp, bits, layer, nxt, in_next = _bfs_scratch(H * W)
         for b in range(B):
             dist_out[b] = _nearest_one(known[b], visited[b], pos[b, 0], pos[b, 1], b + 1, stamp, bits, layer, nxt,
                                        in_next, moves_out[b])
