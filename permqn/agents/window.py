@@ -265,7 +265,10 @@ def simulate(state: WorldState, weights: torch.Tensor, radius: int) -> np.ndarra
 
 class WindowPolicy(TensorDictModuleBase):
     """The greedy window policy in an env (reads ``"known_map"`` and ``"position"``; keeps each
-    robot's heading, the last move, reset to up at a new episode as the world's).
+    robot's heading, the last move, reset to up at a new episode as the world's). The heading is the
+    policy's own last move, as the planning baselines keep theirs: under a wrapper that replaces
+    moves (``SafeReturn``) it can differ from the world's until the next reset; a caller that moves
+    the robots itself sets it with :meth:`set_heading`.
 
     Args:
         weights: the weight vector (:func:`n_weights` long).
