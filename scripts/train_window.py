@@ -10,8 +10,9 @@ cells a side, obstacle density in ``--density``, energy budget 3 x n_free). Ever
 (and at the first and last) the weights are scored on ``--holdout`` fixed generated maps (another seed; never trained on) and
 logged to TensorBoard under ``--run-dir`` (``train/steps_ratio``, ``eval/steps_ratio``,
 ``eval/ratio_to_start``: against Warnsdorff's rule on the same maps, ``time/seconds``). The shipped
-maps are never seen. The output is a ``kind: window`` checkpoint for ``eval.py --policy``, rewritten
-at every evaluation (the last weights; a stopped run keeps the latest).
+maps are never seen. The output ``--out`` is a ``kind: window`` checkpoint for ``eval.py --policy``,
+written when the run ends (so a stopped retrain leaves an existing ``--out`` as it was); the run's
+latest weights are rewritten at every evaluation to ``RUN_DIR/window.pt`` (a stopped run keeps them).
 """
 
 from __future__ import annotations
@@ -106,8 +107,8 @@ def main(argv=None) -> None:
               f"({row['ratio_to_start']:.4f}x the start)  {row['seconds']:.0f} s", flush=True)
         logger.scalars({"train/steps_ratio": row["train"], "eval/steps_ratio": row["holdout"],
                         "eval/ratio_to_start": row["ratio_to_start"], "time/seconds": row["seconds"]}, g)
-        history.append(row)  # the checkpoint is rewritten (atomically) at every evaluation: a stopped run keeps it
-        checkpoint.save(window.to_checkpoint(weights, args.radius, train, history), args.out)
+        history.append(row)
+        checkpoint.save(window.to_checkpoint(weights, args.radius, train, history), args.run_dir / "window.pt")
 
     weights, _ = window.evolve(draw, start, args.radius, generations=args.generations,
                                      population=args.population, sigma=args.sigma, lr=args.lr, seed=args.seed,

@@ -10,10 +10,6 @@ cd "$(dirname "$0")/.."
 PY=${PYTHON:-python}
 OUT=${1:-checkpoints/window-es.pt}
 SEED=${2:-0}
-RUN="runs/window-es-s$SEED"
-# the run's checkpoint is rewritten at every evaluation; OUT is replaced only by the finished run
+# OUT is written when the run ends; runs/window-es-sSEED/window.pt holds the latest weights meanwhile
 "$PY" scripts/train_window.py --radius 2 --far --generations 250 --robots 64 --population 12 --holdout 128 \
-    --size 24 96 --style mixed --seed "$SEED" --out "$RUN/window.pt" --run-dir "$RUN"
-mkdir -p "$(dirname "$OUT")"
-cp "$RUN/window.pt" "$OUT.tmp" && mv "$OUT.tmp" "$OUT"
-echo "wrote $OUT"
+    --size 24 96 --style mixed --seed "$SEED" --out "$OUT" --run-dir "runs/window-es-s$SEED"

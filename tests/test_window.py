@@ -181,6 +181,9 @@ def test_train_window_cli_and_eval(tmp_path):
                         "--run-dir", str(tmp_path / "run")], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "gen    3" in r.stdout and out.exists() and list((tmp_path / "run" / "tensorboard").rglob("events*"))
+    # the run's progress checkpoint holds the last logged weights: those of the output
+    progress = torch.load(tmp_path / "run" / "window.pt", weights_only=True)
+    assert torch.equal(progress["weights"], torch.load(out, weights_only=True)["weights"])
     r = subprocess.run([sys.executable, "eval.py", "--policy", str(out), "--maps", "permqn/data/maps/empty-32-32.map",
                         "--episodes", "1", "--seed", "0"], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
