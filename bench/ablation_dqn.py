@@ -20,7 +20,7 @@ Variants (everything else is configs/dqn.yaml, shrunk to the same small budget f
 * ``guide_off``     -- neither the guide channel nor the shaping (the observation of the first
                        shipped model); its loop breaker draws random moves (no guide to follow).
 
-Each run trains in-process (``permqn.agents.dqn.train``) and is evaluated greedily on shipped
+Each run trains in-process (``permqn.learners.dqn.train``) and is evaluated greedily on shipped
 MovingAI maps never seen in training. Rewrites the "ablation" block of the ``## Neural`` section
 of docs/results.md.
 """
@@ -79,9 +79,9 @@ def run_one(job: tuple) -> dict:
     import torch
 
     torch.set_num_threads(1)
-    from permqn.agents import dqn
-    from permqn.config import load_config
-    from permqn.logging import RunLogger
+    from permqn.learners import dqn
+    from permqn.common.config import load_config
+    from permqn.common.logging import RunLogger
 
     variant, seed, frames, maps, config, recipe = job
     cfg = load_config(config, budget(frames, maps, recipe) + VARIANTS[variant] + [f"seed={seed}"])
@@ -106,9 +106,9 @@ def model_table(model_json: Path, frontier_json: Path, note: str = "") -> str:
     model = json.loads(Path(model_json).read_text())
     front = {r["map"]: r for r in json.loads(Path(frontier_json).read_text())["per_map"]}
     lines = [
-        "### The shipped model on real maps (checkpoints/cnn-dqn.pt vs frontier)",
+        "### The shipped model on real maps (permqn/data/models/cnn-dqn.pt vs frontier)",
         "",
-        "`python eval.py --policy checkpoints/cnn-dqn.pt --maps permqn/data/maps --episodes 2 --seed 0 "
+        "`python eval.py --policy permqn/data/models/cnn-dqn.pt --maps permqn/data/maps --episodes 2 --seed 0 "
         "--json out.json` and the same with `--policy frontier`; energy budget 3 x n_free; none of these maps "
         "was seen in training. Means over the 2 episodes.",
         "",
@@ -204,7 +204,7 @@ def _ratio(r: float) -> str:
 
 def write_table(rows: list, wall: float, args) -> None:
     """Render the ablation block of docs/results.md from the run rows (also used by --from-json)."""
-    from permqn.config import load_config
+    from permqn.common.config import load_config
 
     cfg = load_config(args.config)
     rel = Path(args.config).resolve().relative_to(ROOT) if Path(args.config).resolve().is_relative_to(ROOT) else args.config

@@ -58,7 +58,7 @@ def make_maps(out: Path) -> dict:
     """The two evaluation maps as ``.npy`` files: a generated 16x16 map and a real-map crop."""
     import torch
 
-    from permqn import maps as maps_lib
+    from permqn.common import maps as maps_lib
 
     out.mkdir(parents=True, exist_ok=True)
     rnd = maps_lib.RandomMaps(16, 16, 0.2).sample(1, torch.Generator().manual_seed(0))[0].numpy().astype(bool)
@@ -73,9 +73,9 @@ def run_one(job: tuple) -> dict:
     """One training run in this process; returns the numbers the report needs."""
     import torch
 
-    from permqn.agents.tabular import train
-    from permqn.config import load_config
-    from permqn.logging import RunLogger
+    from permqn.learners.tabular import train
+    from permqn.common.config import load_config
+    from permqn.common.logging import RunLogger
 
     key, config, overrides = job
     torch.set_num_threads(1)

@@ -53,9 +53,9 @@ def machine_info() -> dict:
     try:
         import numba
 
-        from permqn.world import fused
+        from permqn.world import kernels
 
-        info["numba"] = f"{numba.__version__} (fused CPU kernels {'on' if fused.AVAILABLE else 'off: PERMQN_FUSED=0'})"
+        info["numba"] = f"{numba.__version__} (fused CPU kernels {'on' if kernels.AVAILABLE else 'off: PERMQN_FUSED=0'})"
     except ImportError:
         info["numba"] = "not installed (fused CPU kernels off)"
     if torch.cuda.is_available():

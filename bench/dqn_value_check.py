@@ -25,9 +25,10 @@ import torch  # noqa: E402
 
 def value_vs_return(path: str, robots: int = 16, steps: int = 700, window: int = 400, eps: float = 0.05) -> dict:
     """``{"frames", "mean_max_q", "mean_return"}`` of one checkpoint (see the module docstring)."""
-    from permqn.agents import dqn, read_checkpoint
-    from permqn.config import Config, from_dict
-    from permqn.envs import make_env
+    from permqn.common.checkpoint import read_checkpoint
+    from permqn.learners import dqn
+    from permqn.common.config import Config, from_dict
+    from permqn.envs.coverage import make_env
 
     ck = read_checkpoint(Path(path))
     cfg = from_dict(Config, ck["config"], str(path))

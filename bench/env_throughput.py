@@ -2,7 +2,7 @@
 
     python bench/env_throughput.py --guide --threads 1   # full run (several minutes on 2 CPU cores)
     python bench/env_throughput.py --threads 1 --guide --batch 1 64 1024 4096 \
-        --big-map permqn/data/maps/Berlin_1_256.map --cnn checkpoints/cnn-default.pt checkpoints/window-es.pt checkpoints/cnn-dqn.pt \
+        --big-map permqn/data/maps/Berlin_1_256.map --cnn permqn/data/models/cnn-default.pt permqn/data/models/window-es.pt permqn/data/models/cnn-dqn.pt \
         --out docs/bench-env.txt                        # the README's table
     python bench/env_throughput.py --quick --guide       # CI smoke: small maps/batches, a few steps
     python bench/env_throughput.py --maps 32 --batch 1024 --device cpu --steps 50 --threads 1
@@ -50,9 +50,9 @@ from tensordict import TensorDict
 from bench.frontier_loop import run_frontier
 from bench.lean_numpy import LeanRobot
 from bench.numpy_reference import from_env
-from permqn.envs import CoverageEnv
-from permqn.maps import RandomMaps
-from permqn.world import fused
+from permqn.envs.coverage import CoverageEnv
+from permqn.common.maps import RandomMaps
+from permqn.world import kernels
 
 
 def parse_args(argv=None):
@@ -241,9 +241,9 @@ def bench_big_map(args) -> list:
     """One single-robot episode on ``--big-map``: the plain frontier loop, eval's frontier, the CNN."""
     import numpy as np
 
-    from permqn import baselines
-    from permqn.evaluation import evaluate_maps
-    from permqn.maps import coverable_mask, load_map, pick_start
+    from permqn.planners import make_baseline
+    from permqn.evaluation.episodes import evaluate_maps
+    from permqn.common.maps import coverable_mask, load_map, pick_start
 
     path = args.big_map
     grid = load_map(path)
@@ -261,11 +261,11 @@ def bench_big_map(args) -> list:
         res, _ = evaluate_maps(make_policy, [path], episodes=1, seed=args.seed, env_kwargs=env_kwargs)
         return res["per_map"][0], time.perf_counter() - t0, time.process_time() - c0
 
-    row, t, c = timed_eval(lambda env: baselines.make_baseline("frontier", env))
+    row, t, c = timed_eval(lambda env: make_baseline("frontier", env))
     rows.append(["eval.py --policy frontier", int(row["steps"]), f"{row['coverage']:.3f}", f"{t:.1f}", f"{c:.1f}",
                  f"{t / t_loop:.2f}", f"{c / c_loop:.2f}"])
     for cnn in args.cnn or []:
-        from permqn.agents import checkpoint_policy
+        from permqn.learners import checkpoint_policy
 
         env_kwargs, make_policy = checkpoint_policy(cnn)
         row, t, c = timed_eval(make_policy, env_kwargs)
@@ -325,7 +325,7 @@ def run(args) -> None:
                 tres = None
                 if dev == "cpu" and env.world.fused:  # the same env through the torch ops, side by side
                     tenv = CoverageEnv(RandomMaps(hw, hw, args.density), batch_size=(B,), seed=args.seed, device=dev)
-                    fused.set_enabled(tenv, False)
+                    kernels.set_enabled(tenv, False)
                     tenv.reset()
                     tres = best([bench_torch(tenv, args, sync) for _ in range(ROUNDS)])
                     del tenv
@@ -374,7 +374,7 @@ def run(args) -> None:
         print(f"{hw}x{hw}: observation {ob:,.0f} B per robot-step (uint8 [C, L, L]); the whole step "
               f"TensorDict of _step {tb:,.0f} B per robot-step")
     print("obs MB/s = observation bytes per robot-step x torch env.step rate (implied write bandwidth)")
-    print("steps/s torch ops: the same env with the fused CPU kernels off (permqn.world.fused.set_enabled: the "
+    print("steps/s torch ops: the same env with the fused CPU kernels off (permqn.world.kernels.set_enabled: the "
           "world step, the observation, the guide, the reward terms and the read-outs as torch ops), in the same run; "
           "fused/torch ops = their ratio")
     print(f"every rate is the best of {ROUNDS} rounds, torch and numpy interleaved (other jobs share the machine)")
@@ -383,7 +383,7 @@ def run(args) -> None:
           "full observation recomputed each step); ratio numpy = torch / numpy. Neither computes a reward.")
     if args.guide:
         print("steps/s +guide: the same env with obs_guide=True (random actions). On the CPU the guide is one compiled "
-              "breadth-first search per robot that stops at the nearest target (permqn.world.fused.nearest_moves); "
+              "breadth-first search per robot that stops at the nearest target (permqn.world.kernels.nearest_moves); "
               "elsewhere a wavefront grown in a window around each robot.")
     print()
     for dev in args.device:

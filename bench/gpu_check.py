@@ -25,8 +25,8 @@ from common import format_info, machine_info, table
 import torch
 from tensordict import TensorDict
 
-from permqn.envs import CoverageEnv
-from permqn.maps import RandomMaps
+from permqn.envs.coverage import CoverageEnv
+from permqn.common.maps import RandomMaps
 
 CHECK_KEYS = ("position", "observation", "reward", "done", "coverage", "state", "free_unvisited")
 

@@ -1,9 +1,9 @@
 """The shipped model's loop breaker, measured: pure greedy vs random vs guide moves on stagnation.
 
-    python bench/loop_breaker.py [--model checkpoints/cnn-dqn.pt] [--episodes 2] [--seed 0] [--no-write]
+    python bench/loop_breaker.py [--model permqn/data/models/cnn-dqn.pt] [--episodes 2] [--seed 0] [--no-write]
 
 The evaluated neural policy is the greedy Q-network followed by a loop breaker
-(``permqn.agents.dqn.StagnationEpsilon``): only while the robot stagnates (no new cell for
+(``permqn.learners.dqn.StagnationEpsilon``): only while the robot stagnates (no new cell for
 ``memory.window`` steps, or a transition repeated more than ``memory.repeat_limit`` times), with
 probability ``dqn.eval_epsilon`` it replaces the network's action. This script runs the shipped
 weights on the shipped MovingAI maps up to 84x84 (never seen in training) with three settings of
@@ -36,8 +36,8 @@ SETTINGS = {"greedy": (0.0, "random"), "random": (None, "random"), "guide": (Non
 
 
 def run_setting(ckpt: dict, eps: float | None, breaker: str, maps: list, episodes: int, seed: int) -> dict:
-    from permqn.agents import dqn
-    from permqn.evaluation import evaluate_maps
+    from permqn.learners import dqn
+    from permqn.evaluation.episodes import evaluate_maps
 
     c = copy.deepcopy(ckpt)
     if eps is not None:
@@ -68,7 +68,7 @@ def main(argv=None) -> None:
     import torch
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--model", type=Path, default=ROOT / "checkpoints/cnn-dqn.pt")
+    p.add_argument("--model", type=Path, default=ROOT / "permqn/data/models/cnn-dqn.pt")
     p.add_argument("--episodes", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--maps", nargs="+", default=MAPS)

@@ -1,7 +1,7 @@
-"""A plain one-robot numpy implementation of :class:`permqn.envs.CoverageEnv`'s step and observation.
+"""A plain one-robot numpy implementation of :class:`permqn.envs.coverage.CoverageEnv`'s step and observation.
 
 This is the *obvious* implementation, written to be easy to check against SPEC section 1 and the
-``permqn.envs`` module docstring, not to be fast: one robot per object, Python ``if``/``for`` for
+``permqn.envs.coverage`` module docstring, not to be fast: one robot per object, Python ``if``/``for`` for
 the move, the bump and the sensor, and every pooled view recomputed from the known map at every
 step (``reshape``/``sum`` over the whole map) instead of being maintained incrementally. It serves
 two purposes:
@@ -16,7 +16,7 @@ Covered: moves, bumps (the blocking in-map cell becomes known obstacle), the ``s
 ``free_unvisited``, the tabular ``state`` (``"position"`` encoding) and the full observation.
 
 Not covered (on purpose): rewards (the torch env's reward comes from the pure functions of
-``permqn.rewards``, tested on their own; this class returns none), dynamic obstacles (off by
+``permqn.paper.rewards``, tested on their own; this class returns none), dynamic obstacles (off by
 default), the ``position_neighbours`` state encoding, random map/start drawing (the caller gives the
 map and the base) and resets after an episode ends (``step`` keeps stepping, like the torch env's
 ``step`` does when nobody resets it).

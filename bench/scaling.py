@@ -1,4 +1,4 @@
-"""Throughput scaling of DQN collection over the backends of permqn.collectors (learner excluded).
+"""Throughput scaling of DQN collection over the backends of permqn.envs.collectors (learner excluded).
 
     python bench/scaling.py [--batches 60] [--rounds 3] [--workers 2] [--no-ray] [--no-eval] [--no-write]
 
@@ -44,9 +44,9 @@ def measure(backend: str, workers: int, batches: int, cfg) -> float:
     from tensordict.nn import TensorDictSequential
     from torchrl.modules import EGreedyModule
 
-    from permqn.agents import dqn
-    from permqn.collectors import WorkerMemoryRecall, as_rows, make_collector
-    from permqn.envs import make_env
+    from permqn.learners import dqn
+    from permqn.envs.collectors import WorkerMemoryRecall, as_rows, make_collector
+    from permqn.envs.coverage import make_env
 
     env = make_env(cfg.env, cfg.reward, seed=cfg.seed)
     qnet = dqn.make_qnet(cfg, env.n_channels)
@@ -57,7 +57,7 @@ def measure(backend: str, workers: int, batches: int, cfg) -> float:
     key = f"bench-{backend}-{workers}"
     recall = memory_module if backend == "direct" else WorkerMemoryRecall(memory_module, key)
     modules = [dqn.ActionMask(mask_ch)] if mask_ch is not None else []
-    policy = TensorDictSequential(*modules, dqn.make_actor(qnet, env), egreedy, dqn._InitFlag(), recall)
+    policy = TensorDictSequential(*modules, dqn.make_actor(qnet, env), egreedy, dqn.InitFlag(), recall)
     if backend == "direct":
         fns = env
     else:
@@ -121,12 +121,12 @@ def main(argv=None) -> None:
     p.add_argument("--workers", type=int, default=2, help="workers of the parallel measurements")
     p.add_argument("--no-ray", action="store_true", help="skip the Ray measurement")
     p.add_argument("--no-eval", action="store_true", help="skip the parallel-evaluation timing")
-    p.add_argument("--eval-policy", nargs="+", default=["frontier", "checkpoints/cnn-dqn.pt"],
+    p.add_argument("--eval-policy", nargs="+", default=["frontier", "permqn/data/models/cnn-dqn.pt"],
                    help="policies of the parallel-evaluation timing (each serial, then parallel)")
     p.add_argument("--no-write", action="store_true", help="print only, do not touch docs/scaling.md")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
-    from permqn.config import load_config
+    from permqn.common.config import load_config
 
     cfg = load_config(ROOT / "configs/dqn.yaml", ["dqn.threads=1", "logging.progress=false"])
     runs = [("direct", 1), ("multi", 1), ("multi", args.workers)]

@@ -1,11 +1,11 @@
 """How much a student could learn about the guide's ties from rollouts (issue 9, docs/neural.md).
 
-    python bench/tie_signal.py [--steps 300] [--seed 77] [--style iid|rooms|mixed] [--actor checkpoints/cnn-guided.pt]
+    python bench/tie_signal.py [--steps 300] [--seed 77] [--style iid|rooms|mixed] [--actor permqn/data/models/cnn-guided.pt]
         [STUDENT.pt ...]
 
 Robots of ``configs/dqn-guided.yaml``'s training distribution (64 on generated 16-48 maps) act with
 ``--actor`` (greedy). At every robot whose guide offers two or more moves, each candidate's rollout
-cost on the true map is computed (``permqn.agents.rollout.rollout_cost_teacher``: that move, then
+cost on the true map is computed (``permqn.learners.rollout.rollout_cost_teacher``: that move, then
 the Warnsdorff-like base planner to the end; centred over the candidates), and the script prints:
 
 * the spread of those centred costs (their mean square in tens of steps is the least-squares
@@ -46,12 +46,12 @@ def main(argv=None) -> None:
     p.add_argument("students", nargs="*", type=Path)
     args = p.parse_args(argv)
 
-    from permqn import checkpoint
-    from permqn.agents import dqn, imitation
-    from permqn.agents.rollout import base_choice, rollout_cost_teacher
-    from permqn.config import load_config
-    from permqn.envs import make_env
-    from permqn.world import fused
+    from permqn.common import checkpoint
+    from permqn.learners import dqn, imitation
+    from permqn.learners.rollout import base_choice, rollout_cost_teacher
+    from permqn.common.config import load_config
+    from permqn.envs.coverage import make_env
+    from permqn.world import kernels
 
     torch.set_num_threads(1)
     cfg = load_config(ROOT / "configs" / "dqn-guided.yaml",
@@ -79,7 +79,7 @@ def main(argv=None) -> None:
             c = costs[tie]
             big = torch.nan_to_num(c, nan=1e9)
             low = big.min(-1).values
-            moves, _ = fused.nearest_moves(env.world.known, env.world.visited, env.world.pos)
+            moves, _ = kernels.nearest_moves(env.world.known, env.world.visited, env.world.pos)
             base = base_choice(env.world, moves & tie[:, None])[tie]
             cb = c.gather(1, base[:, None]).squeeze(1)
             k = len(c)

@@ -13,8 +13,8 @@ The configs side by side in one run (same machine, same load; the first is the r
 
 For each: env only (batched steps, random actions), collection (torchrl Collector with the full
 policy: CNN, epsilon-greedy, memory module), the time of one gradient update (DQNLoss and
-:class:`permqn.agents.dqn.FusedDQNLoss`, the one-forward variant), and the whole training loop
-(``permqn.agents.dqn.train``: collection + replay writes + updates). The split (ms per env frame
+:class:`permqn.learners.dqn.FusedDQNLoss`, the one-forward variant), and the whole training loop
+(``permqn.learners.dqn.train``: collection + replay writes + updates). The split (ms per env frame
 for collection, ms per frame for learning = update time x replay ratio) says what remains once the
 env is fast. Rewrites the "throughput" block of the "## Neural" section of docs/results.md.
 """
@@ -75,10 +75,10 @@ def measure(config: str, frames: int, threads: int, device: str) -> dict:
     from torchrl.collectors import Collector
     from torchrl.modules import EGreedyModule
 
-    from permqn.agents import dqn
-    from permqn.config import load_config
-    from permqn.envs import make_env
-    from permqn.logging import RunLogger
+    from permqn.learners import dqn
+    from permqn.common.config import load_config
+    from permqn.envs.coverage import make_env
+    from permqn.common.logging import RunLogger
 
     common = [f"dqn.threads={threads}", "logging.progress=false", f"device={device}"]
     cfg = load_config(ROOT / config, common)
@@ -94,7 +94,7 @@ def measure(config: str, frames: int, threads: int, device: str) -> dict:
     learner = dqn.build_learner(cfg, env, device)
     eg = EGreedyModule(env.full_action_spec_unbatched["action"], 0.5, 0.5, 10).to(device)
     mm = dqn.make_memory_module(cfg, env.B, env.channel_names)
-    policy = TensorDictSequential(dqn.make_actor(learner.qnet, env), eg, dqn._InitFlag(), mm)
+    policy = TensorDictSequential(dqn.make_actor(learner.qnet, env), eg, dqn.InitFlag(), mm)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         col = Collector(env, policy, frames_per_batch=cfg.dqn.frames_per_batch, total_frames=-1, device=device,

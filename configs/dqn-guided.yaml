@@ -4,7 +4,7 @@
 # the network picks which of the tied moves to take: it learns the tie-break that frontier leaves to
 # action order. Every guide move shortens the way to a target, so coverage needs no loop breaker
 # (eval_epsilon 0) and no trajectory memory (its recall would override the choice). Warm start from
-# checkpoints/cnn-dqn.pt (its layers read the same observation), short epsilon schedule.
+# permqn/data/models/cnn-dqn.pt (its layers read the same observation), short epsilon schedule.
 name: dqn-guided
 seed: 0
 device: cpu
@@ -73,7 +73,7 @@ dqn:
   threads: 1
   mask_known_obstacles: true   # moves into known obstacles are masked (ours; docs/neural.md)
   guide_actions: true          # the network picks among the guide's moves only (ours; issue 9)
-  init_from: checkpoints/cnn-dqn.pt
+  init_from: permqn/data/models/cnn-dqn.pt
 train:
   total_frames: 300000
   eval_every: 50000

@@ -10,7 +10,7 @@
 #    opposite of covering the most before the walk home), plus the mission terms (ours): a dock
 #    bonus (x the battery used), a stranding penalty and potential-based shaping on the energy
 #    missing for the way home;
-#  * warm start from checkpoints/cnn-dqn.pt (its exploring layers; the new channels start at 0
+#  * warm start from permqn/data/models/cnn-dqn.pt (its exploring layers; the new channels start at 0
 #    and the dock's output row fresh), a short epsilon schedule, no trajectory memory (its recalls
 #    fire on stagnation, which a trip home is), model selection on generated held-out maps at the
 #    issue's two missions (return_to_base 1.0 x n_free; recharge 0.5 x n_free per charge).
@@ -87,7 +87,7 @@ dqn:
   eval_breaker: guide
   threads: 1
   mask_known_obstacles: true   # also masks the dock away from the base
-  init_from: checkpoints/cnn-dqn.pt
+  init_from: permqn/data/models/cnn-dqn.pt
 train:
   total_frames: 700000
   eval_every: 100000

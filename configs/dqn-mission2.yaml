@@ -1,5 +1,5 @@
 # Stage 2 of the mission DQN (issue 10, point 4; docs/missions.md "The mission DQN", run `mission4`):
-# configs/dqn-mission.yaml continued from checkpoints/cnn-mission.pt (its 700k frames) with
+# configs/dqn-mission.yaml continued from permqn/data/models/cnn-mission.pt (its 700k frames) with
 #  * recharge episodes mixed into training: 30 % of the episodes may charge (up to 20 charges,
 #    env.recharge_fraction, drawn per episode, seeded), the others are return_to_base ones as before;
 #  * training maps up to 64 x 64 (was 48: lak307d, 84 x 84, is where cnn-mission was stranded);
@@ -80,7 +80,7 @@ dqn:
   eval_breaker: guide
   threads: 1
   mask_known_obstacles: true   # also masks the dock away from the base
-  init_from: checkpoints/cnn-mission.pt
+  init_from: permqn/data/models/cnn-mission.pt
 train:
   total_frames: 1600000
   eval_every: 100000

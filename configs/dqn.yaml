@@ -1,6 +1,6 @@
 # Neural PERM-QN: CNN Q-network (torchrl DQNLoss), the paper's priority as a replay Sampler,
 # trajectory memory as a policy module. Every value here is ours (the paper's tables are missing);
-# docs/neural.md gives the reasons. The shipped checkpoints/cnn-dqn.pt was trained with this
+# docs/neural.md gives the reasons. The shipped permqn/data/models/cnn-dqn.pt was trained with this
 # file by scripts/train_dqn_model.sh (best.pt: the best periodic held-out evaluation).
 # Issue 9's training loop: 64 robots and 1024 frames per batch with a replay ratio of 1/256 (~3.5x
 # the env frames/s of the first recipe, configs/dqn-v1.yaml, on 2 cores), and a learning rate that

@@ -1,9 +1,9 @@
 """Combine DQN checkpoints trained alike (different seeds) into one ensemble checkpoint.
 
-    python scripts/ensemble_models.py A.pt B.pt C.pt --out checkpoints/ensemble.pt
+    python scripts/ensemble_models.py A.pt B.pt C.pt --out permqn/data/models/ensemble.pt
 
 The ensemble's greedy action is the argmax of the mean of the members' outputs
-(:class:`permqn.agents.ensemble.QEnsemble`); it loads in eval.py like any checkpoint. The members
+(:class:`permqn.learners.ensemble.QEnsemble`); it loads in eval.py like any checkpoint. The members
 must share their observation, channels and config (the seed aside): a mismatch is a one-line error
 naming the file (exit 2), and nothing is written.
 """
@@ -18,8 +18,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from permqn import checkpoint  # noqa: E402
-from permqn.agents.ensemble import ensemble_checkpoint  # noqa: E402
-from permqn.errors import InputError, cli_errors  # noqa: E402
+from permqn.learners.ensemble import ensemble_checkpoint  # noqa: E402
+from permqn.common.errors import InputError, cli_errors  # noqa: E402
 
 
 def main(argv=None) -> None:

@@ -4,11 +4,11 @@
 
 For each weighting and seed it trains the mission DQN of ``configs/dqn-mission.yaml`` (stage 1:
 ``return_to_base`` with the dock, budgets drawn in ``[0.5, 2.0]`` x n_free per episode, the warm
-start from ``checkpoints/cnn-dqn.pt``) for ``--frames`` frames with ``reward.energy_aware`` on
+start from ``permqn/data/models/cnn-dqn.pt``) for ``--frames`` frames with ``reward.energy_aware`` on
 or off (the constant weights are the config's ``[1.0, 0.1, 0.1]``; every other reward term, the
 mission terms included, is the same in both), one run per seed. Each final model is then evaluated
 with ``return_to_base`` at every budget of ``--budgets`` on the same shipped maps, bases and
-episodes (``permqn.evaluation.evaluate_maps``, the engine of eval.py, no shield): return rate,
+episodes (``permqn.evaluation.episodes.evaluate_maps``, the engine of eval.py, no shield): return rate,
 stranded rate, coverage at the end of the episode (at the base when it returned) and steps_ratio,
 mean +- std over seeds. One model per seed is trained over the whole budget range (not one per
 budget, as the tabular study does): that is how the mission model is trained. Writes
@@ -50,8 +50,8 @@ def evaluate_one(job) -> tuple:
     """Evaluate one final model at one budget with ``return_to_base`` (no shield)."""
     import torch
 
-    from permqn.agents import checkpoint_policy
-    from permqn.evaluation import evaluate_maps
+    from permqn.learners import checkpoint_policy
+    from permqn.evaluation.episodes import evaluate_maps
 
     key, path, budget, episodes, seed = job
     torch.set_num_threads(1)
@@ -96,7 +96,7 @@ def main(argv=None) -> None:
         res.setdefault((budget, label), []).append(row)
     cmd = " ".join(["python", "scripts/fig3_neural.py", *(argv if argv is not None else sys.argv[1:])])
     md = ["# Fig. 3 study (neural): energy-aware weights vs constant weights", "",
-          f"Regenerate: `{cmd}`. `configs/dqn-mission.yaml` (warm start from `checkpoints/cnn-dqn.pt`, "
+          f"Regenerate: `{cmd}`. `configs/dqn-mission.yaml` (warm start from `permqn/data/models/cnn-dqn.pt`, "
           f"budgets drawn in [0.5, 2.0] x n_free, `return_to_base` with the dock) trained for {args.frames:,} "
           f"frames with `reward.energy_aware` true or false, {args.seeds} seeds; each final model evaluated "
           f"(greedy, the config's breaker, no shield) with `return_to_base` at each budget on "
@@ -109,8 +109,8 @@ def main(argv=None) -> None:
             rs = res[(budget, label)]
             md.append(f"| {budget} | {label} | " + " | ".join(fmt([r[c] for r in rs]) for c in COLS) + " |")
     text = "\n".join(md) + "\n"
-    from permqn.checkpoint import atomic_write
-    from permqn.plotting import budget_curves
+    from permqn.common.checkpoint import atomic_write
+    from permqn.evaluation.plotting import budget_curves
 
     atomic_write(ROOT / "docs" / "missions-fig3-neural.md", lambda f: f.write(text))
     budget_curves(res, args.budgets, [label for label, _ in WEIGHTS], ROOT / "docs" / "missions-fig3-neural.png",

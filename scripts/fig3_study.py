@@ -63,7 +63,7 @@ def main(argv=None) -> None:
         md.append(f"| {budget} | {label} | " + " | ".join(fmt([r[c] for r in rs]) for c in cols) + " |")
     text = "\n".join(md) + "\n"
     (ROOT / "docs" / "missions-fig3.md").write_text(text)
-    from permqn.plotting import budget_curves
+    from permqn.evaluation.plotting import budget_curves
 
     budget_curves(res, args.budgets, ("energy-aware (Eqs 8-10)", "constant"), ROOT / "docs" / "missions-fig3.png")
     print(text)

@@ -1,16 +1,16 @@
 """Compare DQN checkpoints on the held-out generated maps of a config's model selection.
 
-    python scripts/mission_heldout.py checkpoints/cnn-mission.pt runs/mission4/best.pt
+    python scripts/mission_heldout.py permqn/data/models/cnn-mission.pt runs/mission4/best.pt
     python scripts/mission_heldout.py A.pt B.pt --random 64 64 0.2 4 84 84 0.2 2
 
-Every checkpoint runs the evaluation of ``permqn.agents.dqn.evaluate`` (the periodic evaluation of
+Every checkpoint runs the evaluation of ``permqn.learners.dqn.evaluate`` (the periodic evaluation of
 training, the one ``train.keep_best`` selects on) with the *same* settings, read from ``--config``
 (default ``configs/dqn-mission.yaml``): its seed (or ``--seed``: another held-out set), ``dqn.eval_random`` (or ``--random``),
 ``dqn.eval_missions``, ``dqn.eval_epsilon`` / ``eval_breaker`` and ``train.eval_episodes``. The
 maps are generated with seeds ``seed + 10_000 + i``, disjoint from the training maps; the shipped
 maps of ``permqn/data/maps`` are never used here (docs/missions.md: model selection is never on
 them). Prints one line per checkpoint and mission and the selection score
-(:func:`permqn.agents.dqn.selection_score`) over all of them; ``--json`` writes the results.
+(:func:`permqn.learners.dqn.selection_score`) over all of them; ``--json`` writes the results.
 """
 
 from __future__ import annotations
@@ -27,10 +27,10 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from permqn.agents import read_checkpoint  # noqa: E402
-from permqn.agents import dqn  # noqa: E402
-from permqn.config import load_config  # noqa: E402
-from permqn.metrics import combine  # noqa: E402
+from permqn.common.checkpoint import read_checkpoint  # noqa: E402
+from permqn.learners import dqn  # noqa: E402
+from permqn.common.config import load_config  # noqa: E402
+from permqn.evaluation.metrics import combine  # noqa: E402
 
 KEYS = ("coverage", "returned", "stranded", "charges", "steps", "steps_ratio")
 

@@ -1,12 +1,12 @@
 """How often a mission model leaves its way home where the safe-return teacher would head home.
 
-    python scripts/mission_shield_check.py checkpoints/cnn-mission-guided.pt --random 64 0.2 32 --seed 60001
+    python scripts/mission_shield_check.py permqn/data/models/cnn-mission-guided.pt --random 64 0.2 32 --seed 60001
 
 Every checkpoint runs ``recharge`` episodes (budget 0.5 x n_free per charge, at most 20 charges)
 on generated maps (``RandomMaps``, the env seeded ``--seed``: no shipped map), batched, with no
-shield, by eval.py's episode loop (:func:`permqn.evaluation.run_episodes`). At every step the
-teacher it was trained on (Warnsdorff + :class:`permqn.safety.SafeReturn` at ``--margin``,
-:func:`permqn.agents.imitation.planner_teacher`) is asked what it would do; where it would head
+shield, by eval.py's episode loop (:func:`permqn.evaluation.episodes.run_episodes`). At every step the
+teacher it was trained on (Warnsdorff + :class:`permqn.planners.safety.SafeReturn` at ``--margin``,
+:func:`permqn.learners.imitation.planner_teacher`) is asked what it would do; where it would head
 home (a *shield state*: the robot away from the base, its episode not over), the model's move counts as
 *off home* unless it is a move of a shortest known path home or the dock. Stranding is rare (a few
 episodes in a hundred); off-home moves at shield states are its precursor, frequent enough to
@@ -25,12 +25,12 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from permqn.agents import checkpoint_policy  # noqa: E402
-from permqn.agents.imitation import planner_teacher  # noqa: E402
-from permqn.envs import CoverageEnv  # noqa: E402
-from permqn.evaluation import run_episodes  # noqa: E402
-from permqn.errors import cli_errors  # noqa: E402
-from permqn.maps import RandomMaps  # noqa: E402
+from permqn.learners import checkpoint_policy  # noqa: E402
+from permqn.learners.imitation import planner_teacher  # noqa: E402
+from permqn.envs.coverage import CoverageEnv  # noqa: E402
+from permqn.evaluation.episodes import run_episodes  # noqa: E402
+from permqn.common.errors import cli_errors  # noqa: E402
+from permqn.common.maps import RandomMaps  # noqa: E402
 
 
 def shield_check(path: Path, size: int, density: float, episodes: int, seed: int, margin: float,

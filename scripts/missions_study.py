@@ -8,7 +8,7 @@
                                                  # (a) rerun only these policies' rows, keep the others
 
 Every policy of a table runs on the same maps, bases (seeded by ``--seed``), budget and episodes,
-through :func:`permqn.evaluation.evaluate_maps` (the engine of ``eval.py``). Each part writes a
+through :func:`permqn.evaluation.episodes.evaluate_maps` (the engine of ``eval.py``). Each part writes a
 markdown table ``docs/missions-<part>.md`` (with the command and settings) and a PNG beside it.
 The default maps are the shipped ones except ``Berlin_1_256`` (256 x 256: one episode of a
 planner takes minutes on a CPU); ``--maps`` takes any list.
@@ -26,9 +26,10 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from permqn import baselines, checkpoint  # noqa: E402
-from permqn.evaluation import evaluate_maps  # noqa: E402
-from permqn.safety import SafeReturn  # noqa: E402
+from permqn.common import checkpoint  # noqa: E402
+from permqn.planners import make_baseline  # noqa: E402
+from permqn.evaluation.episodes import evaluate_maps  # noqa: E402
+from permqn.planners.safety import SafeReturn  # noqa: E402
 
 MAP_DIR = ROOT / "permqn" / "data" / "maps"
 DEFAULT_MAPS = ["empty-32-32", "random-32-32-10", "random-32-32-20", "random-64-64-20", "empty-64-64", "lak307d"]
@@ -46,12 +47,12 @@ def policy_factory(name: str, shield: bool, seed: int):
     """``(env_kwargs, make_policy)`` for a baseline name, ``cnn`` (the shipped checkpoint) or
     ``cnn-mission`` (the mission-trained one)."""
     if name in LEARNED:
-        from permqn.agents import checkpoint_policy
+        from permqn.learners import checkpoint_policy
 
         env_kwargs, make = checkpoint_policy(LEARNED[name])
     else:
         env_kwargs = dict(SMALL_OBS)
-        make = lambda env: baselines.make_baseline(name, env, seed=seed)  # noqa: E731
+        make = lambda env: make_baseline(name, env, seed=seed)  # noqa: E731
     if shield:
         return env_kwargs, (lambda env: SafeReturn(make(env), env))
     return env_kwargs, make
@@ -204,7 +205,7 @@ def mission_targets(rows, settings) -> str:
 
 
 def bar_plot(rows, path: Path, metrics) -> None:
-    from permqn.plotting import plt
+    from permqn.evaluation.plotting import plt
 
     fig, axes = plt.subplots(1, len(metrics), figsize=(4 * len(metrics), 4.2))
     labels = [f"{pol}\n[{label.split(',')[0]}]" for label, pol, _ in rows]
@@ -241,7 +242,7 @@ def dynamic(args, maps) -> None:
     for k, pol, res in rows:
         text += f"| {k} | {pol} | " + " | ".join(fmt(res["aggregate"].get(c)) for c in cols) + " |\n"
     write_atomic(ROOT / "docs" / "missions-dynamic.md", text)
-    from permqn.plotting import plt
+    from permqn.evaluation.plotting import plt
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     for pol in dict.fromkeys(p for _, p, _ in rows):
@@ -298,8 +299,8 @@ def walks_home(home: list) -> list:
 def pictures(args, maps) -> None:
     import numpy as np
 
-    from permqn.envs import CoverageEnv
-    from permqn.plotting import coverage_image, plt
+    from permqn.envs.coverage import CoverageEnv
+    from permqn.evaluation.plotting import coverage_image, plt
 
     out = []
     fig, axes = plt.subplots(1, 2, figsize=(13, 6.5))

@@ -17,7 +17,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from permqn.errors import InputError, cli_errors  # noqa: E402
+from permqn.common.errors import InputError, cli_errors  # noqa: E402
 
 
 def main(argv=None) -> None:
@@ -31,8 +31,8 @@ def main(argv=None) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from permqn import checkpoint
-    from permqn.agents import read_checkpoint
+    from permqn.common import checkpoint
+    from permqn.common.checkpoint import read_checkpoint
 
     curves, recipes = {}, set()
     for path in args.checkpoints:

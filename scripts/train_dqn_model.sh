@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Train the DQN (checkpoints/cnn-dqn.pt: the paper's method with our additions, configs/dqn.yaml) and its learning curve.
+# Train the DQN (permqn/data/models/cnn-dqn.pt: the paper's method with our additions, configs/dqn.yaml) and its learning curve.
 # About 4 minutes on 2 CPU cores (one torch thread; dqn.threads=1 in configs/dqn.yaml).
 #   bash scripts/train_dqn_model.sh [RUN_DIR]
 # The shipped weights are the run's best.pt (train.keep_best: the best periodic evaluation on
@@ -11,5 +11,5 @@ RUN=${1:-runs/cnn-dqn}
 "$PY" train.py --config configs/dqn.yaml --run-dir "$RUN"
 SRC="$RUN/best.pt"
 [ -f "$SRC" ] || SRC="$RUN/checkpoint.pt"
-"$PY" -c "from permqn.agents.dqn import export_checkpoint; export_checkpoint('$SRC', 'checkpoints/cnn-dqn.pt')"
-"$PY" -c "from permqn.agents.dqn import plot_learning_curve; plot_learning_curve('$RUN', 'docs/dqn-learning-curve.png')"
+"$PY" -c "from permqn.learners.dqn import export_checkpoint; export_checkpoint('$SRC', 'permqn/data/models/cnn-dqn.pt')"
+"$PY" -c "from permqn.learners.dqn import plot_learning_curve; plot_learning_curve('$RUN', 'docs/dqn-learning-curve.png')"

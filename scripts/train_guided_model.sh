@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Train the learned explorer of issue 9 (checkpoints/cnn-guided.pt): DAgger imitation of the
+# Train the learned explorer of issue 9 (permqn/data/models/cnn-guided.pt): DAgger imitation of the
 # Warnsdorff planner by the guide-restricted CNN of configs/dqn-guided.yaml (docs/neural.md,
 # "Guide actions"). About 5 minutes on an idle 2-core CPU (one torch thread).
 #   bash scripts/train_guided_model.sh [OUT]
@@ -8,6 +8,6 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python}
-OUT=${1:-checkpoints/cnn-guided.pt}
+OUT=${1:-permqn/data/models/cnn-guided.pt}
 "$PY" scripts/train_imitation.py --config configs/dqn-guided.yaml --teacher warnsdorff --iterations 8 --steps 500 \
     --out "$OUT" seed=2

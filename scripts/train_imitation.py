@@ -1,9 +1,9 @@
-"""Pretrain the CNN by imitation of the known-map reference (DAgger; permqn.agents.imitation).
+"""Pretrain the CNN by imitation of the known-map reference (DAgger; permqn.learners.imitation).
 
     python scripts/train_imitation.py [--config configs/dqn.yaml] [--iterations 10] [--steps 600]
         [--init CHECKPOINT] [--teacher known-map|known-map-warnsdorff|frontier|warnsdorff|boustrophedon|rollout|rollout-cost|window]
         [--teacher-checkpoint WINDOW.pt]
-        [--safe-return MARGIN [--focus SHARE] [--monotone-spare]] [--out checkpoints/cnn-imitation.pt] [group.key=value ...]
+        [--safe-return MARGIN [--focus SHARE] [--monotone-spare]] [--out permqn/data/models/cnn-imitation.pt] [group.key=value ...]
 
 The env, observation and network come from the config (a DQN config); the trajectory memory and
 the loop breaker are switched off in the written checkpoint, so ``eval.py --policy OUT`` runs the
@@ -21,7 +21,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from permqn.errors import InputError, cli_errors  # noqa: E402
+from permqn.common.errors import InputError, cli_errors  # noqa: E402
 
 
 def main(argv=None) -> None:
@@ -36,10 +36,10 @@ def main(argv=None) -> None:
                                                           "boustrophedon", "rollout", "rollout-cost", "window"],
                    help="known-map: the privileged reference's moves; known-map-warnsdorff: the privileged tour "
                         "with Warnsdorff's tie-break; rollout: at a tie of the guide's moves, those whose "
-                        "simulated completion on the true map is shortest (permqn.agents.rollout, privileged); "
+                        "simulated completion on the true map is shortest (permqn.learners.rollout, privileged); "
                         "rollout-cost: the same rollouts' costs, fitted by least squares (the student learns the "
                         "expected cost of each tied move); window: the ES-trained window scorer of "
-                        "--teacher-checkpoint (permqn.agents.window); else a classical planner's move")
+                        "--teacher-checkpoint (permqn.learners.window); else a classical planner's move")
     p.add_argument("--teacher-checkpoint", type=Path, help="with --teacher window: its kind: window checkpoint")
     p.add_argument("--rollout-samples", type=int, default=0,
                    help="with --teacher rollout: simulate on this many sampled completions of the unknown cells "
@@ -78,10 +78,10 @@ def main(argv=None) -> None:
             raise InputError("--safe-return", f"must be >= 0, got {args.safe_return}")
     import torch
 
-    from permqn import checkpoint
-    from permqn.agents import dqn, imitation
-    from permqn.config import load_config
-    from permqn.envs import make_env
+    from permqn.common import checkpoint
+    from permqn.learners import dqn, imitation
+    from permqn.common.config import load_config
+    from permqn.envs.coverage import make_env
 
     cfg = load_config(args.config, list(args.overrides) + ["memory.enabled=false", "dqn.eval_epsilon=0"])
     if args.monotone_spare and not cfg.env.obs_home_guide:
@@ -94,11 +94,11 @@ def main(argv=None) -> None:
     if args.init is not None:
         qnet.load_state_dict(dqn.single_network_state(checkpoint.load(args.init), args.init))
     if args.teacher == "rollout":
-        from permqn.agents.rollout import rollout_teacher
+        from permqn.learners.rollout import rollout_teacher
 
         teacher = rollout_teacher(margin=args.rollout_margin, samples=args.rollout_samples, seed=cfg.seed)
     elif args.teacher == "rollout-cost":
-        from permqn.agents.rollout import rollout_cost_teacher
+        from permqn.learners.rollout import rollout_cost_teacher
 
         teacher = rollout_cost_teacher(samples=args.rollout_samples, seed=cfg.seed)
     elif args.teacher == "window":
@@ -111,7 +111,7 @@ def main(argv=None) -> None:
                                teacher=teacher)
     name = args.teacher if args.safe_return is None else f"{args.teacher} + safe return (margin {args.safe_return:g})"
     if args.teacher == "window":
-        name = str(args.teacher_checkpoint)  # the ES-trained window scorer (permqn.agents.window)
+        name = str(args.teacher_checkpoint)  # the ES-trained window scorer (permqn.learners.window)
     imitation.save_student(args.out, cfg, qnet, env, history, teacher=name)
     print(f"wrote {args.out}; evaluate it with: python eval.py --policy {args.out} --maps permqn/data/maps "
           "--episodes 3 --seed 0")

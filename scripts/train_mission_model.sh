@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Train the learned mission agent of issue 10 (checkpoints/cnn-mission-guided.pt): DAgger imitation of
+# Train the learned mission agent of issue 10 (permqn/data/models/cnn-mission-guided.pt): DAgger imitation of
 # Warnsdorff + the safe-return shield (margin 4) by the guide-restricted mission CNN of
 # configs/dqn-mission-guided.yaml (docs/missions.md, "The guided mission model"). 40 % of every
 # minibatch comes from the shield's steps (the way home and the dock), and half of it has its spare
@@ -14,7 +14,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python}
-OUT=${1:-checkpoints/cnn-mission-guided.pt}
+OUT=${1:-permqn/data/models/cnn-mission-guided.pt}
 if [ $# -gt 0 ]; then shift; fi
 SEEDS=("$@")
 if [ ${#SEEDS[@]} -eq 0 ]; then SEEDS=(0 1 2); fi

@@ -1,8 +1,8 @@
-"""Train the window scorer by evolution strategies on whole episodes (permqn.agents.window; issue 9).
+"""Train the window scorer by evolution strategies on whole episodes (permqn.learners.window; issue 9).
 
     python scripts/train_window.py [--radius 2] [--far] [--generations 300] [--population 16]
         [--sigma 0.3] [--lr 0.03] [--robots 256] [--holdout 512] [--size 16 48] [--density 0 0.3]
-        [--style iid|rooms|mixed] [--seed 0] [--out checkpoints/window.pt] [--run-dir runs/window]
+        [--style iid|rooms|mixed] [--seed 0] [--out permqn/data/models/window.pt] [--run-dir runs/window]
 
 Starts from Warnsdorff's rule (``window.warnsdorff_weights``) and follows the ES gradient of the
 mean steps_ratio on generated maps (fresh ``--robots`` maps every generation, sizes ``--size``
@@ -24,7 +24,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from permqn.errors import InputError, cli_errors  # noqa: E402
+from permqn.common.errors import InputError, cli_errors  # noqa: E402
 
 
 def main(argv=None) -> None:
@@ -55,25 +55,25 @@ def main(argv=None) -> None:
     if not (0.0 <= args.density[0] <= args.density[1] < 1.0):
         raise InputError("--density", f"needs 0 <= MIN <= MAX < 1, got {args.density}")
 
-    from permqn.world import fused
+    from permqn.world import kernels
 
-    if fused.numba is None:
+    if kernels.numba is None:
         raise InputError("scripts/train_window.py", "needs numba (pip install numba): the simulator is compiled")
-    cores = fused.numba.config.NUMBA_NUM_THREADS
+    cores = kernels.numba.config.NUMBA_NUM_THREADS
     if not (0 <= args.threads <= cores):
         raise InputError("--threads", f"must be 0 (all cores) to {cores} on this machine, got {args.threads}")
 
     import torch
 
-    from permqn import checkpoint
-    from permqn.agents import window
-    from permqn.envs import CoverageEnv
-    from permqn.logging import RunLogger
-    from permqn.maps import RandomMaps
+    from permqn.common import checkpoint
+    from permqn.learners import window
+    from permqn.envs.coverage import CoverageEnv
+    from permqn.common.logging import RunLogger
+    from permqn.common.maps import RandomMaps
 
     torch.set_num_threads(1)
     if args.threads > 0:
-        fused.numba.set_num_threads(args.threads)
+        kernels.numba.set_num_threads(args.threads)
     source = RandomMaps(tuple(args.size), tuple(args.size), tuple(args.density), style=args.style)
 
     def maps(batch: int, seed: int) -> CoverageEnv:

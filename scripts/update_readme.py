@@ -23,7 +23,7 @@ BIG = "Berlin_1_256"
 MODEL = ROOT / "checkpoints" / "cnn-dqn.pt"
 #: The learned explorer of issue 9 (configs/dqn-guided.yaml, docs/neural.md "Guide actions").
 GUIDED = ROOT / "checkpoints" / "cnn-guided.pt"
-#: The learned explorer trained on whole episodes (permqn.agents.window, docs/neural.md "Whole episodes").
+#: The learned explorer trained on whole episodes (permqn.learners.window, docs/neural.md "Whole episodes").
 WINDOW = ROOT / "checkpoints" / "window-es.pt"
 #: The default learned explorer: the guide-restricted CNN distilled from WINDOW by DAgger.
 DEFAULT = ROOT / "checkpoints" / "cnn-default.pt"
@@ -49,7 +49,7 @@ def policy_digest(policy: str) -> str | None:
 def run_eval(policy: str, maps: list[str], episodes: int, extra: tuple = ()) -> dict:
     """eval.py's JSON for ``policy`` on ``maps`` (one file per map, cached in docs/eval/ with the
     checkpoint's digest, and rerun when the episodes or the checkpoint differ)."""
-    from permqn.checkpoint import write_json
+    from permqn.common.checkpoint import write_json
 
     digest = policy_digest(policy)
     rows = []
@@ -75,8 +75,8 @@ def env_state_mb(map_path: Path) -> float:
     """Bytes of one robot's env state on a map (the env's tensors: masks, codes, costs, pools), in MB."""
     import torch
 
-    from permqn.agents import read_checkpoint
-    from permqn.envs import CoverageEnv
+    from permqn.common.checkpoint import read_checkpoint
+    from permqn.envs.coverage import CoverageEnv
 
     kw = read_checkpoint(MODEL)["env_kwargs"]
     env = CoverageEnv(map_path, batch_size=(1,), obs_crop=kw["obs_crop"], obs_scales=tuple(kw["obs_scales"]),
@@ -113,7 +113,7 @@ def bench_summary(text: str) -> str:
            "run (`bench/lean_numpy.py`: move, bump, sensor, visited, a 5-channel full-map observation; target at both "
            f"sizes: at least 2× and 500,000 steps/s: {status}). On the CPU the world step, the observation (its "
            "incremental update and the whole uint8 output), the reward terms, the read-outs and the guide run as "
-           "compiled kernels (`permqn.world.fused`, numba): "
+           "compiled kernels (`permqn.world.kernels`, numba): "
            f"{r('32x32', 1024, 14)}× and {r('128x128', 1024, 14)}× the rate of the same env through torch ops, and "
            f"{r('32x32', 1, 14)}× / {r('128x128', 1, 14)}× at B = 1. What bounds the rate now is memory: the "
            f"observation's {obs} bytes per robot-step are C × L crop rows copied from the rendered views (at "
@@ -133,12 +133,12 @@ def bench_summary(text: str) -> str:
 
 def model_parts(ckpt_path: Path) -> str:
     """What the shipped model uses, read off its checkpoint's config (not typed in)."""
-    from permqn.agents import read_checkpoint
+    from permqn.common.checkpoint import read_checkpoint
 
     ckpt = read_checkpoint(ckpt_path)
     cfg = ckpt["config"]
     rp, env, rw, d, mem = cfg["replay"], cfg["env"], cfg["reward"], cfg["dqn"], cfg["memory"]
-    imitation = "imitation" in ckpt  # trained by DAgger (permqn.agents.imitation): no replay, no reward
+    imitation = "imitation" in ckpt  # trained by DAgger (permqn.learners.imitation): no replay, no reward
     replay = {"perm": "the paper's prioritized replay (Eqs 11-14)", "td": "TD-error prioritized replay",
               "uniform": "uniform replay (not the paper's prioritized replay)"}[rp["sampler"]] \
         if rp["enabled"] else "no replay"
@@ -164,7 +164,8 @@ def model_parts(ckpt_path: Path) -> str:
 
 def window_parts(ckpt_path: Path) -> str:
     """What the window model uses and how it was trained, read off its checkpoint (not typed in)."""
-    from permqn.agents import read_checkpoint, window
+    from permqn.common.checkpoint import read_checkpoint
+    from permqn.learners import window
 
     ckpt = read_checkpoint(ckpt_path)
     R, t = int(ckpt["radius"]), ckpt["train"]
@@ -262,11 +263,11 @@ def main() -> None:
     lines.append("")
     lines.append(f"Every policy runs on the same maps, bases, budget and number of episodes ({EPISODES} per map). "
                  f"Commands: `python eval.py --policy POLICY --maps permqn/data/maps/{{map}}.map --episodes {EPISODES} "
-                 "--seed 0` with POLICY = `frontier`, `warnsdorff`, `boustrophedon`, `checkpoints/cnn-default.pt`, "
-                 "`checkpoints/window-es.pt`, "
-                 "`checkpoints/cnn-guided.pt`, "
-                 "`checkpoints/cnn-dqn.pt`, `known-map`. "
-                 "`known-map` is the privileged lower anchor ([permqn/reference.py](permqn/reference.py)): the "
+                 "--seed 0` with POLICY = `frontier`, `warnsdorff`, `boustrophedon`, `permqn/data/models/cnn-default.pt`, "
+                 "`permqn/data/models/window-es.pt`, "
+                 "`permqn/data/models/cnn-guided.pt`, "
+                 "`permqn/data/models/cnn-dqn.pt`, `known-map`. "
+                 "`known-map` is the privileged lower anchor ([permqn/planners/reference.py](permqn/planners/reference.py)): the "
                  "nearest-unvisited-cell tour of a robot that is given the true map; it is no competitor, it shows "
                  "how much of the online planners' excess is the price of not knowing the map.")
     lines.append("")
@@ -294,21 +295,21 @@ def main() -> None:
                       " Three training seeds and the generated selection sets: [docs/neural.md](docs/neural.md), "
                       "\"Whole episodes\"." if model in ("window-es", "cnn-default") else ""), ""]
     if DEFAULT.is_file():
-        lines += [f"What the default learned explorer `checkpoints/cnn-default.pt` uses (read off its config): "
+        lines += [f"What the default learned explorer `permqn/data/models/cnn-default.pt` uses (read off its config): "
                   f"{model_parts(DEFAULT)}. It is the neural mode's CNN over the robot's observation, choosing "
                   "among the guide's moves (the first moves of the shortest known paths to the nearest unknown or "
                   "unvisited cell), taught by `window-es` below (`bash scripts/train_default_model.sh` trains both). "
                   "No loop breaker.", ""]
     if WINDOW.is_file():
-        lines += [f"What `checkpoints/window-es.pt` uses (read off its checkpoint): {window_parts(WINDOW)}", ""]
+        lines += [f"What `permqn/data/models/window-es.pt` uses (read off its checkpoint): {window_parts(WINDOW)}", ""]
     if GUIDED.is_file():
-        lines += [f"What `checkpoints/cnn-guided.pt` uses (read off its config): {model_parts(GUIDED)}. It chooses only "
+        lines += [f"What `permqn/data/models/cnn-guided.pt` uses (read off its config): {model_parts(GUIDED)}. It chooses only "
                   "among the guide's moves (the first moves of the shortest known paths to the nearest unknown or "
                   "unvisited cell: frontier's candidates), so the planner proposes and the network picks; no DQN "
                   "fine-tuning (it made the model worse: [docs/neural.md](docs/neural.md), \"Guide actions\"). "
                   "No loop breaker.", ""]
     if MODEL.is_file():
-        lines += [f"What the DQN `checkpoints/cnn-dqn.pt` (the paper's method with our additions, `configs/dqn.yaml`) uses (read off its config): "
+        lines += [f"What the DQN `permqn/data/models/cnn-dqn.pt` (the paper's method with our additions, `configs/dqn.yaml`) uses (read off its config): "
                   f"{model_parts(MODEL)}. Its numbers are those of this combination, not of the paper's method alone."
                   + recipe_ablation_sentence(), ""]
     if MODEL.is_file():
@@ -375,7 +376,7 @@ def main() -> None:
         text = bench.read_text()
         lines += ["### Env throughput", "",
                   "`python bench/env_throughput.py --threads 1 --guide --batch 1 64 1024 4096 --big-map "
-                  "permqn/data/maps/Berlin_1_256.map --cnn checkpoints/cnn-default.pt checkpoints/window-es.pt checkpoints/cnn-dqn.pt "
+                  "permqn/data/maps/Berlin_1_256.map --cnn permqn/data/models/cnn-default.pt permqn/data/models/window-es.pt permqn/data/models/cnn-dqn.pt "
                   "--out docs/bench-env.txt` (robot-steps per second, random "
                   "actions, torch `CoverageEnv` vs one-robot-at-a-time numpy loops, on the machine printed in the "
                   "header):", "",
@@ -418,7 +419,7 @@ def missions_section() -> list:
     regen, table, targets = _mission_doc(doc)
     out = ["### Energy missions", "",
            "A `dock` action (4) ends a `return_to_base` episode at the base or starts a charge with `recharge`; "
-           "`permqn.safety.SafeReturn` wraps any policy and walks it home (and docks) when the energy left only "
+           "`permqn.planners.safety.SafeReturn` wraps any policy and walks it home (and docks) when the energy left only "
            "just covers the known path home plus a margin. Rules, decisions, the dynamic-obstacle table and the "
            "paper's Fig. 3 study redone: [docs/missions.md](docs/missions.md). " + regen.replace("Regenerate:", "Table:"),
            "", *table, ""]
@@ -433,7 +434,7 @@ def missions_section() -> list:
         if b_targets:
             out += ["On `Berlin_1_256`: " + b_targets.split(". The shipped CNN")[0] + ".", ""]
     if (ROOT / "checkpoints" / "cnn-mission-guided.pt").is_file():
-        from permqn.agents import read_checkpoint
+        from permqn.common.checkpoint import read_checkpoint
 
         members = read_checkpoint(ROOT / "checkpoints" / "cnn-mission-guided.pt").get("members") or []
         what = (f"an ensemble of {len(members)} CNN Q-networks of the neural mode (seeds "

@@ -1,6 +1,6 @@
 """Print the weights of a window checkpoint as tables (the source of docs/neural.md, "What it learned").
 
-    python scripts/window_weights.py checkpoints/window-es.pt
+    python scripts/window_weights.py permqn/data/models/window-es.pt
 
 One table per block (the adjacent candidates' block, and the far block if the checkpoint has one):
 a row per window row in the frame of the move (forward +R, ahead of the candidate, down to -R,
@@ -20,12 +20,12 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from permqn.errors import InputError, cli_errors  # noqa: E402
+from permqn.common.errors import InputError, cli_errors  # noqa: E402
 
 
 def block_table(weights, radius: int, offset: int) -> str:
     """A markdown table of one block of ``weights`` starting at ``offset``."""
-    from permqn.agents import window
+    from permqn.learners import window
 
     head = "| forward \\ side | " + " | ".join(f"{s}" for s in range(radius + 1)) + " |"
     rule = "| ---: | " + " | ".join("---" for _ in range(radius + 1)) + " |"
@@ -46,7 +46,8 @@ def main(argv=None) -> None:
     p.add_argument("checkpoint", type=Path)
     args = p.parse_args(argv)
 
-    from permqn.agents import read_checkpoint, window
+    from permqn.common.checkpoint import read_checkpoint
+    from permqn.learners import window
 
     ckpt = read_checkpoint(args.checkpoint)
     if ckpt["kind"] != window.KIND:

@@ -1,4 +1,4 @@
-"""Tests for permqn.baselines: the planner, the random/frontier/boustrophedon policies, SafeReturn."""
+"""Tests for permqn.planners.classical: the planner, the random/frontier/boustrophedon policies, SafeReturn."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from permqn.baselines import (
+from permqn.planners.classical import (
     KNOWN_FREE,
     NOT_OBSTACLE,
     OPEN,
@@ -18,8 +18,8 @@ from permqn.baselines import (
     make_baseline,
     shortest_path,
 )
-from permqn.envs import FREE, OBSTACLE, UNKNOWN, VISITED, CoverageEnv
-from permqn.evaluation import run_episodes
+from permqn.envs.coverage import FREE, OBSTACLE, UNKNOWN, VISITED, CoverageEnv
+from permqn.evaluation.episodes import run_episodes
 
 U, F, O, V = UNKNOWN, FREE, OBSTACLE, VISITED
 UP, DOWN, LEFT, RIGHT = 0, 1, 2, 3
@@ -285,7 +285,7 @@ def _warnsdorff_case() -> np.ndarray:
 
 
 def test_warnsdorff_takes_the_most_constrained_open_neighbour():
-    from permqn.baselines import WarnsdorffPolicy, open_neighbours
+    from permqn.planners.classical import WarnsdorffPolicy, open_neighbours
 
     k = _warnsdorff_case()
     codes = k.tobytes()

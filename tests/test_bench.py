@@ -45,15 +45,15 @@ def test_gpu_check_runs_on_cpu_quick():
 def test_tie_signal_quick():
     import pytest
 
-    from permqn.world import fused
+    from permqn.world import kernels
 
-    if not fused.AVAILABLE:
+    if not kernels.AVAILABLE:
         pytest.skip("the rollouts are compiled by numba, which is not installed (or PERMQN_FUSED=0)")
-    text = _run("bench/tie_signal.py", "--steps", "4", "checkpoints/cnn-guided.pt")
+    text = _run("bench/tie_signal.py", "--steps", "4", "permqn/data/models/cnn-guided.pt")
     ties = int(next(line for line in text.splitlines() if line.startswith("tie states:")).split()[-1])
     assert ties > 0
     line = next(line for line in text.splitlines() if line.startswith("a uniform pick"))
     assert 0.25 <= float(line.split()[-1]) <= 1.0
-    student = next(line for line in text.splitlines() if line.startswith("checkpoints/cnn-guided.pt"))
+    student = next(line for line in text.splitlines() if line.startswith("permqn/data/models/cnn-guided.pt"))
     # the actor itself as the student: its greedy pick is what it just did, Warnsdorff's in most ties
     assert float(student.split()[-1]) > 0.5

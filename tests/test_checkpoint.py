@@ -9,8 +9,8 @@ import stat
 import pytest
 import torch
 
-from permqn import checkpoint
-from permqn.errors import InputError
+from permqn.common import checkpoint
+from permqn.common.errors import InputError
 
 
 def test_save_load_weights_only_and_group_readable(tmp_path):

@@ -1,4 +1,4 @@
-"""Collection backends (permqn.collectors): direct, multi-process and Ray collectors of the DQN
+"""Collection backends (permqn.envs.collectors): direct, multi-process and Ray collectors of the DQN
 policy collect batches of the right shape, take the learner's new weights, and recall from the
 workers' own trajectory memories."""
 
@@ -8,13 +8,13 @@ import pytest
 import torch
 from tensordict.nn import TensorDictSequential
 
-from permqn.agents.dqn import (
-    WORKER_SEED_STRIDE, _InitFlag, _worker_env, make_actor, make_memory_module, make_qnet,
+from permqn.learners.dqn import (
+    WORKER_SEED_STRIDE, InitFlag, _worker_env, make_actor, make_memory_module, make_qnet,
 )
-from permqn.collectors import WorkerMemoryRecall, as_rows, make_collector
-from permqn.config import load_config
-from permqn.envs import make_env
-from permqn.errors import InputError
+from permqn.envs.collectors import WorkerMemoryRecall, as_rows, make_collector
+from permqn.common.config import load_config
+from permqn.envs.coverage import make_env
+from permqn.common.errors import InputError
 
 B, WORKERS, T = 3, 2, 8
 FPB = B * WORKERS * T
@@ -38,7 +38,7 @@ def _parts(cfg, backend):
     memory_module = make_memory_module(cfg, env.B, env.channel_names)
     key = f"test-{backend}"
     recall = memory_module if backend == "direct" else WorkerMemoryRecall(memory_module, key)
-    policy = TensorDictSequential(make_actor(qnet, env), egreedy, _InitFlag(), recall)
+    policy = TensorDictSequential(make_actor(qnet, env), egreedy, InitFlag(), recall)
     if backend == "direct":
         fns, fpb = env, B * T
     else:
@@ -132,7 +132,7 @@ def test_missing_ray_is_a_one_line_error(monkeypatch):
         return real_import(name, *args, **kwargs)
 
     monkeypatch.setattr(builtins, "__import__", no_ray)
-    from permqn.collectors import require_ray
+    from permqn.envs.collectors import require_ray
 
     with pytest.raises(InputError, match=r"pip install 'permqn\[ray\]'") as err:
         require_ray()
@@ -141,8 +141,8 @@ def test_missing_ray_is_a_one_line_error(monkeypatch):
 
 def test_train_with_multi_backend(tmp_path):
     """train.py end to end on 2 worker processes: batches of both workers' robots, learning, counts."""
-    import train
-    from permqn.agents import read_checkpoint
+    from permqn.cli import train
+    from permqn.common.checkpoint import read_checkpoint
 
     tiny = ["env.random_height=[6, 9]", "env.random_width=[6, 9]", "env.batch_size=4", "env.budget_factor=0.5",
             "dqn.channels=[8, 16]", "dqn.hidden=32", "dqn.frames_per_batch=64", "dqn.warmup_frames=64",
@@ -158,7 +158,7 @@ def test_train_with_multi_backend(tmp_path):
 
 
 def test_frames_per_batch_must_cover_all_workers(tmp_path):
-    import train
+    from permqn.cli import train
 
     with pytest.raises(InputError, match="env.batch_size x collector.workers"):
         train.main(["--config", "configs/dqn.yaml", "--run-dir", str(tmp_path / "run"), "env.batch_size=4",

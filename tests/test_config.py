@@ -9,12 +9,12 @@ from pathlib import Path
 
 import pytest
 
-from permqn import config as C
-from permqn.errors import InputError
+from permqn.common import config as C
+from permqn.common.errors import InputError
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-import train  # noqa: E402
+from permqn.cli import train  # noqa: E402
 
 #: An out-of-range value (as an override's YAML text) for every field whose type leaves room for
 #: one; fields of type bool have none.

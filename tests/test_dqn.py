@@ -1,13 +1,13 @@
-"""permqn.agents.dqn: the Q-network, one DQN update, replay priorities and buffers, policy modules."""
+"""permqn.learners.dqn: the Q-network, one DQN update, replay priorities and buffers, policy modules."""
 
 import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
 
-from permqn.agents import dqn
-from permqn.config import ReplayConfig, load_config
-from permqn.envs import CoverageEnv
+from permqn.learners import dqn
+from permqn.common.config import ReplayConfig, load_config
+from permqn.envs.coverage import CoverageEnv
 
 torch.set_num_threads(1)
 
@@ -242,12 +242,12 @@ def test_eval_policy_chain_matches_the_torchrl_actor(batch):
     TensorDictSequential: the same actions, step for step, with memory and loop breaker."""
     from tensordict.nn import TensorDictSequential
 
-    from permqn.agents import checkpoint_policy
-    from permqn.evaluation import run_episodes
-    from permqn.maps import RandomMaps
+    from permqn.learners import checkpoint_policy
+    from permqn.evaluation.episodes import run_episodes
+    from permqn.common.maps import RandomMaps
 
     grid = RandomMaps(20, 20, 0.2).sample(1, torch.Generator().manual_seed(4))[0].numpy()
-    env_kwargs, make = checkpoint_policy("checkpoints/cnn-dqn.pt")
+    env_kwargs, make = checkpoint_policy("permqn/data/models/cnn-dqn.pt")
 
     def run(torchrl_actor):
         env = CoverageEnv(grid, batch_size=[batch], seed=7, max_steps=300, **env_kwargs)

@@ -5,8 +5,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from permqn.agents.dqn import MASK_PENALTY, ActionMask, QNetwork, blocked_moves
-from permqn.envs import CoverageEnv, observation_channels
+from permqn.learners.dqn import MASK_PENALTY, ActionMask, QNetwork, blocked_moves
+from permqn.envs.coverage import CoverageEnv, observation_channels
 
 
 def _env():

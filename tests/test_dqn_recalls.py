@@ -3,9 +3,9 @@ reported apart and do not leak into the memory's counter."""
 
 import torch
 
-from permqn.agents import dqn
-from permqn.config import load_config
-from permqn.memory import TrajectoryMemory
+from permqn.learners import dqn
+from permqn.common.config import load_config
+from permqn.paper.memory import TrajectoryMemory
 
 
 def test_evaluation_recalls_are_not_training_recalls(monkeypatch):

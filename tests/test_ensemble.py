@@ -1,4 +1,4 @@
-"""Ensembles of Q-networks (permqn.agents.ensemble, scripts/ensemble_models.py)."""
+"""Ensembles of Q-networks (permqn.learners.ensemble, scripts/ensemble_models.py)."""
 
 import subprocess
 import sys
@@ -7,11 +7,12 @@ from pathlib import Path
 import pytest
 import torch
 
-from permqn.agents import checkpoint_policy, dqn, imitation, read_checkpoint
-from permqn.agents.ensemble import QEnsemble, ensemble_checkpoint
-from permqn.config import load_config
-from permqn.envs import make_env
-from permqn.errors import InputError
+from permqn.common.checkpoint import read_checkpoint
+from permqn.learners import checkpoint_policy, dqn, imitation
+from permqn.learners.ensemble import QEnsemble, ensemble_checkpoint
+from permqn.common.config import load_config
+from permqn.envs.coverage import make_env
+from permqn.common.errors import InputError
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["env.random_height=[8, 10]", "env.random_width=[8, 10]", "env.batch_size=3", "dqn.channels=[8, 16]",
@@ -41,7 +42,7 @@ def test_ensemble_is_the_mean_of_its_members(k):
 
 
 def test_ensemble_checkpoint_acts_on_the_mean_of_the_members(tmp_path):
-    from permqn import checkpoint
+    from permqn.common import checkpoint
 
     (a, cfg, env), (b, _, _) = _student(tmp_path, 0), _student(tmp_path, 1)
     old = read_checkpoint(a)  # a checkpoint saved before an option existed: the default is assumed

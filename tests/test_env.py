@@ -1,4 +1,4 @@
-"""Tests for permqn.envs.CoverageEnv against SPEC sections 1 and 8 and the module docstring.
+"""Tests for permqn.envs.coverage.CoverageEnv against SPEC sections 1 and 8 and the module docstring.
 
 Every expected number below was worked out by hand on small hand-made maps; the arithmetic is
 in the comments. Conventions: actions 0 up, 1 down, 2 left, 3 right; cells are (row, col); cell
@@ -16,8 +16,8 @@ from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
 import permqn
-from permqn.envs import FREE, OBSTACLE, UNKNOWN, VISITED, CoverageEnv, observation_channels
-from permqn.maps import RandomMaps
+from permqn.envs.coverage import FREE, OBSTACLE, UNKNOWN, VISITED, CoverageEnv, observation_channels
+from permqn.common.maps import RandomMaps
 
 UP, DOWN, LEFT, RIGHT = 0, 1, 2, 3
 U, F, O, V = UNKNOWN, FREE, OBSTACLE, VISITED

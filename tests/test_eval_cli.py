@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import torch
 
-from permqn.metrics import METRICS
+from permqn.evaluation.metrics import METRICS
 
 REPO = Path(__file__).resolve().parents[1]
 MAP_32 = REPO / "permqn" / "data" / "maps" / "random-32-32-20.map"
@@ -185,7 +185,7 @@ def test_input_error_survives_pickling():
     # Raised inside a worker process (bench/ablation_dqn.py --jobs 2), it must reach the parent.
     import pickle
 
-    from permqn.errors import InputError
+    from permqn.common.errors import InputError
 
     err = pickle.loads(pickle.dumps(InputError("configs/x.yaml", "bad value")))
     assert isinstance(err, InputError) and str(err) == "configs/x.yaml: bad value"

@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from permqn.errors import InputError
-from permqn.metrics import METRICS
+from permqn.common.errors import InputError
+from permqn.evaluation.metrics import METRICS
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-import eval as eval_cli  # noqa: E402
+from permqn.cli import eval as eval_cli  # noqa: E402
 
 
 @pytest.mark.parametrize("random_args,expected", [
@@ -71,8 +71,8 @@ def test_animate_plot_and_cell_size(tmp_path):
 
 
 def test_plot_is_cropped_to_the_coverable_area():
-    from permqn import baselines
-    from permqn.evaluation import evaluate_maps
+    from permqn.planners import make_baseline
+    from permqn.evaluation.episodes import evaluate_maps
 
     grid = np.ones((30, 40), bool)  # mostly unknown border (obstacle), a free 5x7 room at (10, 20)
     grid[10:15, 20:27] = False
@@ -80,7 +80,7 @@ def test_plot_is_cropped_to_the_coverable_area():
 
     with tempfile.TemporaryDirectory() as tmp:
         np.save(Path(tmp) / "ros_like.npy", grid)
-        _, figures = evaluate_maps(lambda env: baselines.make_baseline("frontier", env, seed=0),
+        _, figures = evaluate_maps(lambda env: make_baseline("frontier", env, seed=0),
                                    [Path(tmp) / "ros_like.npy"], episodes=1, seed=0, plot_dir=Path(tmp),
                                    env_kwargs=dict(obs_crop=3, obs_scales=(1,), obs_global=False))
     ax = figures["ros_like"].axes[0]

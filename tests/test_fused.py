@@ -1,4 +1,4 @@
-"""The fused CPU kernels (permqn.world.fused) against the torch path, step by step.
+"""The fused CPU kernels (permqn.world.kernels) against the torch path, step by step.
 
 Two envs with the same seed, one stepping through the kernels and one through the torch ops, get
 the same random actions; after every step every state tensor of the world, every event, every
@@ -9,29 +9,29 @@ import numpy as np
 import pytest
 import torch
 
-from permqn.config import RewardConfig
-from permqn.envs import REWARD_PART_KEYS, CoverageEnv
-from permqn.rewards import reward_terms
-from permqn.maps import RandomMaps, load_map
-from permqn.world import fused
+from permqn.common.config import RewardConfig
+from permqn.envs.coverage import REWARD_PART_KEYS, CoverageEnv
+from permqn.paper.rewards import reward_terms
+from permqn.common.maps import RandomMaps, load_map
+from permqn.world import kernels
 from permqn.world.core import World
 
-pytestmark = pytest.mark.skipif(not fused.AVAILABLE, reason="numba is not installed (or PERMQN_FUSED=0)")
+pytestmark = pytest.mark.skipif(not kernels.AVAILABLE, reason="numba is not installed (or PERMQN_FUSED=0)")
 
 
 REWARD_KEYS = set(REWARD_PART_KEYS) | {"reward"}
 
 
 def _torch_path(env: CoverageEnv) -> CoverageEnv:
-    fused.set_enabled(env, False)
-    assert not (env.world.fused or env.views._fused or env.guide.fused or env._fused_reward)
+    kernels.set_enabled(env, False)
+    assert not (env.world.fused or env.views.fused or env.guide.fused or env.fused_reward)
     return env
 
 
 def _pair(source, batch, **kwargs):
     a = CoverageEnv(source, batch_size=[batch], seed=3, **kwargs)
     b = _torch_path(CoverageEnv(source, batch_size=[batch], seed=3, **kwargs))
-    assert a.world.fused and a.views._fused and a.guide.fused
+    assert a.world.fused and a.views.fused and a.guide.fused
     return a, b
 
 
@@ -49,7 +49,7 @@ def _compare(a: CoverageEnv, b: CoverageEnv, tda, tdb) -> None:
     assert set(tda.keys(True, True)) == set(tdb.keys(True, True))
     for key in tda.keys(True, True):
         if key in REWARD_KEYS or (isinstance(key, tuple) and key[-1] in REWARD_KEYS):
-            # fused.reward_terms computes in float64, the torch function in float32
+            # kernels.reward_terms computes in float64, the torch function in float32
             torch.testing.assert_close(tda[key], tdb[key], rtol=1e-5, atol=2e-6, msg=str(key))
         else:
             assert torch.equal(tda[key], tdb[key]), key
@@ -122,7 +122,7 @@ def test_fused_kernels_are_off_where_they_do_not_apply():
 def test_reset_labelled_while_drawn_is_the_scipy_reset(threads, density, start, monkeypatch):
     """Generated maps labelled chunk by chunk in threads as they are drawn (ChunkLabeller) give the
     bases and coverable masks of the scipy labelling, all-obstacle maps (a fallback cell) included."""
-    import permqn.maps as maps_lib
+    import permqn.common.maps as maps_lib
 
     monkeypatch.setattr(maps_lib, "SAMPLE_CHUNK_CELLS", 3 * 12 * 14)  # several chunks
     previous = torch.get_num_threads()
@@ -130,7 +130,7 @@ def test_reset_labelled_while_drawn_is_the_scipy_reset(threads, density, start, 
     try:
         worlds = []
         for on in (True, False):
-            monkeypatch.setattr(fused, "AVAILABLE", on)
+            monkeypatch.setattr(kernels, "AVAILABLE", on)
             env = CoverageEnv(RandomMaps((6, 12), (5, 14), density), batch_size=[50], seed=4, start=start)
             try:
                 env.reset()
@@ -159,7 +159,7 @@ def test_chunk_labeller_with_a_start_is_the_scipy_labelling(threads, monkeypatch
     for i in range(0, 40, 7):  # the chunks sample_with_inside would hand over
         labeller(i, min(40, i + 7), grids[i:i + 7])
     bases, cover, n_free = ComponentCache().bases_and_coverable(grids, start, None, "test", labelled=labeller)
-    monkeypatch.setattr(fused, "AVAILABLE", False)
+    monkeypatch.setattr(kernels, "AVAILABLE", False)
     ref_bases, ref_cover, ref_n = ComponentCache().bases_and_coverable(grids, start, None, "test")
     assert torch.equal(bases, ref_bases) and torch.equal(cover, ref_cover) and torch.equal(n_free, ref_n)
     assert (n_free < (~grids).flatten(1).sum(1)).any()  # some start lies in a smaller component
@@ -167,7 +167,7 @@ def test_chunk_labeller_with_a_start_is_the_scipy_labelling(threads, monkeypatch
 
 @pytest.mark.parametrize("batch,window,limit", [(1, 10, 2), (7, 5, 1), (64, 10, 3)])
 def test_fused_stagnation_update_is_the_torch_one(batch, window, limit, monkeypatch):
-    from permqn.memory import StagnationDetector
+    from permqn.paper.memory import StagnationDetector
 
     g = torch.Generator().manual_seed(batch)
     a, b = StagnationDetector(batch, window, limit), StagnationDetector(batch, window, limit)
@@ -175,9 +175,9 @@ def test_fused_stagnation_update_is_the_torch_one(batch, window, limit, monkeypa
     for t in range(200):
         new_cell = torch.rand(batch, generator=g) < 0.3
         key = torch.randint(-1, 6, (batch,), generator=g)
-        monkeypatch.setattr(fused, "AVAILABLE", True)
+        monkeypatch.setattr(kernels, "AVAILABLE", True)
         out_a = a.update(new_cell, key)
-        monkeypatch.setattr(fused, "AVAILABLE", False)
+        monkeypatch.setattr(kernels, "AVAILABLE", False)
         out_b = b.update(new_cell, key)
         assert torch.equal(out_a, out_b) and torch.equal(a.keys, b.keys) and torch.equal(a.since_new, b.since_new)
         assert a.pointer == b.pointer
@@ -192,7 +192,7 @@ def test_fused_stagnation_update_is_the_torch_one(batch, window, limit, monkeypa
 @pytest.mark.parametrize("shape", [(1, 7), (3, 4), (9, 9), (33, 41)])
 def test_fused_search_is_the_wavefront(shape):
     """The guide's compiled breadth-first search gives nearest_target_moves' moves and distances."""
-    from permqn.planning import nearest_target_moves
+    from permqn.world.search import nearest_target_moves
     from permqn.world.cells import FREE, VISITED
     from test_planning import _random_known
 
@@ -201,7 +201,7 @@ def test_fused_search_is_the_wavefront(shape):
     visited = codes == VISITED
     known = torch.where(visited, torch.tensor(FREE, dtype=torch.int8), codes).contiguous()
     moves, dist = nearest_target_moves(known, pos, visited)
-    got_moves, got_dist = fused.nearest_moves(known, visited, pos)
+    got_moves, got_dist = kernels.nearest_moves(known, visited, pos)
     assert torch.equal(got_moves, moves) and torch.equal(got_dist, dist)
     assert (dist > 2).any() or H * W < 20
 
@@ -212,7 +212,7 @@ def test_fused_search_is_the_wavefront(shape):
     dict(guide_shaping=0.3, coverage_bonus=2.0, return_bonus=1.0, empty_battery_penalty=3.0, bump_penalty=0.7),
 ])
 def test_fused_reward_terms_are_the_equations(options):
-    """fused.reward_terms against permqn.rewards.reward_terms (Eqs 2-10) on random inputs, the
+    """fused.reward_terms against permqn.paper.rewards.reward_terms (Eqs 2-10) on random inputs, the
     battery threshold n and its float32 neighbour below it, empty and full batteries included."""
     cfg = RewardConfig(**options)
     g = torch.Generator().manual_seed(0)
@@ -230,7 +230,7 @@ def test_fused_reward_terms_are_the_equations(options):
     ref = reward_terms(cfg, new_cell=new_cell, revisit=revisit, bump=bump, step_count=steps.float(),
                        path_length=path, p_battery=p, p_battery_prev=p_prev, full_coverage=full, at_base=at_base,
                        battery_empty=p == 0, guide_dist_prev=gd_prev, guide_dist=gd)
-    out = fused.reward_terms(cfg, fused.reward_constants(cfg), new_cell=new_cell, revisit=revisit, bump=bump,
+    out = kernels.reward_terms(cfg, kernels.reward_constants(cfg), new_cell=new_cell, revisit=revisit, bump=bump,
                              steps=steps, path=path, p=p, p_prev=p_prev, full=full, at_base=at_base, empty=p == 0,
                              guide_dist_prev=gd_prev, guide_dist=gd)
     for k, key in enumerate(list(REWARD_PART_KEYS) + ["reward"]):
@@ -245,7 +245,7 @@ def test_s1_key_expansion_is_the_key_tables():
     env = CoverageEnv(RandomMaps(8, 8, 0.2), batch_size=[1], seed=0)
     keys = np.arange(8, dtype=np.uint64)
     word = np.uint64(sum(int(k) << (8 * i) for i, k in enumerate(keys)))
-    planes = fused._expand_key8(word)
+    planes = kernels._expand_key8(word)
     for p, plane in zip((0, 1, 2, 3), planes):  # the kernel's return order: free, obstacle, visited, frontier
         got = [(int(plane) >> (8 * i)) & 0xFF for i in range(8)]
         assert got == env.views._key_planes[p].tolist(), p

@@ -5,10 +5,10 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from permqn.agents.dqn import MASK_PENALTY, ActionMask, QNetwork, guide_moves_of, off_guide
-from permqn.config import load_config
-from permqn.errors import InputError
-from permqn.envs import CoverageEnv, observation_channels
+from permqn.learners.dqn import MASK_PENALTY, ActionMask, QNetwork, guide_moves_of, off_guide
+from permqn.common.config import load_config
+from permqn.common.errors import InputError
+from permqn.envs.coverage import CoverageEnv, observation_channels
 
 NAMES = observation_channels((1,), False, True)
 GUIDE = NAMES.index("guide")
@@ -74,11 +74,12 @@ def test_guided_config_loads():
 
 
 def test_shipped_guided_model_covers_a_real_map_without_breaker():
-    """checkpoints/cnn-guided.pt: guide actions on, no loop breaker, no memory; full coverage."""
+    """permqn/data/models/cnn-guided.pt: guide actions on, no loop breaker, no memory; full coverage."""
     from pathlib import Path
 
-    from permqn.agents import checkpoint_policy, read_checkpoint
-    from permqn.evaluation import evaluate_maps
+    from permqn.common.checkpoint import read_checkpoint
+    from permqn.learners import checkpoint_policy
+    from permqn.evaluation.episodes import evaluate_maps
 
     path = Path(__file__).resolve().parents[1] / "checkpoints" / "cnn-guided.pt"
     cfg = read_checkpoint(path)["config"]
@@ -104,8 +105,8 @@ def test_off_guide_with_home_guide_allows_the_way_home_too():
 
 
 def test_mission_guided_config_allows_the_home_guide_channel():
-    from permqn.agents.dqn import home_guide_action_channel, make_qnet
-    from permqn.envs import make_env
+    from permqn.learners.dqn import home_guide_action_channel, make_qnet
+    from permqn.envs.coverage import make_env
 
     cfg = load_config("configs/dqn-mission-guided.yaml", ["env.batch_size=2"])
     env = make_env(cfg.env, cfg.reward, seed=0)
@@ -119,12 +120,12 @@ def test_mission_guided_config_allows_the_home_guide_channel():
 @pytest.mark.parametrize("mission", [dict(return_to_base=True, budget_factor=1.0),
                                      dict(return_to_base=True, budget_factor=0.5, recharge=20)])
 def test_shipped_mission_model_comes_home_by_itself(mission):
-    """checkpoints/cnn-mission-guided.pt alone (no shield, no breaker): back at the base and never
+    """permqn/data/models/cnn-mission-guided.pt alone (no shield, no breaker): back at the base and never
     stranded on a real map, with return_to_base at 1.0 x n_free and with recharge at 0.5."""
     from pathlib import Path
 
-    from permqn.agents import checkpoint_policy
-    from permqn.evaluation import evaluate_maps
+    from permqn.learners import checkpoint_policy
+    from permqn.evaluation.episodes import evaluate_maps
 
     root = Path(__file__).resolve().parents[1]
     env_kwargs, make_policy = checkpoint_policy(root / "checkpoints" / "cnn-mission-guided.pt")
@@ -147,12 +148,12 @@ def test_shipped_mission_model_is_an_ensemble_and_the_shield_check_runs():
     import sys
     from pathlib import Path
 
-    from permqn.agents import read_checkpoint
+    from permqn.common.checkpoint import read_checkpoint
 
     root = Path(__file__).resolve().parents[1]
     ckpt = read_checkpoint(root / "checkpoints" / "cnn-mission-guided.pt")
     assert ckpt["ensemble"] == 3 and [m["seed"] for m in ckpt["members"]] == [0, 1, 2]
-    proc = subprocess.run([sys.executable, "scripts/mission_shield_check.py", "checkpoints/cnn-mission-guided.pt",
+    proc = subprocess.run([sys.executable, "scripts/mission_shield_check.py", "permqn/data/models/cnn-mission-guided.pt",
                            "--random", "16", "0.1", "2", "--seed", "5"], capture_output=True, text=True, cwd=root,
                           timeout=300)
     assert proc.returncode == 0, proc.stderr

@@ -1,4 +1,4 @@
-"""The Gymnasium entry point (permqn.gym): check_env, seeding, and the vector form."""
+"""The Gymnasium entry point (permqn.envs.gym): check_env, seeding, and the vector form."""
 
 from pathlib import Path
 
@@ -7,8 +7,8 @@ import pytest
 
 gymnasium = pytest.importorskip("gymnasium", reason="Gymnasium is not installed (pip install 'permqn[gym]')")
 
-import permqn.gym  # noqa: E402,F401  (registers the env)
-from permqn.envs import CoverageEnv  # noqa: E402
+import permqn.envs.gym  # noqa: E402,F401  (registers the env)
+from permqn.envs.coverage import CoverageEnv  # noqa: E402
 
 MAP = Path(__file__).resolve().parents[1] / "permqn/data/maps/random-32-32-20.map"
 SMALL = dict(obs_crop=5, obs_scales=(1, 3))

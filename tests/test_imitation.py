@@ -1,4 +1,4 @@
-"""The known-map teacher and DAgger pretraining (permqn.agents.imitation)."""
+"""The known-map teacher and DAgger pretraining (permqn.learners.imitation)."""
 
 import math
 import subprocess
@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from permqn.agents import imitation
-from permqn.envs import CoverageEnv
+from permqn.learners import imitation
+from permqn.envs.coverage import CoverageEnv
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -70,7 +70,7 @@ def test_tiny_dagger_run_writes_a_checkpoint_eval_loads(tmp_path):
     run = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr
     assert "iteration 1: beta 0.500, 48 samples" in run.stderr
-    from permqn import checkpoint
+    from permqn.common import checkpoint
 
     ckpt = checkpoint.load(out)
     assert ckpt["kind"] == "dqn" and len(ckpt["imitation"]) == 2
@@ -91,9 +91,9 @@ def test_bad_arguments_are_one_line_errors(tmp_path):
 def test_planner_teacher_gives_the_planners_move_one_hot():
     import numpy as np
 
-    from permqn.agents.imitation import planner_teacher
-    from permqn.baselines import make_baseline
-    from permqn.envs import CoverageEnv
+    from permqn.learners.imitation import planner_teacher
+    from permqn.planners import make_baseline
+    from permqn.envs.coverage import CoverageEnv
 
     grid = np.zeros((6, 6), dtype=bool)
     grid[2, 1:5] = True
@@ -116,8 +116,8 @@ def test_safe_planner_teacher_turns_home_and_docks(batch):
     about half of it, it turns home in time, docks (action 4, one-hot over five actions) and is
     never stranded (the planner bumps the walls to sense them, so a battery of 24 covers 6 cells)."""
 
-    from permqn.agents.imitation import planner_teacher
-    from permqn.envs import CoverageEnv
+    from permqn.learners.imitation import planner_teacher
+    from permqn.envs.coverage import CoverageEnv
 
     grid = np.ones((3, 24), dtype=bool)
     grid[1, :] = False
@@ -158,7 +158,7 @@ def test_mission_teacher_arguments_are_one_line_errors(tmp_path, args, message):
 def test_redraw_spare_is_monotone_in_the_teachers_choice():
     """monotone_spare: a shielded sample's spare plane only goes down, another one's only up; the plane
     stays constant; the other channels are untouched."""
-    from permqn.agents.imitation import _redraw_spare
+    from permqn.learners.imitation import _redraw_spare
 
     gen = torch.Generator().manual_seed(0)
     x = torch.full((400, 3, 5, 5), 100, dtype=torch.uint8)
@@ -190,7 +190,7 @@ def test_tiny_rollout_teacher_run(tmp_path, extra):
     run = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr
     assert "iteration 0: beta 1.000, 20 samples" in run.stderr
-    from permqn import checkpoint
+    from permqn.common import checkpoint
 
     assert checkpoint.load(out)["kind"] == "dqn"
 
@@ -199,18 +199,18 @@ def test_tiny_window_teacher_run(tmp_path):
     """``--teacher window`` end to end: DAgger of the shipped ES window scorer by the guided CNN (tiny)."""
     out = tmp_path / "student.pt"
     cmd = [sys.executable, "scripts/train_imitation.py", "--config", "configs/dqn-guided.yaml", "--teacher", "window",
-           "--teacher-checkpoint", "checkpoints/window-es.pt", "--iterations", "1", "--steps", "5", "--out", str(out),
+           "--teacher-checkpoint", "permqn/data/models/window-es.pt", "--iterations", "1", "--steps", "5", "--out", str(out),
            "env.batch_size=4", "env.random_height=[8,12]", "env.random_width=[8,12]"]
     run = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr
-    from permqn import checkpoint
+    from permqn.common import checkpoint
 
     ckpt = checkpoint.load(out)
-    assert ckpt["kind"] == "dqn" and ckpt["teacher"] == "checkpoints/window-es.pt"
+    assert ckpt["kind"] == "dqn" and ckpt["teacher"] == "permqn/data/models/window-es.pt"
 
 
-@pytest.mark.parametrize("args", [["--teacher", "window"], ["--teacher-checkpoint", "checkpoints/window-es.pt"],
-                                  ["--teacher", "window", "--teacher-checkpoint", "checkpoints/cnn-guided.pt"]])
+@pytest.mark.parametrize("args", [["--teacher", "window"], ["--teacher-checkpoint", "permqn/data/models/window-es.pt"],
+                                  ["--teacher", "window", "--teacher-checkpoint", "permqn/data/models/cnn-guided.pt"]])
 def test_window_teacher_arguments(tmp_path, args):
     run = subprocess.run([sys.executable, "scripts/train_imitation.py", *args, "--out", str(tmp_path / "x.pt")],
                          cwd=ROOT, capture_output=True, text=True, timeout=120)

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from permqn import maps
-from permqn.errors import InputError
-from permqn.maps import coarsen, load_map
+from permqn.common import maps
+from permqn.common.errors import InputError
+from permqn.common.maps import coarsen, load_map
 
 ROWS = [".@..", "@..T", "S.W."]
 EXPECTED = [[False, True, False, False], [True, False, False, True], [True, False, True, False]]
@@ -162,9 +162,9 @@ def test_fuzz_only_input_error(tmp_path, name, good, target):
 
 
 def test_cell_size_reaches_training_and_make_env(tmp_path):
-    from permqn.agents.tabular import training_map
-    from permqn.config import load_config
-    from permqn.envs import make_env
+    from permqn.learners.tabular import training_map
+    from permqn.common.config import load_config
+    from permqn.envs.coverage import make_env
 
     img = np.full((40, 48), 254, np.uint8)  # 2 m x 2.4 m free at 5 cm, one obstacle pixel
     img[0, 0] = 0

@@ -1,4 +1,4 @@
-"""Tests for permqn.maps: file formats, validation, connectivity and random maps."""
+"""Tests for permqn.common.maps: file formats, validation, connectivity and random maps."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import pytest
 import torch
 from PIL import Image
 
-from permqn.errors import InputError
-from permqn.maps import (
+from permqn.common.errors import InputError
+from permqn.common.maps import (
     RandomMaps,
     coverable_mask,
     largest_component,
@@ -557,7 +557,7 @@ def test_room_map_walls_doorways_and_connectivity():
     and all free cells form one component (every room is reachable)."""
     from scipy import ndimage
 
-    from permqn.maps import room_map
+    from permqn.common.maps import room_map
 
     for seed in range(20):
         grid = room_map(30, 40, 0.0, np.random.default_rng(seed))
@@ -571,7 +571,7 @@ def test_room_map_walls_doorways_and_connectivity():
 
 
 def test_room_map_clutter_and_small_maps():
-    from permqn.maps import room_map
+    from permqn.common.maps import room_map
 
     plain = room_map(40, 40, 0.0, np.random.default_rng(1))
     cluttered = room_map(40, 40, 0.2, np.random.default_rng(1))
@@ -606,15 +606,15 @@ def test_iid_style_is_the_old_stream_and_mixed_has_both():
 
 
 def test_bad_style_is_an_input_error():
-    from permqn.errors import InputError
+    from permqn.common.errors import InputError
 
     with pytest.raises(InputError, match="style"):
         RandomMaps(8, 8, 0.1, style="caves")
 
 
 def test_env_draws_floor_plans_from_config():
-    from permqn.config import load_config
-    from permqn.envs import make_env
+    from permqn.common.config import load_config
+    from permqn.envs.coverage import make_env
 
     cfg = load_config(None, ["env.map_style=rooms", "env.random_height=[20, 24]", "env.random_width=[20, 24]",
                              "env.obstacle_density=0.0", "env.batch_size=4"])

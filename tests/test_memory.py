@@ -1,4 +1,4 @@
-"""Tests for permqn.memory: Eqs 15-16, trajectory memory, stagnation and recall (Algorithm 3)."""
+"""Tests for permqn.paper.memory: Eqs 15-16, trajectory memory, stagnation and recall (Algorithm 3)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictSequential
 
-from permqn.memory import (
+from permqn.paper.memory import (
     MemoryRecallModule,
     StagnationDetector,
     TrajectoryMemory,

@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from permqn.metrics import aggregate, combine
+from permqn.evaluation.metrics import aggregate, combine
 
 
 def test_aggregate_mean_std_count_and_nulls():

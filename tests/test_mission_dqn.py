@@ -10,15 +10,15 @@ import numpy as np
 import pytest
 import torch
 
-import eval as eval_cli
-import train
-from permqn import missions
-from permqn.agents import read_checkpoint
-from permqn.config import RewardConfig, load_config
-from permqn.envs import CoverageEnv, make_env
-from permqn.errors import InputError
-from permqn.maps import RandomMaps
-from permqn.rewards import reward_terms
+from permqn.cli import eval as eval_cli
+from permqn.cli import train
+from permqn.world import missions
+from permqn.common.checkpoint import read_checkpoint
+from permqn.common.config import RewardConfig, load_config
+from permqn.envs.coverage import CoverageEnv, make_env
+from permqn.common.errors import InputError
+from permqn.common.maps import RandomMaps
+from permqn.paper.rewards import reward_terms
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -156,9 +156,9 @@ def test_home_closer_without_home_guide_is_a_config_error():
 
 
 def test_home_spare_steps_is_stored_only_when_not_the_default(tmp_path):
-    from permqn.agents import checkpoint_policy, dqn, imitation
-    from permqn.agents.dqn import env_obs_kwargs
-    from permqn.config import EnvConfig
+    from permqn.learners import checkpoint_policy, dqn, imitation
+    from permqn.learners.dqn import env_obs_kwargs
+    from permqn.common.config import EnvConfig
 
     assert EnvConfig().home_spare_steps == missions.HOME_SPARE_SCALE  # one default
     cfg = load_config(ROOT / "configs/dqn-mission.yaml")
@@ -217,15 +217,15 @@ def test_eval_cli_on_the_mission_checkpoint(mission_run, tmp_path):
 
 
 def test_init_from_copies_by_channel_and_action():
-    from permqn.agents.dqn import build_learner, init_from_checkpoint
+    from permqn.learners.dqn import build_learner, init_from_checkpoint
 
     cfg = load_config(ROOT / "configs/dqn-mission.yaml", ["env.batch_size=2", "env.random_height=[8, 8]",
                                                            "env.random_width=[8, 8]"])
     env = make_env(cfg.env, cfg.reward, seed=0)
     learner = build_learner(cfg, env)
-    done = init_from_checkpoint(learner.qnet, ROOT / "checkpoints/cnn-dqn.pt", env.channel_names)
+    done = init_from_checkpoint(learner.qnet, ROOT / "permqn/data/models/cnn-dqn.pt", env.channel_names)
     assert "features.0.weight" in done["partial"] and "head.3.weight" in done["partial"]
-    src = read_checkpoint(ROOT / "checkpoints/cnn-dqn.pt")
+    src = read_checkpoint(ROOT / "permqn/data/models/cnn-dqn.pt")
     names = list(src["channel_names"])
     w = learner.qnet.features[0].weight
     for j, name in enumerate(env.channel_names):
@@ -235,7 +235,7 @@ def test_init_from_copies_by_channel_and_action():
 
 
 def test_ignored_channel_does_not_change_the_values():
-    from permqn.agents.dqn import make_qnet
+    from permqn.learners.dqn import make_qnet
 
     cfg = load_config(ROOT / "configs/dqn-mission.yaml", ["dqn.ignore_channels=[step_fraction]", "env.batch_size=2",
                                                            "env.random_height=[8, 8]", "env.random_width=[8, 8]"])
@@ -248,7 +248,7 @@ def test_ignored_channel_does_not_change_the_values():
     assert torch.equal(net(obs), q)
     obs[:, env.channel_names.index("home_spare")] = 0
     assert not torch.equal(net(obs), q)
-    from permqn.errors import InputError
+    from permqn.common.errors import InputError
 
     with pytest.raises(InputError, match="dqn.ignore_channels"):
         make_qnet(load_config(ROOT / "configs/dqn-mission.yaml", ["dqn.ignore_channels=[nope]"]), env.n_channels, 5,
@@ -258,7 +258,7 @@ def test_ignored_channel_does_not_change_the_values():
 def test_four_action_checkpoint_runs_in_a_dock_env(tmp_path):
     out, grid = tmp_path / "out.json", tmp_path / "m.npy"
     np.save(grid, np.zeros((6, 6), dtype=bool))
-    eval_cli.main(["--policy", str(ROOT / "checkpoints/cnn-dqn.pt"), "--maps", str(grid), "--return-to-base",
+    eval_cli.main(["--policy", str(ROOT / "permqn/data/models/cnn-dqn.pt"), "--maps", str(grid), "--return-to-base",
                    "--budget-factor", "1.0", "--json", str(out)])
     assert json.loads(out.read_text())["aggregate"]["charges"] == 0  # it never docks (4 outputs)
 
@@ -283,7 +283,7 @@ def test_stage2_config_mixes_recharge_episodes_and_evaluates_full_missions(tmp_p
     spec = importlib.util.spec_from_file_location("mission_heldout", ROOT / "scripts/mission_heldout.py")
     script = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(script)
-    script.main([str(run_dir / "checkpoint.pt"), str(ROOT / "checkpoints/cnn-mission.pt"), "--config",
+    script.main([str(run_dir / "checkpoint.pt"), str(ROOT / "permqn/data/models/cnn-mission.pt"), "--config",
                  str(ROOT / "configs/dqn-mission2.yaml"), "--random", "7", "7", "0.1", "1", "--json", str(out)])
     res = json.loads(out.read_text())
     assert [set(r["missions"]) for r in res] == [{"rtb1", "recharge0.5"}] * 2

@@ -1,4 +1,4 @@
-"""Tests for permqn.missions and its env hooks: dock, recharge, stranding, the known path home."""
+"""Tests for permqn.world.missions and its env hooks: dock, recharge, stranding, the known path home."""
 
 from __future__ import annotations
 
@@ -7,11 +7,11 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
-from permqn.baselines import KNOWN_FREE, shortest_path
-from permqn.envs import FREE, CoverageEnv
-from permqn.evaluation import run_episodes
-from permqn.metrics import episode_metrics
-from permqn.missions import (
+from permqn.planners.classical import KNOWN_FREE, shortest_path
+from permqn.envs.coverage import FREE, CoverageEnv
+from permqn.evaluation.episodes import run_episodes
+from permqn.evaluation.metrics import episode_metrics
+from permqn.world.missions import (
     DOCK,
     NO_PATH,
     MissionRules,
@@ -318,7 +318,7 @@ def test_home_distance_is_known_paths_only():
 
 @pytest.mark.parametrize("dynamic", [0, 3])
 def test_incremental_home_distance_matches_a_search_from_scratch(dynamic):
-    from permqn.maps import RandomMaps
+    from permqn.common.maps import RandomMaps
 
     env = CoverageEnv(RandomMaps(12, 12, 0.25), batch_size=[4], energy_budget=200, seed=3,
                       return_to_base=True, dock=True, dynamic_obstacles=dynamic, include_known_map=True)

@@ -1,7 +1,7 @@
 """Cross-check of the batched torch ``CoverageEnv`` against the plain numpy one-robot reference.
 
 ``bench/numpy_reference.py`` is the obvious per-robot implementation of SPEC section 1 and the
-``permqn.envs`` observation; both are stepped with the same maps, bases and seeded actions and must
+``permqn.envs.coverage`` observation; both are stepped with the same maps, bases and seeded actions and must
 agree exactly (positions, bumps, coverage, counters, uint8 observations). A hand-computed episode
 pins both to the specification itself, so an error shared by the two would still be caught.
 """
@@ -19,8 +19,8 @@ from tensordict import TensorDict
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.numpy_reference import NumpyCoverageEnv, from_env  # noqa: E402
-from permqn.envs import CoverageEnv  # noqa: E402
-from permqn.maps import RandomMaps, load_map, shipped_map  # noqa: E402
+from permqn.envs.coverage import CoverageEnv  # noqa: E402
+from permqn.common.maps import RandomMaps, load_map, shipped_map  # noqa: E402
 
 COMPARED = (
     "observation", "position", "state", "battery", "energy", "coverage", "free_unvisited", "new_cell",

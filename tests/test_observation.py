@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from permqn.envs import CoverageEnv, observation_channels
+from permqn.envs.coverage import CoverageEnv, observation_channels
 
 
 def _obs(env, td):
@@ -168,7 +168,7 @@ def test_guide_never_reads_the_true_map():
 
 
 def test_guide_distance_and_shaping_reward_in_the_env():
-    from permqn.config import RewardConfig
+    from permqn.common.config import RewardConfig
 
     grid = np.zeros((5, 7), dtype=bool)
     grid[:4, 3] = True
@@ -193,7 +193,7 @@ def test_guide_distance_and_shaping_reward_in_the_env():
                                    dict(obs_guide=True, obs_home=True, dock=True, return_to_base=True)])
 def test_small_batch_observation_is_the_batched_one(batch, views):
     """ObservationBuilder's plain-Python path for small CPU batches gives the batched path's bytes."""
-    from permqn.maps import RandomMaps
+    from permqn.common.maps import RandomMaps
 
     grids = RandomMaps(14, 17, 0.25).sample(batch, torch.Generator().manual_seed(5)).numpy()
     env = CoverageEnv(grids if batch > 1 else grids[0], batch_size=[batch], seed=1, obs_crop=7, **views)

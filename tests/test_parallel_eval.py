@@ -5,9 +5,9 @@ from pathlib import Path
 
 import pytest
 
-import eval as eval_cli
-from permqn import baselines
-from permqn.evaluation import evaluate_maps
+from permqn.cli import eval as eval_cli
+from permqn.planners import make_baseline
+from permqn.evaluation.episodes import evaluate_maps
 
 ROOT = Path(__file__).resolve().parents[1]
 MAPS = [ROOT / "permqn/data/maps/random-32-32-10.map", ROOT / "permqn/data/maps/empty-32-32.map"]
@@ -21,7 +21,7 @@ def _without_times(result: dict) -> dict:
 
 @pytest.mark.parametrize("policy", ["frontier"])
 def test_workers_give_the_serial_result(policy):
-    make = lambda env: baselines.make_baseline(policy, env, seed=4)  # noqa: E731  (a closure, as eval.py's)
+    make = lambda env: make_baseline(policy, env, seed=4)  # noqa: E731  (a closure, as eval.py's)
     kwargs = dict(episodes=3, seed=4, budget_factor=0.5, random_maps=(12, 12, 0.2, 2), env_kwargs=SMALL)
     serial, _ = evaluate_maps(make, MAPS, **kwargs)
     parallel, _ = evaluate_maps(make, MAPS, workers=2, **kwargs)
@@ -31,7 +31,7 @@ def test_workers_give_the_serial_result(policy):
 
 
 def test_eval_cli_workers(tmp_path, capsys):
-    args = ["--policy", "checkpoints/cnn-dqn.pt", "--maps", *map(str, MAPS), "--episodes", "2", "--seed", "1",
+    args = ["--policy", "permqn/data/models/cnn-dqn.pt", "--maps", *map(str, MAPS), "--episodes", "2", "--seed", "1",
             "--budget-factor", "0.3"]
     eval_cli.main([*args, "--json", str(tmp_path / "serial.json")])
     eval_cli.main([*args, "--workers", "2", "--json", str(tmp_path / "parallel.json")])
@@ -41,7 +41,7 @@ def test_eval_cli_workers(tmp_path, capsys):
 
 
 def test_workers_must_be_positive():
-    from permqn.errors import InputError
+    from permqn.common.errors import InputError
 
     with pytest.raises(InputError, match="--workers"):
         eval_cli.main(["--policy", "random", "--maps", str(MAPS[0]), "--workers", "0"])

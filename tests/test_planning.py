@@ -1,11 +1,11 @@
-"""Tests for permqn.planning (the batched wavefront, windowed and whole-grid) and the component labelling."""
+"""Tests for permqn.world.search (the batched wavefront, windowed and whole-grid) and the component labelling."""
 
 import numpy as np
 import pytest
 import torch
 
-from permqn import maps as maps_lib
-from permqn.planning import nearest_target_moves, passable_and_target, wavefront_moves
+from permqn.common import maps as maps_lib
+from permqn.world.search import nearest_target_moves, passable_and_target, wavefront_moves
 from permqn.world.cells import FREE, OBSTACLE, UNKNOWN, VISITED
 from permqn.world.components import ComponentCache
 
@@ -51,11 +51,11 @@ def test_wavefront_hand_values():
 @pytest.mark.parametrize("path", ["scipy", "cached", "fused"])
 @pytest.mark.parametrize("density", [0.3, 0.55])
 def test_batched_bases_and_coverable_match_the_single_map_functions(path, density, monkeypatch):
-    from permqn.world import fused
+    from permqn.world import kernels
 
-    if path == "fused" and not fused.AVAILABLE:
+    if path == "fused" and not kernels.AVAILABLE:
         pytest.skip("numba is not installed")
-    monkeypatch.setattr(fused, "AVAILABLE", path == "fused")
+    monkeypatch.setattr(kernels, "AVAILABLE", path == "fused")
     cache = path == "cached"
     # dense maps have many components of equal size: the tie goes to the first in row-major order
     grids = maps_lib.RandomMaps(20, 24, density).sample(40, torch.Generator().manual_seed(3))
@@ -81,7 +81,7 @@ def test_batched_bases_and_coverable_match_the_single_map_functions(path, densit
 
 @pytest.mark.parametrize("shape", [(3, 4), (9, 9), (33, 41)])
 def test_python_first_moves_equal_the_batched_wavefront(shape):
-    from permqn.planning import first_moves
+    from permqn.world.search import first_moves
 
     H, W = shape
     codes, pos = _random_known(32, H, W, seed=H * W)
@@ -100,7 +100,7 @@ def test_python_first_moves_equal_the_batched_wavefront(shape):
 def test_guide_small_batch_path_equals_the_wavefront(batch):
     """The env's guide gives the same moves and distances with and without the Python search
     (batch 8 is above World.PYTHON_MAX_BATCH: the wavefront either way), far targets included."""
-    from permqn.envs import CoverageEnv
+    from permqn.envs.coverage import CoverageEnv
 
     env = CoverageEnv(maps_lib.RandomMaps(30, 30, 0.2), batch_size=[batch], seed=3, obs_guide=True)
     env.reset()

@@ -1,7 +1,7 @@
 
 
 def test_budget_curves_writes_the_fig3_picture(tmp_path):
-    from permqn.plotting import budget_curves
+    from permqn.evaluation.plotting import budget_curves
 
     res = {(b, lab): [{"returned": 0.5, "coverage": 0.1 * b}, {"returned": 1.0, "coverage": 0.2 * b}]
            for b in (0.5, 1.0) for lab in ("a", "b")}

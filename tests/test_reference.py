@@ -1,15 +1,15 @@
-"""Tests for permqn.reference: the known-map reference tour (privileged lower anchor)."""
+"""Tests for permqn.planners.reference: the known-map reference tour (privileged lower anchor)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from permqn.baselines import FrontierPolicy
-from permqn.envs import CoverageEnv
-from permqn.evaluation import run_episodes
-from permqn.maps import RandomMaps
-from permqn.reference import KnownMapPolicy
+from permqn.planners.classical import FrontierPolicy
+from permqn.envs.coverage import CoverageEnv
+from permqn.evaluation.episodes import run_episodes
+from permqn.common.maps import RandomMaps
+from permqn.planners.reference import KnownMapPolicy
 
 # The base is the top-left corner; the only way to the right half is the gap at the bottom, so
 # an online explorer probes the wall column from the left side, which the reference never does.
@@ -53,7 +53,7 @@ def test_known_map_policy_needs_the_env():
 
 @pytest.mark.parametrize("batch", [1, 3])
 def test_known_map_warnsdorff_teacher_never_bumps_and_covers(batch):
-    from permqn.reference import KnownMapWarnsdorffPolicy
+    from permqn.planners.reference import KnownMapWarnsdorffPolicy
 
     grids = RandomMaps(20, 20, 0.25).sample(batch, __import__("torch").Generator().manual_seed(3)).numpy()
     for r in _run(KnownMapWarnsdorffPolicy, grids, batch=batch, start=None):

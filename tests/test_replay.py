@@ -1,4 +1,4 @@
-"""Tests of permqn.replay: Eqs 11-13, Algorithm 2, and the torchrl sampler / writer."""
+"""Tests of permqn.paper.replay: Eqs 11-13, Algorithm 2, and the torchrl sampler / writer."""
 
 from __future__ import annotations
 
@@ -10,9 +10,9 @@ from scipy import stats
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
-from permqn.errors import InputError
-from permqn.replay import _SumMinTree  # the sum tree itself, for exact boundary checks
-from permqn.replay import (
+from permqn.common.errors import InputError
+from permqn.paper.replay import _SumMinTree  # the sum tree itself, for exact boundary checks
+from permqn.paper.replay import (
     NStepPrioritizer,
     PERMPrioritySampler,
     PERMReplayBuffer,

@@ -1,4 +1,4 @@
-"""Tests for permqn.rewards (Eqs 2-10) and the environment's reward assembly.
+"""Tests for permqn.paper.rewards (Eqs 2-10) and the environment's reward assembly.
 
 Every expected number is computed by hand; the arithmetic is in the comment beside it.
 """
@@ -11,9 +11,9 @@ import math
 import pytest
 import torch
 
-from permqn.config import RewardConfig
-from permqn.errors import InputError
-from permqn.rewards import (
+from permqn.common.config import RewardConfig
+from permqn.common.errors import InputError
+from permqn.paper.rewards import (
     coverage_reward,
     energy_lambda1,
     energy_lambda2,
@@ -443,7 +443,7 @@ def test_reward_terms_rejects_wrong_number_of_constant_weights():
 # ---- distance-to-target shaping (ours) ----------------------------------------------------------
 
 def test_guide_shaping_reward_hand_values():
-    from permqn.rewards import guide_shaping_reward
+    from permqn.paper.rewards import guide_shaping_reward
 
     # scale * (d_prev - d): a step closer pays +scale, a step away -scale, no progress 0.
     out = guide_shaping_reward(torch.tensor([5, 5, 5, 1, 0]), torch.tensor([4, 6, 5, 0, 0]), 0.1)

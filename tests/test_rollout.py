@@ -1,14 +1,14 @@
-"""The rollout teacher (permqn.agents.rollout) on hand-made maps with hand-computed costs."""
+"""The rollout teacher (permqn.learners.rollout) on hand-made maps with hand-computed costs."""
 
 import numpy as np
 import pytest
 import torch
 
-from permqn.envs import CoverageEnv
-from permqn.maps import RandomMaps
-from permqn.world import fused
+from permqn.envs.coverage import CoverageEnv
+from permqn.common.maps import RandomMaps
+from permqn.world import kernels
 
-pytestmark = pytest.mark.skipif(not fused.AVAILABLE, reason="numba is not installed (or PERMQN_FUSED=0)")
+pytestmark = pytest.mark.skipif(not kernels.AVAILABLE, reason="numba is not installed (or PERMQN_FUSED=0)")
 
 UP, DOWN, LEFT, RIGHT = 0, 1, 2, 3
 
@@ -20,7 +20,7 @@ def _corridor(start_col: int, length: int = 7, **kwargs) -> CoverageEnv:
 
 
 def test_corridor_costs_are_the_hand_computed_walks():
-    from permqn.agents.rollout import rollout_costs
+    from permqn.learners.rollout import rollout_costs
 
     env = _corridor(2)  # cells 0..6, the robot at 2: 6 cells left to visit
     # left first: cells 1, 0 (2 steps), then back right to 6 (6 steps) = 8; right first: 3..6 (4 steps),
@@ -32,7 +32,7 @@ def test_corridor_costs_are_the_hand_computed_walks():
 
 
 def test_rollout_that_runs_out_of_energy_pays_for_the_cells_left():
-    from permqn.agents.rollout import rollout_costs
+    from permqn.learners.rollout import rollout_costs
 
     env = _corridor(2, energy_budget=3.0)  # 3 steps of energy: left, left, then one step right
     cost = rollout_costs(env.world, torch.tensor([0]), torch.tensor([LEFT]))
@@ -40,7 +40,7 @@ def test_rollout_that_runs_out_of_energy_pays_for_the_cells_left():
 
 
 def test_nothing_left_costs_nothing():
-    from permqn.agents.rollout import rollout_costs
+    from permqn.learners.rollout import rollout_costs
 
     env = CoverageEnv(np.zeros((1, 1), dtype=bool), batch_size=(1,), seed=0, start=(0, 0))
     env.reset()
@@ -48,7 +48,7 @@ def test_nothing_left_costs_nothing():
 
 
 def test_teacher_keeps_the_shorter_of_tied_guide_moves():
-    from permqn.agents.rollout import rollout_teacher
+    from permqn.learners.rollout import rollout_teacher
 
     env = _corridor(2, obs_guide=True)
     td = env.fast_step(torch.tensor([UP]))  # a bump: the robot stays at 2 and both sides are open
@@ -77,7 +77,7 @@ def _random_walk(batch: int, seed: int, steps: int):
 def test_teachers_label_the_guide_moves(batch):
     """The label teacher: every label is one of the guide's moves, a robot with one guide move gets
     exactly it. The cost teacher: exactly the tied guide moves carry a cost, centred over them."""
-    from permqn.agents.rollout import rollout_cost_teacher, rollout_teacher
+    from permqn.learners.rollout import rollout_cost_teacher, rollout_teacher
 
     teach, cost_teach = rollout_teacher(), rollout_cost_teacher()
     for env, td in _random_walk(batch, seed=1, steps=30):
@@ -97,7 +97,7 @@ def test_teachers_label_the_guide_moves(batch):
 
 @pytest.mark.parametrize("margin, expected", [(-1, LEFT), (1, LEFT), (2, RIGHT), (5, RIGHT)])
 def test_margin_keeps_the_base_pick_unless_a_rollout_beats_it_by_more(margin, expected):
-    from permqn.agents.rollout import base_choice, rollout_teacher
+    from permqn.learners.rollout import base_choice, rollout_teacher
 
     env = _corridor(2, obs_guide=True)
     td = env.fast_step(torch.tensor([UP]))
@@ -110,7 +110,7 @@ def test_margin_keeps_the_base_pick_unless_a_rollout_beats_it_by_more(margin, ex
 
 def test_cost_teacher_gives_centred_costs_of_the_tied_moves():
     """The corridor: left 8 steps, right 10; centred over the two guide moves: -1 and +1."""
-    from permqn.agents.rollout import rollout_cost_teacher
+    from permqn.learners.rollout import rollout_cost_teacher
 
     env = _corridor(2, obs_guide=True)
     td = env.fast_step(torch.tensor([UP]))

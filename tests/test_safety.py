@@ -1,4 +1,4 @@
-"""Tests for permqn.safety: the safe-return shield over any policy, with and without recharge."""
+"""Tests for permqn.planners.safety: the safe-return shield over any policy, with and without recharge."""
 
 from __future__ import annotations
 
@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 import torch
 
-from permqn.baselines import RandomPolicy, make_baseline
-from permqn.evaluation import run_episodes
-from permqn.maps import RandomMaps
-from permqn.missions import DOCK
-from permqn.envs import CoverageEnv
-from permqn.safety import SafeReturn, must_return
+from permqn.planners.classical import RandomPolicy, make_baseline
+from permqn.evaluation.episodes import run_episodes
+from permqn.common.maps import RandomMaps
+from permqn.world.missions import DOCK
+from permqn.envs.coverage import CoverageEnv
+from permqn.planners.safety import SafeReturn, must_return
 
 
 def test_must_return_by_hand():
@@ -107,7 +107,7 @@ def test_the_shield_leaves_a_safe_policy_alone():
 def test_eval_cli_recharge_with_the_shield_writes_the_mission_metrics(tmp_path):
     import json
 
-    import eval as eval_cli
+    from permqn.cli import eval as eval_cli
 
     out = tmp_path / "out.json"
     eval_cli.main(["--policy", "boustrophedon", "--safe-return", "--recharge", "5", "--charge-steps", "2",
@@ -123,8 +123,8 @@ def test_eval_cli_recharge_with_the_shield_writes_the_mission_metrics(tmp_path):
 
 @pytest.mark.parametrize("flag, value", [("--recharge", "-1"), ("--charge-steps", "0"), ("--dynamic-obstacles", "-2")])
 def test_eval_cli_rejects_bad_mission_flags(flag, value, tmp_path):
-    import eval as eval_cli
-    from permqn.errors import InputError
+    from permqn.cli import eval as eval_cli
+    from permqn.common.errors import InputError
 
     with pytest.raises(InputError, match=flag):
         eval_cli.main(["--policy", "frontier", "--random", "8", "8", "0.1", "1", flag, value,
@@ -133,8 +133,8 @@ def test_eval_cli_rejects_bad_mission_flags(flag, value, tmp_path):
 
 
 def test_env_config_checks_the_mission_keys():
-    from permqn.config import load_config
-    from permqn.errors import InputError
+    from permqn.common.config import load_config
+    from permqn.common.errors import InputError
 
     cfg = load_config(data={"env": {"recharge": 3, "charge_steps": 4, "dock": True, "obs_home": True}}).env
     assert (cfg.recharge, cfg.charge_steps, cfg.dock, cfg.obs_home) == (3, 4, True, True)

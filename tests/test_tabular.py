@@ -3,10 +3,10 @@
 import torch
 import pytest
 
-from permqn.agents.tabular import Recaller, TabularTrainer, q_update, frontier_direction
-from permqn.config import load_config
-from permqn.envs import OBSTACLE, VISITED, UNKNOWN
-from permqn.memory import TrajectoryMemory
+from permqn.learners.tabular import Recaller, TabularTrainer, q_update, frontier_direction
+from permqn.common.config import load_config
+from permqn.envs.coverage import OBSTACLE, VISITED, UNKNOWN
+from permqn.paper.memory import TrajectoryMemory
 
 
 @pytest.mark.parametrize("weight,expected", [(1.0, 0.55), (0.5, 0.275)])
@@ -98,7 +98,7 @@ def test_checkpoint_round_trip(tmp_path):
     (1.0, [2, 1, 0, 0], 2),    # candidates {0, 1, 2} (0.5 >= 1.0 - 1.0): 2 never taken; 3 stays masked
 ])
 def test_guarded_greedy(margin, taken, expected):
-    from permqn.agents.tabular import guarded_greedy
+    from permqn.learners.tabular import guarded_greedy
 
     values = torch.tensor([[1.0, 0.98, 0.5, -1e9]])
     assert guarded_greedy(values, torch.tensor([taken]), margin).item() == expected
@@ -106,7 +106,7 @@ def test_guarded_greedy(margin, taken, expected):
 
 @pytest.mark.parametrize("fd,n", [(4, 256 + 16 * 4 * 16), (40, 256 + 16 * 40 * 16)])
 def test_frontier_dist_sets_table_size(fd, n):
-    from permqn.agents.tabular import StateEncoder
+    from permqn.learners.tabular import StateEncoder
 
     # 256 near states + 16 first-move patterns x fd distances x 16 blocked patterns
     assert StateEncoder("frontier_neighbours", 8, 8, 10, frontier_dist=fd).n_states == n
@@ -116,8 +116,8 @@ def test_frontier_dist_sets_table_size(fd, n):
 def test_finished_robots_stop_marking_visited(robots):
     """A robot that ended its episode keeps stepping with the batch; its later cells must not enter
     ``visited`` (the Eq 15 signature stored in memory and the logged image)."""
-    from permqn.agents.tabular import TabularTrainer
-    from permqn.config import load_config
+    from permqn.learners.tabular import TabularTrainer
+    from permqn.common.config import load_config
 
     # random moves with high-cost terrain: batteries run empty after different numbers of steps,
     # with cells left to cover

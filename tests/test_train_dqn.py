@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 import torch
 
-import train
-from permqn.agents import checkpoint_policy, read_checkpoint
-from permqn.config import load_config
+from permqn.cli import train
+from permqn.common.checkpoint import read_checkpoint
+from permqn.learners import checkpoint_policy
+from permqn.common.config import load_config
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -47,7 +48,7 @@ def test_resume_continues_to_total_frames(run):
     ckpt = read_checkpoint(run / "checkpoint.pt")
     assert ckpt["frames"] == 384 and ckpt["final"]
     assert ckpt["updates"] == 2 * (384 // 64)  # 6 more after the resume (warm-up again: 64 frames)
-    from permqn.agents.dqn import read_scalars
+    from permqn.learners.dqn import read_scalars
 
     tags = read_scalars(run)
     for tag in ("train/loss", "train/epsilon", "train/buffer_size", "train/recalls", "time/env_steps_per_s",
@@ -56,7 +57,7 @@ def test_resume_continues_to_total_frames(run):
 
 
 def test_checkpoint_runs_on_any_map_size(run):
-    from permqn.evaluation import evaluate_maps
+    from permqn.evaluation.episodes import evaluate_maps
 
     env_kwargs, make_policy = checkpoint_policy(run / "checkpoint.pt")
     grids = [np.zeros((5, 7), dtype=bool), np.zeros((40, 40), dtype=bool)]
@@ -70,7 +71,7 @@ def test_checkpoint_runs_on_any_map_size(run):
 
 
 def test_bad_config_value_is_an_input_error(tmp_path):
-    from permqn.errors import InputError
+    from permqn.common.errors import InputError
 
     with pytest.raises(InputError):
         train.main(["--config", str(ROOT / "configs/dqn.yaml"), "--run-dir", str(tmp_path / "r"),
@@ -78,7 +79,7 @@ def test_bad_config_value_is_an_input_error(tmp_path):
 
 
 def test_keep_best_writes_the_best_evaluation(tmp_path):
-    from permqn.agents.dqn import selection_score
+    from permqn.learners.dqn import selection_score
 
     run_dir = tmp_path / "best"
     train.main(["--config", str(ROOT / "configs/dqn.yaml"), "--run-dir", str(run_dir), *TINY,
@@ -95,7 +96,7 @@ def test_keep_best_writes_the_best_evaluation(tmp_path):
 
 
 def test_selection_score():
-    from permqn.agents.dqn import selection_score
+    from permqn.learners.dqn import selection_score
 
     assert selection_score({"coverage": 1.0, "steps_ratio": 2.0}) == pytest.approx(0.9)
     assert selection_score({"coverage": 0.95, "steps_ratio": 1.0}) == pytest.approx(0.9)
@@ -113,7 +114,7 @@ def test_replay_ratio_and_n_step_run(tmp_path):
 
 
 def test_learning_rate_falls_linearly_to_lr_end(tmp_path):
-    from permqn.agents.dqn import learning_rate_at
+    from permqn.learners.dqn import learning_rate_at
 
     assert learning_rate_at(1e-3, None, 500, 1000) == 1e-3
     assert learning_rate_at(1e-3, 0.0, 250, 1000) == pytest.approx(7.5e-4)
@@ -127,7 +128,7 @@ def test_learning_rate_falls_linearly_to_lr_end(tmp_path):
 
 
 def test_negative_lr_end_is_an_input_error(tmp_path):
-    from permqn.errors import InputError
+    from permqn.common.errors import InputError
 
     with pytest.raises(InputError, match="dqn.lr_end"):
         load_config(ROOT / "configs/dqn.yaml", ["dqn.lr_end=-0.1"])

@@ -1,4 +1,4 @@
-"""The window scorer trained by ES (permqn.agents.window): features on hand-made maps, Warnsdorff's
+"""The window scorer trained by ES (permqn.learners.window): features on hand-made maps, Warnsdorff's
 rule as a point of the family, the simulator against the env, ES, the checkpoint and its CLI."""
 
 import json
@@ -10,15 +10,15 @@ import numpy as np
 import pytest
 import torch
 
-from permqn import checkpoint
-from permqn.baselines import WarnsdorffPolicy
-from permqn.envs import CoverageEnv
-from permqn.evaluation import run_episodes
-from permqn.maps import RandomMaps
-from permqn.world import fused
+from permqn.common import checkpoint
+from permqn.planners.classical import WarnsdorffPolicy
+from permqn.envs.coverage import CoverageEnv
+from permqn.evaluation.episodes import run_episodes
+from permqn.common.maps import RandomMaps
+from permqn.world import kernels
 from permqn.world.cells import FREE, OBSTACLE, UNKNOWN, VISITED
 
-pytestmark = pytest.mark.skipif(not fused.AVAILABLE, reason="numba is not installed (or PERMQN_FUSED=0)")
+pytestmark = pytest.mark.skipif(not kernels.AVAILABLE, reason="numba is not installed (or PERMQN_FUSED=0)")
 
 ROOT = Path(__file__).resolve().parents[1]
 UP, DOWN, LEFT, RIGHT = 0, 1, 2, 3
@@ -30,7 +30,7 @@ def _env(B, seed=3, **kw):
 
 
 def test_weight_counts_and_indices():
-    from permqn.agents import window
+    from permqn.learners import window
 
     assert window.block_size(1) == 3 * 2 * 3 + 1 == 19
     assert window.block_size(2) == 5 * 3 * 3 + 1 == 46
@@ -44,7 +44,7 @@ def test_weight_counts_and_indices():
 
 
 def test_window_classes_in_the_frame_of_the_move():
-    from permqn.agents import window
+    from permqn.learners import window
 
     # 3 x 4 map:           row 0: unknown  free     obstacle unknown
     #                      row 1: visited  visited  free     unknown
@@ -65,7 +65,7 @@ def test_window_classes_in_the_frame_of_the_move():
 
 
 def test_compiled_scores_equal_the_reference():
-    from permqn.agents import window
+    from permqn.learners import window
 
     rng = torch.Generator().manual_seed(0)
     R = 2
@@ -84,7 +84,7 @@ def test_compiled_scores_equal_the_reference():
 @pytest.mark.parametrize("B", [1, 16])
 def test_warnsdorff_weights_make_the_warnsdorff_planner_local_choice(B):
     """Where an adjacent cell is open, the start of ES picks exactly what WarnsdorffPolicy picks."""
-    from permqn.agents import window
+    from permqn.learners import window
 
     env = _env(B, seed=5)
     td = env.reset()
@@ -110,7 +110,7 @@ def test_warnsdorff_weights_make_the_warnsdorff_planner_local_choice(B):
 @pytest.mark.parametrize("B", [1, 12])
 def test_simulator_equals_the_env(far, B):
     """What ES optimises is what eval.py runs: the simulator's episode lengths are the env's."""
-    from permqn.agents import window
+    from permqn.learners import window
 
     g = torch.Generator().manual_seed(1)
     w = window.warnsdorff_weights(2, far) + 0.5 * torch.randn(window.n_weights(2, far), generator=g,
@@ -125,7 +125,7 @@ def test_simulator_equals_the_env(far, B):
 
 
 def test_simulator_on_a_corridor_by_hand():
-    from permqn.agents import window
+    from permqn.learners import window
 
     # 1 x 7 corridor, the robot at cell 2 heading up. Warnsdorff: cells 1 and 3 both have one open
     # neighbour; neither is the heading, so action order takes left: 1, 0, then back right to 6:
@@ -143,7 +143,7 @@ def test_simulator_on_a_corridor_by_hand():
 
 
 def test_evolve_improves_on_its_training_maps_and_is_seeded():
-    from permqn.agents import window
+    from permqn.learners import window
 
     env = _env(32, seed=11)
     env.reset()
@@ -159,8 +159,8 @@ def test_evolve_improves_on_its_training_maps_and_is_seeded():
 
 
 def test_checkpoint_round_trip_and_malformed(tmp_path):
-    from permqn.agents import checkpoint_policy, window
-    from permqn.errors import InputError
+    from permqn.learners import checkpoint_policy, window
+    from permqn.common.errors import InputError
 
     w = window.warnsdorff_weights(1, far=True)
     path = checkpoint.save(window.to_checkpoint(w, 1, {"seed": 0}, []), tmp_path / "w.pt")
@@ -201,8 +201,8 @@ def test_train_window_cli_and_eval(tmp_path):
     w = torch.load(out, weights_only=True)["weights"]
     assert r.returncode == 0 and f"heading: {float(w[-1]):+.2f}" in r.stdout and "far moves" not in r.stdout
     for argv in (["scripts/train_window.py", "--size", "10", "2"], ["scripts/train_window.py", "--threads", "9999"],
-                 ["scripts/plot_window_curves.py", "checkpoints/cnn-guided.pt", "--out", str(tmp_path / "x.png")],
-                 ["scripts/window_weights.py", "checkpoints/cnn-guided.pt"]):
+                 ["scripts/plot_window_curves.py", "permqn/data/models/cnn-guided.pt", "--out", str(tmp_path / "x.png")],
+                 ["scripts/window_weights.py", "permqn/data/models/cnn-guided.pt"]):
         r = subprocess.run([sys.executable, *argv], cwd=ROOT, capture_output=True, text=True, timeout=120)
         assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and r.stderr.startswith("error: "), (argv, r.stderr)
     assert not (tmp_path / "x.png").exists()
@@ -211,7 +211,7 @@ def test_train_window_cli_and_eval(tmp_path):
 def test_window_teacher_uses_the_robots_heading(tmp_path):
     """The DAgger teacher of a window checkpoint reads the heading off the world (the last move made,
     whoever chose it): a heading-only scorer then keeps the robot's actual heading."""
-    from permqn.agents import imitation, window
+    from permqn.learners import imitation, window
 
     w = torch.zeros(window.block_size(1), dtype=torch.float64)
     w[-1] = 1.0  # only the heading counts; ties: action order

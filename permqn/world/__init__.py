@@ -6,12 +6,13 @@
 * :mod:`permqn.world.observation` -- the multi-scale uint8 observation, kept incrementally.
 * :mod:`permqn.world.guide` -- the guide moves (the nearest target's shortest known path).
 
-:class:`permqn.envs.CoverageEnv` is the torchrl glue over these.
+:class:`permqn.envs.coverage.CoverageEnv` is the torchrl glue over these.
 """
 
 from permqn.world.cells import (ACTION_DELTAS, ACTION_NAMES, CELL_CODES, DOCK, FREE, MOVES, N_ACTIONS, N_MOVES,
                                 OBSTACLE, UNKNOWN, VISITED)
-from permqn.world.core import Events, Outcome, World
+from permqn.world.core import World
+from permqn.world.events import Events, Outcome
 
 __all__ = ["ACTION_DELTAS", "ACTION_NAMES", "CELL_CODES", "DOCK", "FREE", "MOVES", "N_ACTIONS", "N_MOVES",
            "OBSTACLE", "UNKNOWN", "VISITED",

@@ -12,7 +12,7 @@ VISITED   3      visited by the robot (known free)
 ========  =====  ===========================================
 
 Actions: the paper's four moves (:data:`MOVES`, also the 4-neighbour offsets every planner and view
-uses) and, with the missions' dock option (:mod:`permqn.missions`), ``DOCK = 4``, which does not
+uses) and, with the missions' dock option (:mod:`permqn.world.missions`), ``DOCK = 4``, which does not
 move; :data:`ACTION_DELTAS` is the step's displacement table over all of them (the dock's row is
 ``(0, 0)``).
 """

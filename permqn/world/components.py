@@ -2,9 +2,9 @@
 
 A base is a seeded uniformly random cell of the map's largest 4-connected free component (or the
 fixed ``start``), and the coverable mask is the component holding the base (SPEC section 1; the
-single-map versions are :func:`permqn.maps.pick_start` and :func:`permqn.maps.coverable_mask`, which
+single-map versions are :func:`permqn.common.maps.pick_start` and :func:`permqn.common.maps.coverable_mask`, which
 this reproduces draw for draw). New maps of a reset (generated ones) go through the fused
-union-find of :func:`permqn.world.fused.label_cover`, split over ``torch.get_num_threads()`` threads,
+union-find of :func:`permqn.world.kernels.label_cover`, split over ``torch.get_num_threads()`` threads,
 which finds each map's component and its size in one pass; without numba, all maps of a reset are
 labelled by one ``scipy.ndimage.label`` call over ``[n, H, W]`` with an in-plane structure (no
 connection between maps). Maps that come back (a fixed map, reset every episode) are labelled once
@@ -20,8 +20,8 @@ import numpy as np
 import torch
 from scipy import ndimage
 
-from permqn.errors import InputError
-from permqn.world import fused
+from permqn.common.errors import InputError
+from permqn.world import kernels
 
 #: 4-connectivity within each map of a ``[n, H, W]`` stack, none across maps.
 _STRUCTURE = np.zeros((3, 3, 3), dtype=bool)
@@ -94,7 +94,7 @@ class ComponentCache:
         ``labelled`` holds the components of new maps already labelled while they were drawn."""
         g = grids.cpu().numpy().astype(bool, copy=False)
         n, H, W = g.shape
-        if labelled is not None or (not cache and fused.AVAILABLE):
+        if labelled is not None or (not cache and kernels.AVAILABLE):
             return self._fused(g, start, rng, map_name, labelled)
         labelled, full = self._labelled(g, cache)
         bases = np.empty((n, 2), dtype=np.int64)
@@ -130,7 +130,7 @@ class ComponentCache:
 
     @staticmethod
     def _fused(g: np.ndarray, start, rng: np.random.Generator, map_name: str, labelled=None):
-        """:meth:`bases_and_coverable` of new maps through :func:`permqn.world.fused.label_cover`."""
+        """:meth:`bases_and_coverable` of new maps through :func:`permqn.world.kernels.label_cover`."""
         n, H, W = g.shape
         if start is not None and g[:, start[0], start[1]].any():
             if labelled is not None:
@@ -139,7 +139,7 @@ class ComponentCache:
         if labelled is not None:
             cover, n_free = labelled.result(g)  # (after the start check: result() also ends its threads)
         else:
-            cover, n_free = fused.label_cover(g, _first_cells(start, n, W), threads=torch.get_num_threads())
+            cover, n_free = kernels.label_cover(g, _first_cells(start, n, W), threads=torch.get_num_threads())
         if start is not None:
             bases = np.tile(np.asarray(start, dtype=np.int64), (n, 1))
         else:
@@ -147,22 +147,22 @@ class ComponentCache:
                 raise ValueError("the map has no free cell")
             # one draw per map, in order, among the component's cells in row-major order (as pick_start)
             ks = np.array([rng.integers(int(k)) for k in n_free], dtype=np.int64)
-            flat = fused.kth_cells(cover, ks, threads=torch.get_num_threads())
+            flat = kernels.kth_cells(cover, ks, threads=torch.get_num_threads())
             bases = np.stack([flat // W, flat % W], 1)
         return torch.from_numpy(bases), torch.from_numpy(cover), torch.from_numpy(n_free)
 
 
 def _first_cells(start: Optional[tuple[int, int]], n: int, W: int) -> np.ndarray:
-    """The ``start`` argument of :func:`permqn.world.fused.label_cover`: the flat start, or -1."""
+    """The ``start`` argument of :func:`permqn.world.kernels.label_cover`: the flat start, or -1."""
     return np.full(n, -1 if start is None else start[0] * W + start[1], dtype=np.int64)
 
 
 class ChunkLabeller:
     """Labels new maps chunk by chunk in worker threads while the next chunks are drawn.
 
-    Passed as ``on_chunk`` to :meth:`permqn.maps.RandomMaps.sample_with_inside` (by the env, for a
+    Passed as ``on_chunk`` to :meth:`permqn.common.maps.RandomMaps.sample_with_inside` (by the env, for a
     reset of more than one chunk of cells with more than one torch thread): each chunk is
-    labelled by :func:`permqn.world.fused.label_cover` in a pool of ``threads - 1`` threads (the
+    labelled by :func:`permqn.world.kernels.label_cover` in a pool of ``threads - 1`` threads (the
     drawing thread is the other one, and labels the chunks still waiting once the draw is done), so
     the float64 draw of the cells and the labelling overlap. A
     map that came out all obstacle gets a fallback cell after the chunks: :meth:`result` labels
@@ -188,7 +188,7 @@ class ChunkLabeller:
             self.futures.append((self.pool.submit(self._label, i, j, g), (i, j, g)))
 
     def _label(self, i: int, j: int, g: np.ndarray) -> None:
-        fused.label_flat(g, self.H, self.W, self.first[i:j], self.cover[i:j], self.n_free[i:j])
+        kernels.label_flat(g, self.H, self.W, self.first[i:j], self.cover[i:j], self.n_free[i:j])
 
     def close(self) -> None:
         """Wait for the chunks handed out and end the threads (idempotent)."""
@@ -210,7 +210,7 @@ class ChunkLabeller:
             self.close()
         redo = np.flatnonzero(self.n_free == 0)
         if redo.size:
-            cover, n_free = fused.label_cover(grids[redo], self.first[redo])
+            cover, n_free = kernels.label_cover(grids[redo], self.first[redo])
             self.cover[redo] = cover.reshape(redo.size, -1)
             self.n_free[redo] = n_free
         return self.cover.reshape(-1, self.H, self.W), self.n_free

@@ -5,10 +5,10 @@ its energy and its counters, all as tensors of leading dimension B on one device
 applies one action per robot as a fixed sequence of vectorized torch ops (no Python loop over robots
 or cells, no host synchronisation) and returns the step's :class:`Events`; :meth:`World.reset` starts
 new episodes for a subset of robots. The views (observation, guide, statistics) and the torchrl glue
-(:class:`permqn.envs.CoverageEnv`) are built on top and read the state and the events.
+(:class:`permqn.envs.coverage.CoverageEnv`) are built on top and read the state and the events.
 
 Episode end is decided in one place, :meth:`World.outcome`; per-robot episode state is reset in one
-place, :meth:`World._reset_state`. The energy missions (:mod:`permqn.missions`: the dock action
+place, :meth:`World._reset_state`. The energy missions (:mod:`permqn.world.missions`: the dock action
 ``DOCK = 4`` of :data:`permqn.world.cells.ACTION_NAMES`, charging, stranding) live in those two
 methods and in :meth:`World.step`, behind ``rules``; with every mission option off the step does no
 mission work at all.
@@ -16,53 +16,18 @@ mission work at all.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
 import torch
 
-from permqn import missions
-from permqn.world import fused
+from permqn.world import missions
+from permqn.world import kernels
 from permqn.world.cells import ACTION_DELTAS, FREE, MOVES, OBSTACLE, VISITED
 from permqn.world.components import ComponentCache
+from permqn.world.events import Events, Outcome
 
 assert OBSTACLE == FREE + 1  # World._sense writes a sensed cell's code as FREE + blocked
-
-
-@dataclass
-class Events:
-    """What one step did, per robot (``[B]`` tensors unless noted).
-
-    ``touched`` (long ``[B, K]`` flat cell indices ``row * W + col``) lists the cells whose knowledge
-    may have changed this step, with ``touched_old`` (the known-map codes before the step, int8, visited
-    = ``VISITED``) and ``touched_first`` (False on a repeated cell); the incremental views use them.
-    """
-
-    moved: torch.Tensor
-    bump: torch.Tensor
-    new_cell: torch.Tensor
-    revisit: torch.Tensor
-    cost: torch.Tensor
-    p_prev: torch.Tensor
-    touched: torch.Tensor
-    touched_old: torch.Tensor
-    touched_first: torch.Tensor
-
-
-@dataclass
-class Outcome:
-    """Episode end per robot (bool ``[B]``): ``terminated`` (success or an empty battery, and with a
-    mission a dock at the base or stranding: :func:`permqn.missions.mission_end`) and ``truncated``
-    (the step limit, not terminated), with their parts; ``stranded`` is all False without a mission."""
-
-    full: torch.Tensor
-    at_base: torch.Tensor
-    empty: torch.Tensor
-    success: torch.Tensor
-    terminated: torch.Tensor
-    truncated: torch.Tensor
-    stranded: torch.Tensor
 
 
 class World:
@@ -77,9 +42,9 @@ class World:
         start: fixed base cell, or ``None`` for a seeded random cell of the largest free component.
         budget_factor, energy_budget, max_steps: the energy budget (``energy_budget`` or
             ``budget_factor * n_free``) and the truncation horizon (``max_steps`` or twice the budget).
-        high_cost_density, high_cost, terrain_cost: terrain costs (see :class:`permqn.envs.CoverageEnv`).
+        high_cost_density, high_cost, terrain_cost: terrain costs (see :class:`permqn.envs.coverage.CoverageEnv`).
         return_to_base: success also needs the robot back at its base.
-        rules: the energy-mission options (:class:`permqn.missions.MissionRules`; ``None`` = all off,
+        rules: the energy-mission options (:class:`permqn.world.missions.MissionRules`; ``None`` = all off,
             the paper's task). Their ``return_to_base`` is or-ed with ``return_to_base``.
     """
 
@@ -100,7 +65,7 @@ class World:
         self.sensor_range = int(sensor_range)
         self.n_dynamic = int(dynamic_obstacles)
         self.start = start
-        # a number, or a (lo, hi) range drawn per episode (permqn.missions.draw_budget_factors)
+        # a number, or a (lo, hi) range drawn per episode (permqn.world.missions.draw_budget_factors)
         self.budget_factor = (tuple(float(f) for f in budget_factor) if isinstance(budget_factor, (tuple, list))
                               else float(budget_factor))
         self.fixed_budget = None if energy_budget is None else float(energy_budget)
@@ -145,24 +110,24 @@ class World:
         self.budget = torch.ones(B, device=device)
         self.dyn = z(B, max(self.n_dynamic, 0), 2)
         # Missions: charges started, charging steps left, and whether the last step was a dock
-        # that ends the episode (permqn.missions.dock_phase).
+        # that ends the episode (permqn.world.missions.dock_phase).
         self.charges = z(B)
         self.charge_left = z(B)
-        # each episode's charge limit (permqn.missions.draw_charge_limits; 0 = a return_to_base episode)
+        # each episode's charge limit (permqn.world.missions.draw_charge_limits; 0 = a return_to_base episode)
         self.max_charges = torch.full((B,), int(rules.recharge), dtype=torch.long, device=device)
         self.end_dock = z(B, dtype=torch.bool)
-        self._ar = torch.arange(B, device=device)
-        self._cell_offset = self._ar * (H * W)
+        self.batch_index = torch.arange(B, device=device)
+        self.cell_offset = self.batch_index * (H * W)
         self._ones = torch.ones(B, device=device)
         self._nobody = torch.zeros(B, dtype=torch.bool, device=device)  # "stranded" without a mission
         self._hw = torch.tensor([H, W], device=device)
         self._hw_max = self._hw - 1
         self._strides = torch.tensor([W, 1], device=device)
-        # The fused CPU kernels of the step (permqn.world.fused): the same state and events in one pass.
-        self.fused = fused.enabled_for(device, dock=rules.dock, n_dynamic=self.n_dynamic)
-        self._moves_np = MOVES.numpy().copy()
-        self._no_cost = torch.ones(1, 1, 1)
-        self._th90, self._th99 = np.float32(0.9 - 1e-9), np.float32(0.99 - 1e-9)  # as _update_t_marks compares
+        # The fused CPU kernels of the step (permqn.world.kernels): the same state and events in one pass.
+        self.fused = kernels.enabled_for(device, dock=rules.dock, n_dynamic=self.n_dynamic)
+        self.moves_np = MOVES.numpy().copy()
+        self.no_cost = torch.ones(1, 1, 1)
+        self.th90, self.th99 = np.float32(0.9 - 1e-9), np.float32(0.99 - 1e-9)  # as _update_t_marks compares
 
     # ------------------------------------------------------------------------------------------
     # reset
@@ -260,12 +225,12 @@ class World:
     def step(self, action: torch.Tensor, gen: Optional[torch.Generator] = None) -> Events:
         """Apply one action per robot (long ``[B]``): move or bump, visit, drain energy, sense.
 
-        With the dock option (:mod:`permqn.missions`) a dock (action 4) and every charging step hold
+        With the dock option (:mod:`permqn.world.missions`) a dock (action 4) and every charging step hold
         the robot still: no move, no bump, the heading kept; docking and charging at the base cost
         no energy and a charge refills the battery. ``gen`` drives the dynamic obstacles' random walk.
-        Without those options, on the CPU, the step runs as one fused kernel (:mod:`permqn.world.fused`)."""
+        Without those options, on the CPU, the step runs as one fused kernel (:mod:`permqn.world.kernels`)."""
         if self.fused:
-            return fused.world_step(self, action)
+            return kernels.world_step(self, action)
         p_prev = self.energy / self.budget
         dock = None
         if self.rules.dock:  # which robots hold still this step (a dock, or charging)
@@ -276,7 +241,7 @@ class World:
             target = self.pos + self.moves.index_select(0, action)
         in_map = ((target >= 0) & (target < self._hw)).all(-1)
         tcl = torch.minimum(target.clamp(min=0), self._hw_max)
-        tflat = self._cell_offset + (tcl * self._strides).sum(-1)
+        tflat = self.cell_offset + (tcl * self._strides).sum(-1)
         blocked = ~in_map | self.obstacle.view(-1).take(tflat)
         if self.n_dynamic:
             blocked |= self._dynamic_at(self.dyn, tcl[:, 0], tcl[:, 1])
@@ -328,16 +293,16 @@ class World:
         self._update_t_marks(None)
         # The robot's cell needs no entry: after a move it is the target cell, after a bump it was
         # already visited (unchanged).
-        touched = torch.cat([tflat[:, None], cells], 1) - self._cell_offset[:, None]
+        touched = torch.cat([tflat[:, None], cells], 1) - self.cell_offset[:, None]
         touched_old = torch.cat([old_t[:, None], old], 1)
         return Events(moved=moved, bump=bump, new_cell=new_cell, revisit=revisit, cost=cost, p_prev=p_prev,
                       touched=touched, touched_old=touched_old, touched_first=_first_occurrence(touched))
 
     def outcome(self) -> Outcome:
         """Episode end after a step, per robot: the one place termination is decided (with a
-        mission, by :func:`permqn.missions.mission_end`: success, stranding, a dock at the base)."""
+        mission, by :func:`permqn.world.missions.mission_end`: success, stranding, a dock at the base)."""
         if self.fused and not self.rules.active:  # the same five masks in one compiled pass
-            full, at_base, empty, terminated, truncated = fused.outcome(self)
+            full, at_base, empty, terminated, truncated = kernels.outcome(self)
             return Outcome(full=full, at_base=at_base, empty=empty, success=full, terminated=terminated,
                            truncated=truncated, stranded=self._nobody)
         full = self.n_visited >= self.n_free
@@ -365,7 +330,7 @@ class World:
         prop = self.dyn + moves[d]
         ok = (prop[..., 0] >= 0) & (prop[..., 0] < self.H) & (prop[..., 1] >= 0) & (prop[..., 1] < self.W)
         pr, pc = prop[..., 0].clamp(0, self.H - 1), prop[..., 1].clamp(0, self.W - 1)
-        ok &= ~self.obstacle[self._ar[:, None], pr, pc]
+        ok &= ~self.obstacle[self.batch_index[:, None], pr, pc]
         ok &= ~((pr == self.pos[:, None, 0]) & (pc == self.pos[:, None, 1]))
         ok &= ~((pr == self.base[:, None, 0]) & (pc == self.base[:, None, 1]))
         self.dyn = torch.where(ok[..., None], torch.stack([pr, pc], -1), self.dyn)
@@ -374,9 +339,9 @@ class World:
         """Reveal up to ``sensor_range`` cells ahead of the robots ``idx`` (``None`` = all; at ``pos``), stopping at an
         obstacle. Returns the flat sensed cells ``[n, R]`` (with the batch offset) and their old codes."""
         if idx is None:  # every robot
-            step, offset, dyn = self.moves.index_select(0, self.heading), self._cell_offset, self.dyn
+            step, offset, dyn = self.moves.index_select(0, self.heading), self.cell_offset, self.dyn
         else:
-            step, offset, dyn = self.moves[self.heading[idx]], self._cell_offset[idx], self.dyn[idx]
+            step, offset, dyn = self.moves[self.heading[idx]], self.cell_offset[idx], self.dyn[idx]
         dyn = dyn if self.n_dynamic else None
         alive = None
         known_f, vis_f, codes_f = self.known.view(-1), self.visited.view(-1), self.codes.view(-1)

@@ -2,11 +2,11 @@
 
 A *target* is an unknown cell or a known-free cell not yet visited; paths pass through every cell not
 known to be an obstacle. The guide reads only what the robot knows, never the true map. It feeds the
-``guide`` observation channel and the guide-shaping reward (:func:`permqn.rewards.reward_terms`).
-The search is :func:`permqn.planning.nearest_target_moves`: grown in a window around each robot and
+``guide`` observation channel and the guide-shaping reward (:func:`permqn.paper.rewards.reward_terms`).
+The search is :func:`permqn.world.search.nearest_target_moves`: grown in a window around each robot and
 widened only for the robots still undecided, so a robot whose target is near costs a constant. On
 the CPU the same answer comes from one compiled breadth-first search per robot
-(:func:`permqn.world.fused.nearest_moves`), which stops at the nearest target's layer.
+(:func:`permqn.world.kernels.nearest_moves`), which stops at the nearest target's layer.
 """
 
 from __future__ import annotations
@@ -15,8 +15,8 @@ from typing import Sequence
 
 import torch
 
-from permqn.planning import DEFAULT_RADII, first_moves, nearest_target_moves
-from permqn.world import fused
+from permqn.world.search import DEFAULT_RADII, first_moves, nearest_target_moves
+from permqn.world import kernels
 from permqn.world.cells import FREE, VISITED
 
 
@@ -31,15 +31,15 @@ class Guide:
     def __init__(self, world, radii: Sequence[int] = DEFAULT_RADII):
         self.world = world
         self.radii = tuple(radii)
-        self.fused = fused.on(world.device)
+        self.fused = kernels.on(world.device)
 
     def __call__(self) -> tuple[torch.Tensor, torch.Tensor]:
         """``(moves, dist)``: bool ``[B, 4]`` in action order and long ``[B]`` (0 when nothing is left)."""
         w = self.world
-        if self.fused:  # one exact breadth-first search per robot, compiled (permqn.world.fused)
-            return fused.nearest_moves(w.known, w.visited, w.pos)
+        if self.fused:  # one exact breadth-first search per robot, compiled (permqn.world.kernels)
+            return kernels.nearest_moves(w.known, w.visited, w.pos)
         # A small CPU batch (World.small_batch) searches each robot in plain Python first
-        # (permqn.planning.first_moves): a few cells for a near target; a far one falls back to the wavefront.
+        # (permqn.world.search.first_moves): a few cells for a near target; a far one falls back to the wavefront.
         if w.small_batch:
             return self._small_batch()
         return nearest_target_moves(w.known, w.pos, w.visited, radii=self.radii)

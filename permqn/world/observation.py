@@ -12,7 +12,7 @@ Channels, in order (see :func:`observation_channels`):
 * with ``obs_guide``: ``guide``, 255 at the robot's 4-neighbours that start a shortest known path
   to the nearest target (:mod:`permqn.world.guide`);
 * with ``obs_home``: ``home_distance``, a constant plane, the shortest known path home as a fraction
-  of the battery's capacity (1 when no known path leads home; :class:`permqn.missions.HomeDistance`);
+  of the battery's capacity (1 when no known path leads home; :class:`permqn.world.missions.HomeDistance`);
 * two constant planes: battery fraction and step fraction (steps / max_steps).
 
 How it is fast. Every view is *rendered* (already uint8) into one flat byte buffer, per robot and
@@ -25,7 +25,7 @@ touched cells and their neighbours. The observation of a step is then *one* row 
 ``C x L`` rows is ``L`` consecutive bytes of that buffer (a crop row of a rendered view, a row of a
 constant byte for the battery and step planes, or a zero row), read by one ``index_select`` into the
 output; the few single pixels (base, robot, guide) are set by one scatter. On the CPU
-:func:`permqn.world.fused.observe` writes the same bytes in one compiled pass per robot (the rows by
+:func:`permqn.world.kernels.observe` writes the same bytes in one compiled pass per robot (the rows by
 8-byte moves, the zero planes by ``memset``, the ``s1`` key expanded 8 pixels at a time). The cost of
 a step is independent of the map's size.
 
@@ -40,7 +40,7 @@ from typing import Optional, Sequence
 import numpy as np
 import torch
 
-from permqn.world import fused
+from permqn.world import kernels
 from permqn.world.cells import FREE, MOVES, OBSTACLE, UNKNOWN, VISITED
 
 
@@ -206,7 +206,7 @@ class ObservationBuilder:
             roff.append(ar_L * wp)
 
         ch = 0
-        self._centred = []
+        self.centred = []
         self._s1_channel = None
         for s in self.obs_scales:
             if s == 1:
@@ -219,8 +219,8 @@ class ObservationBuilder:
                 ch += 5
             else:
                 o, Hs, Ws, Hp, Wp = self.geom[s]
-                g = 5 + len(self._centred)
-                self._centred.append(s)
+                g = 5 + len(self.centred)
+                self.centred.append(s)
                 for p in (0, 1, 2):
                     add(g, o + p * Hp * Wp, Wp)
                 add(0, zero_row, 0)
@@ -242,7 +242,7 @@ class ObservationBuilder:
             add(0, zero_row, 0)
             ch += 1
         if self.obs_home:
-            add(5 + len(self._centred), self.const_base, 0)
+            add(5 + len(self.centred), self.const_base, 0)
             ch += 1
         add(1, self.const_base, 0)
         add(2, self.const_base, 0)
@@ -262,7 +262,7 @@ class ObservationBuilder:
         # Per grid cell: its row start in the s1 plane and in every centred scale's planes (relative to
         # the robot's segment), then (row // s, col // s) for every overlay's s; int32 [H * W, 1 + S + 2 * O].
         rr, cc = torch.arange(H).repeat_interleave(W), torch.arange(W).repeat(H)
-        cols = [rr * self.Wp1 + cc] + [(rr // s) * self.geom[s][4] + cc // s for s in self._centred]
+        cols = [rr * self.Wp1 + cc] + [(rr // s) * self.geom[s][4] + cc // s for s in self.centred]
         for _, s, _ in overlays:
             cols += [rr // s, cc // s]
         self._pos_lut = torch.stack(cols, 1).int().to(dev)
@@ -283,37 +283,37 @@ class ObservationBuilder:
         if obs_guide:
             self._guide_px = torch.tensor(crop_neighbour_pixels(L), device=dev)
         self._py_tables: Optional[dict] = None  # built by _py() on the first small-batch observe
-        # The fused CPU kernel of update() (permqn.world.fused) reads numpy copies of the lookup tables.
-        self._fused = fused.on(dev)
-        if self._fused:
-            self._cell_lut_np = self._cell_lut.numpy()
-            self._delta_lut_np = self._delta_lut.numpy()
-            self._chan3_np = self._chan3.numpy().copy()
-            self._lut_max_np = self.lut_max.numpy()
-            self._lut_off_np = self.lut_off.numpy()
-            self._k25_np = self._k25.numpy()
-            self._p5_np = self._p5.numpy()
-            self._group_np = self._group.numpy()
-            self._const_roff_np = self._const_roff.numpy()
+        # The fused CPU kernel of update() (permqn.world.kernels) reads numpy copies of the lookup tables.
+        self.fused = kernels.on(dev)
+        if self.fused:
+            self.cell_lut_np = self._cell_lut.numpy()
+            self.delta_lut_np = self._delta_lut.numpy()
+            self.chan3_np = self._chan3.numpy().copy()
+            self.lut_max_np = self.lut_max.numpy()
+            self.lut_off_np = self.lut_off.numpy()
+            self.k25_np = self._k25.numpy()
+            self.p5_np = self._p5.numpy()
+            self.group_np = self._group.numpy()
+            self.const_roff_np = self._const_roff.numpy()
             # the s1 expansion's planes: obstacle, visited, frontier, then the key's own (free) channel
             c1 = -1 if self._s1_channel is None else self._s1_channel
-            self._key_channels_np = np.array([c1 + 1, c1 + 2, c1 + 4, c1], dtype=np.int64)
-            # the whole-observation kernel (fused.observe): per channel 0 = rows copied, 1 = zero
+            self.key_channels_np = np.array([c1 + 1, c1 + 2, c1 + 4, c1], dtype=np.int64)
+            # the whole-observation kernel (kernels.observe): per channel 0 = rows copied, 1 = zero
             # filled, 2 = left to the s1 expansion
             kind = (self._group == 0).to(torch.int8)
             if self._s1_channel is not None:
-                kind[self._key_channels_np[:3]] = 2
-            self._kind_np = kind.numpy()
-            self._c1 = c1
-            self._n_groups = 5 + len(self._centred) + int(self.obs_home)
-            self._pos_lut_np = self._pos_lut.numpy()
-            self._ov_a_np, self._ov_b_np, self._ov_h_np = (self._ov_a.numpy(), self._ov_b.numpy(),
+                kind[self.key_channels_np[:3]] = 2
+            self.kind_np = kind.numpy()
+            self.key_channel0 = c1
+            self.n_groups = 5 + len(self.centred) + int(self.obs_home)
+            self.pos_lut_np = self._pos_lut.numpy()
+            self.ov_a_np, self.ov_b_np, self.ov_h_np = (self._ov_a.numpy(), self._ov_b.numpy(),
                                                            self._ov_h.numpy())
-            self._ov_chan_np = np.array([c for _, _, c in overlays], dtype=np.int64)
-            self._guide_ch = -1 if self.guide_channel is None else self.guide_channel
-            self._guide_px_np = (self._guide_px.numpy() if obs_guide
+            self.ov_chan_np = np.array([c for _, _, c in overlays], dtype=np.int64)
+            self.guide_ch = -1 if self.guide_channel is None else self.guide_channel
+            self.guide_px_np = (self._guide_px.numpy() if obs_guide
                                  else np.zeros(4, dtype=np.int64))
-            self._no_moves_np = np.zeros((B, 4), dtype=np.bool_)
+            self.no_moves_np = np.zeros((B, 4), dtype=np.bool_)
 
     # ------------------------------------------------------------------------------------------
     # keeping the rendered views up to date
@@ -341,8 +341,8 @@ class ObservationBuilder:
         ``old`` holds their known-map codes before the change and ``first`` is False on repeats;
         ``idx`` (``None`` = all robots) names the robots of the rows. Flat ``take`` / ``put_`` only
         (no advanced indexing: its per-call cost dominates at these sizes)."""
-        if idx is None and self._fused:
-            fused.obs_update(self, cells, old, first)
+        if idx is None and self.fused:
+            kernels.obs_update(self, cells, old, first)
             return
         w = self.world
         W = w.W
@@ -437,10 +437,10 @@ class ObservationBuilder:
         """The uint8 observation ``[B, C, L, L]`` of the current state (written into ``out`` if given);
         ``home`` is the ``home_distance`` fraction ``[B]`` (with ``obs_home``)."""
         w = self.world
-        if self._fused and (out is None or out.is_contiguous()):  # one compiled pass (fused.observe)
+        if self.fused and (out is None or out.is_contiguous()):  # one compiled pass (kernels.observe)
             if out is None:
                 out = torch.empty(w.B, self.n_channels, self.L, self.L, dtype=torch.uint8)
-            fused.observe(self, home if self.obs_home else None, guide_moves, out)
+            kernels.observe(self, home if self.obs_home else None, guide_moves, out)
             return out
         if w.small_batch:  # row starts and single pixels in plain Python (World.PYTHON_MAX_BATCH)
             return self._observe_small(guide_moves, out, home)
@@ -465,7 +465,7 @@ class ObservationBuilder:
         battery = _to_byte(w.battery()).tolist()
         frac = _to_byte((w.steps.float() / w.max_steps.clamp(min=1).float()).clamp(0, 1)).tolist()
         homes = _to_byte(home).tolist() if self.obs_home else None
-        nc = 1 + len(self._centred)
+        nc = 1 + len(self.centred)
         T, px, vals = [], [], []
         moves = guide_moves.tolist() if (self.guide_channel is not None and guide_moves is not None) else None
         for b in range(B):
@@ -521,7 +521,7 @@ class ObservationBuilder:
         # the position-dependent parts and the overlays' blocks come from one per-cell lookup.
         rb = self._robot_base[:, None]
         at_pos = self._pos_lut.index_select(0, r * w.W + c)  # [B, 1 + S + 2 * O]
-        nc = 1 + len(self._centred)
+        nc = 1 + len(self.centred)
         T = torch.cat([torch.zeros_like(rb), (battery * L)[:, None], (frac * L)[:, None], rb + at_pos[:, :1], rb,
                        rb + at_pos[:, 1:nc]] + ([(_to_byte(home).long() * L)[:, None]] if self.obs_home else []), 1)
         if out is None:

@@ -33,7 +33,7 @@ def crop_box(coverable: np.ndarray, margin: int = 1) -> tuple[slice, slice]:
             slice(max(cols.min() - margin, 0), min(cols.max() + margin + 1, W)))
 
 
-#: Colours of the known-map codes (permqn.envs: unknown, free, obstacle, visited) in animations.
+#: Colours of the known-map codes (permqn.envs.coverage: unknown, free, obstacle, visited) in animations.
 KNOWN_COLOURS = np.array([(150, 150, 150), (235, 235, 235), (30, 30, 30), (140, 200, 140)], dtype=np.uint8)
 
 
@@ -65,7 +65,7 @@ def save_gif(frames: list, path, duration_ms: int = 60) -> None:
     """Write RGB frames as a looping GIF (Pillow), atomically."""
     from PIL import Image
 
-    from permqn.checkpoint import atomic_write
+    from permqn.common.checkpoint import atomic_write
 
     images = [Image.fromarray(f) for f in frames]
     atomic_write(path, lambda f: images[0].save(f, format="GIF", save_all=True, append_images=images[1:],
@@ -77,8 +77,8 @@ def plot_path(env, paths: torch.Tensor, episode: int = 0, steps: int | None = No
     cropped to the coverable area (:func:`crop_box`).
 
     Args:
-        env: the :class:`~permqn.envs.CoverageEnv` the run used (after the run).
-        paths: positions ``[T + 1, B, 2]`` recorded by :func:`permqn.evaluation.run_episodes`.
+        env: the :class:`~permqn.envs.coverage.CoverageEnv` the run used (after the run).
+        paths: positions ``[T + 1, B, 2]`` recorded by :func:`permqn.evaluation.episodes.run_episodes`.
         episode: which env of the batch to draw.
         steps: the episode's length (the batch keeps stepping until its last episode ends, so
             the recorded path is cut here); ``None`` = the whole recording.

@@ -21,7 +21,7 @@ METRICS = (
 #: Metrics of energy missions (docs/missions.md), present only when the episode had them:
 #: ``stranded`` (0/1), ``charges`` (recharges started), ``coverage_per_charge`` (coverage per battery,
 #: the first one included), and the shield's ``shielded`` (0/1: it took over at least once) and
-#: ``shield_steps`` (steps it overrode), recorded when a :class:`permqn.safety.SafeReturn` acts.
+#: ``shield_steps`` (steps it overrode), recorded when a :class:`permqn.planners.safety.SafeReturn` acts.
 MISSION_METRICS = ("stranded", "charges", "coverage_per_charge", "shielded", "shield_steps")
 
 
@@ -64,8 +64,8 @@ def episode_metrics(final: TensorDictBase, return_to_base: bool = False) -> dict
         "success": float(coverage >= 0.99 and (returned or not return_to_base)),
         "n_free": n_free,
     }
-    if "stranded" in final.keys():  # a mission episode (permqn.missions)
-        from permqn.missions import coverage_per_charge
+    if "stranded" in final.keys():  # a mission episode (permqn.world.missions)
+        from permqn.world.missions import coverage_per_charge
 
         charges = _item(final, "charges")
         out.update(stranded=float(bool(_item(final, "stranded"))), charges=charges,

@@ -21,7 +21,7 @@ keeping the heading. When no adjacent cell is open the robot takes a first move 
 known path to the nearest such cell, choosing among those moves with a second block of weights of
 the same form (``far``; without it, the first in action order). Nothing of the true map is read.
 
-Warnsdorff's rule (:class:`permqn.baselines.WarnsdorffPolicy`: the candidate with the fewest open
+Warnsdorff's rule (:class:`permqn.planners.classical.WarnsdorffPolicy`: the candidate with the fewest open
 neighbours, then the heading) is one point of this family (:func:`warnsdorff_weights`), and ES
 starts there: the learned model can only improve on the best planner by finding what it misses
 (for example the cells two steps away that a move would cut off, or the risk of bumping into an
@@ -29,7 +29,7 @@ unknown cell).
 
 The policy and the simulator share one compiled decision (:func:`_choose`), so what ES optimises
 is what ``eval.py`` runs. The simulator follows the env's rules (the same as
-:mod:`permqn.agents.rollout`'s): a move into an obstacle or off the map bumps and marks a known
+:mod:`permqn.learners.rollout`'s): a move into an obstacle or off the map bumps and marks a known
 obstacle, the forward sensor marks up to ``sensor_range`` cells ahead and stops at the first
 obstacle, every action costs one unit of energy, an episode ends when the coverable cells are
 visited or the energy is spent (a cell left costs 2 steps in the objective).
@@ -47,8 +47,8 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from permqn.errors import InputError
-from permqn.world import fused
+from permqn.common.errors import InputError
+from permqn.world import kernels
 from permqn.world.cells import FREE, NEIGHBOUR_OFFSETS, OBSTACLE, UNKNOWN, VISITED
 
 KIND = "window"
@@ -79,7 +79,7 @@ def warnsdorff_weights(radius: int = 2, far: bool = False) -> torch.Tensor:
     """The weights that make the scorer Warnsdorff's rule: -2 for each open 4-neighbour of the
     candidate (the cell ahead and the two beside it; the cell behind is the robot's own, visited),
     +1 for keeping the heading, so the score orders the candidates as
-    :class:`permqn.baselines.WarnsdorffPolicy`'s key ``(open neighbours, not the heading)`` does,
+    :class:`permqn.planners.classical.WarnsdorffPolicy`'s key ``(open neighbours, not the heading)`` does,
     and ties go to action order. The far block (if any) is 0: the first move in action order."""
     w = torch.zeros(n_weights(radius, far), dtype=torch.float64)
     for forward, side in ((1, 0), (0, 1)):  # (0, 1) is both sides: mirrored
@@ -125,18 +125,18 @@ def window_score(classes: torch.Tensor, weights: torch.Tensor, radius: int) -> f
     return s
 
 
-if fused.numba is not None:
-    _nearest_one = fused._nearest_one
-    _njit = fused._njit
+if kernels.numba is not None:
+    nearest_one = kernels.nearest_one
+    njit = kernels.njit
 
-    @_njit()
+    @njit()
     def _scratch(HW):
-        """The search's scratch arrays (:func:`permqn.world.fused._bfs_scratch`), a search id and the
+        """The search's scratch arrays (:func:`permqn.world.kernels.bfs_scratch`), a search id and the
         first-move mask."""
-        stamp, bits, layer, nxt, in_next = fused._bfs_scratch(HW)
+        stamp, bits, layer, nxt, in_next = kernels.bfs_scratch(HW)
         return stamp, bits, layer, nxt, in_next, np.zeros(1, dtype=np.int64), np.empty(4, dtype=np.bool_)
 
-    @_njit()
+    @njit()
     def _cls(known, visited, r, c, H, W):
         if r < 0 or r >= H or c < 0 or c >= W or known[r, c] == OBSTACLE:
             return 0
@@ -146,7 +146,7 @@ if fused.numba is not None:
             return 1
         return 3
 
-    @_njit()
+    @njit()
     def _score(known, visited, nr, nc, fr, fc, H, W, w, off, R):
         lr, lc = -fc, fr
         s = 0.0
@@ -157,7 +157,7 @@ if fused.numba is not None:
                     s += w[off + ((i + R) * (R + 1) + abs(j)) * 3 + cl - 1]
         return s
 
-    @_njit()
+    @njit()
     def _choose(known, visited, r, c, heading, w, R, moves, sc):
         """The policy's move from ``(r, c)`` (-1: nothing reachable left to cover)."""
         H, W = known.shape
@@ -176,7 +176,7 @@ if fused.numba is not None:
             return a
         stamp, bits, layer, nxt, in_next, sid, mv = sc
         sid[0] += 1
-        _nearest_one(known, visited, r, c, sid[0], stamp, bits, layer, nxt, in_next, mv)
+        nearest_one(known, visited, r, c, sid[0], stamp, bits, layer, nxt, in_next, mv)
         for q in range(4):
             if mv[q]:
                 if w.shape[0] == nb:  # no far block: the first in action order
@@ -188,7 +188,7 @@ if fused.numba is not None:
                     a, best = q, s
         return a
 
-    @_njit()
+    @njit()
     def _choose_batch(known, visited, pos, heading, w, R, moves, out):
         """``out[b]``: the move of robot ``b`` (``known`` int8 UNKNOWN/FREE/OBSTACLE and ``visited``
         bool ``[B, H, W]``)."""
@@ -197,7 +197,7 @@ if fused.numba is not None:
         for b in range(B):
             out[b] = _choose(known[b], visited[b], pos[b, 0], pos[b, 1], heading[b], w, R, moves, sc)
 
-    @_njit()
+    @njit()
     def _episode(obstacle, known, visited, r, c, heading, remaining, energy, sensor_range, moves, w, R):
         """Steps (plus 2 per cell left) the policy ``w`` needs from one robot's state (its true
         ``obstacle`` map, ``known`` / ``visited``, modified in place, ``remaining`` cells to cover)."""
@@ -210,21 +210,21 @@ if fused.numba is not None:
                 break
             steps += 1
             heading = a
-            r, c, gained = fused._simulate_move(obstacle, known, visited, r, c, a, sensor_range, moves)
+            r, c, gained = kernels.simulate_move(obstacle, known, visited, r, c, a, sensor_range, moves)
             remaining -= gained
         return steps + 2 * remaining
 
-    @_njit(parallel=True)
+    @njit(parallel=True)
     def _episodes(obstacle, known0, visited0, pos0, heading0, remaining0, energy0, sensor_range, moves, w, R, out):
         """``out[b]``: :func:`_episode` of robot ``b`` from its state (``pos0``, ``heading0``,
         ``remaining0`` cells to cover, ``energy0`` steps of energy; the arrays are not modified)."""
-        for b in fused.numba.prange(obstacle.shape[0]):
+        for b in kernels.numba.prange(obstacle.shape[0]):
             out[b] = _episode(obstacle[b], known0[b].copy(), visited0[b].copy(), pos0[b, 0], pos0[b, 1], heading0[b],
                               remaining0[b], energy0[b], sensor_range, moves, w, R)
 
 
 def _need_numba() -> None:
-    if fused.numba is None:
+    if kernels.numba is None:
         raise RuntimeError("the window scorer is compiled by numba, which is not installed")
 
 
@@ -275,7 +275,7 @@ class WindowPolicy(TensorDictModuleBase):
         radius: the window radius R.
     """
 
-    reads_observation = False  # permqn.evaluation: the env need not render the network observation
+    reads_observation = False  # permqn.evaluation.episodes: the env need not render the network observation
 
     def __init__(self, weights: torch.Tensor, radius: int):
         super().__init__()
@@ -309,7 +309,7 @@ class WindowPolicy(TensorDictModuleBase):
         _choose_batch(known, visited, pos, self._heading, self._w, self.radius, MOVES_NP, out)
         stay = out < 0
         if stay.any():  # nothing reachable left to cover: bump into a blocked side (no move)
-            from permqn.baselines import stay_action
+            from permqn.planners.classical import stay_action
 
             for b in np.flatnonzero(stay):
                 out[b] = stay_action(codes[b].tobytes(), H, W, int(pos[b, 0]) * W + int(pos[b, 1]))
@@ -376,7 +376,7 @@ def policy_from_checkpoint(ckpt: dict, path: Path) -> tuple[dict, Callable]:
         _check_weights(weights, radius)
     except (KeyError, TypeError, ValueError) as e:
         raise InputError(path, f"window checkpoint is malformed ({e})") from None
-    if fused.numba is None:
+    if kernels.numba is None:
         raise InputError(path, "a window checkpoint runs on compiled kernels: install numba (pip install numba)")
     env_kwargs = dict(obs_crop=3, obs_scales=(1,), obs_global=False)
     return env_kwargs, lambda env: WindowPolicy(weights, radius)

@@ -1,22 +1,22 @@
 """Imitation of a teacher: DAgger pretraining of the CNN Q-network (issue 9, item 4).
 
-The default *teacher* is the known-map reference's rule (:mod:`permqn.reference`): the moves that start a
+The default *teacher* is the known-map reference's rule (:mod:`permqn.planners.reference`): the moves that start a
 shortest path over the **true** map to the nearest coverable cell not yet visited. It is
 privileged (it reads ``World.obstacle`` and ``World.coverable``), so it is a teacher, never a
 competitor. Its answer is a *set* of moves (every first move of a shortest path), computed for the
-whole batch by the one batched search, :func:`permqn.planning.nearest_target_moves`, on a code map
+whole batch by the one batched search, :func:`permqn.world.search.nearest_target_moves`, on a code map
 built from the true map.
 
 A classical planner can teach instead (:func:`planner_teacher`: its one move per step, read from the
 robot's own known map, so nothing is privileged): the learned explorer of ``configs/dqn-guided.yaml``
-starts as a copy of the Warnsdorff planner (:class:`permqn.baselines.WarnsdorffPolicy`) before its
+starts as a copy of the Warnsdorff planner (:class:`permqn.planners.classical.WarnsdorffPolicy`) before its
 DQN fine-tuning. Wrapped in the safe-return shield (``planner_teacher(name, safe_margin)``) a planner
 teaches missions: the guided mission model of ``configs/dqn-mission-guided.yaml`` learns from
 Warnsdorff + safe return when to turn home and when to dock (docs/missions.md), with two
 additions for the few steps that decide whether a robot is stranded (``dagger``'s ``focus`` and
 ``monotone_spare``).
 
-The *student* is the DQN's :class:`~permqn.agents.dqn.QNetwork` over the robot's own observation.
+The *student* is the DQN's :class:`~permqn.learners.dqn.QNetwork` over the robot's own observation.
 DAgger (Ross et al., 2011): robots act with the teacher's move with probability ``beta`` (halved
 every iteration) and the student's greedy move otherwise; every visited state is stored with the
 teacher's move set, and the network is fitted to the aggregate by maximising the log-probability
@@ -39,10 +39,10 @@ import torch
 import torch.nn.functional as F
 from tensordict import TensorDict
 
-from permqn import checkpoint
-from permqn.config import Config, to_dict
-from permqn.errors import InputError
-from permqn.planning import nearest_target_moves
+from permqn.common import checkpoint
+from permqn.common.config import Config, to_dict
+from permqn.common.errors import InputError
+from permqn.world.search import nearest_target_moves
 from permqn.world.cells import FREE, OBSTACLE, VISITED
 
 
@@ -55,18 +55,18 @@ def teacher_moves(world) -> torch.Tensor:
 
 def planner_teacher(name: str, safe_margin: Optional[float] = None) -> Callable:
     """``teach(env, td) -> (moves, shielded)``: ``moves`` (bool ``[B, n_actions]``) is the move a
-    classical planner (:func:`permqn.baselines.make_baseline`, or ``known-map-warnsdorff``:
-    :class:`permqn.reference.KnownMapWarnsdorffPolicy`, privileged) takes in the step TensorDict
+    classical planner (:func:`permqn.planners.make_baseline`, or ``known-map-warnsdorff``:
+    :class:`permqn.planners.reference.KnownMapWarnsdorffPolicy`, privileged) takes in the step TensorDict
     ``td`` (which must hold ``"known_map"``), one-hot over the env's actions. The planner keeps its
     per-robot plans across calls and replans when the student took it off course.
 
     With ``safe_margin`` the planner is wrapped in the safe-return shield
-    (:class:`permqn.safety.SafeReturn` with that margin): the teacher of a mission model, which
+    (:class:`permqn.planners.safety.SafeReturn` with that margin): the teacher of a mission model, which
     heads home when the energy left only just covers the known path home plus the margin, and docks
     there. The student learns when to turn home from what it sees (the ``home_spare`` plane); in
     evaluation no shield acts for it. ``shielded`` (bool ``[B]``) marks the robots whose move the
     shield chose, which :func:`dagger` can over-sample (``focus``); without a shield it is all false."""
-    from permqn.baselines import make_baseline
+    from permqn.planners import make_baseline
 
     policy = None
     keys = ["known_map", "position", "base", "step_count"]
@@ -75,13 +75,13 @@ def planner_teacher(name: str, safe_margin: Optional[float] = None) -> Callable:
         nonlocal policy
         if policy is None:
             if name == "known-map-warnsdorff":  # privileged: it reads the true map (a teacher only)
-                from permqn.reference import KnownMapWarnsdorffPolicy
+                from permqn.planners.reference import KnownMapWarnsdorffPolicy
 
                 policy = KnownMapWarnsdorffPolicy(env)
             else:
                 policy = make_baseline(name, env)
             if safe_margin is not None:
-                from permqn.safety import SafeReturn
+                from permqn.planners.safety import SafeReturn
 
                 policy = SafeReturn(policy, env, margin=safe_margin)
                 keys.extend(k for k in ("energy", "battery", "home_distance", "charging") if k in td.keys())
@@ -95,11 +95,12 @@ def planner_teacher(name: str, safe_margin: Optional[float] = None) -> Callable:
 
 def window_teacher(path: Path) -> Callable:
     """``teach(env, td) -> (moves, flag)``: the move of the window scorer of a ``kind: window``
-    checkpoint (:mod:`permqn.agents.window`, trained by ES on whole episodes) in the student's
+    checkpoint (:mod:`permqn.learners.window`, trained by ES on whole episodes) in the student's
     state, one-hot over the env's actions; read off the robot's known map (not privileged). Its
     heading is the robot's own (``World.heading``: the last move made, whoever chose it), so the
     teacher's tie-break is right when the student acts. ``flag`` is all false."""
-    from permqn.agents import read_checkpoint, window
+    from permqn.common.checkpoint import read_checkpoint
+    from permqn.learners import window
 
     ckpt = read_checkpoint(path)
     if ckpt["kind"] != window.KIND:
@@ -144,7 +145,7 @@ def dagger(qnet: torch.nn.Module, env, *, iterations: int, steps: int, buffer: i
            batch_size: int = 256, lr: float = 1e-3, beta0: float = 1.0, seed: int = 0,
            log: Optional[Callable[[str], None]] = None, teacher: Optional[Callable] = None,
            focus: float = 0.0, monotone_spare: bool = False) -> list[dict]:
-    """Fit ``qnet`` to the teacher by DAgger on ``env`` (a batched :class:`~permqn.envs.CoverageEnv`).
+    """Fit ``qnet`` to the teacher by DAgger on ``env`` (a batched :class:`~permqn.envs.coverage.CoverageEnv`).
 
     Args:
         qnet: the network (trained in place).
@@ -176,7 +177,7 @@ def dagger(qnet: torch.nn.Module, env, *, iterations: int, steps: int, buffer: i
         One dict per iteration: ``beta``, ``samples``, ``loss`` (mean of the last updates),
         ``episodes`` (ended in the iteration), ``coverage`` (their mean), ``seconds``.
     """
-    from permqn.agents.dqn import off_guide
+    from permqn.learners.dqn import off_guide
 
     n_actions = env.missions.n_actions
     home_ch = getattr(qnet, "home_guide_channel", None)
@@ -280,7 +281,7 @@ def save_student(path: Path, cfg: Config, qnet: torch.nn.Module, env, history: l
                  teacher: str = "known-map") -> None:
     """A ``kind: dqn`` checkpoint of the student (what eval.py loads), with the DAgger history and
     the teacher's name."""
-    from permqn.agents.dqn import env_obs_kwargs
+    from permqn.learners.dqn import env_obs_kwargs
 
     checkpoint.save({
         "kind": "dqn", "version": 1, "config": to_dict(cfg), "seed": int(cfg.seed),

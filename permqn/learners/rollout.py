@@ -12,9 +12,9 @@ student sees only its own observation and learns which choice tends to pay off.
 
 The base planner of the rollouts (ours, in one compiled kernel): an adjacent cell still to cover
 (unknown, or known free and unvisited) is taken at once, the one with the fewest such neighbours of
-its own first (Warnsdorff's rule, as :class:`permqn.baselines.WarnsdorffPolicy`), then the current
+its own first (Warnsdorff's rule, as :class:`permqn.planners.classical.WarnsdorffPolicy`), then the current
 heading, then action order; otherwise the first move, in action order, of a shortest known path to
-the nearest such cell (:func:`permqn.world.fused.nearest_moves`' search). The simulated world is the
+the nearest such cell (:func:`permqn.world.kernels.nearest_moves`' search). The simulated world is the
 env's: a move into an obstacle or off the map bumps (and marks a known obstacle), a move visits, the
 forward sensor marks up to ``sensor_range`` cells ahead and stops at the first obstacle, every
 action costs one unit of energy. A rollout that runs out of energy before covering everything
@@ -26,18 +26,18 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from permqn.world import fused
+from permqn.world import kernels
 from permqn.world.cells import FREE, OBSTACLE, UNKNOWN
 
-if fused.numba is not None:
-    _nearest = fused._nearest_moves
-    _move = fused._simulate_move
+if kernels.numba is not None:
+    _nearest = kernels.nearest_moves_np
+    _move = kernels.simulate_move
 
-    @fused._njit()
+    @kernels.njit()
     def _is_open(known, visited, r, c, H, W):
         return 0 <= r < H and 0 <= c < W and not visited[r, c] and (known[r, c] == UNKNOWN or known[r, c] == FREE)
 
-    @fused._njit()
+    @kernels.njit()
     def _rollout_costs(obstacle, known0, visited0, pos0, heading0, remaining0, energy0, first, sensor_range, moves,
                        robot, out):
         """``out[j]``: the steps rollout ``j`` needs to cover every cell left, starting with the move
@@ -90,7 +90,7 @@ if fused.numba is not None:
             out[j] = steps + 2 * remaining
 
 
-    @fused._njit()
+    @kernels.njit()
     def _base_choice(known, visited, pos, heading, cand, moves, out):
         """Per robot, the base planner's pick among its candidate moves ``cand`` ``[B, 4]``: the
         target cell with the fewest open neighbours, then the heading, then action order (-1: none)."""
@@ -118,12 +118,12 @@ def base_choice(world, cand: torch.Tensor) -> torch.Tensor:
     w = world
     out = np.empty(w.B, dtype=np.int64)
     _base_choice(w.known.numpy(), w.visited.numpy(), w.pos.numpy(), w.heading.numpy(),
-                 np.ascontiguousarray(cand.numpy()), w._moves_np, out)
+                 np.ascontiguousarray(cand.numpy()), w.moves_np, out)
     return torch.from_numpy(out)
 
 
 def _need_numba() -> None:
-    if fused.numba is None:
+    if kernels.numba is None:
         raise RuntimeError("the rollout teacher's simulator is compiled by numba, which is not installed")
 
 
@@ -138,7 +138,7 @@ def rollout_costs(world, robots: torch.Tensor, first: torch.Tensor) -> torch.Ten
     energy = torch.floor(w.energy).long().numpy()
     _rollout_costs(w.obstacle.numpy(), w.known.numpy(), w.visited.numpy(), w.pos.numpy(), w.heading.numpy(),
                    remaining, energy, np.ascontiguousarray(first.numpy(), dtype=np.int64), w.sensor_range,
-                   w._moves_np, np.ascontiguousarray(robots.numpy(), dtype=np.int64), out)
+                   w.moves_np, np.ascontiguousarray(robots.numpy(), dtype=np.int64), out)
     return torch.from_numpy(out)
 
 
@@ -162,14 +162,14 @@ def sampled_rollout_costs(world, robots: torch.Tensor, first: torch.Tensor, samp
     obstacle = (~inside | (known == OBSTACLE)).repeat(S, 1, 1) | (unknown & draw)
     pos = w.pos[uniq].repeat(S, 1)
     start = (pos[:, 0] * w.W + pos[:, 1]).numpy()
-    _, n_free = fused.label_cover(obstacle.numpy(), start)
+    _, n_free = kernels.label_cover(obstacle.numpy(), start)
     remaining = torch.from_numpy(n_free) - w.n_visited[uniq].repeat(S)
     out = np.empty(S * len(first), dtype=np.int64)
     energy = torch.floor(w.energy[uniq]).long().repeat(S)
     rows = (torch.arange(S)[:, None] * U + inv[None, :]).reshape(-1)  # sample s of robot j's state
     _rollout_costs(obstacle.numpy(), known.repeat(S, 1, 1).numpy(), visited.repeat(S, 1, 1).numpy(),
                    pos.numpy(), w.heading[uniq].repeat(S).numpy(), remaining.numpy(), energy.numpy(),
-                   np.ascontiguousarray(first.repeat(S).numpy(), dtype=np.int64), w.sensor_range, w._moves_np,
+                   np.ascontiguousarray(first.repeat(S).numpy(), dtype=np.int64), w.sensor_range, w.moves_np,
                    np.ascontiguousarray(rows.numpy(), dtype=np.int64), out)
     return torch.from_numpy(out).view(S, len(first)).float().mean(0)
 
@@ -179,7 +179,7 @@ def _tie_costs(world, samples: int, gen: torch.Generator):
     or more (``tie``), and for each of their candidate moves (``robots[j]``, ``first[j]``) the rollout
     cost (float; :func:`sampled_rollout_costs` with ``samples`` > 0, else :func:`rollout_costs`).
     ``robots`` etc. are empty where no robot ties."""
-    moves, _ = fused.nearest_moves(world.known, world.visited, world.pos)
+    moves, _ = kernels.nearest_moves(world.known, world.visited, world.pos)
     tie = moves.sum(-1) >= 2
     robots, first = (moves & tie[:, None]).nonzero(as_tuple=True)
     if len(first) == 0:
@@ -192,7 +192,7 @@ def _tie_costs(world, samples: int, gen: torch.Generator):
 
 
 def rollout_teacher(every: int = 1, margin: float = -1, samples: int = 0, seed: int = 0):
-    """``teach(env, td) -> (moves, flag)`` for :func:`permqn.agents.imitation.dagger`: at a robot with
+    """``teach(env, td) -> (moves, flag)`` for :func:`permqn.learners.imitation.dagger`: at a robot with
     two or more guide moves, the guide moves whose rollout (:func:`rollout_costs`) is shortest; at
     one with a single guide move, that move; none where nothing is left. With ``every`` > 1 only
     every ``every``-th call runs rollouts (the others label all guide moves of a tie as equally
@@ -212,7 +212,7 @@ def rollout_teacher(every: int = 1, margin: float = -1, samples: int = 0, seed: 
         if (calls[0] - 1) % max(1, every) == 0:
             moves, tie, robots, first, cost = _tie_costs(w, samples, gen)
         else:
-            moves, _ = fused.nearest_moves(w.known, w.visited, w.pos)
+            moves, _ = kernels.nearest_moves(w.known, w.visited, w.pos)
             tie = torch.zeros(B, dtype=torch.bool)
         labels = moves.clone()
         flag = torch.zeros(B, dtype=torch.bool)
@@ -238,7 +238,7 @@ def rollout_teacher(every: int = 1, margin: float = -1, samples: int = 0, seed: 
 
 
 def rollout_cost_teacher(samples: int = 0, seed: int = 0):
-    """``teach(env, td) -> (costs, flag)`` for :func:`permqn.agents.imitation.dagger`'s regression
+    """``teach(env, td) -> (costs, flag)`` for :func:`permqn.learners.imitation.dagger`'s regression
     form: at a robot with two or more guide moves, float ``costs[b, a]`` is the rollout cost of each
     guide move ``a`` (:func:`rollout_costs` on the true map, or :func:`sampled_rollout_costs` with
     ``samples`` > 0) minus the mean over that robot's guide moves; NaN elsewhere (no label).

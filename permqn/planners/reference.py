@@ -19,8 +19,8 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 
-from permqn.baselines import FrontierPolicy, WarnsdorffPolicy
-from permqn.envs import FREE, OBSTACLE, VISITED
+from permqn.planners.classical import FrontierPolicy, WarnsdorffPolicy
+from permqn.envs.coverage import FREE, OBSTACLE, VISITED
 
 
 class KnownMapPolicy(FrontierPolicy):
@@ -54,7 +54,7 @@ class KnownMapPolicy(FrontierPolicy):
 
 
 class KnownMapWarnsdorffPolicy(KnownMapPolicy):
-    """The known-map tour with :class:`permqn.baselines.WarnsdorffPolicy`'s tie-break (fewest open
+    """The known-map tour with :class:`permqn.planners.classical.WarnsdorffPolicy`'s tie-break (fewest open
     neighbours on the true map, then the heading, then action order). Privileged like
     :class:`KnownMapPolicy`: a *teacher* for imitation (``scripts/train_imitation.py --teacher
     known-map-warnsdorff``), never a competitor. Ours (docs/neural.md, "Guide actions")."""

@@ -2,7 +2,7 @@
 
 The torch path of :meth:`permqn.world.core.World.step`,
 :meth:`permqn.world.observation.ObservationBuilder.update` and ``observe``,
-:func:`permqn.rewards.reward_terms` and the env's read-outs is a fixed sequence of a few hundred
+:func:`permqn.paper.rewards.reward_terms` and the env's read-outs is a fixed sequence of a few hundred
 vectorized ops. On the CPU each op costs a few microseconds of dispatch before it touches a byte, so at one
 robot (``eval.py`` on a big map) the step is all overhead, and at B = 1024 the ops' passes over
 small ``[B]`` and ``[B, K]`` tensors still dominate. These kernels do the same work in one pass per
@@ -31,6 +31,7 @@ except ImportError:  # pragma: no cover - exercised only where numba is missing
     numba = None
 
 from permqn.world.cells import FREE, OBSTACLE, UNKNOWN, VISITED
+from permqn.world.events import Events
 
 #: Whether the fused kernels can run in this process (numba importable and not turned off).
 AVAILABLE = numba is not None and os.environ.get("PERMQN_FUSED", "1") != "0"
@@ -47,19 +48,19 @@ def enabled_for(device, *, dock: bool, n_dynamic: int) -> bool:
 
 
 def set_enabled(env, enabled: bool) -> None:
-    """Switch a :class:`permqn.envs.CoverageEnv`'s world step, observation, guide and reward terms
+    """Switch a :class:`permqn.envs.coverage.CoverageEnv`'s world step, observation, guide and reward terms
     between the fused kernels and the torch ops (benchmarks and tests compare the two); ``enabled``
     only takes where the kernels apply."""
     w = env.world
     w.fused = bool(enabled) and enabled_for(w.device, dock=w.rules.dock, n_dynamic=w.n_dynamic)
-    env.views._fused = env.guide.fused = env._fused_reward = bool(enabled) and on(w.device)
+    env.views.fused = env.guide.fused = env.fused_reward = bool(enabled) and on(w.device)
 
 
 def _np(t: torch.Tensor) -> np.ndarray:
     return t.numpy()
 
 
-def _njit(**options):
+def njit(**options):
     """``numba.njit`` with an on-disk cache where numba finds a writable place for one (else none).
     ``error_model="numpy"``: a division by zero gives inf/NaN as torch does, not an exception."""
     def wrap(fn):
@@ -111,7 +112,7 @@ if numba is not None:
             builder.store(args[2], builder.bitcast(builder.gep(a.data, [args[1]]), i64.as_pointer()), align=1)
         return numba.types.void(arr, at, value), codegen
 
-    _jit = _njit()
+    _jit = njit()
     _LANES = np.uint64(0x0101010101010101)  # one in every byte of a word
 
     @_jit
@@ -236,7 +237,7 @@ if numba is not None:
 
 
 
-    @_njit(inline="always")
+    @njit(inline="always")
     def _find(parent, i):
         while parent[i] != i:
             parent[i] = parent[parent[i]]
@@ -358,8 +359,8 @@ if numba is not None:
 
 
     @_jit
-    def _nearest_one(kb, vb, r0, c0, sid, stamp, bits, layer, nxt, in_next, moves_row):
-        """One robot's search of :func:`_nearest_moves` (``kb`` / ``vb`` ``[H, W]``) with the caller's
+    def nearest_one(kb, vb, r0, c0, sid, stamp, bits, layer, nxt, in_next, moves_row):
+        """One robot's search of :func:`nearest_moves_np` (``kb`` / ``vb`` ``[H, W]``) with the caller's
         scratch arrays (``HW`` long; ``stamp`` and ``in_next`` hold no value equal to ``sid`` > 0, so
         they need no clearing between searches): writes the first-move mask into ``moves_row`` and
         returns the distance to the nearest target (0: none reachable)."""
@@ -424,9 +425,9 @@ if numba is not None:
 
 
     @_jit
-    def _simulate_move(obstacle, known, visited, r, c, a, sensor_range, moves):
+    def simulate_move(obstacle, known, visited, r, c, a, sensor_range, moves):
         """One move ``a`` of a simulated robot at ``(r, c)`` by the env's rules (the simulators of
-        :mod:`permqn.agents.rollout` and :mod:`permqn.agents.window`): into a true obstacle
+        :mod:`permqn.learners.rollout` and :mod:`permqn.learners.window`): into a true obstacle
         (``obstacle`` ``[H, W]``) or off the map it bumps (and marks a known obstacle), else it moves,
         visits and marks the cell free; then the forward sensor marks up to ``sensor_range`` cells
         ahead, stopping at the first obstacle. Updates ``known`` / ``visited`` in place and returns
@@ -455,32 +456,32 @@ if numba is not None:
 
 
     @_jit
-    def _bfs_scratch(HW):
-        """The scratch arrays of :func:`_nearest_one` for a map of ``HW`` cells: ``stamp`` (== search
+    def bfs_scratch(HW):
+        """The scratch arrays of :func:`nearest_one` for a map of ``HW`` cells: ``stamp`` (== search
         id: reached in this search), ``bits`` (first-move masks), ``layer`` and ``nxt`` (the frontier
         layers), ``in_next`` (== search id: in the layer being built)."""
         return (np.zeros(HW, dtype=np.int32), np.zeros(HW, dtype=np.uint8), np.empty(HW, dtype=np.int32),
                 np.empty(HW, dtype=np.int32), np.zeros(HW, dtype=np.int32))
 
     @_jit
-    def _nearest_moves(known, visited, pos, moves_out, dist_out):
+    def nearest_moves_np(known, visited, pos, moves_out, dist_out):
         """Per robot, a breadth-first search over the known map (``known`` int8 and ``visited``
         bool ``[B, H, W]``) to the nearest target, layer by layer, each reached cell carrying the bit
-        mask of the first moves of the shortest paths reaching it (:func:`permqn.planning.first_moves`)."""
+        mask of the first moves of the shortest paths reaching it (:func:`permqn.world.search.first_moves`)."""
         B, H, W = known.shape
-        stamp, bits, layer, nxt, in_next = _bfs_scratch(H * W)
+        stamp, bits, layer, nxt, in_next = bfs_scratch(H * W)
         for b in range(B):
-            dist_out[b] = _nearest_one(known[b], visited[b], pos[b, 0], pos[b, 1], b + 1, stamp, bits, layer, nxt,
+            dist_out[b] = nearest_one(known[b], visited[b], pos[b, 0], pos[b, 1], b + 1, stamp, bits, layer, nxt,
                                        in_next, moves_out[b])
 
 
-    @_njit(inline="always")
+    @njit(inline="always")
     def _byte(fraction):
         """``ObservationBuilder``'s ``_to_byte`` of one fraction in [0, 1]: rounded to float32 (torch's
         float32 quotient: one rounding of the exact one), times 255 in float32, rounded half to even."""
         return np.int64(np.rint(np.float64(np.float32(np.float64(np.float32(fraction)) * 255.0))))
 
-    @_njit(inline="always")
+    @njit(inline="always")
     def _expand_key8(x):
         """The ``s1`` planes (free, obstacle, visited, frontier: 255 or 0 per byte) of 8 key bytes at
         once. A key is ``code + 4 * frontier`` with the cell codes UNKNOWN 0, FREE 1, OBSTACLE 2,
@@ -567,7 +568,7 @@ if numba is not None:
     @_jit
     def _reward_terms(new_cell, revisit, bump, steps, path, p, p_prev, full, at_base, empty, gd_prev, gd, c,
                       periodic, cumulative, delta, energy_aware, shaping, out):
-        """:func:`permqn.rewards.reward_terms` without mission terms, one pass per robot in float64
+        """:func:`permqn.paper.rewards.reward_terms` without mission terms, one pass per robot in float64
         (the torch function computes in float32, so the two agree to float32 rounding). ``c`` holds
         the config's constants rounded to float32 first, as torch rounds them: decay, period, path
         sign, path K, a1, b1, c2, energy k, n, k1, k2, gamma, epsilon, eta1-3, the three constant
@@ -691,16 +692,16 @@ def observe(builder, home, guide_moves, out: torch.Tensor) -> None:
     uint8 ``[B, C, L, L]``); ``home`` is the ``home_distance`` fraction (float32 ``[B]``) or None."""
     b = builder
     w = b.world
-    moves = b._no_moves_np if guide_moves is None else _np(guide_moves.contiguous())
+    moves = b.no_moves_np if guide_moves is None else _np(guide_moves.contiguous())
     home = _np(w.energy) if home is None else _np(home.float().contiguous())  # (read only with obs_home)
-    _observe(_np(b.src), b.R, _np(w.pos), _np(w.base), w.W, b._pos_lut_np, 1 + len(b._centred), _np(w.energy),
-             _np(w.budget), _np(w.steps), _np(w.max_steps), home, b._n_groups, b._group_np, b._const_roff_np,
-             b._kind_np, b._c1, b._key_channels_np, b._ov_a_np, b._ov_b_np, b._ov_h_np, b._ov_chan_np, -1 if guide_moves is None else b._guide_ch,
-             b._guide_px_np, moves, _np(out))
+    _observe(_np(b.src), b.R, _np(w.pos), _np(w.base), w.W, b.pos_lut_np, 1 + len(b.centred), _np(w.energy),
+             _np(w.budget), _np(w.steps), _np(w.max_steps), home, b.n_groups, b.group_np, b.const_roff_np,
+             b.kind_np, b.key_channel0, b.key_channels_np, b.ov_a_np, b.ov_b_np, b.ov_h_np, b.ov_chan_np, -1 if guide_moves is None else b.guide_ch,
+             b.guide_px_np, moves, _np(out))
 
 
 def reward_constants(cfg) -> np.ndarray:
-    """The constants ``_reward_terms`` reads, from a :class:`permqn.config.RewardConfig`, each rounded
+    """The constants ``_reward_terms`` reads, from a :class:`permqn.common.config.RewardConfig`, each rounded
     to float32 as torch rounds a Python number it multiplies a float32 tensor by."""
     w = list(cfg.constant_weights) if not cfg.energy_aware else [0.0, 0.0, 0.0]
     vals = [cfg.decay_factor, cfg.period, cfg.path_sign, cfg.path_k, cfg.a1, cfg.b1, cfg.c2, cfg.energy_k, cfg.n,
@@ -731,7 +732,7 @@ READOUT_STATS = ("step_count", "path_length", "bumps", "revisits", "n_visited", 
 
 
 def readouts(world, packed: bool) -> dict:
-    """The env glue's read-outs (:meth:`permqn.envs.CoverageEnv._observe`) in one pass: ``free_unvisited``
+    """The env glue's read-outs (:meth:`permqn.envs.coverage.CoverageEnv._observe`) in one pass: ``free_unvisited``
     ``[B, 4]``, ``state`` ``[B]``, ``position`` and ``base`` ``[B, 2]``, ``battery``, ``energy``,
     ``coverage``, ``energy_used`` and the :data:`READOUT_STATS` counters ``[B, 1]``, each a
     contiguous row of one of three blocks."""
@@ -742,7 +743,7 @@ def readouts(world, packed: bool) -> dict:
     floats = torch.empty(4, B, dtype=torch.float32)
     where = torch.empty(2, B, 2, dtype=torch.long)
     counters = (w.steps, w.path, w.bumps, w.revisits, w.n_visited, w.n_free, w.t90, w.t99)
-    _readouts(_np(w.pos), _np(w.base), _np(w.codes), w._moves_np, packed, _np(w.energy), _np(w.budget),
+    _readouts(_np(w.pos), _np(w.base), _np(w.codes), w.moves_np, packed, _np(w.energy), _np(w.budget),
               *[_np(t) for t in counters], _np(free), _np(ints), _np(floats), _np(where))
     out = {"free_unvisited": free, "state": ints[0], "position": where[0], "base": where[1]}
     for k, key in enumerate(("battery", "energy", "coverage", "energy_used")):
@@ -762,7 +763,7 @@ def outcome(world) -> tuple[torch.Tensor, ...]:
 
 
 def stagnation_update(detector, new_cell: torch.Tensor, key: torch.Tensor) -> torch.Tensor:
-    """:meth:`permqn.memory.StagnationDetector.update` of CPU tensors in one pass, in place."""
+    """:meth:`permqn.paper.memory.StagnationDetector.update` of CPU tensors in one pass, in place."""
     d = detector
     out = torch.empty(d.batch, dtype=torch.bool)
     _stagnation_update(_np(d.keys), _np(d.since_new), d.pointer, _np(new_cell.contiguous()),
@@ -772,13 +773,13 @@ def stagnation_update(detector, new_cell: torch.Tensor, key: torch.Tensor) -> to
 
 
 def nearest_moves(known: torch.Tensor, visited: torch.Tensor, pos: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """:func:`permqn.planning.nearest_target_moves` of CPU tensors (``known`` int8 and ``visited``
+    """:func:`permqn.world.search.nearest_target_moves` of CPU tensors (``known`` int8 and ``visited``
     bool ``[B, H, W]``, ``pos`` long ``[B, 2]``), one exact breadth-first search per robot: a near
     target costs a few cells whatever the map's size."""
     B = known.shape[0]
     moves = torch.empty(B, 4, dtype=torch.bool)
     dist = torch.empty(B, dtype=torch.long)
-    _nearest_moves(_np(known), _np(visited), _np(pos.contiguous()), _np(moves), _np(dist))
+    nearest_moves_np(_np(known), _np(visited), _np(pos.contiguous()), _np(moves), _np(dist))
     return moves, dist
 
 
@@ -836,8 +837,6 @@ def _in_threads(fn, chunks) -> None:
 def world_step(world, action: torch.Tensor):
     """:meth:`World.step` for a world without dock or dynamic obstacles on the CPU (see the module
     docstring); returns the same :class:`permqn.world.core.Events`."""
-    from permqn.world.core import Events
-
     w = world
     B, K = w.B, 1 + w.sensor_range
     flags = torch.empty(4, B, dtype=torch.bool)  # moved, bump, new_cell, revisit
@@ -846,7 +845,7 @@ def world_step(world, action: torch.Tensor):
     touched_old = torch.empty(B, K, dtype=torch.int8)
     touched_first = torch.empty(B, K, dtype=torch.bool)
     f, x = _np(flags), _np(floats)
-    _world_step(_np(action.contiguous()), *_state_arrays(w), w._th90, w._th99, w.sensor_range,
+    _world_step(_np(action.contiguous()), *_state_arrays(w), w.th90, w.th99, w.sensor_range,
                 f[0], f[1], f[2], f[3], x[0], x[1], _np(touched), _np(touched_old), _np(touched_first))
     return Events(moved=flags[0], bump=flags[1], new_cell=flags[2], revisit=flags[3], cost=floats[0],
                   p_prev=floats[1], touched=touched, touched_old=touched_old, touched_first=touched_first)
@@ -855,17 +854,17 @@ def world_step(world, action: torch.Tensor):
 def _state_arrays(w) -> tuple:
     """The world-state arguments of ``_world_step``, as numpy views cached while the world keeps
     the same tensors (a test or a reset that replaces one gets fresh views)."""
-    tensors = (w.pos, w.obstacle, w.known, w.visited, w.codes, w.cost if w.varying_cost else w._no_cost,
+    tensors = (w.pos, w.obstacle, w.known, w.visited, w.codes, w.cost if w.varying_cost else w.no_cost,
                w.energy, w.budget, w.heading, w.steps, w.path, w.bumps, w.revisits, w.n_visited, w.n_free,
                w.t90, w.t99)
-    cached = getattr(w, "_fused_views", None)
+    cached = getattr(w, "fused_views", None)
     # identity, and the same memory (a deep copy keeps identities in its memo but not the memory)
     if (cached is None or any(a is not b for a, b in zip(cached[0], tensors))
             or cached[1][0].ctypes.data != tensors[0].data_ptr()):
         arrays = [_np(t) for t in tensors]
-        arrays[1:1] = [w._moves_np]
+        arrays[1:1] = [w.moves_np]
         arrays[7:7] = [w.varying_cost]
-        cached = w._fused_views = (tensors, tuple(arrays))
+        cached = w.fused_views = (tensors, tuple(arrays))
     return cached[1]
 
 
@@ -874,5 +873,5 @@ def obs_update(builder, cells: torch.Tensor, old: torch.Tensor, first: torch.Ten
     b = builder
     w = b.world
     _obs_update(_np(cells.contiguous()), _np(old.contiguous()), _np(first.contiguous()), _np(w.codes.view(-1)),
-                w.H * w.W, b._cell_lut_np, b._delta_lut_np, b._chan3_np, _np(b.counts), b.Rc, _np(b.lut),
-                b._lut_max_np, b._lut_off_np, _np(b.src), b.R, _np(b.kpad), b.Pk, b._k25_np, b._p5_np)
+                w.H * w.W, b.cell_lut_np, b.delta_lut_np, b.chan3_np, _np(b.counts), b.Rc, _np(b.lut),
+                b.lut_max_np, b.lut_off_np, _np(b.src), b.R, _np(b.kpad), b.Pk, b.k25_np, b.p5_np)

@@ -16,9 +16,9 @@ path and make it longer) this is a heuristic: raise ``margin``.
 
 It reads what the robot knows: ``"known_map"`` (to plan the walk home), ``"position"``,
 ``"base"``, ``"energy"``, ``"battery"``, ``"step_count"``, and, when the env provides them,
-``"home_distance"`` (the env's incremental distance field, :mod:`permqn.missions`: no search at
+``"home_distance"`` (the env's incremental distance field, :mod:`permqn.world.missions`: no search at
 all to decide) and ``"charging"``. It writes ``"shield"`` (bool, batch shape: the shield chose this
-step's action), which :func:`permqn.evaluation.run_episodes` counts (``shielded``,
+step's action), which :func:`permqn.evaluation.episodes.run_episodes` counts (``shielded``,
 ``shield_steps``).
 """
 
@@ -30,16 +30,16 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from permqn.baselines import (
+from permqn.planners.classical import (
     KNOWN_FREE,
-    _batch_view,
-    _Plan,
-    _write_action,
+    batch_view,
+    Plan,
+    write_action,
     shortest_path,
     stay_action,
     step_action,
 )
-from permqn.missions import DOCK
+from permqn.world.missions import DOCK
 
 
 def must_return(energy: torch.Tensor, home_distance: torch.Tensor, margin: float) -> torch.Tensor:
@@ -79,14 +79,14 @@ class SafeReturn(TensorDictModuleBase):
         self.out_keys = ["action", "shield"]
         self._bound: list[Optional[float]] = []  # upper bound on d without the env's field (None = search)
         self._active: list[bool] = []
-        self._plans: list[_Plan] = []
+        self._plans: list[Plan] = []
         #: per robot, this episode: times the shield took over, and steps it chose the action
         self.takeovers: list[int] = []
         self.steps: list[int] = []
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         td = self.policy(td)
-        known, pos, base, new = _batch_view(td)
+        known, pos, base, new = batch_view(td)
         n, height, width = known.shape
         energy = td.get("energy").reshape(-1)
         keys = td.keys()
@@ -98,7 +98,7 @@ class SafeReturn(TensorDictModuleBase):
         while len(self._plans) < n:
             self._bound.append(None)
             self._active.append(False)
-            self._plans.append(_Plan())
+            self._plans.append(Plan())
             self.takeovers.append(0)
             self.steps.append(0)
         actions = td.get("action").reshape(-1).tolist()
@@ -125,7 +125,7 @@ class SafeReturn(TensorDictModuleBase):
                 actions[b] = self._go_home(b, codes, height, width, cell, home)
                 shield[b] = True
                 self.steps[b] += 1
-        _write_action(td, actions)
+        write_action(td, actions)
         td.set("shield", torch.tensor(shield, dtype=torch.bool, device=td.get("position").device).reshape(td.batch_size))
         return td
 

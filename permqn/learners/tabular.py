@@ -4,14 +4,14 @@ One Q-table over a discrete state of one fixed training map. Every environment s
 
 1. epsilon-greedy action from the Q-table (ties broken at random during training);
 2. with the memory on, the stagnation test and, if it fires, the one-step recall of Algorithm 3
-   (:func:`permqn.memory.recall_actions`), which replaces the action;
+   (:func:`permqn.paper.memory.recall_actions`), which replaces the action;
 3. the online update of Eq 1, :func:`q_update` with weight 1;
-4. the transition goes through a :class:`permqn.replay.NStepPrioritizer` (Eqs 11-12) into the
-   :class:`permqn.replay.PERMReplayBuffer` (Algorithm 2); every ``replay.replay_every`` steps a batch
+4. the transition goes through a :class:`permqn.paper.replay.NStepPrioritizer` (Eqs 11-12) into the
+   :class:`permqn.paper.replay.PERMReplayBuffer` (Algorithm 2); every ``replay.replay_every`` steps a batch
    drawn with Eq 13 is replayed with Eq 14, :func:`q_update` with weight ``P_i``
    (``update_weight: probability``, literal) or ``P_i * len(buffer)`` (``normalized``).
 
-Finished episodes are offered to the :class:`permqn.memory.TrajectoryMemory` (Eq 16 weights). The
+Finished episodes are offered to the :class:`permqn.paper.memory.TrajectoryMemory` (Eq 16 weights). The
 components switch independently: ``replay.enabled``, ``memory.enabled`` and
 ``reward.energy_aware`` (off = constant reward weights).
 
@@ -45,14 +45,14 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 
-from permqn import checkpoint
-from permqn import maps as maps_lib
-from permqn.config import Config, from_dict, to_dict
-from permqn.envs import CoverageEnv
-from permqn.errors import InputError
-from permqn.memory import StagnationDetector, TrajectoryMemory, occupancy_signature, recall_actions
-from permqn.metrics import episode_metrics
-from permqn.replay import NStepPrioritizer, PERMReplayBuffer
+from permqn.common import checkpoint
+from permqn.common import maps as maps_lib
+from permqn.common.config import Config, from_dict, to_dict
+from permqn.envs.coverage import CoverageEnv
+from permqn.common.errors import InputError
+from permqn.paper.memory import StagnationDetector, TrajectoryMemory, occupancy_signature, recall_actions
+from permqn.evaluation.metrics import episode_metrics
+from permqn.paper.replay import NStepPrioritizer, PERMReplayBuffer
 
 #: Cheap observation settings: the tabular agent never reads ``"observation"``.
 LIGHT_OBS = dict(obs_crop=3, obs_scales=(1,), obs_global=False)
@@ -116,7 +116,7 @@ class StateEncoder:
     """The Q-table's state index from a step's TensorDict (batched ``[B]``).
 
     Args:
-        state: one of :data:`STATES` (see :class:`permqn.config.TabularConfig`).
+        state: one of :data:`STATES` (see :class:`permqn.common.config.TabularConfig`).
         height, width: the training map's size.
         max_count: the largest coverage count kept apart (the training map's free cells); larger
             counts share the last value.
@@ -187,10 +187,10 @@ def frontier_direction(known: torch.Tensor, position: torch.Tensor, return_first
 
     Paths run over cells not known to be obstacles (unknown cells count as passable: the robot
     cannot know better); targets are passable cells not visited. The search is the project's batched
-    wavefront, :func:`permqn.planning.nearest_target_moves` (ties: the lowest action index).
+    wavefront, :func:`permqn.world.search.nearest_target_moves` (ties: the lowest action index).
 
     Args:
-        known: int8 ``[B, H, W]`` cell codes (:data:`permqn.envs.UNKNOWN` ... ``VISITED``).
+        known: int8 ``[B, H, W]`` cell codes (:data:`permqn.envs.coverage.UNKNOWN` ... ``VISITED``).
         position: long ``[B, 2]``.
 
     Returns:
@@ -200,7 +200,7 @@ def frontier_direction(known: torch.Tensor, position: torch.Tensor, return_first
         with a new neighbour looks the same to the table. With ``return_first_moves`` also
         ``first``: bit ``a`` set when moving in direction ``a`` starts *a* shortest path (ties).
     """
-    from permqn.planning import nearest_target_moves, passable_and_target
+    from permqn.world.search import nearest_target_moves, passable_and_target
     from permqn.world.cells import NEIGHBOUR_BITS, neighbours
 
     B, H, W = known.shape
@@ -284,11 +284,11 @@ def guarded_greedy(values: torch.Tensor, taken: torch.Tensor, margin: float) -> 
 class Recaller:
     """Stagnation test plus one-step recall for B robots, one call per environment step.
 
-    Mirrors :class:`permqn.memory.MemoryRecallModule`: the detector sees the previous step's
+    Mirrors :class:`permqn.paper.memory.MemoryRecallModule`: the detector sees the previous step's
     transition ``state * 4 + action`` (the final action, recalled or not) and ``new_cell`` flag;
-    when it reports stagnation and the memory is not empty, :func:`permqn.memory.recall_actions`
+    when it reports stagnation and the memory is not empty, :func:`permqn.paper.memory.recall_actions`
     may replace the action. The Eq 15 query is the occupancy signature of the cells this episode
-    has visited (:func:`permqn.memory.occupancy_signature`).
+    has visited (:func:`permqn.paper.memory.occupancy_signature`).
 
     Args:
         memory: the trajectory memory.
@@ -688,8 +688,8 @@ class TabularTrainer:
         return m
 
     def final_evaluation(self, run_dir: Path) -> dict:
-        """``metrics.json``: :func:`permqn.evaluation.evaluate_maps` on the training map."""
-        from permqn.evaluation import evaluate_maps
+        """``metrics.json``: :func:`permqn.evaluation.episodes.evaluate_maps` on the training map."""
+        from permqn.evaluation.episodes import evaluate_maps
 
         cfg = self.cfg
         map_path = self.map_path
@@ -737,15 +737,15 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
     Args:
         cfg: the run's config (``mode: tabular``).
         run_dir: the run directory (exists).
-        logger: a :class:`permqn.logging.RunLogger`.
+        logger: a :class:`permqn.common.logging.RunLogger`.
         resume: continue from ``run_dir/checkpoint.pt``.
 
     Returns:
         The ``metrics.json`` dict: the greedy evaluation on the training map (eval.py's JSON
         shape) plus ``policy``, ``seed`` and a ``training`` summary.
     """
-    from permqn.agents import read_checkpoint
-    from permqn.plotting import coverage_image
+    from permqn.common.checkpoint import read_checkpoint
+    from permqn.evaluation.plotting import coverage_image
 
     # The tabular loop is thousands of tiny tensor ops: intra-op threads only add contention
     # (measured: 6 ms instead of 0.09 ms for one Q-table lookup on a loaded 2-core machine).

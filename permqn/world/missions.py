@@ -5,7 +5,7 @@ dimension ``B``, no Python loop over robots or cells), so they run unchanged on 
 can be called by any world core. :class:`permqn.world.core.World` calls them from its step, its
 :meth:`~permqn.world.core.World.outcome` and its episode reset; :class:`MissionRules` only holds the
 options. :class:`HomeDistance` is the known path home as a view of a world, kept up to date from
-each step's events (:class:`permqn.envs.CoverageEnv` builds it when a mission or ``obs_home`` asks). Every rule below that the issue and SPEC
+each step's events (:class:`permqn.envs.coverage.CoverageEnv` builds it when a mission or ``obs_home`` asks). Every rule below that the issue and SPEC
 leave open is ours and is written down in ``docs/missions.md``.
 
 The rules, per step:
@@ -372,7 +372,7 @@ class HomeDistance:
 
     def update(self, events) -> None:
         w = self.world
-        flat = events.touched + w._cell_offset[:, None]
+        flat = events.touched + w.cell_offset[:, None]
         now = w.known.view(-1)[flat] == FREE  # visited cells keep the FREE code in ``known``
         before = (events.touched_old == FREE) | (events.touched_old == VISITED)
         first = events.touched_first
@@ -406,7 +406,7 @@ class HomeDistance:
         from permqn.world.cells import neighbours
 
         nr, nc, inside = neighbours(w.pos, w.H, w.W)
-        nd = self.dist[w._ar[:, None], nr, nc]
+        nd = self.dist[w.batch_index[:, None], nr, nc]
         return inside & (d[:, None] > 0) & (nd == (d - 1)[:, None])
 
     def spare(self, scale: float = HOME_SPARE_SCALE) -> torch.Tensor:

@@ -10,7 +10,7 @@ member sees the same observation and applies its own action masks (a masked acti
 An ensemble checkpoint (:func:`ensemble_checkpoint`, ``scripts/ensemble_models.py``) is the first
 member's checkpoint without its training state (:data:`TRAINING_KEYS`), with ``"ensemble"`` (the member count), ``"members"`` (their source files and
 seeds) and the :class:`QEnsemble` state dict as ``"qnet"``; it loads like any ``kind: dqn``
-checkpoint in eval.py (:func:`permqn.agents.dqn.policy_from_checkpoint`). It evaluates; it cannot
+checkpoint in eval.py (:func:`permqn.learners.dqn.policy_from_checkpoint`). It evaluates; it cannot
 be trained on (resume, ``dqn.init_from``). Ours (docs/missions.md, "The guided mission model").
 """
 
@@ -22,7 +22,7 @@ from typing import Sequence
 import torch
 from torch import nn
 
-from permqn.errors import InputError
+from permqn.common.errors import InputError
 
 __all__ = ["QEnsemble", "ensemble_checkpoint", "MATCHING_KEYS", "TRAINING_KEYS"]
 
@@ -58,7 +58,7 @@ class QEnsemble(nn.Module):
 def _config_without_seed(ckpt: dict, path) -> dict:
     """The checkpoint's config with the defaults of today's options filled in (a checkpoint saved
     before an option existed holds no key for it), less its seed and name."""
-    from permqn.config import Config, from_dict, to_dict
+    from permqn.common.config import Config, from_dict, to_dict
 
     cfg = to_dict(from_dict(Config, dict(ckpt.get("config", {})), str(path)))
     cfg.pop("seed", None)
@@ -73,7 +73,7 @@ def ensemble_checkpoint(paths: Sequence[str | Path]) -> dict:
         InputError: a file that is not a single-network dqn checkpoint, or one whose observation,
             channels or config (the seed aside) differ from the first one's.
     """
-    from permqn.agents import read_checkpoint
+    from permqn.common.checkpoint import read_checkpoint
 
     if len(paths) < 2:
         raise InputError("checkpoints", f"an ensemble needs at least two checkpoints, got {len(paths)}")

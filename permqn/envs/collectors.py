@@ -33,7 +33,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase, Transform, TransformedEnv
 
-from permqn.errors import InputError
+from permqn.common.errors import InputError
 
 BACKENDS = ("direct", "multi", "ray")
 #: ``total_frames`` of an endless Ray collector (see :func:`make_collector`).
@@ -143,7 +143,7 @@ def process_memory(key: str, default: Callable[[], Any]) -> Any:
 
 
 class WorkerMemoryRecall(TensorDictModuleBase):
-    """A :class:`permqn.memory.MemoryRecallModule` that, once it runs in another process than the
+    """A :class:`permqn.paper.memory.MemoryRecallModule` that, once it runs in another process than the
     one that built it (a collector worker), recalls from that process's memory (:func:`process_memory`
     under ``key``; it starts as a copy of the memory the module was sent with), the one the worker
     env's :class:`EpisodeRecorder` fills. In the building process it is the plain module."""

@@ -26,7 +26,7 @@ from typing import Any, Callable
 
 import torch
 
-from permqn.errors import InputError
+from permqn.common.errors import InputError
 
 #: Permissions of every file written here: readable by the group and others.
 FILE_MODE = 0o644
@@ -108,3 +108,11 @@ def repair_json(path: str | Path, json_path: str | Path) -> bool:
         return False
     write_json(json_path, data)
     return True
+
+
+def read_checkpoint(path: str | Path) -> dict:
+    """Load a permqn checkpoint with ``weights_only=True``; problems become :class:`InputError`."""
+    ckpt = load(path)
+    if ckpt.get("kind") not in ("tabular", "dqn", "window"):
+        raise InputError(path, "not a permqn checkpoint (no 'kind' of tabular, dqn or window)")
+    return ckpt

@@ -4,12 +4,12 @@
 (batched tensors, ``step(action) -> events``, no TensorDict), the network input in
 :class:`permqn.world.observation.ObservationBuilder` (the module docstring there lists the channels),
 the guide in :class:`permqn.world.guide.Guide`, the known path home in
-:class:`permqn.missions.HomeDistance` and the rewards in :func:`permqn.rewards.reward_terms`;
+:class:`permqn.world.missions.HomeDistance` and the rewards in :func:`permqn.paper.rewards.reward_terms`;
 this module builds them from the user's arguments, writes the specs, and packs each step into a
 TensorDict. Maps of different sizes in one batch are padded (top-left aligned) to a common ``H x W``
 with out-of-map cells, which the robot knows as obstacles from the start.
 
-Energy missions (:mod:`permqn.missions`, docs/missions.md): with ``dock`` the action space gains
+Energy missions (:mod:`permqn.world.missions`, docs/missions.md): with ``dock`` the action space gains
 action 4 (dock); with ``recharge`` the robot recharges at the base; with any mission option
 (``dock``, ``recharge``, ``return_to_base``) every step also holds ``"stranded"``, ``"charges"``,
 ``"charging"`` and ``"home_distance"`` (the shortest known path home, ``-1`` for none).
@@ -29,15 +29,15 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from permqn import maps as maps_lib
-from permqn import missions
-from permqn.config import RewardConfig
-from permqn.errors import InputError
-from permqn.rewards import check_config, reward_terms
+from permqn.common import maps as maps_lib
+from permqn.world import missions
+from permqn.common.config import RewardConfig
+from permqn.common.errors import InputError
+from permqn.paper.rewards import check_config, reward_terms
 from permqn.world.cells import (ACTION_NAMES, CELL_CODES, FREE, MOVES, NEIGHBOUR_BITS, OBSTACLE, UNKNOWN, VISITED,
                                 neighbours)
 from permqn.world.core import World
-from permqn.world import fused
+from permqn.world import kernels
 from permqn.world.components import ChunkLabeller
 from permqn.world.guide import Guide
 from permqn.world.observation import ObservationBuilder, observation_channels, pool_from_scratch
@@ -46,7 +46,7 @@ __all__ = ["CoverageEnv", "make_env", "observation_channels", "UNKNOWN", "FREE",
            "CELL_CODES", "ACTION_NAMES", "MOVES", "REWARD_PART_KEYS", "STAT_KEYS"]
 
 REWARD_PART_KEYS = ("r_coverage", "r_energy", "r_path", "r_penalty", "r_terminal", "r_shaping", "w1", "w2", "w3")
-# the World attributes behind fused.READOUT_STATS, in its order
+# the World attributes behind kernels.READOUT_STATS, in its order
 _STAT_ATTRS = ("steps", "path", "bumps", "revisits", "n_visited", "n_free", "t90", "t99")
 STAT_KEYS = (
     "step_count", "path_length", "bumps", "revisits", "n_visited", "n_free",
@@ -59,7 +59,7 @@ class CoverageEnv(EnvBase):
 
     Args:
         map_source: a map file path, a bool array/tensor (``[H, W]`` or ``[B, H, W]``, True =
-            obstacle) or a :class:`permqn.maps.RandomMaps` (a fresh map for every episode).
+            obstacle) or a :class:`permqn.common.maps.RandomMaps` (a fresh map for every episode).
         batch_size: ``()`` for one unbatched robot or ``(B,)`` for B robots.
         start: base cell ``(row, col)`` for every robot; ``None`` = a seeded random cell of the
             largest free component, drawn anew each episode.
@@ -69,9 +69,9 @@ class CoverageEnv(EnvBase):
         seed: seed of the env's private generators.
         device: torch device of all state (``"cuda"`` works when available).
         budget_factor: see ``energy_budget`` (default 3, as eval.py); a ``(lo, hi)`` pair draws a
-            factor per episode (seeded; :func:`permqn.missions.draw_budget_factors`).
+            factor per episode (seeded; :func:`permqn.world.missions.draw_budget_factors`).
         max_steps: truncation horizon; ``None`` = twice the energy budget.
-        reward: a :class:`permqn.config.RewardConfig` (default: its defaults).
+        reward: a :class:`permqn.common.config.RewardConfig` (default: its defaults).
         high_cost_density: fraction of free cells with terrain cost ``high_cost`` (0 = off).
         high_cost: energy drained by entering a high-cost cell; every other action costs 1.
         terrain_cost: explicit per-cell cost map ``[H, W]`` (overrides ``high_cost_density``).
@@ -84,16 +84,16 @@ class CoverageEnv(EnvBase):
         obs_global: add the whole-map pooled view.
         obs_guide: add the ``guide`` channel (ours, off by default): the moves that start a shortest
             path over the known map to the nearest unknown or unvisited known-free cell.
-        dock: add action 4, dock (:mod:`permqn.missions`; off = the paper's four actions).
+        dock: add action 4, dock (:mod:`permqn.world.missions`; off = the paper's four actions).
         recharge: maximum number of charges at the base (0 = off; implies ``dock`` and
             ``return_to_base``).
         charge_steps: steps one charge lasts (the docking step included).
         recharge_fraction: with ``recharge``, the share of episodes that may charge; the others run
             ``return_to_base`` with the dock (drawn per episode, seeded:
-            :func:`permqn.missions.draw_charge_limits`; 1 = all, no draw).
+            :func:`permqn.world.missions.draw_charge_limits`; 1 = all, no draw).
         obs_home: add the ``home_distance`` observation channel.
         obs_home_guide: add the ``home_guide`` channel and the ``home_spare`` plane, after the
-            others (:meth:`permqn.missions.HomeDistance.moves`, :meth:`~permqn.missions.HomeDistance.spare`).
+            others (:meth:`permqn.world.missions.HomeDistance.moves`, :meth:`~permqn.world.missions.HomeDistance.spare`).
         home_spare_steps: steps of spare energy that fill the ``home_spare`` plane.
         obs_home_closer: with ``obs_home_guide``, add the ``home_closer`` plane (255 when the last
             move brought the robot one step closer to the base along its known path home): a
@@ -165,7 +165,7 @@ class CoverageEnv(EnvBase):
         self.obs_global = bool(obs_global)
         self.obs_guide = bool(obs_guide)
         self.include_known_map = bool(include_known_map)
-        # the mission rules (permqn.missions): recharge implies dock and return_to_base
+        # the mission rules (permqn.world.missions): recharge implies dock and return_to_base
         self.missions = missions.MissionRules(bool(dock), self.return_to_base, int(recharge), int(charge_steps),
                                               float(recharge_fraction))
         self.return_to_base, self.dock = self.missions.return_to_base, self.missions.dock
@@ -236,10 +236,10 @@ class CoverageEnv(EnvBase):
         self._home_shaping = self.home is not None and rc.home_shaping > 0
         check_config(rc)
         # The reward terms in one compiled pass where the kernels apply and no mission term is paid
-        # (fused.reward_terms: the same equations in float64, equal to float32 rounding).
-        self._reward_consts = (fused.reward_constants(rc) if fused.on(device) and not self._mission_reward
+        # (kernels.reward_terms: the same equations in float64, equal to float32 rounding).
+        self._reward_consts = (kernels.reward_constants(rc) if kernels.on(device) and not self._mission_reward
                                and not self._home_shaping else None)
-        self._fused_reward = True  # fused.set_enabled switches it
+        self.fused_reward = True  # kernels.set_enabled switches it
         self._deficit = torch.zeros(self.B, device=device)  # home_shaping's potential
         self._fixed = None if fixed is None else fixed.to(device).clone()
         self._fixed_same = fixed is not None and _all_same(fixed)
@@ -313,7 +313,7 @@ class CoverageEnv(EnvBase):
         for generated maps with the fused kernels, their components labelled while they were drawn."""
         if self.random_maps is not None:
             n, threads, labeller = idx.numel(), torch.get_num_threads(), None
-            if fused.AVAILABLE and threads > 1 and n * self.H * self.W > maps_lib.SAMPLE_CHUNK_CELLS:
+            if kernels.AVAILABLE and threads > 1 and n * self.H * self.W > maps_lib.SAMPLE_CHUNK_CELLS:
                 # several chunks of cells: label each in a worker thread while the next is drawn
                 labeller = ChunkLabeller(n, self.H, self.W, self.world.start, threads)
             try:
@@ -407,8 +407,8 @@ class CoverageEnv(EnvBase):
         )
         if not reward:
             return self._wrap(out)
-        if self._reward_consts is not None and self._fused_reward:
-            parts = fused.reward_terms(
+        if self._reward_consts is not None and self.fused_reward:
+            parts = kernels.reward_terms(
                 self.reward_cfg, self._reward_consts, new_cell=ev.new_cell, revisit=ev.revisit, bump=ev.bump,
                 steps=w.steps, path=w.path, p=w.energy / w.budget, p_prev=ev.p_prev, full=end.full,
                 at_base=end.at_base, empty=end.empty, guide_dist_prev=gdist_prev, guide_dist=self._gdist)
@@ -428,7 +428,7 @@ class CoverageEnv(EnvBase):
         return self._wrap(out)
 
     def _mission_terms(self, end, charges_before) -> dict:
-        """The mission inputs of :func:`permqn.rewards.reward_terms` (none without mission rewards)."""
+        """The mission inputs of :func:`permqn.paper.rewards.reward_terms` (none without mission rewards)."""
         out = {}
         if self._mission_reward:  # a dock at the base: an episode-ending dock or a charge started
             out.update(stranded=end.stranded, dock_home=self.world.end_dock | (self.world.charges > charges_before))
@@ -446,12 +446,12 @@ class CoverageEnv(EnvBase):
         B, w = self.B, self.world
         pos = w.pos
         one = lambda t: t.reshape(B, 1).clone()  # noqa: E731
-        if w.fused:  # the same read-outs in one compiled pass (permqn.world.fused)
-            r = fused.readouts(w, self.state_encoding != "position")
+        if w.fused:  # the same read-outs in one compiled pass (permqn.world.kernels)
+            r = kernels.readouts(w, self.state_encoding != "position")
         else:
             p = w.battery()
             nr, nc, nin = neighbours(pos, self.H, self.W)
-            flat = w._cell_offset[:, None] + nr * self.W + nc
+            flat = w.cell_offset[:, None] + nr * self.W + nc
             ncode = w.codes.view(-1).take(flat)  # VISITED for visited cells
             cell = pos[:, 0] * self.W + pos[:, 1]
             if self.state_encoding == "position":
@@ -462,7 +462,7 @@ class CoverageEnv(EnvBase):
             r = {"position": pos.clone(), "state": state, "battery": p.reshape(B, 1), "energy": one(w.energy),
                  "base": w.base.clone(), "coverage": w.coverage().reshape(B, 1),
                  "free_unvisited": nin & (ncode == FREE), "energy_used": (1 - p).reshape(B, 1),
-                 **{key: one(getattr(w, attr)) for key, attr in zip(fused.READOUT_STATS, _STAT_ATTRS)}}
+                 **{key: one(getattr(w, attr)) for key, attr in zip(kernels.READOUT_STATS, _STAT_ATTRS)}}
         guide_moves = None
         if self.obs_guide:
             guide_moves = self._guide_now if self._guide_now is not None else self.guide_moves()
@@ -480,7 +480,7 @@ class CoverageEnv(EnvBase):
             "position": r["position"], "state": r["state"], "battery": r["battery"], "energy": r["energy"],
             "base": r["base"], "coverage": r["coverage"], "free_unvisited": r["free_unvisited"],
             "new_cell": new_cell.reshape(B, 1), "bump": bump.reshape(B, 1), "energy_used": r["energy_used"],
-            "at_base": at_base, **{key: r[key] for key in fused.READOUT_STATS},
+            "at_base": at_base, **{key: r[key] for key in kernels.READOUT_STATS},
         })
         if self.include_known_map:
             out["known_map"] = self.known_map()
@@ -509,7 +509,7 @@ class CoverageEnv(EnvBase):
         return self.guide()[0]
 
     def _guide(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(moves, dist)`` of the guide (see :func:`permqn.planning.nearest_target_moves`)."""
+        """``(moves, dist)`` of the guide (see :func:`permqn.world.search.nearest_target_moves`)."""
         return self.guide()
 
     def known_map(self) -> torch.Tensor:
@@ -583,7 +583,7 @@ def make_env(
     batch_size: Optional[int] = None,
     **overrides,
 ) -> CoverageEnv:
-    """Build a :class:`CoverageEnv` from an :class:`permqn.config.EnvConfig`.
+    """Build a :class:`CoverageEnv` from an :class:`permqn.common.config.EnvConfig`.
 
     Args:
         env_cfg: the env group of the config (``map: random`` gives a :class:`RandomMaps` source).

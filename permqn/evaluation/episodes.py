@@ -1,8 +1,8 @@
 """Greedy evaluation of any policy on maps: the engine behind ``eval.py`` and ``metrics.json``.
 
-Episodes of one map run side by side as the batch of one :class:`~permqn.envs.CoverageEnv`
+Episodes of one map run side by side as the batch of one :class:`~permqn.envs.coverage.CoverageEnv`
 (``batch_size = [episodes]``), each from its own seeded base, until every one has ended; each
-episode's metrics come from the step it ended at (:func:`permqn.metrics.episode_metrics`).
+episode's metrics come from the step it ended at (:func:`permqn.evaluation.metrics.episode_metrics`).
 """
 
 from __future__ import annotations
@@ -16,10 +16,10 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from permqn import maps as maps_lib
-from permqn.config import RewardConfig
-from permqn.envs import CoverageEnv
-from permqn.metrics import METRICS, MISSION_METRICS, aggregate, combine, episode_metrics
+from permqn.common import maps as maps_lib
+from permqn.common.config import RewardConfig
+from permqn.envs.coverage import CoverageEnv
+from permqn.evaluation.metrics import METRICS, MISSION_METRICS, aggregate, combine, episode_metrics
 
 Policy = Callable[[TensorDictBase], TensorDictBase]
 
@@ -45,9 +45,9 @@ def run_episodes(env: CoverageEnv, policy: Policy, record_paths: bool = False,
     paths = [td["position"].clone()] if record_paths else None
     if on_step is not None:
         on_step(env)
-    limit = int(env._max_steps.max()) + 1
+    limit = int(env.world.max_steps.max()) + 1
     observe = _reads_observation(policy)
-    shield_steps = torch.zeros(B, dtype=torch.long)  # steps a permqn.safety.SafeReturn chose the action
+    shield_steps = torch.zeros(B, dtype=torch.long)  # steps a permqn.planners.safety.SafeReturn chose the action
     shielded = False
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
         for _ in range(limit):
@@ -78,14 +78,14 @@ def run_episodes(env: CoverageEnv, policy: Policy, record_paths: bool = False,
 
 def _reads_observation(policy) -> bool:
     """False for the classical baselines, a policy that says so (``reads_observation = False``, as
-    :class:`permqn.agents.window.WindowPolicy`) and wrappers of them: they never read ``"observation"``."""
-    from permqn import baselines
-    from permqn.safety import SafeReturn
+    :class:`permqn.learners.window.WindowPolicy`) and wrappers of them: they never read ``"observation"``."""
+    from permqn.planners import classical as baselines
+    from permqn.planners.safety import SafeReturn
 
     while isinstance(policy, SafeReturn):
         policy = policy.policy
     return getattr(policy, "reads_observation", True) and not isinstance(
-        policy, (baselines.RandomPolicy, baselines._PlannerPolicy))
+        policy, (baselines.RandomPolicy, baselines.PlannerPolicy))
 
 
 def evaluate_maps(
@@ -120,7 +120,7 @@ def evaluate_maps(
         budget_factor: energy budget = ``budget_factor * n_free``.
         return_to_base: episodes only succeed back at the base.
         random_maps: ``(H, W, density, count)`` or ``(H, W, density, count, style)``: also evaluate
-            on ``count`` generated maps (``style`` of :class:`permqn.maps.RandomMaps`, ``iid`` by
+            on ``count`` generated maps (``style`` of :class:`permqn.common.maps.RandomMaps`, ``iid`` by
             default; other styles are named ``rooms-H-W-...``).
         reward: reward config (only affects the logged reward parts).
         plot_dir: if set, a PNG per map is rendered (returned, written by the caller).
@@ -128,9 +128,9 @@ def evaluate_maps(
         env_kwargs: extra :class:`CoverageEnv` options (e.g. observation settings of a checkpoint).
         progress: called with a line of text per map.
         animate: also record episode 0 of each map as GIF frames (``figures[name + ".gif"]``, a
-            list of RGB arrays; :func:`permqn.plotting.save_gif` writes them).
-        cell_size: coarsen map files (:func:`permqn.maps.load_map`).
-        memory_limit_gb: limit of the memory guard (:func:`permqn.maps.check_memory`).
+            list of RGB arrays; :func:`permqn.evaluation.plotting.save_gif` writes them).
+        cell_size: coarsen map files (:func:`permqn.common.maps.load_map`).
+        memory_limit_gb: limit of the memory guard (:func:`permqn.common.maps.check_memory`).
         workers: maps evaluated at once (1 = one after the other in this process); the result is
             the same for any number (see :func:`evaluate_map`).
         backend: ``process`` (a pool of ``workers`` processes on this machine) or ``ray`` (Ray
@@ -141,7 +141,7 @@ def evaluate_maps(
         ``(result, figures)``: the JSON-shaped result of SPEC section 7 and ``{name: figure}``.
         Each map row and the aggregate hold ``METRIC``, ``METRIC_std`` and ``METRIC_count`` for
         every metric (a null-able metric, ``t90``/``t99``, counts only the episodes where it is
-        defined), and for the mission metrics (:data:`permqn.metrics.MISSION_METRICS`) the
+        defined), and for the mission metrics (:data:`permqn.evaluation.metrics.MISSION_METRICS`) the
         episodes have. The aggregate's ``METRIC`` is the mean over maps of the per-map means (maps
         where it is defined), as SPEC section 7 asks; its ``METRIC_std`` and ``METRIC_count`` are
         over all episodes of all maps.
@@ -212,11 +212,11 @@ def evaluate_map(task: dict, i: int, name: str, source) -> tuple[dict, dict]:
     figures: dict = {}
     steps0 = int(eps[0]["steps"])
     if task["plot"]:
-        from permqn.plotting import plot_path
+        from permqn.evaluation.plotting import plot_path
 
         figures[name] = plot_path(env, paths, episode=0, steps=steps0, title=f"{name}: coverage {eps[0]['coverage']:.3f}")
     if animate:
-        from permqn.plotting import animation_frames
+        from permqn.evaluation.plotting import animation_frames
 
         figures[f"{name}.gif"] = animation_frames(known[: steps0 + 1], paths[: steps0 + 1, 0].cpu().numpy(),
                                                   env.coverable[0].cpu().numpy())
@@ -268,7 +268,7 @@ def _map_results(task: dict, sources: list, workers: int, backend: Optional[str]
     # the policy factory may be a closure (eval.py's): cloudpickle carries it to the workers
     payload = cloudpickle.dumps(task)
     if backend == "ray":
-        from permqn.collectors import require_ray
+        from permqn.envs.collectors import require_ray
 
         ray = require_ray()
         if not ray.is_initialized():

@@ -1,11 +1,11 @@
 """Planning on the known map: the one breadth-first search of the project, in its forms.
 
 * :func:`shortest_path` -- one robot, plain Python over the flattened known map (``bytes``), stopping
-  at the first target: the classical baselines (:mod:`permqn.baselines`) walk its paths.
+  at the first target: the classical baselines (:mod:`permqn.planners.classical`) walk its paths.
 * :func:`nearest_target_moves` -- batched over robots in torch: the moves that start a shortest path
   to the nearest *target* (an unknown cell or a known-free cell not yet visited), and that path's
   length. The guide channel (:mod:`permqn.world.guide`), the guide-shaping reward and the tabular
-  ``frontier_neighbours`` encoding (:func:`permqn.agents.tabular.frontier_direction`) read it.
+  ``frontier_neighbours`` encoding (:func:`permqn.learners.tabular.frontier_direction`) read it.
 * :func:`first_moves` -- the same answer as :func:`nearest_target_moves` for one robot, in plain
   Python (a layered search carrying first-move bit masks), giving up past a cell budget: the guide's
   path for small CPU batches, where a near target costs a few cells instead of ~100 torch ops.

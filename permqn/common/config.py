@@ -2,7 +2,7 @@
 
 A config file has one mapping per component (``env``, ``reward``, ``replay``, ``memory``,
 ``agent``, ``train``, ``logging``); each is loaded into the dataclass of that name below. Unknown
-keys and values of the wrong type are errors (:class:`~permqn.errors.InputError`, naming the file
+keys and values of the wrong type are errors (:class:`~permqn.common.errors.InputError`, naming the file
 and the key). Command-line overrides are ``group.key=value`` with ``value`` parsed as YAML.
 
 Every default here is ours: the paper's parameter tables are not in the text we implement. Each
@@ -22,7 +22,7 @@ from typing import Any, Literal, Optional, Union
 
 import yaml
 
-from permqn.errors import InputError
+from permqn.common.errors import InputError
 
 
 # ----------------------------------------------------------------------------------------------
@@ -41,7 +41,7 @@ class EnvConfig:
         obstacle_density: obstacle density of generated maps, a float or ``[lo, hi]``.
         map_style: generated maps are ``iid`` (independent cells), ``rooms`` (floor plans: rooms,
             walls with doorways, the density as clutter inside the rooms;
-            :func:`permqn.maps.room_map`) or ``mixed`` (half and half). Ours (issue 9).
+            :func:`permqn.common.maps.room_map`) or ``mixed`` (half and half). Ours (issue 9).
         batch_size: number of robots stepped together (0 = an unbatched env).
         start: base cell ``[row, col]``; ``None`` = seeded random cell of the largest free component.
         budget_factor: energy budget = ``budget_factor * n_free`` (used when ``energy_budget`` is None);
@@ -62,9 +62,9 @@ class EnvConfig:
             nearest unknown or unvisited cell (ours, off by default; docs/neural.md).
         cell_size: coarsen a map file to robot-sized cells: metres for a ROS ``.yaml`` map (read
             against its ``resolution``), else a whole number of pixels per side; a coarse cell is
-            free only if all its pixels are (:func:`permqn.maps.coarsen`). ``None`` = as stored.
+            free only if all its pixels are (:func:`permqn.common.maps.coarsen`). ``None`` = as stored.
         memory_limit_gb: stop before allocating when the estimated memory of the map and batch
-            exceeds this many GiB (:func:`permqn.maps.check_memory`); ``None`` = half the
+            exceeds this many GiB (:func:`permqn.common.maps.check_memory`); ``None`` = half the
             machine's memory (ours).
         dock: add action 4, dock (missions, docs/missions.md; off = the paper's four actions).
         recharge: maximum number of charges at the base (0 = off; implies dock and return_to_base).
@@ -78,7 +78,7 @@ class EnvConfig:
             units of ``home_spare_steps`` steps, clipped to [0, 1]); ours, for the
             mission-trained DQN (docs/missions.md).
         home_spare_steps: steps of spare energy that fill the ``home_spare`` plane (default
-            ``permqn.missions.HOME_SPARE_SCALE`` = 64); fewer make the point where the plane reaches
+            ``permqn.world.missions.HOME_SPARE_SCALE`` = 64); fewer make the point where the plane reaches
             0 easier to read (16 resolves a step in 16 of the plane's 255 levels; ours, for the
             guided mission model, docs/missions.md).
         obs_home_closer: with ``obs_home_guide``, add the ``home_closer`` plane (255 when the last
@@ -122,7 +122,7 @@ class EnvConfig:
 class RewardConfig:
     """How the environment assembles the paper's reward (SPEC section 2, ``docs/reward.md``).
 
-    Used by :func:`permqn.rewards.reward_terms`. Every default is ours (the paper's Tables 1-2 are
+    Used by :func:`permqn.paper.rewards.reward_terms`. Every default is ours (the paper's Tables 1-2 are
     not in the text); ``docs/reward.md`` gives the reason for each.
 
     Args:
@@ -144,7 +144,7 @@ class RewardConfig:
         revisit_penalty: paid (as a negative reward) on moving into an already-visited cell.
         bump_penalty: paid on a bump.
         guide_shaping: scale of the distance-to-nearest-target shaping (ours, not in the paper;
-            :func:`permqn.rewards.guide_shaping_reward`); 0 = off.
+            :func:`permqn.paper.rewards.guide_shaping_reward`); 0 = off.
         coverage_bonus: terminal bonus on full coverage (extension, 0 = off).
         return_bonus: terminal bonus for ending at the base (extension, 0 = off).
         empty_battery_penalty: terminal penalty for running the battery empty (extension, 0 = off).
@@ -155,7 +155,7 @@ class RewardConfig:
             nothing (ours, 0 = off).
         home_shaping: missions: potential-based shaping on the energy deficit of the way home,
             ``home_shaping * (deficit_prev - deficit)`` with ``deficit = max(0, d + margin - E)``
-            (``d`` the known path home, ``E`` the energy, ``permqn.missions.HOME_MARGIN``); ours, 0 = off.
+            (``d`` the known path home, ``E`` the energy, ``permqn.world.missions.HOME_MARGIN``); ours, 0 = off.
     """
 
     coverage_modulation: Literal["literal", "periodic"] = "literal"
@@ -387,7 +387,7 @@ class MemoryConfig:
 
 @dataclass
 class TabularConfig:
-    """Exact tabular PERM-QN (Algorithm 1), ``permqn.agents.tabular``; every default is ours.
+    """Exact tabular PERM-QN (Algorithm 1), ``permqn.learners.tabular``; every default is ours.
 
     The training map is fixed for a tabular run (a Q-table indexes cells of one map): a map file,
     or with ``env.map: random`` one map drawn from the generator with the run seed. The base is
@@ -417,7 +417,7 @@ class TabularConfig:
         epsilon_decay: multiplicative decay of epsilon per round (per episode with one robot).
         q_init: initial Q value (optimistic values explore untried actions).
         recall_match: Algorithm 3 matching, ``first`` (literal) or ``first_viable``
-            (see :func:`permqn.memory.recall_actions`).
+            (see :func:`permqn.paper.memory.recall_actions`).
         eval_stuck: in-training greedy evaluations stop after this many steps without a new cell
             (0 = the number of free cells); the final ``metrics.json`` evaluation never does.
         distance_shaping: ours, ``frontier_neighbours`` only: add the potential-based shaping term
@@ -426,7 +426,7 @@ class TabularConfig:
             policy unchanged and rewards each step of a long backtrack at once (0 = off).
         loop_guard: ours: the greedy action (in training and in evaluation) is, among the allowed
             actions whose Q is within this margin of the best, the one taken least often from the
-            robot's cell so far in the episode (:func:`permqn.agents.tabular.guarded_greedy`);
+            robot's cell so far in the episode (:func:`permqn.learners.tabular.guarded_greedy`);
             it breaks the cycles of a deterministic greedy policy over an aliased state.
             Negative = off (plain greedy); 0 = only exact ties rotate.
     """
@@ -485,12 +485,12 @@ class DQNConfig:
         replay_ratio: gradient updates per collected env frame (ours); fractions carry over from
             batch to batch. 0 = ``updates_per_batch`` updates per batch (the first default: 4 per
             256 frames = 1/64). Replayed transitions per frame = ``replay_ratio x replay.batch_size``.
-        n_step: n of the n-step TD target (:func:`permqn.agents.dqn.n_step_transitions` on each collected batch; the
+        n_step: n of the n-step TD target (:func:`permqn.learners.dqn.n_step_transitions` on each collected batch; the
             target is the discounted n-step reward plus ``gamma**n`` times the value n steps later,
             cut at the episode's end and at the batch's end). 1 = one-step TD (the first default).
         fused_forward: compute the online network's values of the observation and of the next
             observation (double DQN's argmax) in one forward over both
-            (:class:`permqn.agents.dqn.FusedDQNLoss`) instead of torchrl's two. Same loss; which is
+            (:class:`permqn.learners.dqn.FusedDQNLoss`) instead of torchrl's two. Same loss; which is
             faster depends on the device (``bench/train_throughput.py``).
         dueling: dueling Q head (value + advantage streams, Wang et al. 2016) instead of one MLP.
         eval_missions: missions of the periodic held-out evaluation (ours): a list of
@@ -581,7 +581,7 @@ class TrainConfig:
 
 @dataclass
 class CollectorConfig:
-    """Where the training env steps run (``permqn.collectors``; docs/scaling.md).
+    """Where the training env steps run (``permqn.envs.collectors``; docs/scaling.md).
 
     Args:
         backend: ``direct`` (torchrl's ``Collector`` in the learner's process), ``multi`` (torchrl's

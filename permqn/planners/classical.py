@@ -4,9 +4,9 @@ Every baseline is a :class:`tensordict.nn.TensorDictModuleBase`: called on a ste
 writes ``"action"`` (long, the env's batch shape) and returns the TensorDict. Baselines read only
 what the robot has sensed, never ``env.true_map``:
 
-* ``"known_map"`` (int8 ``[B, H, W]`` cell codes of :mod:`permqn.envs`: UNKNOWN, FREE = known free
+* ``"known_map"`` (int8 ``[B, H, W]`` cell codes of :mod:`permqn.envs.coverage`: UNKNOWN, FREE = known free
   and unvisited, OBSTACLE, VISITED; the env must be built with ``include_known_map=True``, as
-  :func:`permqn.evaluation.evaluate_maps` does),
+  :func:`permqn.evaluation.episodes.evaluate_maps` does),
 * ``"position"``, ``"base"``, ``"energy"`` and ``"step_count"`` (0 marks a new episode, which clears
   a baseline's per-robot plan).
 
@@ -24,10 +24,10 @@ The policies:
   neighbour is open, backtrack along the shortest known path to the nearest open cell (the same
   planner as the frontier) and resume sweeping.
 * ``SafeReturn`` -- wraps any policy and walks home (and docks) when the remaining energy only
-  just covers the known shortest path to the base plus a margin: :class:`permqn.safety.SafeReturn`,
+  just covers the known shortest path to the base plus a margin: :class:`permqn.planners.safety.SafeReturn`,
   re-exported here.
 
-All planning is one breadth-first search, :func:`permqn.planning.shortest_path`, over the flattened known map
+All planning is one breadth-first search, :func:`permqn.world.search.shortest_path`, over the flattened known map
 (Python over ``bytes``, stopping at the first target, so a 256x256 map plans in milliseconds). A
 policy keeps the planned path per robot and replans only when it is no longer valid: the robot is
 not where the plan expects, the next cell became a known obstacle (a bump), or the target got
@@ -48,7 +48,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from permqn.planning import shortest_path
+from permqn.world.search import shortest_path
 from permqn.world.cells import FREE, NEIGHBOUR_OFFSETS, OBSTACLE, UNKNOWN, VISITED
 
 #: Action -> (row, col) offset, in the paper's order 0 up, 1 down, 2 left, 3 right.
@@ -64,7 +64,7 @@ BASELINES = ("random", "frontier", "warnsdorff", "boustrophedon", "known-map")
 
 
 # ----------------------------------------------------------------------------------------------
-# Moves on the flat known map (the planner is permqn.planning.shortest_path)
+# Moves on the flat known map (the planner is permqn.world.search.shortest_path)
 # ----------------------------------------------------------------------------------------------
 
 
@@ -101,7 +101,7 @@ def stay_action(codes: bytes, height: int, width: int, cell: int) -> int:
     return UP if unknown is None else unknown
 
 
-class _Plan:
+class Plan:
     """A robot's cached path: cells still to walk (next cell last, for O(1) pops)."""
 
     __slots__ = ("cells", "home")
@@ -135,7 +135,7 @@ class _Plan:
         return nxt
 
 
-def _batch_view(td: TensorDictBase) -> tuple[Any, ...]:
+def batch_view(td: TensorDictBase) -> tuple[Any, ...]:
     """``(known [B, H, W] numpy int8, positions, bases, new-episode flags)`` of a step, flattened."""
     if "known_map" not in td.keys():
         raise KeyError(
@@ -151,7 +151,7 @@ def _batch_view(td: TensorDictBase) -> tuple[Any, ...]:
     return known, pos, base, new
 
 
-def _write_action(td: TensorDictBase, actions: list[int]) -> TensorDictBase:
+def write_action(td: TensorDictBase, actions: list[int]) -> TensorDictBase:
     device = td.get("position").device
     td.set("action", torch.tensor(actions, dtype=torch.long, device=device).reshape(td.batch_size))
     return td
@@ -179,10 +179,10 @@ class RandomPolicy(TensorDictModuleBase):
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         n = td.get("position").reshape(-1, 2).shape[0]
         actions = torch.randint(0, 4, (n,), generator=self.generator)
-        return _write_action(td, actions.tolist())
+        return write_action(td, actions.tolist())
 
 
-class _PlannerPolicy(TensorDictModuleBase):
+class PlannerPolicy(TensorDictModuleBase):
     """Shared machinery of the planning baselines: per-robot plans, covering, heading home.
 
     A subclass gives :meth:`local_action`, the move it makes without planning (``None`` = no open
@@ -194,7 +194,7 @@ class _PlannerPolicy(TensorDictModuleBase):
         super().__init__()
         self.in_keys = ["known_map", "position", "base", "step_count"]
         self.out_keys = ["action"]
-        self._plans: list[_Plan] = []
+        self._plans: list[Plan] = []
         self._heading: list[int] = []
         self._exhausted: list[bool] = []  # nothing reachable left to cover (stop searching)
 
@@ -204,10 +204,10 @@ class _PlannerPolicy(TensorDictModuleBase):
         self._exhausted[b] = False
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
-        known, pos, base, new = _batch_view(td)
+        known, pos, base, new = batch_view(td)
         n, height, width = known.shape
         while len(self._plans) < n:
-            self._plans.append(_Plan())
+            self._plans.append(Plan())
             self._heading.append(UP)
             self._exhausted.append(False)
         actions = []
@@ -220,7 +220,7 @@ class _PlannerPolicy(TensorDictModuleBase):
             a = self._act(b, codes, height, width, cell, home)
             self._heading[b] = a
             actions.append(a)
-        return _write_action(td, actions)
+        return write_action(td, actions)
 
     def local_action(self, b: int, codes: bytes, height: int, width: int, cell: int) -> Optional[int]:
         raise NotImplementedError
@@ -252,7 +252,7 @@ class _PlannerPolicy(TensorDictModuleBase):
         return step_action(cell, nxt, width)
 
 
-class FrontierPolicy(_PlannerPolicy):
+class FrontierPolicy(PlannerPolicy):
     """Nearest-frontier exploration: always head for the closest cell still to cover.
 
     A target is any cell that is neither visited nor a known obstacle (unknown or known free);
@@ -306,7 +306,7 @@ class WarnsdorffPolicy(FrontierPolicy):
         return (open_neighbours(codes, height, width, nb), a != heading)
 
 
-class BoustrophedonPolicy(_PlannerPolicy):
+class BoustrophedonPolicy(PlannerPolicy):
     """Boustrophedon sweeping with backtracking (BA*-like).
 
     Motion priority up, down, right, left (BA*'s north-south-east-west): the robot runs along a
@@ -328,37 +328,3 @@ class BoustrophedonPolicy(_PlannerPolicy):
             if nb is not None and OPEN[codes[nb]]:
                 return a
         return None
-
-
-def __getattr__(name: str) -> Any:
-    """``SafeReturn`` lives in :mod:`permqn.safety` (it wraps any policy, not only these); it is
-    re-exported here, lazily, because :mod:`permqn.safety` builds on this module's planner."""
-    if name == "SafeReturn":
-        from permqn.safety import SafeReturn
-
-        return SafeReturn
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def make_baseline(name: str, env: Any = None, seed: int = 0) -> TensorDictModuleBase:
-    """Build a baseline by name (``random``, ``frontier``, ``warnsdorff``, ``boustrophedon``, or ``known-map``, the
-    privileged reference of :mod:`permqn.reference`).
-
-    Args:
-        name: the baseline.
-        env: the env it will act in (built with ``include_known_map=True`` for the planners).
-        seed: seed of the random policy (the planners are deterministic).
-    """
-    if name == "random":
-        return RandomPolicy(env, seed=seed)
-    if name == "frontier":
-        return FrontierPolicy(env)
-    if name == "warnsdorff":
-        return WarnsdorffPolicy(env)
-    if name == "boustrophedon":
-        return BoustrophedonPolicy(env)
-    if name == "known-map":  # the privileged reference (it reads env.true_map): permqn.reference
-        from permqn.reference import KnownMapPolicy
-
-        return KnownMapPolicy(env)
-    raise ValueError(f"unknown baseline {name!r}; expected one of {', '.join(BASELINES)}")

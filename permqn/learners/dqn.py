@@ -3,7 +3,7 @@
 Pieces, all torchrl / tensordict components:
 
 * :class:`QNetwork` -- a small CNN over the env's ``"observation"`` (uint8 ``[C, L, L]``: robot-centred
-  crops at several scales plus a pooled global view, see :mod:`permqn.envs` and ``docs/neural.md``).
+  crops at several scales plus a pooled global view, see :mod:`permqn.envs.coverage` and ``docs/neural.md``).
   The input size depends on the view settings only, never on the map, so one network runs on 16x16
   and on 256x256 maps.
 * :func:`build_learner` -- the network inside a :class:`~torchrl.modules.QValueActor`,
@@ -11,12 +11,12 @@ Pieces, all torchrl / tensordict components:
   (:class:`~torchrl.objectives.SoftUpdate` or :class:`~torchrl.objectives.HardUpdate`), Adam and
   gradient clipping; :func:`learner_update` is one gradient step.
 * :func:`make_replay_buffer` -- ``replay.sampler``: ``perm`` (the paper's Eq 11 priority through
-  :func:`permqn.replay.make_perm_replay_buffer`), ``td`` (torchrl's ``PrioritizedSampler`` on |TD error|)
+  :func:`permqn.paper.replay.make_perm_replay_buffer`), ``td`` (torchrl's ``PrioritizedSampler`` on |TD error|)
   or ``uniform``; :func:`transition_priorities` computes Eq 11 for a collected batch.
 * :class:`StagnationEpsilon` -- an optional loop breaker of the greedy policy (random action with
   probability ``dqn.eval_epsilon`` while the robot stagnates).
 * :func:`train` -- the training loop (a torchrl ``Collector`` over the batched env, epsilon-greedy,
-  the trajectory memory of :mod:`permqn.memory` as a policy module, periodic greedy evaluation,
+  the trajectory memory of :mod:`permqn.paper.memory` as a policy module, periodic greedy evaluation,
   TensorBoard, checkpoints, resume) and :func:`policy_from_checkpoint` for ``eval.py``.
 
 Every default value is ours (the paper's parameter tables are not in the text we implement).
@@ -41,10 +41,10 @@ from torch import nn
 from torchrl.objectives import DQNLoss
 from torchrl.objectives.utils import distance_loss
 
-from permqn import checkpoint
-from permqn.config import Config, from_dict, to_dict
-from permqn.errors import InputError
-from permqn.missions import HOME_SPARE_SCALE
+from permqn.common import checkpoint
+from permqn.common.config import Config, from_dict, to_dict
+from permqn.common.errors import InputError
+from permqn.world.missions import HOME_SPARE_SCALE
 from permqn.world.observation import crop_neighbour_pixels
 
 #: Keys a stored transition keeps (what DQNLoss needs, plus the replay priority).
@@ -209,7 +209,7 @@ def _guide_index(cfg: Config, key: str, problem: str) -> int:
     needs it, for the error when ``env.obs_guide`` is off)."""
     if not cfg.env.obs_guide:
         raise InputError(key, problem)
-    from permqn.envs import observation_channels
+    from permqn.envs.coverage import observation_channels
 
     return observation_channels(cfg.env.obs_scales, cfg.env.obs_global, True).index("guide")
 
@@ -226,7 +226,7 @@ def home_guide_action_channel(cfg: Config) -> Optional[int]:
     (a mission model chooses among the guide's moves and the way home's), else ``None``."""
     if not (cfg.dqn.guide_actions and cfg.env.obs_home_guide):
         return None
-    from permqn.envs import observation_channels
+    from permqn.envs.coverage import observation_channels
 
     e = cfg.env
     return len(observation_channels(e.obs_scales, e.obs_global, e.obs_guide, e.obs_home))
@@ -243,7 +243,7 @@ def obstacle_channel(cfg: Config) -> Optional[int]:
     """The ``s1/obstacle`` channel index when ``dqn.mask_known_obstacles`` is on, else ``None``."""
     if not cfg.dqn.mask_known_obstacles:
         return None
-    from permqn.envs import observation_channels
+    from permqn.envs.coverage import observation_channels
 
     names = observation_channels(cfg.env.obs_scales, cfg.env.obs_global, cfg.env.obs_guide)
     if "s1/obstacle" not in names:
@@ -300,7 +300,7 @@ def base_channel(cfg: Config) -> Optional[int]:
     """The ``s1/base`` channel index for the dock mask (5 actions, masking on), else ``None``."""
     if env_n_actions(cfg) < 5 or not cfg.dqn.mask_known_obstacles:
         return None
-    from permqn.envs import observation_channels
+    from permqn.envs.coverage import observation_channels
 
     names = observation_channels(cfg.env.obs_scales, cfg.env.obs_global, cfg.env.obs_guide, cfg.env.obs_home)
     return names.index("s1/base") if "s1/base" in names else None
@@ -325,12 +325,12 @@ def make_qnet(cfg: Config, n_channels: int, n_actions: Optional[int] = None,
 def qnet_from_checkpoint(cfg: Config, ckpt: dict, path, n_channels: int,
                          channel_names: Optional[Sequence[str]] = None) -> nn.Module:
     """The network of a ``kind: dqn`` checkpoint with its weights loaded, in eval mode: a
-    :class:`QNetwork`, or a :class:`permqn.agents.ensemble.QEnsemble` of ``ckpt["ensemble"]`` of
+    :class:`QNetwork`, or a :class:`permqn.learners.ensemble.QEnsemble` of ``ckpt["ensemble"]`` of
     them. Weights that do not fit are a one-line :class:`InputError` naming ``path``."""
     make = lambda: make_qnet(cfg, n_channels, env_n_actions(cfg), channel_names)  # noqa: E731
     k = int(ckpt.get("ensemble", 0) or 0)
     if k:
-        from permqn.agents.ensemble import QEnsemble
+        from permqn.learners.ensemble import QEnsemble
 
         qnet = QEnsemble([make() for _ in range(k)])
     else:
@@ -358,7 +358,7 @@ def init_from_checkpoint(qnet: QNetwork, path, channel_names: list) -> dict:
     last layer is copied row by row for the actions both have (a new action, the dock, keeps its
     fresh initialisation). Returns ``{"copied": [...], "partial": [...]}`` (parameter names).
     """
-    from permqn.agents import read_checkpoint
+    from permqn.common.checkpoint import read_checkpoint
 
     ckpt = read_checkpoint(Path(path))
     if ckpt.get("kind") != "dqn" or "qnet" not in ckpt:
@@ -423,7 +423,7 @@ def build_learner(cfg: Config, env, device: torch.device | str = "cpu") -> Learn
     Args:
         cfg: the run config (``dqn`` group; ``replay.importance_weights`` only matters through the
             sampled ``priority_weight`` key, which DQNLoss uses when present).
-        env: a :class:`~permqn.envs.CoverageEnv` (for the observation size and the action spec).
+        env: a :class:`~permqn.envs.coverage.CoverageEnv` (for the observation size and the action spec).
         device: where the networks live.
     """
     from torchrl.objectives import HardUpdate, SoftUpdate
@@ -514,7 +514,7 @@ def transition_priorities(data: TensorDictBase, replay_cfg) -> torch.Tensor:
     """The paper's priority (Eqs 11-12) of every transition of a collected ``[B, T]`` batch.
 
     ``explored`` = cells covered and ``path_length`` = path so far after the transition,
-    ``R_multi`` = :func:`permqn.replay.window_returns` over the next ``replay.n_step`` rewards, cut at
+    ``R_multi`` = :func:`permqn.paper.replay.window_returns` over the next ``replay.n_step`` rewards, cut at
     the episode's end; the last ``n_step - 1`` steps of a batch that did not end get shortened
     windows (the next batch is not waited for: a small, documented bias). Negative priorities are
     clipped to ``replay.epsilon`` by the sampler.
@@ -522,7 +522,7 @@ def transition_priorities(data: TensorDictBase, replay_cfg) -> torch.Tensor:
     Returns:
         float ``[B, T]``.
     """
-    from permqn.replay import perm_priority, window_returns
+    from permqn.paper.replay import perm_priority, window_returns
 
     nxt = data["next"]
     shape = data.shape
@@ -538,12 +538,12 @@ def transition_priorities(data: TensorDictBase, replay_cfg) -> torch.Tensor:
 def make_replay_buffer(replay_cfg, seed: int = 0):
     """The replay buffer of ``replay.sampler``.
 
-    * ``perm``: :func:`permqn.replay.make_perm_replay_buffer` (Eq 11 priority stored under
+    * ``perm``: :func:`permqn.paper.replay.make_perm_replay_buffer` (Eq 11 priority stored under
       ``"priority"``, Eq 13 sampling, Algorithm 2's full-buffer rule; ``replay.td_error_mix`` and
       ``replay.importance_weights`` as documented there).
     * ``td``: torchrl's ``PrioritizedSampler`` (alpha 0.6, beta 0.4, |TD error| priorities). It needs
       torchrl's C++ segment trees; where they are not available (as in our build) the fallback is
-      :class:`permqn.replay.PERMPrioritySampler` with a constant stored priority
+      :class:`permqn.paper.replay.PERMPrioritySampler` with a constant stored priority
       :data:`TD_FALLBACK_BASE` and ``td_error_mix = 1``, i.e. sampling proportional to
       ``0.1 + |TD error|`` (alpha 1), with a ring-buffer writer.
     * ``uniform``: ring buffer, uniform sampling.
@@ -556,7 +556,7 @@ def make_replay_buffer(replay_cfg, seed: int = 0):
     gen = torch.Generator().manual_seed(int(seed))
     cap, bs = int(replay_cfg.capacity), int(replay_cfg.batch_size)
     if replay_cfg.sampler == "perm":
-        from permqn.replay import make_perm_replay_buffer
+        from permqn.paper.replay import make_perm_replay_buffer
 
         rb = make_perm_replay_buffer(
             cap, bs, generator=gen, epsilon=replay_cfg.epsilon, td_error_mix=replay_cfg.td_error_mix,
@@ -574,7 +574,7 @@ def make_replay_buffer(replay_cfg, seed: int = 0):
                                         priority_key="td_error", generator=gen)
             return rb, "td"
         except RuntimeError:
-            from permqn.replay import PERMPrioritySampler
+            from permqn.paper.replay import PERMPrioritySampler
 
             sampler = PERMPrioritySampler(cap, epsilon=1e-6, td_error_mix=1.0,
                                           importance_weights=replay_cfg.importance_weights)
@@ -650,7 +650,7 @@ def _transitions(data: TensorDictBase, replay_cfg, kind: str, n_step: int = 1, g
 # ----------------------------------------------------------------------------------------------
 
 
-class _InitFlag(TensorDictModuleBase):
+class InitFlag(TensorDictModuleBase):
     """Writes ``is_init`` (``step_count == 0``: the first step of an episode) for the memory module."""
 
     def __init__(self):
@@ -667,7 +667,7 @@ class StagnationEpsilon(TensorDictModuleBase):
 
     A deterministic greedy policy can cycle between a few cells (the observation barely changes).
     This module runs whatever the exploration type (it is part of the evaluated policy, and it is
-    documented as such), uses :class:`permqn.memory.StagnationDetector` (no new cell for ``window``
+    documented as such), uses :class:`permqn.paper.memory.StagnationDetector` (no new cell for ``window``
     steps, or a transition repeated more than ``repeat_limit`` times in the window) and a private
     seeded generator, so evaluations stay reproducible. ``eps = 0`` makes it a pass-through.
 
@@ -693,7 +693,7 @@ class StagnationEpsilon(TensorDictModuleBase):
                  obstacle_channel: Optional[int] = None, guide_channel: Optional[int] = None,
                  spare_channel: Optional[int] = None):
         super().__init__()
-        from permqn.memory import StagnationDetector
+        from permqn.paper.memory import StagnationDetector
 
         self.eps = float(eps)
         self.detector = StagnationDetector(batch, window, repeat_limit)
@@ -759,8 +759,8 @@ def _channel_signature(idx: int, td: TensorDictBase) -> torch.Tensor:
 
 
 def make_memory_module(cfg: Config, batch: int, channel_names: list, memory=None):
-    """:class:`permqn.memory.MemoryRecallModule` for ``batch`` envs (``memory.enabled`` switches it)."""
-    from permqn.memory import MemoryRecallModule, StagnationDetector, TrajectoryMemory
+    """:class:`permqn.paper.memory.MemoryRecallModule` for ``batch`` envs (``memory.enabled`` switches it)."""
+    from permqn.paper.memory import MemoryRecallModule, StagnationDetector, TrajectoryMemory
 
     m = cfg.memory
     if memory is None:
@@ -848,7 +848,7 @@ def _greedy_policy(cfg: Config, qnet: QNetwork, env, memory=None, seed: int = 0)
     """The evaluated policy: greedy Q, then the memory module (if enabled), then the loop breaker."""
     modules = [GreedyQ(qnet)]
     if cfg.memory.enabled and memory is not None:
-        modules += [_InitFlag(), make_memory_module(cfg, env.B, env.channel_names, memory)]
+        modules += [InitFlag(), make_memory_module(cfg, env.B, env.channel_names, memory)]
     if cfg.dqn.eval_epsilon > 0:
         names = list(env.channel_names)
         modules.append(StagnationEpsilon(env.B, cfg.dqn.eval_epsilon, cfg.memory.window,
@@ -896,7 +896,7 @@ def policy_from_checkpoint(ckpt: dict, path: Path) -> tuple[dict, Callable]:
         qnet = qnet_from_checkpoint(cfg, ckpt, path, env.n_channels, env.channel_names).to(env.device)
         memory = None
         if cfg.memory.enabled and memory_state:
-            from permqn.memory import TrajectoryMemory
+            from permqn.paper.memory import TrajectoryMemory
 
             memory = TrajectoryMemory(cfg.memory.capacity, cfg.memory.mu, cfg.memory.retrieve_k)
             memory.load_state_dict(memory_state)
@@ -924,7 +924,7 @@ def selection_score(aggregate: dict) -> float:
 
 def export_checkpoint(src: str | Path, dst: str | Path) -> dict:
     """Copy a training checkpoint without its training-only state (optimizer, loss/target
-    parameters): what ``checkpoints/cnn-dqn.pt`` ships. Returns the exported dict."""
+    parameters): what ``permqn/data/models/cnn-dqn.pt`` ships. Returns the exported dict."""
     ckpt = torch.load(Path(src), map_location="cpu", weights_only=True)
     slim = {k: v for k, v in ckpt.items() if k not in ("optimizer", "loss")}
     Path(dst).parent.mkdir(parents=True, exist_ok=True)
@@ -944,12 +944,12 @@ def evaluate(cfg: Config, qnet: QNetwork, memory, seed: int, plot: bool = False)
     draws its maps from its own generator seeded with ``cfg.seed``).
 
     Returns:
-        ``(result, figures)`` shaped like :func:`permqn.evaluation.evaluate_maps`'s, plus
+        ``(result, figures)`` shaped like :func:`permqn.evaluation.episodes.evaluate_maps`'s, plus
         ``"recalls"``: the recalls the evaluation fired (they are not added to ``memory.recalls``,
         which counts training recalls for ``train/recalls``).
     """
-    from permqn.evaluation import evaluate_maps
-    from permqn.metrics import combine
+    from permqn.evaluation.episodes import evaluate_maps
+    from permqn.evaluation.metrics import combine
 
     kwargs = env_obs_kwargs(cfg)
     kwargs["obs_scales"] = tuple(kwargs["obs_scales"])
@@ -1014,10 +1014,10 @@ WORKER_SEED_STRIDE = 1_000_003
 
 def _worker_env(env_cfg, reward_cfg, seed: int, device, memory_key: str, memory_cfg, channel_names: list):
     """The env of one collector worker (``multi`` / ``ray``): the training env, plus the
-    :class:`permqn.collectors.EpisodeRecorder` that feeds the worker's trajectory memory."""
-    from permqn.collectors import EpisodeRecorder, with_recorder
-    from permqn.envs import make_env
-    from permqn.memory import TrajectoryMemory
+    :class:`permqn.envs.collectors.EpisodeRecorder` that feeds the worker's trajectory memory."""
+    from permqn.envs.collectors import EpisodeRecorder, with_recorder
+    from permqn.envs.coverage import make_env
+    from permqn.paper.memory import TrajectoryMemory
 
     # Built inside the worker process: seeding its global generator makes the worker's exploration
     # (EGreedyModule draws from it) reproducible, as the learner's own process is.
@@ -1049,7 +1049,7 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
     """Train the CNN Q-network (``mode: dqn``); writes ``checkpoint.pt`` and ``metrics.json``.
 
     Loop: a torchrl ``Collector`` steps the batched env (``env.batch_size`` robots, maps from
-    ``env.map``: ``random`` = :class:`permqn.maps.RandomMaps` of mixed sizes and densities) with the
+    ``env.map``: ``random`` = :class:`permqn.common.maps.RandomMaps` of mixed sizes and densities) with the
     policy QValueActor -> EGreedyModule -> MemoryRecallModule; each batch of
     ``dqn.frames_per_batch`` frames is written to the replay buffer (with its Eq 11 priority for the
     ``perm`` sampler), finished episodes go to the trajectory memory, and after
@@ -1062,7 +1062,7 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
     Args:
         cfg: the run config (``mode: dqn``).
         run_dir: the run directory.
-        logger: a :class:`permqn.logging.RunLogger`.
+        logger: a :class:`permqn.common.logging.RunLogger`.
         resume: continue from ``run_dir/checkpoint.pt``.
 
     Returns:
@@ -1070,8 +1070,8 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
     """
     from torchrl.modules import EGreedyModule
 
-    from permqn.collectors import WorkerMemoryRecall, as_rows, make_collector
-    from permqn.envs import make_env
+    from permqn.envs.collectors import WorkerMemoryRecall, as_rows, make_collector
+    from permqn.envs.coverage import make_env
 
     run_dir = Path(run_dir)
     if cfg.dqn.threads > 0:
@@ -1091,7 +1091,7 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
     frames = updates = episodes = evals = 0
     best_score = -math.inf
     if resume:
-        from permqn.agents import read_checkpoint
+        from permqn.common.checkpoint import read_checkpoint
 
         ckpt = read_checkpoint(run_dir / "checkpoint.pt")
         if ckpt["kind"] != "dqn" or "optimizer" not in ckpt:
@@ -1129,7 +1129,7 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
     memory_key = f"dqn-{os.getpid()}-{id(memory)}"
     if cfg.memory.enabled:
         recall = memory_module if backend == "direct" else WorkerMemoryRecall(memory_module, memory_key)
-        modules += [_InitFlag(), recall]
+        modules += [InitFlag(), recall]
     policy = TensorDictSequential(*modules)
 
     rb, rb_kind = make_replay_buffer(cfg.replay, seed=cfg.seed + frames)

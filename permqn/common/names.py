@@ -1,0 +1,61 @@
+"""The shipped configs and models, by name as well as by path.
+
+``--config dqn`` is ``configs/dqn.yaml`` and ``--policy cnn-default`` is the shipped
+``cnn-default.pt``, whether permqn runs from a source checkout (the repository's ``configs/``) or
+from an installed wheel (the same files as package data, ``permqn/data/configs``). A value that
+names an existing file, or looks like a path (a ``/`` or a file suffix), is taken as a path.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from permqn.common.errors import InputError
+
+PACKAGE_DIR = Path(__file__).resolve().parents[1]
+#: The shipped models (package data in both layouts).
+MODEL_DIR = PACKAGE_DIR / "data" / "models"
+
+
+def config_dir() -> Path:
+    """Where the shipped configs are: package data in a wheel, else the checkout's ``configs/``."""
+    installed = PACKAGE_DIR / "data" / "configs"
+    return installed if installed.is_dir() else PACKAGE_DIR.parent / "configs"
+
+
+def config_names() -> list[str]:
+    return sorted(p.stem for p in config_dir().glob("*.yaml"))
+
+
+def model_names() -> list[str]:
+    return sorted(p.stem for p in MODEL_DIR.glob("*.pt"))
+
+
+def _looks_like_path(value: str) -> bool:
+    return "/" in value or "\\" in value or Path(value).suffix != "" or Path(value).exists()
+
+
+def config_path(value: str | Path) -> Path:
+    """A config by name (``dqn``) or path (``configs/dqn.yaml``); an unknown name is an
+    :class:`InputError` listing the shipped ones. A path is returned as given (its reader checks it)."""
+    value = str(value)
+    if _looks_like_path(value):
+        return Path(value)
+    path = config_dir() / f"{value}.yaml"
+    if not path.is_file():
+        raise InputError("--config", f"no shipped config named {value!r} (shipped: {', '.join(config_names())}; "
+                                     "or give a path to a YAML file)")
+    return path
+
+
+def model_path(value: str | Path, key: str = "--policy") -> Path:
+    """A shipped model by name (``cnn-default``) or a checkpoint path; an unknown name is an
+    :class:`InputError` listing the shipped ones."""
+    value = str(value)
+    if _looks_like_path(value):
+        return Path(value)
+    path = MODEL_DIR / f"{value}.pt"
+    if not path.is_file():
+        raise InputError(key, f"no shipped model named {value!r} (shipped: {', '.join(model_names())}; "
+                              "or give a path to a checkpoint .pt)")
+    return path

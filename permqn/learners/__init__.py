@@ -1,0 +1,27 @@
+"""Agents: the exact tabular PERM-QN (:mod:`permqn.learners.tabular`), the neural one
+(:mod:`permqn.learners.dqn`) and the window scorer trained on whole episodes
+(:mod:`permqn.learners.window`), and loading any of them from a checkpoint for evaluation."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable
+
+from permqn.common.checkpoint import read_checkpoint
+
+
+def checkpoint_policy(path: str | Path) -> tuple[dict, Callable]:
+    """``(env_kwargs, make_policy)`` for a checkpoint: the env options the agent was trained with
+    (observation or state encoding) and a factory building its greedy policy for an env."""
+    ckpt = read_checkpoint(path)
+    if ckpt["kind"] == "tabular":
+        from permqn.learners import tabular
+
+        return tabular.policy_from_checkpoint(ckpt, Path(path))
+    if ckpt["kind"] == "window":
+        from permqn.learners import window
+
+        return window.policy_from_checkpoint(ckpt, Path(path))
+    from permqn.learners import dqn
+
+    return dqn.policy_from_checkpoint(ckpt, Path(path))

@@ -1,0 +1,39 @@
+"""Classical planners with the policy interface of the learned agents: the baselines
+(:mod:`~permqn.planners.classical`: random, frontier, warnsdorff, boustrophedon), the known-map
+reference (:mod:`~permqn.planners.reference`) and the safe-return shield
+(:mod:`~permqn.planners.safety`). :func:`make_baseline` builds any of them by name."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from tensordict.nn import TensorDictModuleBase
+
+from permqn.planners.classical import BASELINES, BoustrophedonPolicy, FrontierPolicy, RandomPolicy, WarnsdorffPolicy
+from permqn.planners.reference import KnownMapPolicy
+from permqn.planners.safety import SafeReturn
+
+__all__ = ["BASELINES", "BoustrophedonPolicy", "FrontierPolicy", "KnownMapPolicy", "RandomPolicy", "SafeReturn",
+           "WarnsdorffPolicy", "make_baseline"]
+
+
+def make_baseline(name: str, env: Any = None, seed: int = 0) -> TensorDictModuleBase:
+    """Build a baseline by name (``random``, ``frontier``, ``warnsdorff``, ``boustrophedon``, or ``known-map``, the
+    privileged reference of :mod:`permqn.planners.reference`).
+
+    Args:
+        name: the baseline.
+        env: the env it will act in (built with ``include_known_map=True`` for the planners).
+        seed: seed of the random policy (the planners are deterministic).
+    """
+    if name == "random":
+        return RandomPolicy(env, seed=seed)
+    if name == "frontier":
+        return FrontierPolicy(env)
+    if name == "warnsdorff":
+        return WarnsdorffPolicy(env)
+    if name == "boustrophedon":
+        return BoustrophedonPolicy(env)
+    if name == "known-map":  # the privileged reference (it reads env.true_map): permqn.planners.reference
+        return KnownMapPolicy(env)
+    raise ValueError(f"unknown baseline {name!r}; expected one of {', '.join(BASELINES)}")
