@@ -22,7 +22,7 @@ Variants (everything else is configs/dqn.yaml, shrunk to the same small budget f
 
 Each run trains in-process (``permqn.learners.dqn.train``) and is evaluated greedily on shipped
 MovingAI maps never seen in training. Rewrites the "ablation" block of the ``## Neural`` section
-of docs/results.md.
+of docs/research/results.md.
 """
 
 from __future__ import annotations
@@ -203,7 +203,7 @@ def _ratio(r: float) -> str:
 
 
 def write_table(rows: list, wall: float, args) -> None:
-    """Render the ablation block of docs/results.md from the run rows (also used by --from-json)."""
+    """Render the ablation block of docs/research/results.md from the run rows (also used by --from-json)."""
     from permqn.common.config import load_config
 
     cfg = load_config(args.config)

@@ -1,6 +1,6 @@
 """Ablation of tabular PERM-QN: which component buys what, and the energy study.
 
-    python bench/ablation_tabular.py [--seeds 5] [--workers 2] [--out docs/results.md]
+    python bench/ablation_tabular.py [--seeds 5] [--workers 2] [--out docs/research/results.md]
 
 For both shipped tabular configs (``configs/tabular.yaml``, paper fidelity, and
 ``configs/tabular-plus.yaml``, ours) it trains five variants -- plain Q-learning (no replay, no
@@ -11,11 +11,11 @@ several seeds, and reports the greedy evaluation of ``metrics.json`` (coverage, 
 the episode at which the periodic greedy evaluation first covered 99 % and the training wall time,
 mean +- std over seeds. Then the energy study: tight budget (``budget_factor 1.5``,
 ``return_to_base``), energy-aware weights vs constant weights, does the robot come home more often?
-Learning curves (greedy coverage vs episodes) go to ``docs/tabular-*.png``.
+Learning curves (greedy coverage vs episodes) go to ``docs/research/tabular-*.png``.
 
 The runs are SHORTER than the configs' own (few episodes, see ``SHORT``) so that the whole
 ablation takes about 12 minutes on a 2-core machine; the overrides are written into the report.
-The script writes the ``## Tabular`` section of ``docs/results.md`` itself (replacing only that
+The script writes the ``## Tabular`` section of ``docs/research/results.md`` itself (replacing only that
 section, keeping any other section).
 """
 
@@ -144,7 +144,7 @@ def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seeds", type=int, default=5)
     p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--out", type=Path, default=ROOT / "docs" / "results.md")
+    p.add_argument("--out", type=Path, default=ROOT / "docs" / "research" / "results.md")
     p.add_argument("--work-dir", type=Path, default=ROOT / "runs" / "ablation_tabular")
     p.add_argument("--configs", nargs="*", default=list(SHORT))
     args = p.parse_args(argv)
@@ -179,7 +179,7 @@ def main(argv=None) -> None:
           "",
           "Runs are shortened versions of the shipped configs (overrides per config below) so that the whole "
           "ablation fits in about 12 minutes; the full-length `configs/tabular-plus.yaml` result is in "
-          "docs/tabular.md. Each run trains on ONE fixed map from its fixed base (a Q-table is tied to one "
+          "docs/research/tabular.md. Each run trains on ONE fixed map from its fixed base (a Q-table is tied to one "
           "map) and is evaluated greedily on that map (the run's `metrics.json`). `first_99` is the number of "
           "training episodes after which the periodic greedy evaluation first covered >= 99 % (\"never\" = not "
           "within the run; `(k/n)` = only k of n seeds got there, mean over those). `t99` is the step at which "
@@ -197,7 +197,7 @@ def main(argv=None) -> None:
             for variant in VARIANTS:
                 runs = results.get((config, map_name, variant), [])
                 md.append(f"| {variant} | " + " | ".join(fmt([r[c] for r in runs]) for c in COLS) + " |")
-            png = ROOT / "docs" / f"tabular-{config}-{'random' if map_name.startswith('random 16') else 'crop'}.png"
+            png = ROOT / "docs" / "research" / f"tabular-{config}-{'random' if map_name.startswith('random 16') else 'crop'}.png"
             curves_png(results, config, map_name, png)
             md += ["", f"![learning curves]({png.name})", ""]
     md += ["### Energy study", "",

@@ -3,7 +3,7 @@
     python bench/env_throughput.py --guide --threads 1   # full run (several minutes on 2 CPU cores)
     python bench/env_throughput.py --threads 1 --guide --batch 1 64 1024 4096 \
         --big-map permqn/data/maps/Berlin_1_256.map --cnn permqn/data/models/cnn-default.pt permqn/data/models/window-es.pt permqn/data/models/cnn-dqn.pt \
-        --out docs/bench-env.txt                        # the README's table
+        --out docs/research/bench-env.txt                        # the README's table
     python bench/env_throughput.py --quick --guide       # CI smoke: small maps/batches, a few steps
     python bench/env_throughput.py --maps 32 --batch 1024 --device cpu --steps 50 --threads 1
 

@@ -15,7 +15,7 @@ that breaker, everything else equal:
 
 and reports coverage, steps_ratio and ``override share`` = the fraction of all steps whose action
 the breaker replaced (the rest are the network's). Rewrites the ``loop_breaker`` block of the
-``## Neural`` section of docs/results.md.
+``## Neural`` section of docs/research/results.md.
 """
 
 from __future__ import annotations

@@ -16,7 +16,7 @@ the weights are sent to the workers (``update_policy_weights_()``, as the traine
 each update) and the next batch follows; the first two batches (start-up) are not timed.
 Then (unless ``--no-eval``) times ``eval.py --workers 1`` against ``--workers N`` on the shipped
 maps (``--eval-policy``, 3 episodes, seed 0) and checks that both JSONs are equal but for ``wall_s``.
-Prints the tables and rewrites the ``scaling`` block of docs/scaling.md.
+Prints the tables and rewrites the ``scaling`` block of docs/research/scaling.md.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ import torch  # noqa: E402
 
 from bench.common import format_info, machine_info, table  # noqa: E402
 
-DOC = ROOT / "docs" / "scaling.md"
+DOC = ROOT / "docs" / "research" / "scaling.md"
 
 
 def measure(backend: str, workers: int, batches: int, cfg) -> float:
@@ -105,7 +105,7 @@ def eval_scaling(workers: int, policy: str, tmp: Path) -> list:
 
 
 def write_block(text: str, path: Path = DOC) -> None:
-    """Replace the ``<!-- scaling -->...<!-- /scaling -->`` block of docs/scaling.md."""
+    """Replace the ``<!-- scaling -->...<!-- /scaling -->`` block of docs/research/scaling.md."""
     doc = path.read_text()
     block = f"<!-- scaling -->\n{text.strip()}\n<!-- /scaling -->"
     pat = re.compile(r"<!-- scaling -->.*?<!-- /scaling -->", re.S)
@@ -123,7 +123,7 @@ def main(argv=None) -> None:
     p.add_argument("--no-eval", action="store_true", help="skip the parallel-evaluation timing")
     p.add_argument("--eval-policy", nargs="+", default=["frontier", "permqn/data/models/cnn-dqn.pt"],
                    help="policies of the parallel-evaluation timing (each serial, then parallel)")
-    p.add_argument("--no-write", action="store_true", help="print only, do not touch docs/scaling.md")
+    p.add_argument("--no-write", action="store_true", help="print only, do not touch docs/research/scaling.md")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     from permqn.common.config import load_config

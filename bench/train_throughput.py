@@ -16,7 +16,7 @@ policy: CNN, epsilon-greedy, memory module), the time of one gradient update (DQ
 :class:`permqn.learners.dqn.FusedDQNLoss`, the one-forward variant), and the whole training loop
 (``permqn.learners.dqn.train``: collection + replay writes + updates). The split (ms per env frame
 for collection, ms per frame for learning = update time x replay ratio) says what remains once the
-env is fast. Rewrites the "throughput" block of the "## Neural" section of docs/results.md.
+env is fast. Rewrites the "throughput" block of the "## Neural" section of docs/research/results.md.
 """
 
 from __future__ import annotations
@@ -36,11 +36,11 @@ sys.path.insert(0, str(ROOT))
 
 import torch  # noqa: E402
 
-RESULTS = ROOT / "docs" / "results.md"
+RESULTS = ROOT / "docs" / "research" / "results.md"
 
 
 def publish(name: str, text: str, write: bool = True) -> None:
-    """Print a results block and, unless ``write`` is False (``--no-write``), put it in docs/results.md."""
+    """Print a results block and, unless ``write`` is False (``--no-write``), put it in docs/research/results.md."""
     print(text)
     if write:
         write_block(name, text)
@@ -48,12 +48,12 @@ def publish(name: str, text: str, write: bool = True) -> None:
 
 def write_block(name: str, text: str, path: Path = RESULTS) -> None:
     """Replace (or append) the block ``<!-- neural:NAME -->...<!-- /neural:NAME -->`` inside the
-    ``## Neural`` section of docs/results.md, creating the section at the end if needed (other
+    ``## Neural`` section of docs/research/results.md, creating the section at the end if needed (other
     sections, e.g. ``## Tabular``, are left untouched)."""
     doc = path.read_text() if path.exists() else "# Results\n"
     if "\n## Neural" not in "\n" + doc:
         doc = doc.rstrip("\n") + "\n\n## Neural\n\nWritten by bench/train_throughput.py and bench/ablation_dqn.py " \
-              "(and the shipped model's evaluation, see docs/neural.md).\n"
+              "(and the shipped model's evaluation, see docs/research/neural.md).\n"
     block = f"<!-- neural:{name} -->\n{text.strip()}\n<!-- /neural:{name} -->"
     pat = re.compile(rf"<!-- neural:{name} -->.*?<!-- /neural:{name} -->", re.S)
     if pat.search(doc):
@@ -145,7 +145,7 @@ def main(argv=None) -> None:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--device", default="cpu")
     p.add_argument("--configs", nargs="+", default=CONFIGS, help="config files; the first is the reference")
-    p.add_argument("--no-write", action="store_true", help="print only, do not touch docs/results.md")
+    p.add_argument("--no-write", action="store_true", help="print only, do not touch docs/research/results.md")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     rows = {c: measure(c, args.frames, args.threads, args.device) for c in args.configs}

@@ -12,7 +12,7 @@ episodes (``permqn.evaluation.episodes.evaluate_maps``, the engine of eval.py, n
 stranded rate, coverage at the end of the episode (at the base when it returned) and steps_ratio,
 mean +- std over seeds. One model per seed is trained over the whole budget range (not one per
 budget, as the tabular study does): that is how the mission model is trained. Writes
-``docs/missions-fig3-neural.md`` and ``docs/missions-fig3-neural.png``.
+``docs/research/missions-fig3-neural.md`` and ``docs/research/missions-fig3-neural.png``.
 """
 
 from __future__ import annotations
@@ -112,8 +112,8 @@ def main(argv=None) -> None:
     from permqn.common.checkpoint import atomic_write
     from permqn.evaluation.plotting import budget_curves
 
-    atomic_write(ROOT / "docs" / "missions-fig3-neural.md", lambda f: f.write(text))
-    budget_curves(res, args.budgets, [label for label, _ in WEIGHTS], ROOT / "docs" / "missions-fig3-neural.png",
+    atomic_write(ROOT / "docs" / "research" / "missions-fig3-neural.md", lambda f: f.write(text))
+    budget_curves(res, args.budgets, [label for label, _ in WEIGHTS], ROOT / "docs" / "research" / "missions-fig3-neural.png",
                   title="{} (DQN, return_to_base)")
     print(text)
 

@@ -7,7 +7,7 @@ For each budget (x n_free) and each weighting it trains the tabular PERM-QN of
 PERM-QN, replay and memory on, battery in the state) on the ablation's random 16x16 map with
 ``return_to_base``, one run per seed, and reports the greedy evaluation (``metrics.json``): return
 rate, success, coverage at the end of the episode (at the base when it returned) and steps_ratio,
-mean +- std over seeds. Writes ``docs/missions-fig3.md`` and ``docs/missions-fig3.png``.
+mean +- std over seeds. Writes ``docs/research/missions-fig3.md`` and ``docs/research/missions-fig3.png``.
 """
 
 from __future__ import annotations
@@ -62,10 +62,10 @@ def main(argv=None) -> None:
     for (budget, label), rs in res.items():
         md.append(f"| {budget} | {label} | " + " | ".join(fmt([r[c] for r in rs]) for c in cols) + " |")
     text = "\n".join(md) + "\n"
-    (ROOT / "docs" / "missions-fig3.md").write_text(text)
+    (ROOT / "docs" / "research" / "missions-fig3.md").write_text(text)
     from permqn.evaluation.plotting import budget_curves
 
-    budget_curves(res, args.budgets, ("energy-aware (Eqs 8-10)", "constant"), ROOT / "docs" / "missions-fig3.png")
+    budget_curves(res, args.budgets, ("energy-aware (Eqs 8-10)", "constant"), ROOT / "docs" / "research" / "missions-fig3.png")
     print(text)
 
 

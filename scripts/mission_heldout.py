@@ -8,7 +8,7 @@ training, the one ``train.keep_best`` selects on) with the *same* settings, read
 (default ``configs/dqn-mission.yaml``): its seed (or ``--seed``: another held-out set), ``dqn.eval_random`` (or ``--random``),
 ``dqn.eval_missions``, ``dqn.eval_epsilon`` / ``eval_breaker`` and ``train.eval_episodes``. The
 maps are generated with seeds ``seed + 10_000 + i``, disjoint from the training maps; the shipped
-maps of ``permqn/data/maps`` are never used here (docs/missions.md: model selection is never on
+maps of ``permqn/data/maps`` are never used here (docs/research/missions.md: model selection is never on
 them). Prints one line per checkpoint and mission and the selection score
 (:func:`permqn.learners.dqn.selection_score`) over all of them; ``--json`` writes the results.
 """

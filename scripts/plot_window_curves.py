@@ -1,6 +1,6 @@
 """Plot the ES learning curves of window checkpoints (held-out steps_ratio against generations).
 
-    python scripts/plot_window_curves.py CKPT [CKPT ...] --out docs/window-es-curves.png
+    python scripts/plot_window_curves.py CKPT [CKPT ...] --out docs/research/window-es-curves.png
 
 Each ``kind: window`` checkpoint holds its run's held-out curve (``history``: the weights scored
 every 10 generations on fixed generated maps, as a ratio to Warnsdorff's rule, the start, on the
@@ -23,7 +23,7 @@ from permqn.common.errors import InputError, cli_errors  # noqa: E402
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("checkpoints", nargs="+", type=Path)
-    p.add_argument("--out", type=Path, default=ROOT / "docs" / "window-es-curves.png")
+    p.add_argument("--out", type=Path, default=ROOT / "docs" / "research" / "window-es-curves.png")
     args = p.parse_args(argv)
 
     import matplotlib

@@ -1,4 +1,4 @@
-"""Score policies on the generated model-selection sets (issue 9; docs/neural.md).
+"""Score policies on the generated model-selection sets (issue 9; docs/research/neural.md).
 
     python scripts/selection_sets.py POLICY [POLICY ...] [--sets iid rooms]
 
@@ -20,7 +20,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 
-#: (family, eval.py arguments): the sets of docs/neural.md, "Guide actions" and "Whole episodes".
+#: (family, eval.py arguments): the sets of docs/research/neural.md, "Guide actions" and "Whole episodes".
 SETS = [
     ("iid", ["--random", "48", "48", "0.2", "4", "--seed", "20000"]),
     ("iid", ["--random", "32", "32", "0.1", "4", "--seed", "20001"]),

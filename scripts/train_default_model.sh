@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Train the default learned explorer (issue 9) from scratch, in two stages (docs/neural.md, "Whole
+# Train the default learned explorer (issue 9) from scratch, in two stages (docs/research/neural.md, "Whole
 # episodes"), about 36 minutes on an idle 2-core CPU:
 #   1. permqn/data/models/window-es.pt: the window scorer fitted by evolution strategies to the length of
 #      whole episodes (scripts/train_window_model.sh, ~31 min);

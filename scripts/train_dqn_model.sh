@@ -12,4 +12,4 @@ RUN=${1:-runs/cnn-dqn}
 SRC="$RUN/best.pt"
 [ -f "$SRC" ] || SRC="$RUN/checkpoint.pt"
 "$PY" -c "from permqn.learners.dqn import export_checkpoint; export_checkpoint('$SRC', 'permqn/data/models/cnn-dqn.pt')"
-"$PY" -c "from permqn.learners.dqn import plot_learning_curve; plot_learning_curve('$RUN', 'docs/dqn-learning-curve.png')"
+"$PY" -c "from permqn.learners.dqn import plot_learning_curve; plot_learning_curve('$RUN', 'docs/research/dqn-learning-curve.png')"

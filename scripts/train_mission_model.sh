@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Train the learned mission agent of issue 10 (permqn/data/models/cnn-mission-guided.pt): DAgger imitation of
 # Warnsdorff + the safe-return shield (margin 4) by the guide-restricted mission CNN of
-# configs/dqn-mission-guided.yaml (docs/missions.md, "The guided mission model"). 40 % of every
+# configs/dqn-mission-guided.yaml (docs/research/missions.md, "The guided mission model"). 40 % of every
 # minibatch comes from the shield's steps (the way home and the dock), and half of it has its spare
 # energy redrawn (--monotone-spare). One network per seed, all seeds at once (one torch thread each);
 # with two or more seeds OUT is their ensemble (scripts/ensemble_models.py: the mean of the networks'

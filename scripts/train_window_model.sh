@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Train the learned explorer permqn/data/models/window-es.pt (issue 9): a linear scorer over an egocentric
 # 5 x 5 window of each candidate move, fitted by evolution strategies to the length of whole
-# episodes (permqn.learners.window, docs/neural.md "Whole episodes: the window scorer"). About 31
+# episodes (permqn.learners.window, docs/research/neural.md "Whole episodes: the window scorer"). About 31
 # minutes on an idle 2-core CPU. The maps are generated (24-96 cells a side, half independent
 # obstacle cells, half floor plans, density 0-0.3): no shipped map is seen.
 #   bash scripts/train_window_model.sh [OUT] [SEED]

@@ -5,7 +5,7 @@
 
 Each number comes from an eval.py JSON in docs/eval/ (seed 0), written by this script with the
 command shown in the README; the benchmark table is bench/env_throughput.py's saved output
-(docs/bench-env.txt, from `python bench/env_throughput.py --out docs/bench-env.txt`). Nothing in
+(docs/research/bench-env.txt, from `python bench/env_throughput.py --out docs/research/bench-env.txt`). Nothing in
 the section is typed in by hand.
 """
 
@@ -21,9 +21,9 @@ ROOT = Path(__file__).resolve().parents[1]
 MAPS = ["empty-32-32", "random-32-32-10", "random-32-32-20", "empty-64-64", "random-64-64-20", "lak307d"]
 BIG = "Berlin_1_256"
 MODEL = ROOT / "checkpoints" / "cnn-dqn.pt"
-#: The learned explorer of issue 9 (configs/dqn-guided.yaml, docs/neural.md "Guide actions").
+#: The learned explorer of issue 9 (configs/dqn-guided.yaml, docs/research/neural.md "Guide actions").
 GUIDED = ROOT / "checkpoints" / "cnn-guided.pt"
-#: The learned explorer trained on whole episodes (permqn.learners.window, docs/neural.md "Whole episodes").
+#: The learned explorer trained on whole episodes (permqn.learners.window, docs/research/neural.md "Whole episodes").
 WINDOW = ROOT / "checkpoints" / "window-es.pt"
 #: The default learned explorer: the guide-restricted CNN distilled from WINDOW by DAgger.
 DEFAULT = ROOT / "checkpoints" / "cnn-default.pt"
@@ -226,7 +226,7 @@ def recipe_ablation_sentence() -> str:
 
     seeds = len({r["seed"] for r in rows})
     frames = json.loads(path.read_text()).get("frames")
-    return (f" At its recipe and budget ({frames:,} frames, {seeds} seeds, [docs/results.md](docs/results.md)) the paper's parts "
+    return (f" At its recipe and budget ({frames:,} frames, {seeds} seeds, [docs/research/results.md](docs/research/results.md)) the paper's parts "
             f"are worth little: the paper's priority {mean('perm'):.3f} against uniform replay's {mean('uniform'):.3f}, "
             f"memory off {mean('memory_off'):.3f}, a plain reward {mean('plain_reward'):.3f}; without our guide shaping "
             f"{mean('shaping_off'):.3f}, without the guide {mean('guide_off'):.3f} (mean steps_ratio on four shipped maps).")
@@ -289,10 +289,10 @@ def main() -> None:
                   f"**{'met' if by[model] < by[old] else 'not met'}**. The known-map reference "
                   f"gets {fmt(by['known-map'])}." + (
                       " The margin over warnsdorff is smaller than the spread of the training seeds and of the "
-                      "bases (three seeds and a second set of bases in [docs/neural.md](docs/neural.md), "
+                      "bases (three seeds and a second set of bases in [docs/research/neural.md](docs/research/neural.md), "
                       "\"Guide actions\"): the model is as good as the planner it imitates, not reliably "
                       "better." if model == "cnn-guided" else "") + (
-                      " Three training seeds and the generated selection sets: [docs/neural.md](docs/neural.md), "
+                      " Three training seeds and the generated selection sets: [docs/research/neural.md](docs/research/neural.md), "
                       "\"Whole episodes\"." if model in ("window-es", "cnn-default") else ""), ""]
     if DEFAULT.is_file():
         lines += [f"What the default learned explorer `permqn/data/models/cnn-default.pt` uses (read off its config): "
@@ -306,7 +306,7 @@ def main() -> None:
         lines += [f"What `permqn/data/models/cnn-guided.pt` uses (read off its config): {model_parts(GUIDED)}. It chooses only "
                   "among the guide's moves (the first moves of the shortest known paths to the nearest unknown or "
                   "unvisited cell: frontier's candidates), so the planner proposes and the network picks; no DQN "
-                  "fine-tuning (it made the model worse: [docs/neural.md](docs/neural.md), \"Guide actions\"). "
+                  "fine-tuning (it made the model worse: [docs/research/neural.md](docs/research/neural.md), \"Guide actions\"). "
                   "No loop breaker.", ""]
     if MODEL.is_file():
         lines += [f"What the DQN `permqn/data/models/cnn-dqn.pt` (the paper's method with our additions, `configs/dqn.yaml`) uses (read off its config): "
@@ -320,7 +320,7 @@ def main() -> None:
                   f"{fmt(cnn['steps_ratio'])}: **{'met' if met else 'not met'}**. The evaluated policy is the "
                   "Q-network plus its loop breaker (a guide move with probability 0.2 while stagnating); "
                   "`bench/loop_breaker.py` measures the share of steps the breaker takes and the network "
-                  "alone ([docs/results.md](docs/results.md)).", ""]
+                  "alone ([docs/research/results.md](docs/research/results.md)).", ""]
         # 256x256, full budget (3 x n_free), one episode each.
         big_runs = [("cnn-dqn", str(MODEL.relative_to(ROOT)))]
         if GUIDED.is_file():
@@ -370,20 +370,20 @@ def main() -> None:
     if fid_train >= 0.9 and fid_train - fid["aggregate"]["coverage"] > 0.2:
         lines += ["The fidelity config reaches high coverage while exploring, but its greedy policy over the position "
                   "state (one action per cell, whatever has been covered so far) falls into a loop early.", ""]
-    lines += ["The ablations are in [docs/results.md](docs/results.md).", ""]
+    lines += ["The ablations are in [docs/research/results.md](docs/research/results.md).", ""]
     bench = ROOT / "docs" / "bench-env.txt"
     if bench.is_file():
         text = bench.read_text()
         lines += ["### Env throughput", "",
                   "`python bench/env_throughput.py --threads 1 --guide --batch 1 64 1024 4096 --big-map "
                   "permqn/data/maps/Berlin_1_256.map --cnn permqn/data/models/cnn-default.pt permqn/data/models/window-es.pt permqn/data/models/cnn-dqn.pt "
-                  "--out docs/bench-env.txt` (robot-steps per second, random "
+                  "--out docs/research/bench-env.txt` (robot-steps per second, random "
                   "actions, torch `CoverageEnv` vs one-robot-at-a-time numpy loops, on the machine printed in the "
                   "header):", "",
                   "```", text.rstrip(), "```", ""]
         lines += [bench_summary(text), ""]
     lines += missions_section()
-    lines += ["Ablations (tabular and neural) and the energy study: [docs/results.md](docs/results.md).", ""]
+    lines += ["Ablations (tabular and neural) and the energy study: [docs/research/results.md](docs/research/results.md).", ""]
     readme = (ROOT / "README.md").read_text()
     readme = replace_block(readme, "<!-- results:begin -->", "<!-- results:end -->", "\n".join(lines))
     readme = replace_block(readme, "<!-- scaling-table -->", "<!-- /scaling-table -->", scaling_block())
@@ -411,7 +411,7 @@ def _mission_doc(doc: Path) -> tuple[str, list, str]:
 
 
 def missions_section() -> list:
-    """The mission table of ``scripts/missions_study.py classical`` (docs/missions-classical.md) and its
+    """The mission table of ``scripts/missions_study.py classical`` (docs/research/missions-classical.md) and its
     pictures (``pictures``): copied from the files that script writes, never typed in."""
     doc = ROOT / "docs" / "missions-classical.md"
     if not doc.is_file():
@@ -429,7 +429,7 @@ def missions_section() -> list:
     if berlin.is_file():  # the big shipped map, in a table of its own (CPU time)
         b_regen, b_table, b_targets = _mission_doc(berlin)
         out += ["The same missions on the shipped 256 x 256 map, `Berlin_1_256` "
-                "([docs/missions-berlin.md](docs/missions-berlin.md); " + b_regen.replace("Regenerate: ", "") + "):",
+                "([docs/research/missions-berlin.md](docs/research/missions-berlin.md); " + b_regen.replace("Regenerate: ", "") + "):",
                 "", *b_table, ""]
         if b_targets:
             out += ["On `Berlin_1_256`: " + b_targets.split(". The shipped CNN")[0] + ".", ""]
@@ -448,13 +448,13 @@ def missions_section() -> list:
                 "Fig. 3), tabular and DQN: the energy-aware weights do not beat constant ones at our budgets "
                 "(docs/missions.md, studies (d) and (e)).", ""]
     if (ROOT / "docs" / "missions-paths.png").is_file():
-        out += ["![missions](docs/missions-paths.png)", "",
+        out += ["![missions](docs/research/missions-paths.png)", "",
                 "Left: `random-32-32-20`, `return_to_base` at 1.0 × n_free, frontier + safe return, the path coloured "
                 "by the battery, X where the shield turned the robot home. Right: `lak307d`, `recharge` at 0.5 × "
                 "n_free per charge, the path coloured by the charge it was driven on "
                 "(`python scripts/missions_study.py pictures`).", ""]
     if (ROOT / "docs" / "missions-paths-cnn-mission-guided.png").is_file():
-        out += ["![learned missions](docs/missions-paths-cnn-mission-guided.png)", "",
+        out += ["![learned missions](docs/research/missions-paths-cnn-mission-guided.png)", "",
                 "The same two missions driven by the learned `cnn-mission-guided` alone (no shield): X where it "
                 "turned home by itself (the start of each uninterrupted walk to the base; "
                 "`python scripts/missions_study.py pictures --picture-policy cnn-mission-guided`).", ""]
@@ -462,14 +462,14 @@ def missions_section() -> list:
 
 
 def scaling_block() -> str:
-    """README's scaling table: the block ``bench/scaling.py`` writes into docs/scaling.md."""
+    """README's scaling table: the block ``bench/scaling.py`` writes into docs/research/scaling.md."""
     import re
 
     doc = (ROOT / "docs" / "scaling.md").read_text()
     m = re.search(r"<!-- scaling -->\n(.*?)<!-- /scaling -->", doc, re.S)
     block = m.group(1).strip() if m else "(run `python bench/scaling.py`)"
     return ("Collection frames/s (learner excluded) and parallel evaluation, from `bench/scaling.py`'s block in "
-            "[docs/scaling.md](docs/scaling.md) (which also says what to expect on more cores):\n\n" + block)
+            "[docs/research/scaling.md](docs/research/scaling.md) (which also says what to expect on more cores):\n\n" + block)
 
 
 if __name__ == "__main__":

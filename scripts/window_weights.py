@@ -1,4 +1,4 @@
-"""Print the weights of a window checkpoint as tables (the source of docs/neural.md, "What it learned").
+"""Print the weights of a window checkpoint as tables (the source of docs/research/neural.md, "What it learned").
 
     python scripts/window_weights.py permqn/data/models/window-es.pt
 

@@ -18,7 +18,7 @@ def study():
 
 
 def test_read_classical_parses_the_shipped_table(study):
-    t = study.read_classical(ROOT / "docs/missions-classical.md")
+    t = study.read_classical(ROOT / "docs/research/missions-classical.md")
     assert t["command"].startswith("python scripts/missions_study.py classical")
     assert t["maps"] == t["map_names"] == study.DEFAULT_MAPS and (t["episodes"], t["seed"]) == (2, 0)
     assert all(res["cells"] is not None and len(res["cells"]) == len(t["maps"]) for _, _, res in t["rows"])
@@ -29,10 +29,10 @@ def test_read_classical_parses_the_shipped_table(study):
 
 def test_keep_rows_with_nothing_rerun_rewrites_the_same_table(study, tmp_path, monkeypatch):
     md = tmp_path / "missions-classical.md"
-    shutil.copy(ROOT / "docs/missions-classical.md", md)
+    shutil.copy(ROOT / "docs/research/missions-classical.md", md)
     monkeypatch.setattr(study, "CLASSICAL_MD", md)
     study.main(["classical", "--policies", "--keep-rows"])
-    before = (ROOT / "docs/missions-classical.md").read_text().splitlines()
+    before = (ROOT / "docs/research/missions-classical.md").read_text().splitlines()
     after = md.read_text().splitlines()
     assert len(before) == len(after) and (tmp_path / "missions-classical.png").exists()
     assert [a for i, a in enumerate(after) if i != 2] == [b for i, b in enumerate(before) if i != 2]

@@ -59,7 +59,7 @@ class EnvConfig:
         obs_scales: cell sizes of the robot-centred pooled views (1 = full resolution).
         obs_global: add a pooled view of the whole map.
         obs_guide: add the ``guide`` channel: the moves that start a shortest known path to the
-            nearest unknown or unvisited cell (ours, off by default; docs/neural.md).
+            nearest unknown or unvisited cell (ours, off by default; docs/research/neural.md).
         cell_size: coarsen a map file to robot-sized cells: metres for a ROS ``.yaml`` map (read
             against its ``resolution``), else a whole number of pixels per side; a coarse cell is
             free only if all its pixels are (:func:`permqn.common.maps.coarsen`). ``None`` = as stored.
@@ -120,10 +120,10 @@ class EnvConfig:
 
 @dataclass
 class RewardConfig:
-    """How the environment assembles the paper's reward (SPEC section 2, ``docs/reward.md``).
+    """How the environment assembles the paper's reward (SPEC section 2, ``docs/research/reward.md``).
 
     Used by :func:`permqn.paper.rewards.reward_terms`. Every default is ours (the paper's Tables 1-2 are
-    not in the text); ``docs/reward.md`` gives the reason for each.
+    not in the text); ``docs/research/reward.md`` gives the reason for each.
 
     Args:
         coverage_modulation: Eq 2 ``literal`` (sin(pi*s) = 0 for integer s, so it is pure decay) or
@@ -477,7 +477,7 @@ class DQNConfig:
             (0 = pure greedy). Part of the policy, stored with the checkpoint and used by eval.py.
         eval_breaker: what the loop breaker does: ``random`` (a random move, not into a known
             obstacle when masking is on) or ``guide`` (a move of the ``guide`` channel: towards the
-            nearest unknown/unvisited cell; needs ``env.obs_guide``). Ours; docs/neural.md.
+            nearest unknown/unvisited cell; needs ``env.obs_guide``). Ours; docs/research/neural.md.
         threads: torch CPU threads (0 = torch's default).
         mask_known_obstacles: ours: the Q-values of moves into a cell the robot knows is an
             obstacle (or off the map) are pushed far down inside the network and exploration never
@@ -581,7 +581,7 @@ class TrainConfig:
 
 @dataclass
 class CollectorConfig:
-    """Where the training env steps run (``permqn.envs.collectors``; docs/scaling.md).
+    """Where the training env steps run (``permqn.envs.collectors``; docs/research/scaling.md).
 
     Args:
         backend: ``direct`` (torchrl's ``Collector`` in the learner's process), ``multi`` (torchrl's

@@ -10,7 +10,7 @@ Importing this module registers ``permqn/Coverage-v0``::
 
 * :class:`CoverageGymEnv` -- one robot: a :class:`gymnasium.Env` over an unbatched
   :class:`permqn.envs.coverage.CoverageEnv`. Observation: the env's ``"observation"`` (uint8
-  ``[C, L, L]``, the network input of ``docs/neural.md``); action: ``Discrete(4)`` (up, down,
+  ``[C, L, L]``, the network input of ``docs/research/neural.md``); action: ``Discrete(4)`` (up, down,
   left, right); reward, ``terminated`` and ``truncated`` as the torchrl env's; ``info`` holds the
   scalar state keys (coverage, battery, position, ...).
 * :class:`CoverageVectorEnv` -- ``num_envs`` robots stepped together by one batched

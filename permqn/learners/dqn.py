@@ -3,7 +3,7 @@
 Pieces, all torchrl / tensordict components:
 
 * :class:`QNetwork` -- a small CNN over the env's ``"observation"`` (uint8 ``[C, L, L]``: robot-centred
-  crops at several scales plus a pooled global view, see :mod:`permqn.envs.coverage` and ``docs/neural.md``).
+  crops at several scales plus a pooled global view, see :mod:`permqn.envs.coverage` and ``docs/research/neural.md``).
   The input size depends on the view settings only, never on the map, so one network runs on 16x16
   and on 256x256 maps.
 * :func:`build_learner` -- the network inside a :class:`~torchrl.modules.QValueActor`,

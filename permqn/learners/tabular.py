@@ -29,7 +29,7 @@ from its checkpoint gives exactly the result of an uninterrupted run.
 
 Greedy evaluation (:class:`GreedyPolicy`) takes the first maximal action (or, with
 ``tabular.loop_guard`` >= 0, the :func:`guarded_greedy` action, as in training) and, when the run had
-the memory on, applies the same stagnation-triggered recall (documented in ``docs/tabular.md``).
+the memory on, applies the same stagnation-triggered recall (documented in ``docs/research/tabular.md``).
 
 Every default value is ours (the paper's parameter tables are not in the text we implement).
 """

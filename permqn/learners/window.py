@@ -1,7 +1,7 @@
 """A learned explorer trained on whole episodes: a window scorer fitted by evolution strategies (issue 9).
 
 Why this model. The guide-restricted CNN of ``configs/dqn-guided.yaml`` learns whatever its
-teacher does and no more (docs/neural.md, "Guide actions"): per-decision labels from rollouts are
+teacher does and no more (docs/research/neural.md, "Guide actions"): per-decision labels from rollouts are
 too noisy to teach a tie-break, and Q-learning's one-step targets cannot see a choice's effect on
 backtracking a hundred steps later. What decides an episode's length is the *sum* of those
 choices, so this model is fitted to that sum directly: the objective is the mean steps_ratio of

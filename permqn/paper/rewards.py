@@ -13,7 +13,7 @@ its modulation vanishes.
 
 :func:`reward_terms` is what :class:`permqn.envs.coverage.CoverageEnv` calls every step: it feeds the pure
 functions according to a :class:`permqn.common.config.RewardConfig` and adds the revisit / bump penalties and
-the optional terminal terms. ``docs/reward.md`` documents every choice. All default parameter values
+the optional terminal terms. ``docs/research/reward.md`` documents every choice. All default parameter values
 are ours: the paper's parameter tables (Tables 1-2) are not in the text we implement.
 """
 
@@ -244,7 +244,7 @@ def energy_reward(
     The boundary ``P_battery == n`` takes the first branch, as printed. The two branches do not meet
     at n (the function jumps down by ``lambda_1 n^2 + lambda_2 (1 - n)^3`` there), and with
     non-negative constants the value is positive above n: paid every step, it rewards staying alive
-    (see ``docs/reward.md``).
+    (see ``docs/research/reward.md``).
 
     Args:
         p_battery: P_battery, the remaining energy fraction in [0, 1].

@@ -293,7 +293,7 @@ def open_neighbours(codes: bytes, height: int, width: int, cell: int) -> int:
 
 
 class WarnsdorffPolicy(FrontierPolicy):
-    """Nearest-frontier exploration with Warnsdorff's tie-break (ours; docs/neural.md).
+    """Nearest-frontier exploration with Warnsdorff's tie-break (ours; docs/research/neural.md).
 
     As :class:`FrontierPolicy`, but of the adjacent open cells it takes the one with the fewest open
     neighbours of its own (Warnsdorff's rule for knight's tours: the most constrained square

@@ -57,6 +57,6 @@ class KnownMapWarnsdorffPolicy(KnownMapPolicy):
     """The known-map tour with :class:`permqn.planners.classical.WarnsdorffPolicy`'s tie-break (fewest open
     neighbours on the true map, then the heading, then action order). Privileged like
     :class:`KnownMapPolicy`: a *teacher* for imitation (``scripts/train_imitation.py --teacher
-    known-map-warnsdorff``), never a competitor. Ours (docs/neural.md, "Guide actions")."""
+    known-map-warnsdorff``), never a competitor. Ours (docs/research/neural.md, "Guide actions")."""
 
     tie_key = WarnsdorffPolicy.tie_key
