@@ -204,7 +204,7 @@ def main(argv=None) -> None:
            f"`configs/tabular-plus.yaml` + `{' '.join(SHORT['tabular-plus'] + ENERGY)}`, full PERM-QN "
            "(replay + memory) on the random 16x16 map, tight budget (1.5 x free cells) and the episode only "
            "succeeds back at the base. `returned` = fraction of evaluation episodes that ended at the base; "
-           "`success` = returned with full coverage (SPEC).", "",
+           "`success` = returned with full coverage (docs/spec.md#metrics).", "",
            "| reward weights | returned | success | coverage | steps_ratio |", "|---|---|---|---|---|"]
     for label in ("energy-aware (Eqs 8-10)", "constant weights"):
         runs = results.get(("energy", label), [])

@@ -1,6 +1,6 @@
 """A plain one-robot numpy implementation of :class:`permqn.envs.coverage.CoverageEnv`'s step and observation.
 
-This is the *obvious* implementation, written to be easy to check against SPEC section 1 and the
+This is the *obvious* implementation, written to be easy to check against docs/spec.md#world and the
 ``permqn.envs.coverage`` module docstring, not to be fast: one robot per object, Python ``if``/``for`` for
 the move, the bump and the sensor, and every pooled view recomputed from the known map at every
 step (``reshape``/``sum`` over the whole map) instead of being maintained incrementally. It serves

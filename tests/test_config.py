@@ -1,5 +1,5 @@
 """Every config field is checked for type and range when the config is loaded, and train.py stops
-with a one-line error naming the key before it writes anything (SPEC section 7)."""
+with a one-line error naming the key before it writes anything (docs/spec.md#command-line)."""
 
 import dataclasses
 import subprocess

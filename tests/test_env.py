@@ -1,4 +1,4 @@
-"""Tests for permqn.envs.coverage.CoverageEnv against SPEC sections 1 and 8 and the module docstring.
+"""Tests for permqn.envs.coverage.CoverageEnv against docs/spec.md#world and docs/spec.md#python-api and the module docstring.
 
 Every expected number below was worked out by hand on small hand-made maps; the arithmetic is
 in the comments. Conventions: actions 0 up, 1 down, 2 left, 3 right; cells are (row, col); cell
@@ -234,7 +234,7 @@ def test_scripted_walk(encoding):
         assert _item(td, "at_base") is (pos == BASE)
         assert _item(td, "t90") == (19 if k >= 19 else -1), k
         assert _item(td, "t99") == (20 if k >= 20 else -1), k
-        # SPEC 2: the coverage term is paid only on entering a never-visited cell.
+        # docs/spec.md#rewards: the coverage term is paid only on entering a never-visited cell.
         if not new:
             assert _item(td, "r_coverage") == 0.0
         else:

@@ -1,4 +1,4 @@
-"""Subprocess tests of ``eval.py`` (SPEC section 7): outputs, reproducibility and bad input.
+"""Subprocess tests of ``eval.py`` (docs/spec.md#command-line): outputs, reproducibility and bad input.
 
 Every command line of this file is started at once by one module fixture (each process spends
 seconds importing torch, so running them side by side keeps the file's wall time down); the

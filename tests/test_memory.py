@@ -164,7 +164,7 @@ def test_memory_rejects_bad_mu_and_shapes():
 
 
 def test_memory_full_replaces_lowest_by_default():
-    # SPEC section 4: when full, the lowest-weight trajectory is replaced (even by a lighter one)
+    # docs/spec.md#memory: when full, the lowest-weight trajectory is replaced (even by a lighter one)
     mem = TrajectoryMemory(capacity=2, mu=(0.5, 0.3, 0.2))
     assert mem.replace == "lowest"
     assert add(mem, [1], [-1], success=0.4, sig=(1.0, 0.0))  # 0.4

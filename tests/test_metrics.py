@@ -1,4 +1,4 @@
-"""Aggregates of SPEC section 6: mean, std and count; null-able metrics count defined episodes."""
+"""Aggregates of docs/spec.md#metrics: mean, std and count; null-able metrics count defined episodes."""
 
 import math
 

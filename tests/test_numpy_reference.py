@@ -1,6 +1,6 @@
 """Cross-check of the batched torch ``CoverageEnv`` against the plain numpy one-robot reference.
 
-``bench/numpy_reference.py`` is the obvious per-robot implementation of SPEC section 1 and the
+``bench/numpy_reference.py`` is the obvious per-robot implementation of docs/spec.md#world and the
 ``permqn.envs.coverage`` observation; both are stepped with the same maps, bases and seeded actions and must
 agree exactly (positions, bumps, coverage, counters, uint8 observations). A hand-computed episode
 pins both to the specification itself, so an error shared by the two would still be caught.

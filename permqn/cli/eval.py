@@ -1,4 +1,4 @@
-"""Evaluate a policy (a classical baseline or a trained checkpoint) on maps (SPEC section 7).
+"""Evaluate a policy (a classical baseline or a trained checkpoint) on maps (docs/spec.md#command-line).
 
     python eval.py --policy frontier --maps permqn/data/maps/random-32-32-20.map --episodes 3 \
         --seed 0 --json out.json --plot plots/ --animate plots/

@@ -1,4 +1,4 @@
-"""Train a PERM-QN agent from a config (SPEC section 7).
+"""Train a PERM-QN agent from a config (docs/spec.md#command-line).
 
     python train.py [--config configs/NAME.yaml] [--run-dir DIR] [group.key=value ...]
     python train.py --resume DIR [train.episodes=N ...]   # continue a stopped run

@@ -32,7 +32,7 @@ from permqn.common.errors import InputError
 
 @dataclass
 class EnvConfig:
-    """The world (SPEC section 1).
+    """The world (docs/spec.md#world).
 
     Args:
         map: a map file (``.map``, ``.yaml``, ``.npy``, ``.png``) or ``random``.
@@ -120,7 +120,7 @@ class EnvConfig:
 
 @dataclass
 class RewardConfig:
-    """How the environment assembles the paper's reward (SPEC section 2, ``docs/research/reward.md``).
+    """How the environment assembles the paper's reward (docs/spec.md#rewards, ``docs/research/reward.md``).
 
     Used by :func:`permqn.paper.rewards.reward_terms`. Every default is ours (the paper's Tables 1-2 are
     not in the text); ``docs/research/reward.md`` gives the reason for each.
@@ -328,7 +328,7 @@ def apply_overrides(data: dict, overrides: list[str], source: str = "command lin
 
 @dataclass
 class ReplayConfig:
-    """Prioritized replay (SPEC section 3). Shared by both modes; tabular-only and neural-only
+    """Prioritized replay (docs/spec.md#replay). Shared by both modes; tabular-only and neural-only
     fields say so.
 
     Args:
@@ -362,7 +362,7 @@ class ReplayConfig:
 
 @dataclass
 class MemoryConfig:
-    """Trajectory memory and stagnation-triggered recall (SPEC section 4).
+    """Trajectory memory and stagnation-triggered recall (docs/spec.md#memory).
 
     Args:
         enabled: memory on/off.
@@ -371,7 +371,7 @@ class MemoryConfig:
         retrieve_k: trajectories retrieved by Eq 15 distance.
         window: stagnation when no new cell for this many steps.
         repeat_limit: stagnation when one transition repeats more than this within the window.
-        replace: full-capacity rule: ``lowest`` (SPEC section 4: the lowest-weight trajectory is
+        replace: full-capacity rule: ``lowest`` (docs/spec.md#memory: the lowest-weight trajectory is
             replaced, the fidelity default) or ``lighter`` (ours: only by a heavier one, as
             Algorithm 2 does for the replay buffer; the memory then keeps its best trajectories).
     """

@@ -2,7 +2,7 @@
 
 A map is a 2-D ``numpy`` bool array ``[H, W]`` in which ``True`` is an obstacle and ``False`` a free
 cell. Cell ``(r, c)`` is row ``r`` (counted from the top of the file or image) and column ``c``
-(counted from the left); the robot moves between 4-connected free cells (SPEC section 1).
+(counted from the left); the robot moves between 4-connected free cells (docs/spec.md#world).
 
 File formats understood by :func:`load_map`, chosen by the file extension (case-insensitive):
 
@@ -12,7 +12,7 @@ File formats understood by :func:`load_map`, chosen by the file extension (case-
     ``type``, ``height`` and ``width`` lines in any order; a missing ``type`` line is read as
     ``octile``, since published copies of the maps often drop it) followed by exactly ``H`` rows
     of exactly ``W`` characters. ``.`` and ``G`` are free; ``@ O T S W`` are obstacles. MovingAI
-    itself lets some agents cross swamp ``S`` and water ``W``; this project follows SPEC and
+    itself lets some agents cross swamp ``S`` and water ``W``; this project (docs/spec.md#maps)
     treats both as obstacles. Any other character inside a row is an error. Trailing spaces and
     tabs at the end of a line, blank lines after the last row, a last line without a newline and
     Windows (CRLF) line endings are accepted.
@@ -89,7 +89,7 @@ __all__ = [
 
 PathLike = Union[str, Path]
 
-#: MovingAI characters: free ones and obstacle ones (SPEC section 1).
+#: MovingAI characters: free ones and obstacle ones (docs/spec.md#maps).
 MOVINGAI_FREE = frozenset(".G")
 MOVINGAI_OBSTACLE = frozenset("@OTSW")
 
@@ -614,7 +614,7 @@ def largest_component(obstacle: np.ndarray) -> np.ndarray:
 
 
 def coverable_mask(obstacle: np.ndarray, base: Sequence[int]) -> np.ndarray:
-    """The coverable cells: the 4-connected free component containing ``base`` (SPEC section 1).
+    """The coverable cells: the 4-connected free component containing ``base`` (docs/spec.md#world).
 
     Args:
         obstacle: bool ``[H, W]`` grid, ``True`` = obstacle.
@@ -639,7 +639,7 @@ def coverable_mask(obstacle: np.ndarray, base: Sequence[int]) -> np.ndarray:
 
 
 def pick_start(obstacle: np.ndarray, rng: np.random.Generator) -> tuple[int, int]:
-    """A uniformly random cell of the largest free component (the default base, SPEC section 7).
+    """A uniformly random cell of the largest free component (the default base, docs/spec.md#world).
 
     Args:
         obstacle: bool ``[H, W]`` grid, ``True`` = obstacle.

@@ -14,7 +14,7 @@ the rows of :func:`as_rows`'s ``[workers * B, T]`` view always belong to the sam
 learner's per-robot episode bookkeeping is the same as with ``direct``. Policy weights (and the
 buffers, e.g. the exploration epsilon) are sent with ``collector.update_policy_weights_()``.
 
-The trajectory memory (SPEC section 4) is a Python object, not a tensor, so weight updates cannot
+The trajectory memory (docs/spec.md#memory) is a Python object, not a tensor, so weight updates cannot
 carry it. In a worker, :class:`WorkerMemoryRecall` gives the recall module the worker's own memory
 and :class:`EpisodeRecorder` (a transform on the worker's env) feeds it with the episodes that worker
 finishes: every worker recalls from its own episodes. The learner's memory (checkpointed, used by the

@@ -1,4 +1,4 @@
-"""The coverage world as a torchrl ``EnvBase`` (SPEC sections 1 and 8): thin glue over the world core.
+"""The coverage world as a torchrl ``EnvBase`` (docs/spec.md#world and docs/spec.md#python-api): thin glue over the world core.
 
 ``CoverageEnv`` steps B independent robots at once. The dynamics live in :class:`permqn.world.core.World`
 (batched tensors, ``step(action) -> events``, no TensorDict), the network input in
@@ -55,7 +55,7 @@ STAT_KEYS = (
 
 
 class CoverageEnv(EnvBase):
-    """Batched full-coverage exploration of an unknown grid (SPEC section 1).
+    """Batched full-coverage exploration of an unknown grid (docs/spec.md#world).
 
     Args:
         map_source: a map file path, a bool array/tensor (``[H, W]`` or ``[B, H, W]``, True =

@@ -138,12 +138,12 @@ def evaluate_maps(
             ``RAY_ADDRESS`` is set, else ``process``.
 
     Returns:
-        ``(result, figures)``: the JSON-shaped result of SPEC section 7 and ``{name: figure}``.
+        ``(result, figures)``: the JSON-shaped result of docs/spec.md#command-line and ``{name: figure}``.
         Each map row and the aggregate hold ``METRIC``, ``METRIC_std`` and ``METRIC_count`` for
         every metric (a null-able metric, ``t90``/``t99``, counts only the episodes where it is
         defined), and for the mission metrics (:data:`permqn.evaluation.metrics.MISSION_METRICS`) the
         episodes have. The aggregate's ``METRIC`` is the mean over maps of the per-map means (maps
-        where it is defined), as SPEC section 7 asks; its ``METRIC_std`` and ``METRIC_count`` are
+        where it is defined), as docs/spec.md#command-line asks; its ``METRIC_std`` and ``METRIC_count`` are
         over all episodes of all maps.
     """
     env_kwargs = dict(env_kwargs or {})

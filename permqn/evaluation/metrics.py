@@ -1,4 +1,4 @@
-"""Episode metrics (SPEC section 6): one definition, used by eval.py and by training.
+"""Episode metrics (docs/spec.md#metrics): one definition, used by eval.py and by training.
 
 An episode's metrics are read off the TensorDict of its last step (the env keeps the running
 counts), so every consumer computes them the same way.
@@ -98,7 +98,7 @@ def aggregate(episodes: Iterable[Mapping[str, Optional[float]]]) -> dict:
 def combine(per_map: Iterable[Mapping[str, Optional[float]]]) -> dict:
     """The aggregate over maps of per-map rows holding ``METRIC``, ``METRIC_std``, ``METRIC_count``.
 
-    ``METRIC`` is the mean over maps of the per-map means (maps where the metric is defined; SPEC
+    ``METRIC`` is the mean over maps of the per-map means (maps where the metric is defined; docs/spec.md#metrics
     section 7: "mean over maps"), so every map weighs the same; ``METRIC_std`` is the standard
     deviation over all episodes of all maps (pooled from the per-map means, stds and counts) and
     ``METRIC_count`` the number of episodes where the metric is defined.

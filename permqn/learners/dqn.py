@@ -1,4 +1,4 @@
-"""Neural PERM-QN: a map-size independent CNN Q-network trained with torchrl (SPEC section 5).
+"""Neural PERM-QN: a map-size independent CNN Q-network trained with torchrl (docs/spec.md#learners).
 
 Pieces, all torchrl / tensordict components:
 

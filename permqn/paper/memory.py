@@ -1,5 +1,5 @@
 """Trajectory memory and memory-guided recall (paper: "Memory network utilization", Eqs 15-16,
-Algorithm 3; SPEC section 4).
+Algorithm 3; docs/spec.md#memory).
 
 The memory keeps the trajectories of finished episodes, each weighted by Eq 16. When the robot
 stagnates (no new cell for a while, or a transition repeated too often) the trajectories whose
@@ -200,14 +200,14 @@ class Trajectory:
     distance: float = math.nan
 
 
-#: Full-capacity rules of :class:`TrajectoryMemory` (``lowest`` is SPEC section 4's).
+#: Full-capacity rules of :class:`TrajectoryMemory` (``lowest`` is docs/spec.md#memory's default).
 REPLACE_RULES = ("lowest", "lighter")
 
 
 class TrajectoryMemory:
     """The paper's memory network M: finished episodes' trajectories weighted by Eq 16.
 
-    When the memory is full a new trajectory replaces the lowest-weight stored one (SPEC section 4,
+    When the memory is full a new trajectory replaces the lowest-weight stored one (docs/spec.md#memory,
     ``replace="lowest"``, the default). ``replace="lighter"`` (ours) replaces it only if the new one
     weighs strictly more, as Algorithm 2 does for the replay buffer, and drops it otherwise: a
     memory that keeps its heaviest trajectories instead of its latest.
@@ -222,7 +222,7 @@ class TrajectoryMemory:
             ties between short episodes.
         retrieve_k: how many nearest trajectories one retrieval returns (ours: 3, as in the paper's
             Fig. 4, which shows three retrieved trajectories).
-        replace: the full-capacity rule, ``lowest`` (SPEC: the lowest-weight trajectory is
+        replace: the full-capacity rule, ``lowest`` (docs/spec.md#memory: the lowest-weight trajectory is
             replaced) or ``lighter`` (only when the new one weighs more).
         device: where the stored tensors live.
 

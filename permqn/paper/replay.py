@@ -1,4 +1,4 @@
-"""Prioritized experience replay of PERM-QN (paper Eqs 11-14, Algorithm 2; SPEC section 3).
+"""Prioritized experience replay of PERM-QN (paper Eqs 11-14, Algorithm 2; docs/spec.md#replay).
 
 Three layers:
 
@@ -15,7 +15,7 @@ Three layers:
 Reading of Eq 12 (``R_multi = sum_{t=0}^{N} gamma^t R_t``): everywhere in this module ``n`` is the
 *number of rewards* in the window, ``t = 0 .. n-1``, with ``t = 0`` the transition's own reward. The
 printed upper limit ``N``, read literally, sums ``N + 1`` rewards, so the literal form is ``n = N + 1``;
-the SPEC ("the window is the next N rewards") reads it as ``n = N``. Both are a choice of ``n`` in
+docs/spec.md#replay ("the next N rewards") reads it as ``n = N``. Both are a choice of ``n`` in
 the config. A window is cut after the first ``done`` (the done transition's reward is included) and at
 the end of the available data; it is never bootstrapped with a value estimate, because the paper's
 ``R_multi`` is a plain discounted sum of rewards.
@@ -105,7 +105,7 @@ def perm_priority(
 
 
 def clip_priority(priority: TensorOrNumber, epsilon: TensorOrNumber) -> TensorOrNumber:
-    """Clip priorities from below at ``epsilon`` (SPEC: "a negative priority is clipped to epsilon").
+    """Clip priorities from below at ``epsilon`` (docs/spec.md#replay: "a negative priority is clipped to epsilon").
 
     Eq 13 (``P_i / sum_j P_j``) is a probability only when every priority is non-negative and the
     sum is positive. Eq 11 can go negative (a negative multi-step reward), so a priority below

@@ -1,4 +1,4 @@
-"""Classical coverage baselines (SPEC section 5), as policies with the interface of learned ones.
+"""Classical coverage baselines (docs/spec.md#learners), as policies with the interface of learned ones.
 
 Every baseline is a :class:`tensordict.nn.TensorDictModuleBase`: called on a step's TensorDict it
 writes ``"action"`` (long, the env's batch shape) and returns the TensorDict. Baselines read only

@@ -1,7 +1,7 @@
 """Bases and coverable masks for a batch of maps: connected components labelled in one call.
 
 A base is a seeded uniformly random cell of the map's largest 4-connected free component (or the
-fixed ``start``), and the coverable mask is the component holding the base (SPEC section 1; the
+fixed ``start``), and the coverable mask is the component holding the base (docs/spec.md#world; the
 single-map versions are :func:`permqn.common.maps.pick_start` and :func:`permqn.common.maps.coverable_mask`, which
 this reproduces draw for draw). New maps of a reset (generated ones) go through the fused
 union-find of :func:`permqn.world.kernels.label_cover`, split over ``torch.get_num_threads()`` threads,

@@ -31,7 +31,7 @@ assert OBSTACLE == FREE + 1  # World._sense writes a sensed cell's code as FREE 
 
 
 class World:
-    """Batched coverage world (SPEC section 1): dynamics, sensing and dynamic obstacles.
+    """Batched coverage world (docs/spec.md#world): dynamics, sensing and dynamic obstacles.
 
     Args:
         batch: number of robots B.

@@ -1,11 +1,11 @@
-"""Energy missions (SPEC section 1): docking, recharging, stranding, and the known path home.
+"""Energy missions (docs/spec.md#missions): docking, recharging, stranding, and the known path home.
 
 The rules are small, pure, batched tensor functions over the robots of a batch (leading
 dimension ``B``, no Python loop over robots or cells), so they run unchanged on CPU and CUDA and
 can be called by any world core. :class:`permqn.world.core.World` calls them from its step, its
 :meth:`~permqn.world.core.World.outcome` and its episode reset; :class:`MissionRules` only holds the
 options. :class:`HomeDistance` is the known path home as a view of a world, kept up to date from
-each step's events (:class:`permqn.envs.coverage.CoverageEnv` builds it when a mission or ``obs_home`` asks). Every rule below that the issue and SPEC
+each step's events (:class:`permqn.envs.coverage.CoverageEnv` builds it when a mission or ``obs_home`` asks). Every rule below that docs/spec.md#missions
 leave open is ours and is written down in ``docs/missions.md``.
 
 The rules, per step:
