@@ -20,6 +20,10 @@ GROUPS = [("(top level)", C.Config), ("env", C.EnvConfig), ("reward", C.RewardCo
           ("logging", C.LoggingConfig)]
 
 
+#: Work-history notes in docstrings ("(issue 9)") that a reference page does not need.
+HISTORY = re.compile(r"\s*\(issue \d+[^)]*\)")
+
+
 def arg_docs(cls) -> dict:
     """Parse the ``Args:`` section of a Google-style docstring into ``{name: text}``."""
     doc = cls.__doc__ or ""
@@ -41,7 +45,7 @@ def arg_docs(cls) -> dict:
                 current = name
         elif current and line.strip():
             out[current] += " " + line.strip()
-    return out
+    return {name: HISTORY.sub("", text) for name, text in out.items()}
 
 
 def main() -> None:
