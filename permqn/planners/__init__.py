@@ -10,16 +10,18 @@ from typing import Any
 from tensordict.nn import TensorDictModuleBase
 
 from permqn.planners.classical import BASELINES, BoustrophedonPolicy, FrontierPolicy, RandomPolicy, WarnsdorffPolicy
-from permqn.planners.reference import KnownMapPolicy
+from permqn.planners.reference import KnownMapGreedyPolicy, KnownMapPolicy
 from permqn.planners.safety import SafeReturn
 
-__all__ = ["BASELINES", "BoustrophedonPolicy", "FrontierPolicy", "KnownMapPolicy", "RandomPolicy", "SafeReturn",
+__all__ = ["BASELINES", "BoustrophedonPolicy", "FrontierPolicy", "KnownMapGreedyPolicy", "KnownMapPolicy", "RandomPolicy",
+           "SafeReturn",
            "WarnsdorffPolicy", "make_baseline"]
 
 
 def make_baseline(name: str, env: Any = None, seed: int = 0) -> TensorDictModuleBase:
     """Build a baseline by name (``random``, ``frontier``, ``warnsdorff``, ``boustrophedon``, or ``known-map``, the
-    privileged reference of :mod:`permqn.planners.reference`).
+    privileged reference of :mod:`permqn.planners.reference`: the known-map tour; ``known-map-greedy``
+    is that module's nearest-unvisited walk).
 
     Args:
         name: the baseline.
@@ -36,4 +38,6 @@ def make_baseline(name: str, env: Any = None, seed: int = 0) -> TensorDictModule
         return BoustrophedonPolicy(env)
     if name == "known-map":  # the privileged reference (it reads env.true_map): permqn.planners.reference
         return KnownMapPolicy(env)
+    if name == "known-map-greedy":  # privileged too: the nearest-unvisited walk on the true map
+        return KnownMapGreedyPolicy(env)
     raise ValueError(f"unknown baseline {name!r}; expected one of {', '.join(BASELINES)}")

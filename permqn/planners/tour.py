@@ -47,8 +47,8 @@ import numpy as np
 
 from permqn.world.kernels import njit
 
-#: Most coverable cells :func:`solve_tour` accepts: the distance matrix is ``n^2`` int16 (72 MB here).
-MAX_CELLS = 6000
+#: Most coverable cells :func:`solve_tour` accepts: the distance matrix is ``n^2`` int16 (200 MB at the cap).
+MAX_CELLS = 10000
 #: Kicks of the iterated local search per coverable cell (the solver's effort budget).
 DEFAULT_EFFORT = 20
 #: Length of each cell's candidate list (its nearest cells by path length).
@@ -532,7 +532,7 @@ _CACHE: dict = {}
 
 
 def solve_tour(obstacle: np.ndarray, base: Sequence[int], effort: int = DEFAULT_EFFORT, seed: int = 0,
-               max_cells: int = MAX_CELLS) -> Tour:
+               max_cells: Optional[int] = None) -> Tour:
     """A near-shortest open walk from ``base`` over every coverable cell of a known map.
 
     Deterministic: the same arguments give the same tour (no wall-clock limit). Results are kept in
@@ -543,25 +543,26 @@ def solve_tour(obstacle: np.ndarray, base: Sequence[int], effort: int = DEFAULT_
         base: the start cell ``(row, col)``, free.
         effort: kicks of the iterated local search per coverable cell (0: the local search only).
         seed: seed of the kicks.
-        max_cells: the most coverable cells solved; above it no tour, the bound only.
+        max_cells: the most coverable cells solved (default :data:`MAX_CELLS`); above it no tour,
+            only the bound.
 
     Returns:
         a :class:`Tour`.
     """
     obstacle = np.ascontiguousarray(np.asarray(obstacle, dtype=bool))
     base = (int(base[0]), int(base[1]))
-    key = (map_digest(obstacle), base, int(effort), int(seed), int(max_cells))
-    if key in _CACHE:
-        return _CACHE[key]
+    max_cells = MAX_CELLS if max_cells is None else int(max_cells)
     cover = _coverable(obstacle, base)
     n = int(cover.sum())
-    bound = steps_lower_bound(obstacle, base)
     if n > max_cells:
-        tour = Tour(False, n, bound, message=(
+        bound = steps_lower_bound(obstacle, base)
+        return Tour(False, n, bound, message=(
             f"{n} coverable cells is above the solver's cap of {max_cells} (an n x n distance matrix): "
             f"no tour, only the lower bound {bound} steps"))
-        _CACHE[key] = tour
-        return tour
+    key = (map_digest(obstacle), base, int(effort), int(seed))
+    if key in _CACHE:
+        return _CACHE[key]
+    bound = steps_lower_bound(obstacle, base)
     height, width = cover.shape
     flat = cover.reshape(-1)
     others = np.flatnonzero(flat)
