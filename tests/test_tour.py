@@ -193,7 +193,8 @@ def test_known_map_policy_on_a_batch_of_random_maps_with_random_bases():
 def test_known_map_policy_above_the_cap_walks_the_greedy_tour():
     room = np.zeros((5, 5), dtype=bool)
     room[1:4, 2] = True
-    env, policy, (ep,) = _episodes(room, policy=lambda env: KnownMapPolicy(env, max_cells=4))
+    with pytest.warns(UserWarning, match="above the solver's cap of 4"):
+        env, policy, (ep,) = _episodes(room, policy=lambda env: KnownMapPolicy(env, max_cells=4))
     assert not policy.tours[0].solved
     _, _, (greedy,) = _episodes(room, policy=lambda env: make_baseline("known-map-greedy", env))
     assert ep["coverage"] == 1.0 and ep["steps"] == greedy["steps"]

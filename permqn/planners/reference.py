@@ -18,6 +18,7 @@ reported beside the policies as references and are never competitors.
 
 from __future__ import annotations
 
+import warnings
 from typing import Any, Optional
 
 import numpy as np
@@ -84,8 +85,8 @@ class KnownMapPolicy(TensorDictModuleBase):
 
     Maps with more coverable cells than the solver's cap (:data:`permqn.planners.tour.MAX_CELLS`)
     have no tour: there the robot walks :class:`KnownMapGreedyPolicy`'s nearest-unvisited tour
-    instead, and :attr:`tours` holds the :class:`~permqn.planners.tour.Tour` with the lower bound
-    and the reason.
+    instead (with a warning), and :attr:`tours` holds the :class:`~permqn.planners.tour.Tour` with
+    the lower bound and the reason.
 
     Args:
         env: the env it acts in; its true maps are read at each robot's episode start.
@@ -113,6 +114,9 @@ class KnownMapPolicy(TensorDictModuleBase):
     def _start(self, b: int, obstacle: np.ndarray, base: tuple[int, int], width: int) -> None:
         tour = solve_tour(obstacle, base, effort=self.effort, seed=self.seed, max_cells=self.max_cells)
         self.tours[b] = tour
+        if not tour.solved:
+            warnings.warn(f"known-map: {tour.message}; this robot walks the nearest-unvisited tour "
+                          "(known-map-greedy) instead", stacklevel=2)
         self._walks[b] = [r * width + c for r, c in tour.walk] if tour.solved else []
         self._at[b] = 0
 

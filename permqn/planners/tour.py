@@ -21,19 +21,35 @@ same tour on every machine (an effort budget, never a wall-clock limit).
    whose edges changed.
 4. Iterated local search: ``effort * n`` kicks, each a *double bridge* near a random position (two
    adjacent stretches of 1 to 50 cells swap places, a move 2-opt and Or-opt cannot undo in one
-   step), then the local search again; the result is kept if the walk is no longer, else undone.
+   step), then the local search again; the result is kept if the tour is no longer, else undone.
    Kicks come from a xorshift generator seeded by ``seed``.
 
 The walk (:attr:`Tour.walk`) joins consecutive tour cells by shortest paths (neighbours searched in
 action order: up, down, left, right) and skips a tour cell the walk has already crossed (never
 longer, by the triangle inequality); its length is :attr:`Tour.steps`.
 
-Measured on the shipped maps (``effort`` :data:`DEFAULT_EFFORT`, base = the first free cell in
-row-major order, steps_ratio = steps / (n_free - 1)), against LKH-3's figures for the same problem:
-see :data:`MEASURED`.
+Measured on the shipped maps (``effort`` :data:`DEFAULT_EFFORT`, seed 0, base = the first free cell
+in row-major order, steps_ratio = steps / (n_free - 1)), beside LKH-3's tour for the same problem and
+the bound; solve time in CPU seconds on a 2-core x86 machine, numba's compilation excluded (about
+20 s once, then cached on disk):
 
-Above :data:`MAX_CELLS` coverable cells (Berlin_1_256 has 46,880) the distance matrix does not fit
-(``n^2`` int16); :func:`solve_tour` then returns no tour (``Tour.solved`` False, with the reason in
+=================  ======  ===========  =====  =====  ========
+map                n_free  steps_ratio  LKH-3  bound  CPU (s)
+=================  ======  ===========  =====  =====  ========
+empty-32-32          1024        1.000  1.004  1.000       0.2
+random-32-32-10       922        1.030  1.038  1.005       0.2
+random-32-32-20       819        1.081  1.089  1.022       0.1
+empty-64-64          4096        1.000  1.000  1.000       1.1
+random-64-64-20      3270        1.083  1.095  1.028       1.1
+lak307d              4706        1.006  1.009  1.001       2.3
+=================  ======  ===========  =====  =====  ========
+
+(``effort`` 0, the local search alone: 1.148 on random-32-32-20, 1.144 on random-64-64-20; effort 60:
+1.080 and 1.078 in three times the time.)
+
+Above :data:`MAX_CELLS` coverable cells (Berlin_1_256 has 46,880) the distance matrix is too large
+(``n^2`` int16: 200 MB at the cap, 4.4 GB for Berlin; a random 110x110 map of 9,627 cells takes 26 CPU
+seconds); :func:`solve_tour` then returns no tour (``Tour.solved`` False, with the reason in
 ``Tour.message``) and the lower bound only (:func:`steps_lower_bound`).
 """
 
@@ -55,9 +71,6 @@ DEFAULT_EFFORT = 20
 NEIGHBOURS = 10
 #: Longest stretch a kick moves.
 KICK_SPAN = 50
-
-#: steps_ratio measured by this solver at the defaults (base = first free cell), and LKH-3's figure.
-MEASURED: dict = {}
 
 _DELTAS = ((-1, 0), (1, 0), (0, -1), (0, 1))  # action order: up, down, left, right
 
