@@ -13,9 +13,8 @@ from permqn.planners.classical import BASELINES, BoustrophedonPolicy, FrontierPo
 from permqn.planners.reference import KnownMapGreedyPolicy, KnownMapPolicy
 from permqn.planners.safety import SafeReturn
 
-__all__ = ["BASELINES", "BoustrophedonPolicy", "FrontierPolicy", "KnownMapGreedyPolicy", "KnownMapPolicy", "RandomPolicy",
-           "SafeReturn",
-           "WarnsdorffPolicy", "make_baseline"]
+__all__ = ["BASELINES", "BoustrophedonPolicy", "FrontierPolicy", "KnownMapGreedyPolicy", "KnownMapPolicy",
+           "RandomPolicy", "SafeReturn", "WarnsdorffPolicy", "make_baseline"]
 
 
 def make_baseline(name: str, env: Any = None, seed: int = 0) -> TensorDictModuleBase:

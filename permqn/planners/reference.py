@@ -95,6 +95,9 @@ class KnownMapPolicy(TensorDictModuleBase):
         max_cells: the solver's cap (default :data:`permqn.planners.tour.MAX_CELLS`).
     """
 
+    #: it never reads ``"observation"`` (run_episodes skips rendering it)
+    reads_observation = False
+
     def __init__(self, env: Any, effort: int = DEFAULT_EFFORT, seed: int = 0, max_cells: Optional[int] = None):
         super().__init__()
         if env is None:
