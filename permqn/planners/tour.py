@@ -61,7 +61,13 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from permqn.world.kernels import njit
+from permqn.world import kernels
+
+if kernels.numba is not None:
+    njit = kernels.njit
+else:  # pragma: no cover - numba is a dependency; without it the solver runs as (slow) Python
+    def njit(**options):
+        return lambda fn: fn
 
 #: Most coverable cells :func:`solve_tour` accepts: the distance matrix is ``n^2`` int16 (200 MB at the cap).
 MAX_CELLS = 10000
