@@ -13,6 +13,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from permqn.common import names
 from permqn.common.errors import InputError, cli_errors
 
 #: The classical planners by name (as :data:`permqn.planners.classical.BASELINES`, not imported here so that
@@ -23,7 +24,7 @@ BASELINES = ("random", "frontier", "warnsdorff", "boustrophedon", "known-map")
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--policy", required=True, help="random | frontier | warnsdorff | boustrophedon | known-map (privileged reference: sees the true map) | "
-                        "a shipped model's name (cnn-default, window-es, ...) | PATH/TO/checkpoint.pt")
+                        f"a shipped model ({', '.join(names.model_names())}) | PATH/TO/checkpoint.pt")
     p.add_argument("--maps", nargs="*", default=[], help="map files or directories")
     p.add_argument("--random", nargs=4, metavar=("H", "W", "DENSITY", "COUNT"), help="also generated maps")
     p.add_argument("--random-style", choices=["iid", "rooms", "mixed"], default="iid",
@@ -116,7 +117,6 @@ def main(argv=None) -> None:
     from permqn.planners import make_baseline
     from permqn.common import checkpoint
     from permqn.planners.safety import SafeReturn
-    from permqn.common import names
     from permqn.learners import checkpoint_policy
     from permqn.evaluation.episodes import evaluate_maps
     from permqn.common.maps import list_maps

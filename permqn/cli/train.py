@@ -1,12 +1,13 @@
 """Train a PERM-QN agent from a config (SPEC section 7).
 
-    python train.py [--config configs/NAME.yaml] [--run-dir DIR] [group.key=value ...]
-    python train.py --resume DIR [train.episodes=N ...]   # continue a stopped run
+    permqn-train [--config NAME|FILE.yaml] [--run-dir DIR] [group.key=value ...]
+    permqn-train --resume DIR [train.episodes=N ...]   # continue a stopped run
 
-With no config it runs the documented default, ``configs/tabular-plus.yaml`` (about a minute on
-two cores, ending at full coverage). The run directory gets the resolved ``config.yaml``,
-TensorBoard events (``tensorboard/``), ``checkpoint.pt`` and ``metrics.json`` (the final greedy
-evaluation, in eval.py's JSON shape).
+(``python train.py ...`` in a checkout is the same command.) ``--config`` takes a shipped config's
+name (``dqn``, ``tabular``, ...) or a YAML file. With no config it runs the documented default,
+``tabular-plus`` (about a minute on two cores, ending at full coverage). The run directory gets the
+resolved ``config.yaml``, TensorBoard events (``tensorboard/``), ``checkpoint.pt`` and
+``metrics.json`` (the final greedy evaluation, in permqn-eval's JSON shape).
 
 Everything that can be checked (config types and ranges, map files, the base, the memory
 estimate, a resumed run's compatibility) is checked before the run directory is created. A run
@@ -36,12 +37,17 @@ RESUMABLE_PREFIXES = ("train.episodes", "train.total_frames", "train.stop_at", "
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--config", help=f"a shipped config's name (dqn, tabular, ...) or a YAML file "
-                                    f"(default: {DEFAULT_CONFIG})")
-    p.add_argument("--run-dir", type=Path, help="output directory (default runs/{name}__{seed}__{time})")
-    p.add_argument("--resume", type=Path, help="continue the run in this directory")
-    p.add_argument("overrides", nargs="*", help="group.key=value overrides")
+    p = argparse.ArgumentParser(
+        description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="example: permqn-train --config dqn --run-dir runs/my-dqn train.total_frames=50000")
+    p.add_argument("--config", metavar="NAME|FILE",
+                   help=f"a shipped config ({', '.join(names.config_names())}) or a YAML file "
+                        f"(default: {DEFAULT_CONFIG})")
+    p.add_argument("--run-dir", type=Path, metavar="DIR",
+                   help="output directory (default runs/NAME__SEED__TIME)")
+    p.add_argument("--resume", type=Path, metavar="DIR", help="continue the stopped run in this directory")
+    p.add_argument("overrides", nargs="*", metavar="group.key=value",
+                   help="override a config value (the value is read as YAML), e.g. train.episodes=64")
     return p.parse_args(argv)
 
 
@@ -85,8 +91,9 @@ def resolve_run(args: argparse.Namespace) -> tuple[Config, Path, bool]:
     return cfg, run_dir, False
 
 
-def preflight(cfg: Config) -> None:
-    """Check what a run will read before anything is written: device, maps, base, memory."""
+def preflight(cfg: Config, resume: bool = False) -> None:
+    """Check what a run will read before anything is written: device, maps, base, memory, and the
+    checkpoint a new DQN run starts from (``dqn.init_from``: a path or a shipped model's name)."""
     from permqn.common import maps
 
     if cfg.device.startswith("cuda"):
@@ -104,6 +111,10 @@ def preflight(cfg: Config) -> None:
         maps.check_memory(*grid.shape, batch, cfg.env.memory_limit_gb, cfg.env.map)
     for path in maps.list_maps(cfg.train.eval_maps) if cfg.train.eval_maps else []:
         maps.validate_map(maps.load_map(path, cfg.env.cell_size), path)
+    if cfg.mode == "dqn" and cfg.dqn.init_from and not resume:
+        init = names.model_path(cfg.dqn.init_from, "dqn.init_from")
+        if not init.is_file():
+            raise InputError("dqn.init_from", f"no such checkpoint: {init}")
 
 
 def next_steps(run_dir: Path, cfg: Config, metrics: dict) -> str:
@@ -116,14 +127,14 @@ def next_steps(run_dir: Path, cfg: Config, metrics: dict) -> str:
         maps_arg = "--random 24 24 0.1 3 --episodes 1"
     return (f"  TensorBoard: tensorboard --logdir {run_dir / 'tensorboard'}\n"
             f"  checkpoint:  {run_dir / 'checkpoint.pt'}   metrics: {run_dir / 'metrics.json'}\n"
-            f"  next:        python eval.py --policy {run_dir / 'checkpoint.pt'} {maps_arg} "
+            f"  next:        permqn-eval --policy {run_dir / 'checkpoint.pt'} {maps_arg} "
             f"--seed 0 --plot plots/ --animate plots/")
 
 
 def main(argv=None) -> None:
     args = parse_args(argv)
     cfg, run_dir, resume = resolve_run(args)
-    preflight(cfg)
+    preflight(cfg, resume)
     if cfg.mode == "tabular":
         from permqn.learners.tabular import train as run
     else:

@@ -5,6 +5,11 @@ A config file has one mapping per component (``env``, ``reward``, ``replay``, ``
 keys and values of the wrong type are errors (:class:`~permqn.common.errors.InputError`, naming the file
 and the key). Command-line overrides are ``group.key=value`` with ``value`` parsed as YAML.
 
+A config may start from another: ``base: dqn`` (a shipped config's name) or ``base: other.yaml`` (a
+path, relative to the file that names it) takes every value of that config, and the file's own keys
+override it key by key (groups are merged, a list or any other value replaces the base's). The base
+may have a base of its own; a cycle is an error.
+
 Every default here is ours: the paper's parameter tables are not in the text we implement. Each
 default is documented in ``docs/configuration.md`` with its reason.
 """
@@ -283,9 +288,8 @@ def to_dict(obj: Any) -> dict:
     return dataclasses.asdict(obj)
 
 
-def read_yaml(path: str | Path) -> dict:
-    """Read a YAML mapping, raising :class:`InputError` naming the file on any problem."""
-    path = Path(path)
+def _read_mapping(path: Path) -> dict:
+    """One YAML file as a mapping (no ``base`` resolved), raising :class:`InputError` naming the file."""
     if not path.is_file():
         raise InputError(path, "config file not found")
     try:
@@ -299,6 +303,66 @@ def read_yaml(path: str | Path) -> dict:
     if not isinstance(data, dict):
         raise InputError(path, "config must be a mapping of component groups")
     return data
+
+
+def merge(base: dict, variant: dict) -> dict:
+    """``variant`` over ``base``, key by key: two mappings under one key are merged the same way;
+    any other value of ``variant`` (a list, a number, ``null``) replaces the base's. A new dict."""
+    out = dict(base)
+    for key, value in variant.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def base_path(value: Any, source: str | Path) -> Path:
+    """The file a ``base:`` value of the config ``source`` names: a shipped config's name (``dqn``)
+    or a path, relative to the directory of ``source`` unless absolute."""
+    from permqn.common import names
+
+    if not isinstance(value, str) or not value.strip():
+        raise InputError(source, f"base: must be a shipped config's name or a path to a YAML file, got {value!r}")
+    value = value.strip()
+    if "/" in value or "\\" in value or Path(value).suffix:
+        path = Path(value).expanduser()
+        path = path if path.is_absolute() else Path(source).parent / path
+        if not path.is_file():
+            raise InputError(source, f"base: {value!r}: no such config file ({path})")
+        return path
+    path = names.config_dir() / f"{value}.yaml"
+    if not path.is_file():
+        raise InputError(source, f"base: no shipped config named {value!r} (shipped: "
+                                 f"{', '.join(names.config_names())}; or give a path to a YAML file)")
+    return path
+
+
+def resolve_base(data: dict, source: str | Path, _chain: tuple = ()) -> dict:
+    """``data`` (read from ``source``) over its ``base:`` chain: the whole config it stands for,
+    without the ``base`` key (see :func:`merge`).
+
+    Raises:
+        InputError: naming ``source`` when a ``base`` is not a known config or file, or when the
+            chain comes back to a file already in it.
+    """
+    if "base" not in data:
+        return data
+    data = dict(data)
+    parent = base_path(data.pop("base"), source)
+    here = Path(source).resolve()
+    chain = (*_chain, here)
+    if parent.resolve() in chain:
+        loop = " -> ".join(p.name for p in (*chain, parent.resolve()))
+        raise InputError(source, f"base: the chain of bases is a cycle ({loop})")
+    return merge(resolve_base(_read_mapping(parent), parent, chain), data)
+
+
+def read_yaml(path: str | Path) -> dict:
+    """Read a config mapping, with its ``base:`` chain resolved (:func:`resolve_base`), raising
+    :class:`InputError` naming the file on any problem."""
+    path = Path(path)
+    return resolve_base(_read_mapping(path), path)
 
 
 def apply_overrides(data: dict, overrides: list[str], source: str = "command line") -> dict:
@@ -498,7 +562,8 @@ class DQNConfig:
             recharge mission with at most ``recharge`` charges; every entry runs the held-out maps and
             the selection score (``train.keep_best``) is over all of them. Empty = one evaluation
             with the env's own settings (the first default).
-        init_from: a ``kind: dqn`` checkpoint whose weights start a new run (ours): layers of equal
+        init_from: a ``kind: dqn`` checkpoint (a path, or a shipped model's name such as ``cnn-dqn``)
+            whose weights start a new run (ours): layers of equal
             shape are copied, the first conv by observation channel name (new channels start at 0),
             the last layer by action (a new action keeps its fresh weights). ``None`` = random.
         ignore_channels: observation channels the network does not read (their input is zeroed;
@@ -708,7 +773,12 @@ def channel_name_list(v):
 
 
 def checkpoint_path(v):
-    return None if v.strip().endswith(".pt") else f"must be a .pt checkpoint file, got {v!r}"
+    """A ``.pt`` checkpoint file or a shipped model's name (:func:`permqn.common.names.model_path`)."""
+    from permqn.common import names
+
+    if v.strip().endswith(".pt") or v.strip() in names.model_names():
+        return None
+    return f"must be a shipped model's name ({', '.join(names.model_names())}) or a .pt checkpoint file, got {v!r}"
 
 
 def density_or_range(v):
@@ -889,13 +959,17 @@ def load_config(path: Optional[str | Path] = None, overrides: Optional[list[str]
     the key (``key: PROBLEM``) when the value came from an override.
 
     Args:
-        path: YAML file; ``None`` = all defaults.
-        overrides: command-line overrides, applied after the file.
-        data: an already-read mapping (e.g. a resumed run's resolved config).
+        path: YAML file; ``None`` = all defaults. Its ``base:`` chain is resolved first
+            (:func:`resolve_base`).
+        overrides: command-line overrides, applied after the file (and its bases).
+        data: an already-read mapping (e.g. a resumed run's resolved config); a ``base`` in it is
+            read relative to ``path``.
     """
     source = str(path) if path is not None else "<defaults>"
     if data is None:
         data = read_yaml(path) if path is not None else {}
+    elif "base" in data:
+        data = resolve_base(data, source)
     data = {k: (dict(v) if isinstance(v, dict) else v) for k, v in data.items()}
     overridden = frozenset(item.split("=", 1)[0] for item in overrides or [] if "=" in item)
     apply_overrides(data, overrides or [], source="command line")

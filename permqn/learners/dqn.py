@@ -359,8 +359,10 @@ def init_from_checkpoint(qnet: QNetwork, path, channel_names: list) -> dict:
     fresh initialisation). Returns ``{"copied": [...], "partial": [...]}`` (parameter names).
     """
     from permqn.common.checkpoint import read_checkpoint
+    from permqn.common.names import model_path
 
-    ckpt = read_checkpoint(Path(path))
+    path = model_path(path, "dqn.init_from")  # a shipped model's name or a path
+    ckpt = read_checkpoint(path)
     if ckpt.get("kind") != "dqn" or "qnet" not in ckpt:
         raise InputError(path, "dqn.init_from: not a dqn checkpoint")
     src = single_network_state(ckpt, path)
