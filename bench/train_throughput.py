@@ -1,15 +1,15 @@
 """Training throughput of the neural agent: env frames per second, learning included, old vs new.
 
     python bench/train_throughput.py [--frames 30000] [--threads 1] [--device cpu] [--no-write]
-        [--configs configs/dqn-v1.yaml configs/dqn.yaml configs/dqn-fast-small.yaml]
+        [--configs docs/research/configs/dqn-v1.yaml configs/dqn.yaml docs/research/configs/dqn-fast-small.yaml]
 
 The configs side by side in one run (same machine, same load; the first is the reference):
 
-* ``configs/dqn-v1.yaml`` -- the first recipe: 16 robots, 256 frames per batch, 4 updates of 128
+* ``docs/research/configs/dqn-v1.yaml`` -- the first recipe: 16 robots, 256 frames per batch, 4 updates of 128
   per batch (replay ratio 1/64 updates per frame), one-step targets;
 * ``configs/dqn.yaml`` -- the shipped recipe: 64 robots, 1024 frames per batch, replay ratio 1/256
   (and the learning rate decay, which costs nothing);
-* ``configs/dqn-fast-small.yaml`` -- 64 robots, replay ratio 1/64, a 4x cheaper network.
+* ``docs/research/configs/dqn-fast-small.yaml`` -- 64 robots, replay ratio 1/64, a 4x cheaper network.
 
 For each: env only (batched steps, random actions), collection (torchrl Collector with the full
 policy: CNN, epsilon-greedy, memory module), the time of one gradient update (DQNLoss and
@@ -66,7 +66,7 @@ def write_block(name: str, text: str, path: Path = RESULTS) -> None:
     path.write_text(doc if doc.endswith("\n") else doc + "\n")
 
 
-CONFIGS = ["configs/dqn-v1.yaml", "configs/dqn.yaml", "configs/dqn-fast-small.yaml"]
+CONFIGS = ["docs/research/configs/dqn-v1.yaml", "configs/dqn.yaml", "docs/research/configs/dqn-fast-small.yaml"]
 
 
 def measure(config: str, frames: int, threads: int, device: str) -> dict:

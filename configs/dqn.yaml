@@ -1,12 +1,12 @@
 # Neural PERM-QN: CNN Q-network (torchrl DQNLoss), the paper's priority as a replay Sampler,
 # trajectory memory as a policy module. Every value here is ours (the paper's tables are missing);
-# docs/neural.md gives the reasons. The shipped permqn/data/models/cnn-dqn.pt was trained with this
-# file by scripts/train_dqn_model.sh (best.pt: the best periodic held-out evaluation).
-# Issue 9's training loop: 64 robots and 1024 frames per batch with a replay ratio of 1/256 (~3.5x
-# the env frames/s of the first recipe, configs/dqn-v1.yaml, on 2 cores), and a learning rate that
-# falls linearly to 0 over the run (dqn.lr_end): with a constant rate the held-out quality drifted
-# and spiked after the epsilon floor; with the decay it is flat from 100k frames to the end
-# (3 seeds, docs/neural.md).
+# docs/neural.md gives the reasons. The shipped model cnn-dqn was trained with this file by
+# scripts/train_dqn_model.sh (its best.pt: the best periodic held-out evaluation).
+# The training loop steps 64 robots and collects 1024 frames per batch with a replay ratio of 1/256,
+# and the learning rate falls linearly to 0 over the run (dqn.lr_end): with a constant rate the
+# held-out quality drifted and spiked after the epsilon floor; with the decay it is flat from 100k
+# frames to the end (3 seeds, docs/neural.md).
+# The other dqn-* configs start from this one (base: dqn) and state only what they change.
 name: dqn
 seed: 0
 device: cpu

@@ -8,6 +8,7 @@ import typing
 from pathlib import Path
 
 import pytest
+import yaml
 
 from permqn.common import config as C
 from permqn.common.errors import InputError
@@ -159,3 +160,98 @@ def test_failure_after_start_removes_the_run_dir(tmp_path):
     with pytest.raises(InputError, match=r"start \(100, 100\) is out of bounds"):
         train.main(["--run-dir", str(run_dir), "env.start=[100, 100]", "logging.progress=false"])
     assert not run_dir.exists()
+
+
+# ----------------------------------------------------------------------------------------------
+# base: a config as a delta over another
+# ----------------------------------------------------------------------------------------------
+
+
+def _write(path: Path, text: str) -> Path:
+    path.write_text(text)
+    return path
+
+
+def test_base_by_name_merges_groups_key_by_key_and_replaces_lists(tmp_path):
+    variant = _write(tmp_path / "v.yaml", "base: dqn\nname: v\nenv: {batch_size: 8, obs_scales: [1, 3]}\n"
+                                          "dqn: {eps_start: 0.5}\n")
+    cfg, ref = C.load_config(variant), C.load_config(ROOT / "configs" / "dqn.yaml")
+    assert (cfg.name, cfg.env.batch_size, cfg.env.obs_scales, cfg.dqn.eps_start) == ("v", 8, [1, 3], 0.5)
+    got, want = C.to_dict(cfg), C.to_dict(ref)
+    for group, key in (("env", "batch_size"), ("env", "obs_scales"), ("dqn", "eps_start")):
+        got[group].pop(key), want[group].pop(key)
+    got.pop("name"), want.pop("name")
+    assert got == want  # every other value is the base's, the rest of each group included
+
+
+def test_base_by_relative_path_chain_and_overrides(tmp_path):
+    (tmp_path / "sub").mkdir()
+    _write(tmp_path / "a.yaml", "mode: dqn\nenv: {batch_size: 4, obstacle_density: 0.1}\ndqn: {channels: [8, 8]}\n")
+    _write(tmp_path / "sub" / "b.yaml", "base: ../a.yaml\nenv: {batch_size: 6}\ndqn: {channels: [4]}\n")
+    c = _write(tmp_path / "c.yaml", f"base: {tmp_path / 'sub' / 'b.yaml'}\nenv: {{sensor_range: 2}}\n")
+    cfg = C.load_config(c, ["env.batch_size=2"])
+    assert (cfg.mode, cfg.env.batch_size, cfg.env.obstacle_density, cfg.env.sensor_range) == ("dqn", 2, 0.1, 2)
+    assert cfg.dqn.channels == [4]  # a list replaces the base's, it is not merged
+    assert "base" not in C.read_yaml(c)
+
+
+def test_base_cycle_is_one_line_error_naming_the_file(tmp_path):
+    _write(tmp_path / "a.yaml", "base: b.yaml\n")
+    _write(tmp_path / "b.yaml", "base: ./a.yaml\n")
+    with pytest.raises(InputError) as err:
+        C.load_config(tmp_path / "a.yaml")
+    assert "cycle" in err.value.problem and "a.yaml -> b.yaml -> a.yaml" in err.value.problem
+    assert "\n" not in str(err.value) and err.value.source.endswith("b.yaml")
+    _write(tmp_path / "self.yaml", "base: self.yaml\n")
+    with pytest.raises(InputError, match="cycle"):
+        C.load_config(tmp_path / "self.yaml")
+
+
+@pytest.mark.parametrize("value, words", [("missing.yaml", "base: 'missing.yaml': no such config file"),
+                                          ("no-such-config", "base: no shipped config named 'no-such-config'"),
+                                          ("''", "base: must be"), ("[dqn]", "base: must be")])
+def test_base_missing_or_bad_names_the_key(tmp_path, value, words):
+    path = _write(tmp_path / "v.yaml", f"base: {value}\n")
+    with pytest.raises(InputError) as err:
+        C.load_config(path)
+    assert err.value.source == str(path) and words in err.value.problem
+    if value == "no-such-config":
+        assert "tabular-plus" in err.value.problem  # the shipped names are listed
+
+
+def test_base_error_in_base_file_names_that_file(tmp_path):
+    _write(tmp_path / "a.yaml", "env: [oops\n")
+    path = _write(tmp_path / "v.yaml", "base: a.yaml\n")
+    with pytest.raises(InputError) as err:
+        C.load_config(path)
+    assert err.value.source.endswith("a.yaml") and "invalid YAML" in err.value.problem
+
+
+def test_train_cli_runs_a_delta_config_and_writes_it_resolved(tmp_path, capsys):
+    path = _write(tmp_path / "v.yaml", "base: tabular\nname: delta\ntrain: {episodes: 2, eval_every: 0}\n"
+                                       "env: {random_height: 6, random_width: 6}\nlogging: {tensorboard: false}\n")
+    train.main(["--config", str(path), "--run-dir", str(tmp_path / "run")])
+    written = yaml.safe_load((tmp_path / "run" / "config.yaml").read_text())
+    assert "base" not in written and written["name"] == "delta" and written["tabular"]["state"] == "position"
+    assert "permqn-eval --policy" in capsys.readouterr().out
+
+
+def test_shipped_variants_are_deltas_over_dqn():
+    """Each DQN variant states only what differs from a shipped config whose chain of bases ends at
+    ``dqn``; its resolved config is complete and valid, and a shipped model is named, not a path."""
+    for path in sorted((ROOT / "configs").glob("dqn-*.yaml")) + sorted((ROOT / "docs/research/configs").glob("*.yaml")):
+        data, chain = yaml.safe_load(path.read_text()), []
+        while "base" in data:
+            chain.append(data["base"])
+            data = yaml.safe_load((ROOT / "configs" / f"{data['base']}.yaml").read_text())
+        assert chain and chain[-1] == "dqn", path.name
+        cfg = C.load_config(path)
+        assert cfg.name == path.stem and cfg.mode == "dqn"
+        assert cfg.dqn.init_from is None or "/" not in cfg.dqn.init_from
+
+
+def test_init_from_takes_a_shipped_models_name():
+    cfg = C.load_config(None, ["mode=dqn", "dqn.init_from=cnn-dqn"])
+    assert cfg.dqn.init_from == "cnn-dqn"
+    with pytest.raises(InputError, match="shipped model's name .*cnn-default"):
+        C.load_config(None, ["mode=dqn", "dqn.init_from=no-such-model"])

@@ -264,9 +264,9 @@ def test_four_action_checkpoint_runs_in_a_dock_env(tmp_path):
 
 
 def test_stage2_config_mixes_recharge_episodes_and_evaluates_full_missions(tmp_path):
-    # configs/dqn-mission2.yaml: warm start from cnn-mission.pt, 30 % of the training episodes may
+    # docs/research/configs/dqn-mission2.yaml: warm start from cnn-mission.pt, 30 % of the training episodes may
     # charge (env.recharge_fraction); the held-out evaluation runs each mission whole (fraction 1).
-    cfg = load_config(ROOT / "configs/dqn-mission2.yaml", ["env.batch_size=64", "env.random_height=[8, 12]",
+    cfg = load_config(ROOT / "docs/research/configs/dqn-mission2.yaml", ["env.batch_size=64", "env.random_height=[8, 12]",
                                                             "env.random_width=[8, 12]"])
     assert cfg.env.recharge == 20 and cfg.env.recharge_fraction == 0.3
     env = make_env(cfg.env, cfg.reward, seed=0)
@@ -276,7 +276,7 @@ def test_stage2_config_mixes_recharge_episodes_and_evaluates_full_missions(tmp_p
     run_dir = tmp_path / "run"
     tiny = [t for t in TINY if not t.startswith("dqn.channels") and not t.startswith("dqn.hidden")
             and t != "dqn.init_from=null"]
-    train.main(["--config", str(ROOT / "configs/dqn-mission2.yaml"), "--run-dir", str(run_dir), *tiny])
+    train.main(["--config", str(ROOT / "docs/research/configs/dqn-mission2.yaml"), "--run-dir", str(run_dir), *tiny])
     out = tmp_path / "heldout.json"
     import importlib.util
 
@@ -284,7 +284,7 @@ def test_stage2_config_mixes_recharge_episodes_and_evaluates_full_missions(tmp_p
     script = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(script)
     script.main([str(run_dir / "checkpoint.pt"), str(ROOT / "permqn/data/models/cnn-mission.pt"), "--config",
-                 str(ROOT / "configs/dqn-mission2.yaml"), "--random", "7", "7", "0.1", "1", "--json", str(out)])
+                 str(ROOT / "docs/research/configs/dqn-mission2.yaml"), "--random", "7", "7", "0.1", "1", "--json", str(out)])
     res = json.loads(out.read_text())
     assert [set(r["missions"]) for r in res] == [{"rtb1", "recharge0.5"}] * 2
     assert res[1]["per_map"][0]["map"] == res[0]["per_map"][0]["map"]  # the same maps for both
