@@ -1,28 +1,49 @@
-# Set-up and the two README commands.
+# Set-up and the README's commands.
+#   make train      the default training run; installs the package alone (no Ray, no Gymnasium)
+#   make test       everything CI runs: installs the package with its test, ray and gym extras
+#   make test-fast  the fast tier of the tests (not the `slow` ones), for the development loop
 # TORCH is the pip requirement used to pre-install PyTorch before the package.
 # The default lets pip pick a build for this machine; on a CPU-only machine that
 # has a local CPU wheel (as CI does) use e.g. `make test TORCH=torch==2.13.0`.
+# Each set of requirements has its own stamp, so `make train` then `make test` adds the extras.
 PYTHON ?= python3
 VENV ?= .venv
 TORCH ?= torch
 PY := $(VENV)/bin/python
 
-.PHONY: setup train test bench clean
+.PHONY: setup setup-test train test test-fast bench clean
 
-$(VENV)/.installed: pyproject.toml
+$(VENV)/.venv-created:
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
+	touch $@
+
+$(VENV)/.torch: $(VENV)/.venv-created
 	$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install -q "$(TORCH)"
+	touch $@
+
+# The package alone: what the default run needs.
+$(VENV)/.installed: pyproject.toml $(VENV)/.torch
+	$(PY) -m pip install -q -e .
+	touch $@
+
+# The package with the extras the whole test suite needs.
+$(VENV)/.installed-test: pyproject.toml $(VENV)/.torch
 	$(PY) -m pip install -q -e ".[test,ray,gym]"
 	touch $@
 
 setup: $(VENV)/.installed
 
+setup-test: $(VENV)/.installed-test
+
 train: setup
 	$(PY) train.py
 
-test: setup
+test: setup-test
 	$(PY) -m pytest
+
+test-fast: setup-test
+	$(PY) -m pytest -m "not slow"
 
 bench: setup
 	$(PY) bench/env_throughput.py
