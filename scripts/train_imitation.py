@@ -1,15 +1,17 @@
 """Pretrain the CNN by imitation of the known-map reference (DAgger; permqn.learners.imitation).
 
-    python scripts/train_imitation.py [--config configs/dqn.yaml] [--iterations 10] [--steps 600]
+    python scripts/train_imitation.py [--config dqn|FILE.yaml] [--iterations 10] [--steps 600]
         [--init CHECKPOINT] [--teacher known-map|known-map-warnsdorff|frontier|warnsdorff|boustrophedon|rollout|rollout-cost|window]
         [--teacher-checkpoint WINDOW.pt]
-        [--safe-return MARGIN [--focus SHARE] [--monotone-spare]] [--out permqn/data/models/cnn-imitation.pt] [group.key=value ...]
+        [--safe-return MARGIN [--focus SHARE] [--monotone-spare]] [--out runs/models/cnn-imitation.pt] [group.key=value ...]
 
 The env, observation and network come from the config (a DQN config); the trajectory memory and
-the loop breaker are switched off in the written checkpoint, so ``eval.py --policy OUT`` runs the
+the loop breaker are switched off in the written checkpoint, so ``permqn-eval --policy OUT`` runs the
 network alone. ``--init`` continues from a checkpoint's weights (then the student acts from the
-start: beta 0). Model selection must not use the maps a results table reports (the env draws
-generated maps).
+start: beta 0); it and ``--teacher-checkpoint`` take a shipped model's name or a path. Model
+selection must not use the maps a results table reports (the env draws generated maps). ``--out``
+is never a shipped model (``permqn/data/models``): the run ends by printing how to copy the result
+there.
 """
 
 from __future__ import annotations
@@ -21,17 +23,18 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from permqn.common import names  # noqa: E402
 from permqn.common.errors import InputError, cli_errors  # noqa: E402
 
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--config", type=Path, default=ROOT / "configs" / "dqn.yaml")
+    p.add_argument("--config", default="dqn", help="a shipped config's name or a YAML file (default: dqn)")
     p.add_argument("--iterations", type=int, default=10)
     p.add_argument("--steps", type=int, default=600, help="env steps per iteration (all robots at once)")
     p.add_argument("--buffer", type=int, default=120_000)
     p.add_argument("--lr", type=float, default=1e-3)
-    p.add_argument("--init", type=Path, help="start from this checkpoint's weights (beta 0)")
+    p.add_argument("--init", help="start from this checkpoint's weights (beta 0): a shipped model's name or a path")
     p.add_argument("--teacher", default="known-map", choices=["known-map", "known-map-warnsdorff", "frontier", "warnsdorff",
                                                           "boustrophedon", "rollout", "rollout-cost", "window"],
                    help="known-map: the privileged reference's moves; known-map-warnsdorff: the privileged tour "
@@ -40,7 +43,8 @@ def main(argv=None) -> None:
                         "rollout-cost: the same rollouts' costs, fitted by least squares (the student learns the "
                         "expected cost of each tied move); window: the ES-trained window scorer of "
                         "--teacher-checkpoint (permqn.learners.window); else a classical planner's move")
-    p.add_argument("--teacher-checkpoint", type=Path, help="with --teacher window: its kind: window checkpoint")
+    p.add_argument("--teacher-checkpoint", help="with --teacher window: its kind: window checkpoint "
+                                                 "(a shipped model's name, e.g. window-es, or a path)")
     p.add_argument("--rollout-samples", type=int, default=0,
                    help="with --teacher rollout: simulate on this many sampled completions of the unknown cells "
                         "(not privileged) instead of the true map (0)")
@@ -55,9 +59,17 @@ def main(argv=None) -> None:
     p.add_argument("--monotone-spare", action="store_true",
                    help="with --safe-return: redraw the home_spare plane of half of each minibatch, lower for the "
                         "shield's steps and higher for the others (the teacher's choice is monotone in it)")
-    p.add_argument("--out", type=Path, default=ROOT / "checkpoints" / "cnn-imitation.pt")
+    p.add_argument("--out", type=Path, default=ROOT / names.RETRAIN_DIR / "cnn-imitation.pt",
+                   help="the checkpoint written at the end (default runs/models/cnn-imitation.pt)")
     p.add_argument("overrides", nargs="*")
     args = p.parse_args(argv)
+    args.config = names.config_path(args.config)
+    if args.init is not None:
+        args.init = names.model_path(args.init, "--init")
+    teacher_given = args.teacher_checkpoint  # as named on the command line, for the checkpoint's record
+    if args.teacher_checkpoint is not None:
+        args.teacher_checkpoint = names.model_path(args.teacher_checkpoint, "--teacher-checkpoint")
+    names.check_not_shipped(args.out)
     for name in ("iterations", "steps", "buffer"):
         if getattr(args, name) < 1:
             raise InputError(f"--{name}", f"must be >= 1, got {getattr(args, name)}")
@@ -111,10 +123,9 @@ def main(argv=None) -> None:
                                teacher=teacher)
     name = args.teacher if args.safe_return is None else f"{args.teacher} + safe return (margin {args.safe_return:g})"
     if args.teacher == "window":
-        name = str(args.teacher_checkpoint)  # the ES-trained window scorer (permqn.learners.window)
+        name = str(teacher_given)  # the ES-trained window scorer (permqn.learners.window)
     imitation.save_student(args.out, cfg, qnet, env, history, teacher=name)
-    print(f"wrote {args.out}; evaluate it with: python eval.py --policy {args.out} --maps permqn/data/maps "
-          "--episodes 3 --seed 0")
+    print(f"wrote {args.out}\n{names.trained_model_note(args.out)}")
 
 
 if __name__ == "__main__":

@@ -2,7 +2,7 @@
 
     python scripts/train_window.py [--radius 2] [--far] [--generations 300] [--population 16]
         [--sigma 0.3] [--lr 0.03] [--robots 256] [--holdout 512] [--size 16 48] [--density 0 0.3]
-        [--style iid|rooms|mixed] [--seed 0] [--out permqn/data/models/window.pt] [--run-dir runs/window]
+        [--style iid|rooms|mixed] [--seed 0] [--out runs/models/window.pt] [--run-dir runs/window]
 
 Starts from Warnsdorff's rule (``window.warnsdorff_weights``) and follows the ES gradient of the
 mean steps_ratio on generated maps (fresh ``--robots`` maps every generation, sizes ``--size``
@@ -10,9 +10,11 @@ cells a side, obstacle density in ``--density``, energy budget 3 x n_free). Ever
 (and at the first and last) the weights are scored on ``--holdout`` fixed generated maps (another seed; never trained on) and
 logged to TensorBoard under ``--run-dir`` (``train/steps_ratio``, ``eval/steps_ratio``,
 ``eval/ratio_to_start``: against Warnsdorff's rule on the same maps, ``time/seconds``). The shipped
-maps are never seen. The output ``--out`` is a ``kind: window`` checkpoint for ``eval.py --policy``,
+maps are never seen. The output ``--out`` is a ``kind: window`` checkpoint for ``permqn-eval --policy``,
 written when the run ends (so a stopped retrain leaves an existing ``--out`` as it was); the run's
 latest weights are rewritten at every evaluation to ``RUN_DIR/window.pt`` (a stopped run keeps them).
+``--out`` is never a shipped model (``permqn/data/models``): the run ends by printing how to copy
+the result there.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from permqn.common import names  # noqa: E402
 from permqn.common.errors import InputError, cli_errors  # noqa: E402
 
 
@@ -42,7 +45,8 @@ def main(argv=None) -> None:
     p.add_argument("--style", default="iid", choices=["iid", "rooms", "mixed"], help="generated map style (docs/maps.md)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=0, help="numba threads (0: all cores)")
-    p.add_argument("--out", type=Path, default=ROOT / "checkpoints" / "window.pt")
+    p.add_argument("--out", type=Path, default=ROOT / names.RETRAIN_DIR / "window.pt",
+                   help="the kind: window checkpoint written at the end (default runs/models/window.pt)")
     p.add_argument("--run-dir", type=Path, default=ROOT / "runs" / "window")
     args = p.parse_args(argv)
     for name in ("radius", "generations", "population", "robots", "holdout"):
@@ -50,6 +54,7 @@ def main(argv=None) -> None:
             raise InputError(f"--{name}", f"must be >= 1, got {getattr(args, name)}")
     if args.sigma <= 0 or args.lr <= 0:
         raise InputError("--sigma" if args.sigma <= 0 else "--lr", "must be > 0")
+    names.check_not_shipped(args.out)
     if not (3 <= args.size[0] <= args.size[1]):
         raise InputError("--size", f"needs 3 <= MIN <= MAX, got {args.size}")
     if not (0.0 <= args.density[0] <= args.density[1] < 1.0):
@@ -115,7 +120,7 @@ def main(argv=None) -> None:
                                      holdout=holdout, log=log)
     logger.close()
     checkpoint.save(window.to_checkpoint(weights, args.radius, train, history), args.out)
-    print(f"wrote {args.out}; try: python eval.py --policy {args.out} --maps permqn/data/maps --episodes 3 --seed 0")
+    print(f"wrote {args.out}\n{names.trained_model_note(args.out)}")
 
 
 if __name__ == "__main__":

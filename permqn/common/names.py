@@ -59,3 +59,36 @@ def model_path(value: str | Path, key: str = "--policy") -> Path:
         raise InputError(key, f"no shipped model named {value!r} (shipped: {', '.join(model_names())}; "
                               "or give a path to a checkpoint .pt)")
     return path
+
+
+#: Where the retraining scripts write a model by default: under ``runs/``, never over a shipped one.
+RETRAIN_DIR = Path("runs") / "models"
+
+
+def _shown(path: Path) -> str:
+    """``path`` relative to the working directory when it is inside it (shorter to copy), else absolute."""
+    path = Path(path).resolve()
+    try:
+        return str(path.relative_to(Path.cwd()))
+    except ValueError:
+        return str(path)
+
+
+def check_not_shipped(path: str | Path, key: str = "--out") -> Path:
+    """``path`` unless it lies among the shipped models (a retrain never overwrites one): an
+    :class:`InputError` saying to write under ``runs/`` and copy the result in."""
+    path = Path(path)
+    if path.resolve().parent == MODEL_DIR.resolve():
+        raise InputError(key, f"{path} is a shipped model's place ({_shown(MODEL_DIR)}): write it under "
+                              f"{RETRAIN_DIR}/ and copy it there once it is evaluated")
+    return path
+
+
+def trained_model_note(path: str | Path) -> str:
+    """The lines printed after a retrain: how to evaluate the new model and how to ship it."""
+    path = Path(path)
+    name = path.stem
+    return (f"  evaluate it: permqn-eval --policy {_shown(path)} --maps {_shown(PACKAGE_DIR / 'data' / 'maps')} "
+            f"--episodes 3 --seed 0\n"
+            f"  ship it:     cp {_shown(path)} {_shown(MODEL_DIR / (name + '.pt'))}   "
+            f"(then --policy {name}; it replaces the shipped {name} if there is one)")
