@@ -93,4 +93,4 @@ def test_kill_mid_run_then_resume_finishes(tmp_path):
     assert torch.load(run / "checkpoint.pt", weights_only=True)["episodes"] == 60
     m = json.loads((run / "metrics.json").read_text())
     assert m["training"]["episodes"] == 60
-    assert "next:" in r.stdout and "eval.py --policy" in r.stdout
+    assert "next:" in r.stdout and "permqn-eval --policy" in r.stdout
