@@ -42,7 +42,7 @@ def main(argv=None) -> None:
     p.add_argument("--steps", type=int, default=300)
     p.add_argument("--seed", type=int, default=77)
     p.add_argument("--style", default="iid", choices=["iid", "rooms", "mixed"], help="env.map_style of the maps")
-    p.add_argument("--actor", type=Path, default=ROOT / "checkpoints" / "cnn-guided.pt")
+    p.add_argument("--actor", type=Path, default=ROOT / "permqn" / "data" / "models" / "cnn-guided.pt")
     p.add_argument("students", nargs="*", type=Path)
     args = p.parse_args(argv)
 

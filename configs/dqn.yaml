@@ -1,12 +1,12 @@
 # Neural PERM-QN: CNN Q-network (torchrl DQNLoss), the paper's priority as a replay Sampler,
 # trajectory memory as a policy module. Every value here is ours (the paper's tables are missing);
-# docs/neural.md gives the reasons. The shipped permqn/data/models/cnn-dqn.pt was trained with this
-# file by scripts/train_dqn_model.sh (best.pt: the best periodic held-out evaluation).
-# Issue 9's training loop: 64 robots and 1024 frames per batch with a replay ratio of 1/256 (~3.5x
-# the env frames/s of the first recipe, configs/dqn-v1.yaml, on 2 cores), and a learning rate that
-# falls linearly to 0 over the run (dqn.lr_end): with a constant rate the held-out quality drifted
-# and spiked after the epsilon floor; with the decay it is flat from 100k frames to the end
-# (3 seeds, docs/neural.md).
+# docs/research/neural.md gives the reasons. The shipped model cnn-dqn was trained with this file by
+# scripts/train_dqn_model.sh (its best.pt: the best periodic held-out evaluation).
+# The training loop steps 64 robots and collects 1024 frames per batch with a replay ratio of 1/256,
+# and the learning rate falls linearly to 0 over the run (dqn.lr_end): with a constant rate the
+# held-out quality drifted and spiked after the epsilon floor; with the decay it is flat from 100k
+# frames to the end (3 seeds, docs/research/neural.md).
+# The other dqn-* configs start from this one (base: dqn) and state only what they change.
 name: dqn
 seed: 0
 device: cpu
@@ -37,12 +37,12 @@ reward:
   bump_penalty: 0.3
   guide_shaping: 0.2           # +0.2 per step closer to the nearest target, -0.2 per step away (ours,
                                # potential-based); with obs_guide it is what makes the model finish
-                               # maps: docs/neural.md and the ablation in docs/results.md
+                               # maps: docs/research/neural.md and the ablation in docs/research/results.md
 replay:
   # uniform for the shipped model: with the paper's Eq 11 priority (sampler: perm) transitions with a
   # negative multi-step return sit at the epsilon floor (almost never replayed, and dropped by
-  # Algorithm 2's full-buffer rule), so revisits and loops are hardly learned; see docs/neural.md
-  # and the ablation in docs/results.md.
+  # Algorithm 2's full-buffer rule), so revisits and loops are hardly learned; see docs/research/neural.md
+  # and the ablation in docs/research/results.md.
   sampler: uniform
   capacity: 50000
   n_step: 5
@@ -58,8 +58,8 @@ memory:
 dqn:
   channels: [32, 64, 64]
   hidden: 256
-  lr: 0.00025                  # 5e-4 learned as fast but its held-out quality swung more (docs/neural.md)
-  lr_end: 0.0                  # ... falling linearly to 0 at train.total_frames (ours; docs/neural.md)
+  lr: 0.00025                  # 5e-4 learned as fast but its held-out quality swung more (docs/research/neural.md)
+  lr_end: 0.0                  # ... falling linearly to 0 at train.total_frames (ours; docs/research/neural.md)
   gamma: 0.98
   double_dqn: true
   loss: smooth_l1
@@ -76,9 +76,9 @@ dqn:
   warmup_frames: 5000
   eval_random: [[24, 24, 0.1, 4], [32, 32, 0.2, 4]]   # 8 held-out generated maps
   eval_epsilon: 0.2
-  eval_breaker: guide          # the loop breaker takes a guide move, not a random one (ours; docs/neural.md)
+  eval_breaker: guide          # the loop breaker takes a guide move, not a random one (ours; docs/research/neural.md)
   threads: 1
-  mask_known_obstacles: true   # moves into known obstacles are masked (ours; docs/neural.md)
+  mask_known_obstacles: true   # moves into known obstacles are masked (ours; docs/research/neural.md)
 train:
   total_frames: 300000
   eval_every: 25000

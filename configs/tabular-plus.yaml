@@ -1,4 +1,4 @@
-# Our tabular setting (ours, not the paper's; see docs/tabular.md "Findings"). Trains on ONE fixed map:
+# Our tabular setting (ours, not the paper's; see docs/research/tabular.md "Findings"). Trains on ONE fixed map:
 # the 16x16 random map drawn from the generator with seed 0 (density 0.2), fixed seeded base; metrics.json is
 # the greedy evaluation on that map from that base. frontier_neighbours state (path lengths kept apart up to
 # 4, the default), 32 robots sharing the table, normalized Eq 14, the loop guard (tabular.loop_guard), and constant reward

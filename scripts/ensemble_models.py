@@ -17,7 +17,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from permqn import checkpoint  # noqa: E402
+from permqn.common import checkpoint  # noqa: E402
 from permqn.learners.ensemble import ensemble_checkpoint  # noqa: E402
 from permqn.common.errors import InputError, cli_errors  # noqa: E402
 
