@@ -22,6 +22,6 @@ def checkpoint_policy(path: str | Path) -> tuple[dict, Callable]:
         from permqn.learners import window
 
         return window.policy_from_checkpoint(ckpt, Path(path))
-    from permqn.learners import dqn
+    from permqn.learners.dqn.checkpoint import policy_from_checkpoint
 
-    return dqn.policy_from_checkpoint(ckpt, Path(path))
+    return policy_from_checkpoint(ckpt, Path(path))

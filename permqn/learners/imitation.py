@@ -177,7 +177,7 @@ def dagger(qnet: torch.nn.Module, env, *, iterations: int, steps: int, buffer: i
         One dict per iteration: ``beta``, ``samples``, ``loss`` (mean of the last updates),
         ``episodes`` (ended in the iteration), ``coverage`` (their mean), ``seconds``.
     """
-    from permqn.learners.dqn import off_guide
+    from permqn.learners.dqn.masks import off_guide
 
     n_actions = env.missions.n_actions
     home_ch = getattr(qnet, "home_guide_channel", None)
@@ -281,7 +281,7 @@ def save_student(path: Path, cfg: Config, qnet: torch.nn.Module, env, history: l
                  teacher: str = "known-map") -> None:
     """A ``kind: dqn`` checkpoint of the student (what eval.py loads), with the DAgger history and
     the teacher's name."""
-    from permqn.learners.dqn import env_obs_kwargs
+    from permqn.learners.dqn.checkpoint import env_obs_kwargs
 
     checkpoint.save({
         "kind": "dqn", "version": 1, "config": to_dict(cfg), "seed": int(cfg.seed),
