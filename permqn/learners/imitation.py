@@ -37,7 +37,6 @@ from typing import Callable, Optional
 
 import torch
 import torch.nn.functional as F
-from tensordict import TensorDict
 
 from permqn.common import checkpoint
 from permqn.common.config import Config, to_dict
@@ -177,19 +176,10 @@ def dagger(qnet: torch.nn.Module, env, *, iterations: int, steps: int, buffer: i
         One dict per iteration: ``beta``, ``samples``, ``loss`` (mean of the last updates),
         ``episodes`` (ended in the iteration), ``coverage`` (their mean), ``seconds``.
     """
-    from permqn.learners.dqn.masks import off_guide
-
-    n_actions = env.missions.n_actions
-    home_ch = getattr(qnet, "home_guide_channel", None)
     gen = torch.Generator().manual_seed(int(seed))
     opt = torch.optim.Adam(qnet.parameters(), lr=lr)
-    guide_ch = getattr(qnet, "guide_mask_channel", None)
-    B = env.B
-    obs = torch.zeros(buffer, *env.observation_spec["observation"].shape[1:], dtype=torch.uint8)
-    tgt = None  # bool teacher sets, or float rollout costs (the regression form), by the first answer
-    flag = torch.zeros(buffer, dtype=torch.bool)
+    data = DaggerBuffer(buffer, env.observation_spec["observation"].shape[1:])
     spare_ch = env.channel_names.index("home_spare") if monotone_spare else None
-    n = ptr = 0
     td = env.reset()
     history = []
     t0 = time.perf_counter()
@@ -198,71 +188,117 @@ def dagger(qnet: torch.nn.Module, env, *, iterations: int, steps: int, buffer: i
         covered: list[float] = []
         qnet.eval()
         for _ in range(steps):
-            o = td["observation"]
-            if teacher is None:
-                teach, flagged = teacher_moves(env.world), torch.zeros(B, dtype=torch.bool)
-            else:
-                teach, flagged = teacher(env, td)
-            teach = teach.to(o.device)
-            if teach.shape[-1] < n_actions:  # a 4-move teacher in a dock env: it never docks
-                teach = F.pad(teach, (0, n_actions - teach.shape[-1]))
-            regress = teach.is_floating_point()
-            if tgt is None:
-                tgt = torch.zeros(buffer, n_actions, dtype=torch.float32 if regress else torch.bool)
-            if regress:  # only the labelled robots carry a loss: keep only them
-                keep = flagged.nonzero().reshape(-1)
-                best = torch.nan_to_num(teach, nan=float("inf"))
-                best = (best == best.min(-1, keepdim=True).values) & ~torch.isnan(teach)
-                # the expert: the cheapest rollout at a tie, elsewhere any guide move
-                some = best if guide_ch is None else torch.where(
-                    flagged.to(o.device)[:, None], best, ~off_guide(o, guide_ch, n_actions, home_ch))
-            else:
-                if guide_ch is not None:  # a guide-restricted student learns only the teacher's guide moves
-                    teach = teach & ~off_guide(o, guide_ch, n_actions, home_ch)
-                keep = torch.arange(B)
-                some = teach
-            rows = (torch.arange(len(keep)) + ptr) % buffer
-            obs[rows], tgt[rows], flag[rows] = o.cpu()[keep], teach.cpu()[keep], flagged.cpu()[keep]
-            ptr, n = (ptr + len(keep)) % buffer, min(buffer, n + len(keep))
-            with torch.no_grad():
-                student = qnet(o).argmax(-1)
-            some = some | ~some.any(-1, keepdim=True)
-            expert = torch.multinomial(some.float(), 1, generator=gen).reshape(B).to(student.device)
-            act = torch.where(torch.rand(B, generator=gen).to(student.device) < beta, expert, student)
-            nxt = env.fast_step(act, reward=False)
-            done = nxt["done"].reshape(B)
-            if bool(done.any()):
-                covered += nxt["coverage"].reshape(B)[done].tolist()
-                td = env._reset(TensorDict({"_reset": done.reshape(B, 1)}, batch_size=[B], device=env.device))
-            else:
-                td = nxt
+            td, ended = dagger_step(qnet, env, td, data, teacher, beta, gen)
+            covered += ended
         qnet.train()
-        losses = []
-        focused = flag[:n].nonzero().reshape(-1)
-        k = int(round(focus * batch_size)) if len(focused) else 0
-        fit = cost_regression if tgt is not None and tgt.is_floating_point() else set_nll
-        for _ in range(max(1, n // batch_size) if n else 0):
-            idx = torch.randint(0, n, (batch_size - k,), generator=gen)
-            if k:
-                idx = torch.cat([idx, focused[torch.randint(0, len(focused), (k,), generator=gen)]])
-            x = obs[idx]
-            if spare_ch is not None:
-                x = _redraw_spare(x, flag[idx], spare_ch, gen)
-            loss = fit(qnet(x.to(o.device)), tgt[idx].to(o.device))
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            losses.append(float(loss.detach()))
+        losses = fit_student(qnet, opt, data, batch_size, focus, spare_ch, gen, td["observation"].device)
         qnet.eval()
         tail = losses[-50:] or [float("nan")]
-        row = {"beta": beta, "samples": n, "loss": sum(tail) / len(tail), "episodes": len(covered),
+        row = {"beta": beta, "samples": data.n, "loss": sum(tail) / len(tail), "episodes": len(covered),
                "coverage": sum(covered) / len(covered) if covered else None,
                "seconds": time.perf_counter() - t0}
         history.append(row)
         if log is not None:
-            log(f"iteration {it}: beta {beta:.3f}, {n} samples, loss {row['loss']:.3f}, "
+            log(f"iteration {it}: beta {beta:.3f}, {data.n} samples, loss {row['loss']:.3f}, "
                 f"{len(covered)} episodes ended, {row['seconds']:.0f} s")
     return history
+
+
+class DaggerBuffer:
+    """The aggregated DAgger data: a ring of ``size`` observations with their teacher targets (bool
+    move sets, or float rollout costs for the regression form: the first samples decide) and the
+    ``focus`` flags."""
+
+    def __init__(self, size: int, obs_shape):
+        self.size = int(size)
+        self.obs = torch.zeros(self.size, *obs_shape, dtype=torch.uint8)
+        self.tgt: Optional[torch.Tensor] = None
+        self.flag = torch.zeros(self.size, dtype=torch.bool)
+        self.n = self.ptr = 0  # samples held, next row to write
+
+    def add(self, obs: torch.Tensor, targets: torch.Tensor, flagged: torch.Tensor) -> None:
+        """Store ``len(obs)`` samples over the oldest ones."""
+        if self.tgt is None:
+            dtype = torch.float32 if targets.is_floating_point() else torch.bool
+            self.tgt = torch.zeros(self.size, targets.shape[-1], dtype=dtype)
+        rows = (torch.arange(len(obs)) + self.ptr) % self.size
+        self.obs[rows], self.tgt[rows], self.flag[rows] = obs, targets, flagged
+        self.ptr, self.n = (self.ptr + len(obs)) % self.size, min(self.size, self.n + len(obs))
+
+
+def dagger_step(qnet: torch.nn.Module, env, td, data: DaggerBuffer, teacher: Optional[Callable], beta: float,
+                gen: torch.Generator) -> tuple:
+    """One env step of :func:`dagger`: ask the teacher, store its answer, act with the teacher's
+    move (probability ``beta``) or the student's greedy one. Returns the next step's TensorDict
+    (ended episodes reset) and the coverage of the episodes that ended."""
+    B = env.B
+    o = td["observation"]
+    if teacher is None:
+        teach, flagged = teacher_moves(env.world), torch.zeros(B, dtype=torch.bool)
+    else:
+        teach, flagged = teacher(env, td)
+    teach, keep, some = student_targets(qnet, teach.to(o.device), flagged, o, env.missions.n_actions)
+    data.add(o.cpu()[keep], teach.cpu()[keep], flagged.cpu()[keep])
+    with torch.no_grad():
+        student = qnet(o).argmax(-1)
+    some = some | ~some.any(-1, keepdim=True)
+    expert = torch.multinomial(some.float(), 1, generator=gen).reshape(B).to(student.device)
+    act = torch.where(torch.rand(B, generator=gen).to(student.device) < beta, expert, student)
+    nxt = env.fast_step(act, reward=False)
+    done = nxt["done"].reshape(B)
+    if not bool(done.any()):
+        return nxt, []
+    covered = nxt["coverage"].reshape(B)[done].tolist()
+    return env.reset(nxt.set("_reset", done.reshape(B, 1))), covered
+
+
+def student_targets(qnet: torch.nn.Module, teach: torch.Tensor, flagged: torch.Tensor, o: torch.Tensor,
+                    n_actions: int) -> tuple:
+    """``(targets, keep, expert)`` of a teacher's answer ``teach`` in the observation ``o``: the
+    targets to store (a guide-restricted student's sets keep only the guide's moves), the rows to
+    store (the regression form: only the labelled, ``flagged`` ones) and the moves the expert acts
+    among (the cheapest rollouts, elsewhere any guide move)."""
+    from permqn.learners.dqn.masks import off_guide
+
+    home_ch = getattr(qnet, "home_guide_channel", None)
+    guide_ch = getattr(qnet, "guide_mask_channel", None)
+    if teach.shape[-1] < n_actions:  # a 4-move teacher in a dock env: it never docks
+        teach = F.pad(teach, (0, n_actions - teach.shape[-1]))
+    if teach.is_floating_point():  # only the labelled robots carry a loss: keep only them
+        keep = flagged.nonzero().reshape(-1)
+        best = torch.nan_to_num(teach, nan=float("inf"))
+        best = (best == best.min(-1, keepdim=True).values) & ~torch.isnan(teach)
+        # the expert: the cheapest rollout at a tie, elsewhere any guide move
+        some = best if guide_ch is None else torch.where(
+            flagged.to(o.device)[:, None], best, ~off_guide(o, guide_ch, n_actions, home_ch))
+        return teach, keep, some
+    if guide_ch is not None:  # a guide-restricted student learns only the teacher's guide moves
+        teach = teach & ~off_guide(o, guide_ch, n_actions, home_ch)
+    return teach, torch.arange(len(teach)), teach
+
+
+def fit_student(qnet: torch.nn.Module, opt: torch.optim.Optimizer, data: DaggerBuffer, batch_size: int,
+                focus: float, spare_ch: Optional[int], gen: torch.Generator, device) -> list[float]:
+    """One pass over the aggregated data (``n // batch_size`` minibatches, ``focus`` of each drawn
+    from the flagged samples): :func:`set_nll` on move sets, :func:`cost_regression` on rollout
+    costs. Returns the losses."""
+    n, losses = data.n, []
+    focused = data.flag[:n].nonzero().reshape(-1)
+    k = int(round(focus * batch_size)) if len(focused) else 0
+    fit = cost_regression if data.tgt is not None and data.tgt.is_floating_point() else set_nll
+    for _ in range(max(1, n // batch_size) if n else 0):
+        idx = torch.randint(0, n, (batch_size - k,), generator=gen)
+        if k:
+            idx = torch.cat([idx, focused[torch.randint(0, len(focused), (k,), generator=gen)]])
+        x = data.obs[idx]
+        if spare_ch is not None:
+            x = _redraw_spare(x, data.flag[idx], spare_ch, gen)
+        loss = fit(qnet(x.to(device)), data.tgt[idx].to(device))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    return losses
 
 
 def _redraw_spare(x: torch.Tensor, flagged: torch.Tensor, channel: int, gen: torch.Generator) -> torch.Tensor:

@@ -36,6 +36,7 @@ Every default value is ours (the paper's parameter tables are not in the text we
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from pathlib import Path
@@ -465,6 +466,29 @@ def epsilon_at(cfg: Config, round_index: int) -> float:
     return max(t.epsilon_end, t.epsilon_start * t.epsilon_decay ** round_index)
 
 
+@dataclasses.dataclass
+class _Round:
+    """The state of one training round of :class:`TabularTrainer` (one episode per robot)."""
+
+    td: TensorDictBase  # the current step
+    s: torch.Tensor  # the robots' encoded states
+    dist: Optional[torch.Tensor]  # frontier distances (distance shaping)
+    active: torch.Tensor  # robots still in their episode
+    visited: torch.Tensor  # [B, H, W] cells visited in the episode
+    taken: torch.Tensor  # [B, H, W, 4] moves taken per cell (the loop guard)
+    recaller: Optional["Recaller"]
+    prios: Optional[list]  # one NStepPrioritizer per robot (replay on)
+    sums: torch.Tensor  # reward parts summed per robot
+    recalls: torch.Tensor
+    final: list  # per robot: (last step, last state, last position) once its episode ended
+    length: torch.Tensor  # episode lengths
+    new_cell: torch.Tensor
+    step: int = 0
+    hist_s: list = dataclasses.field(default_factory=list)
+    hist_p: list = dataclasses.field(default_factory=list)
+    hist_a: list = dataclasses.field(default_factory=list)
+
+
 class TabularTrainer:
     """The training state of one run (Q-table, buffer, memory, generator, counters, history).
 
@@ -543,99 +567,115 @@ class TabularTrainer:
 
     def run_round(self) -> list[dict]:
         """One episode per robot (see the module docstring); returns the episodes' stats."""
-        cfg, B, q, gen, enc = self.cfg, self.B, self.q, self.gen, self.encoder
-        t, rp = cfg.tabular, cfg.replay
-        env = self.env
-        env.set_seed(cfg.seed * 1_000_003 + self.round)
-        eps = epsilon_at(cfg, self.round)
-        td = env.reset()
-        ar = torch.arange(B)
-        active = torch.ones(B, dtype=torch.bool)
+        self.env.set_seed(self.cfg.seed * 1_000_003 + self.round)
+        eps = epsilon_at(self.cfg, self.round)
+        rnd = self._start_round(self.env.reset())
+        while True:
+            a = self._act(rnd, eps)
+            rnd.td.set("action", a)
+            nxt = self.env.step(rnd.td).get("next")
+            self.env_steps += 1
+            rnd.step += 1
+            s2 = self._learn_step(rnd, a, nxt)
+            if not bool(rnd.active.any()):
+                break
+            rnd.new_cell = nxt.get("new_cell").reshape(self.B)
+            rnd.td, rnd.s = nxt, s2
+        stats = self._end_round(rnd)
+        self.round += 1
+        return stats
+
+    def _start_round(self, td: TensorDictBase) -> "_Round":
+        """The state of a round whose episodes start with the reset step ``td``."""
+        B, enc, rp = self.B, self.encoder, self.cfg.replay
         visited = torch.zeros(B, enc.H, enc.W, dtype=torch.bool)
         pos = td.get("position")
-        visited[ar, pos[:, 0], pos[:, 1]] = True
-        taken = torch.zeros(B, enc.H, enc.W, 4, dtype=torch.long)
+        visited[torch.arange(B), pos[:, 0], pos[:, 1]] = True
         recaller = None
         if self.memory is not None:
-            recaller = Recaller(self.memory, B, cfg.memory.window, cfg.memory.repeat_limit, t.recall_match)
+            m = self.cfg.memory
+            recaller = Recaller(self.memory, B, m.window, m.repeat_limit, self.cfg.tabular.recall_match)
         prios = [NStepPrioritizer(rp.n_step, rp.gamma, rp.time_decay, rp.epsilon) for _ in range(B)] \
             if self.buffer is not None else None
-        sums = torch.zeros(B, len(REWARD_KEYS))
-        recalls = torch.zeros(B, dtype=torch.long)
-        hist_s, hist_p, hist_a = [], [], []
-        final = [None] * B
-        length = torch.zeros(B, dtype=torch.long)
         s = enc(td)
-        dist = enc.last_distance if enc.frontier else None
-        new_cell = torch.ones(B, dtype=torch.bool)
-        step = 0
-        while True:
-            values = action_values(q, s, enc)
-            noisy = values + 1e-6 * torch.rand(B, 4, generator=gen)
-            if t.loop_guard >= 0:
-                cur = td.get("position")
-                greedy = guarded_greedy(noisy, taken[ar, cur[:, 0], cur[:, 1]], t.loop_guard)
-            else:
-                greedy = noisy.argmax(-1)
-            explore = torch.rand(B, generator=gen) < eps
-            # random action among the allowed ones (all four unless masked)
-            rand = (torch.rand(B, 4, generator=gen) + (values > -1e8).float()).argmax(-1)
-            a = torch.where(explore, rand, greedy)
-            if recaller is not None:
-                a, fired = recaller(s, a, new_cell, td.get("free_unvisited"), visited, active)
-                recalls += fired.long()
-            if t.loop_guard >= 0:
-                cur = td.get("position")
-                taken[ar, cur[:, 0], cur[:, 1], a] += 1
-            hist_s.append(s)
-            hist_p.append(td.get("position"))
-            hist_a.append(a)
-            td.set("action", a)
-            nxt = env.step(td).get("next")
-            self.env_steps += 1
-            step += 1
-            r = nxt.get("reward").reshape(B)
-            term = nxt.get("terminated").reshape(B)
-            done = nxt.get("done").reshape(B)
-            s2 = enc(nxt)
-            if t.distance_shaping and enc.frontier:
-                # potential-based shaping (ours, see TabularConfig.distance_shaping); Phi = 0 at the end
-                d2 = torch.where(term, torch.zeros_like(enc.last_distance), enc.last_distance)
-                r = r + t.distance_shaping * (dist - t.gamma * d2)
-                dist = enc.last_distance
-            idx = active.nonzero().reshape(-1)
-            q_update(q, s[idx], a[idx], r[idx], s2[idx], term[idx], t.alpha, t.gamma, encoder=enc)
-            sums[idx] += torch.stack([nxt.get(k).reshape(B) for k in REWARD_KEYS], -1)[idx]
-            pos = nxt.get("position")
-            # only robots still in their episode: a finished one keeps stepping with the batch, and
-            # its later cells must not enter its Eq 15 signature or the logged image
-            visited[idx, pos[idx, 0], pos[idx, 1]] = True
-            if prios is not None:
-                self._push(prios, idx, s, a, r, s2, term, done, nxt)
-                if step % rp.replay_every == 0 and len(self.buffer) >= rp.batch_size:
-                    _, probs, batch = self.buffer.sample(rp.batch_size, gen)
-                    w = probs if rp.update_weight == "probability" else probs * len(self.buffer)
-                    q_update(q, batch["state"], batch["action"], batch["reward"], batch["next_state"],
-                             batch["done"], t.alpha, t.gamma, w, encoder=enc)
-            ended = (done & active).nonzero().reshape(-1).tolist()
-            for b in ended:
-                final[b] = (nxt[b].clone(), s2[b].item(), pos[b].clone())
-                length[b] = step
-            active = active & ~done
-            if not bool(active.any()):
-                break
-            new_cell = nxt.get("new_cell").reshape(B)
-            td = nxt
-            s = s2
+        return _Round(td=td, s=s, dist=enc.last_distance if enc.frontier else None,
+                      active=torch.ones(B, dtype=torch.bool), visited=visited,
+                      taken=torch.zeros(B, enc.H, enc.W, 4, dtype=torch.long), recaller=recaller, prios=prios,
+                      sums=torch.zeros(B, len(REWARD_KEYS)), recalls=torch.zeros(B, dtype=torch.long),
+                      final=[None] * B, length=torch.zeros(B, dtype=torch.long),
+                      new_cell=torch.ones(B, dtype=torch.bool))
+
+    def _act(self, rnd: "_Round", eps: float) -> torch.Tensor:
+        """The robots' actions: epsilon-greedy on the Q-table (loop guard, recalls of the memory)."""
+        B, t, gen, td = self.B, self.cfg.tabular, self.gen, rnd.td
+        ar = torch.arange(B)
+        values = action_values(self.q, rnd.s, self.encoder)
+        noisy = values + 1e-6 * torch.rand(B, 4, generator=gen)
+        if t.loop_guard >= 0:
+            cur = td.get("position")
+            greedy = guarded_greedy(noisy, rnd.taken[ar, cur[:, 0], cur[:, 1]], t.loop_guard)
+        else:
+            greedy = noisy.argmax(-1)
+        explore = torch.rand(B, generator=gen) < eps
+        # random action among the allowed ones (all four unless masked)
+        rand = (torch.rand(B, 4, generator=gen) + (values > -1e8).float()).argmax(-1)
+        a = torch.where(explore, rand, greedy)
+        if rnd.recaller is not None:
+            a, fired = rnd.recaller(rnd.s, a, rnd.new_cell, td.get("free_unvisited"), rnd.visited, rnd.active)
+            rnd.recalls += fired.long()
+        if t.loop_guard >= 0:
+            cur = td.get("position")
+            rnd.taken[ar, cur[:, 0], cur[:, 1], a] += 1
+        rnd.hist_s.append(rnd.s)
+        rnd.hist_p.append(td.get("position"))
+        rnd.hist_a.append(a)
+        return a
+
+    def _learn_step(self, rnd: "_Round", a: torch.Tensor, nxt: TensorDictBase) -> torch.Tensor:
+        """Learn from the step ``nxt`` of the robots still in their episode (Q update, shaping,
+        replay) and close the episodes that end; returns the next states."""
+        B, t, rp, enc, q = self.B, self.cfg.tabular, self.cfg.replay, self.encoder, self.q
+        s = rnd.s
+        r = nxt.get("reward").reshape(B)
+        term = nxt.get("terminated").reshape(B)
+        done = nxt.get("done").reshape(B)
+        s2 = enc(nxt)
+        if t.distance_shaping and enc.frontier:
+            # potential-based shaping (ours, see TabularConfig.distance_shaping); Phi = 0 at the end
+            d2 = torch.where(term, torch.zeros_like(enc.last_distance), enc.last_distance)
+            r = r + t.distance_shaping * (rnd.dist - t.gamma * d2)
+            rnd.dist = enc.last_distance
+        idx = rnd.active.nonzero().reshape(-1)
+        q_update(q, s[idx], a[idx], r[idx], s2[idx], term[idx], t.alpha, t.gamma, encoder=enc)
+        rnd.sums[idx] += torch.stack([nxt.get(k).reshape(B) for k in REWARD_KEYS], -1)[idx]
+        pos = nxt.get("position")
+        # only robots still in their episode: a finished one keeps stepping with the batch, and
+        # its later cells must not enter its Eq 15 signature or the logged image
+        rnd.visited[idx, pos[idx, 0], pos[idx, 1]] = True
+        if rnd.prios is not None:
+            self._push(rnd.prios, idx, s, a, r, s2, term, done, nxt)
+            if rnd.step % rp.replay_every == 0 and len(self.buffer) >= rp.batch_size:
+                _, probs, batch = self.buffer.sample(rp.batch_size, self.gen)
+                w = probs if rp.update_weight == "probability" else probs * len(self.buffer)
+                q_update(q, batch["state"], batch["action"], batch["reward"], batch["next_state"],
+                         batch["done"], t.alpha, t.gamma, w, encoder=enc)
+        for b in (done & rnd.active).nonzero().reshape(-1).tolist():
+            rnd.final[b] = (nxt[b].clone(), s2[b].item(), pos[b].clone())
+            rnd.length[b] = rnd.step
+        rnd.active = rnd.active & ~done
+        return s2
+
+    def _end_round(self, rnd: "_Round") -> list[dict]:
+        """The stats of the round's episodes; with the memory on, each trajectory goes to it."""
         stats = []
-        S, P, A = torch.stack(hist_s, 1), torch.stack(hist_p, 1), torch.stack(hist_a, 1)
-        for b in range(B):
-            last, s_last, p_last = final[b]
+        S, P, A = torch.stack(rnd.hist_s, 1), torch.stack(rnd.hist_p, 1), torch.stack(rnd.hist_a, 1)
+        for b in range(self.B):
+            last, s_last, p_last = rnd.final[b]
             m = episode_metrics(last, self.env.return_to_base)
-            n = int(length[b])
-            m.update({k: float(sums[b, i]) for i, k in enumerate(REWARD_KEYS)})
-            m["recalls"] = int(recalls[b])
-            m["visited"] = visited[b].clone()
+            n = int(rnd.length[b])
+            m.update({k: float(rnd.sums[b, i]) for i, k in enumerate(REWARD_KEYS)})
+            m["recalls"] = int(rnd.recalls[b])
+            m["visited"] = rnd.visited[b].clone()
             stats.append(m)
             if self.memory is not None:
                 states = torch.cat([S[b, :n], torch.tensor([s_last])])
@@ -643,8 +683,7 @@ class TabularTrainer:
                 actions = torch.cat([A[b, :n], torch.tensor([-1])])
                 efficiency = m["coverage"] / max(m["energy_used"], 1e-9)
                 self.memory.add(states, positions, actions, m["success"], efficiency,
-                                m["path_length"], occupancy_signature(visited[b]))
-        self.round += 1
+                                m["path_length"], occupancy_signature(rnd.visited[b]))
         return stats
 
     def _push(self, prios, idx, s, a, r, s2, term, done, nxt) -> None:
