@@ -4,6 +4,7 @@ reported apart and do not leak into the memory's counter."""
 import torch
 
 from permqn.learners import dqn
+from permqn.learners.dqn import evaluation as dqn_evaluation
 from permqn.common.config import load_config
 from permqn.paper.memory import TrajectoryMemory
 
@@ -20,7 +21,7 @@ def test_evaluation_recalls_are_not_training_recalls(monkeypatch):
             return td.set("action", torch.zeros(env.B, dtype=torch.long))
         return policy
 
-    monkeypatch.setattr(dqn, "_greedy_policy", counting_policy)
+    monkeypatch.setattr(dqn_evaluation, "greedy_policy", counting_policy)  # the policy evaluate() builds
     result, _ = dqn.evaluate(cfg, qnet=torch.nn.Linear(1, 1), memory=memory, seed=0)
     assert result["recalls"] > 0
     assert memory.recalls == 5
