@@ -61,7 +61,7 @@ def measure(backend: str, workers: int, batches: int, cfg) -> float:
     if backend == "direct":
         fns = env
     else:
-        fns = [functools.partial(dqn._worker_env, cfg.env, cfg.reward, cfg.seed + w * dqn.WORKER_SEED_STRIDE,
+        fns = [functools.partial(dqn.worker_env, cfg.env, cfg.reward, cfg.seed + w * dqn.WORKER_SEED_STRIDE,
                                  "cpu", key, cfg.memory, list(env.channel_names)) for w in range(workers)]
     fpb = cfg.dqn.frames_per_batch * workers
     collector = make_collector(backend, fns, policy, frames_per_batch=fpb)

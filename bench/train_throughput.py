@@ -101,14 +101,14 @@ def measure(config: str, frames: int, threads: int, device: str) -> dict:
                         auto_register_policy_transforms=False)
     it = iter(col)
     rb, kind = dqn.make_replay_buffer(cfg.replay, seed=0)
-    rb.extend(dqn._transitions(next(it).cpu(), cfg.replay, kind, cfg.dqn.n_step, cfg.dqn.gamma))
+    rb.extend(dqn.transitions(next(it).cpu(), cfg.replay, kind, cfg.dqn.n_step, cfg.dqn.gamma))
     n_batches = max(2, 6000 // cfg.dqn.frames_per_batch)
     t0 = time.perf_counter()
     t_ext = 0.0
     for _ in range(n_batches):
         data = next(it)
         te = time.perf_counter()
-        rb.extend(dqn._transitions(data.cpu(), cfg.replay, kind, cfg.dqn.n_step, cfg.dqn.gamma))
+        rb.extend(dqn.transitions(data.cpu(), cfg.replay, kind, cfg.dqn.n_step, cfg.dqn.gamma))
         t_ext += time.perf_counter() - te
     collect_ms = 1e3 * (time.perf_counter() - t0) / (n_batches * cfg.dqn.frames_per_batch)
     extend_ms = 1e3 * t_ext / (n_batches * cfg.dqn.frames_per_batch)

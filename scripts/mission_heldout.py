@@ -38,7 +38,7 @@ KEYS = ("coverage", "returned", "stranded", "charges", "steps", "steps_ratio")
 def evaluate_checkpoint(path: Path, ref, random_maps=None, seed=None, eval_missions=None) -> dict:
     """The held-out evaluation of checkpoint ``path`` with the evaluation settings of config ``ref``."""
     ckpt = read_checkpoint(path)
-    cfg = dqn._checkpoint_config(ckpt, path)
+    cfg = dqn.checkpoint_config(ckpt, path)
     d = ref.dqn
     cfg = dataclasses.replace(
         cfg, seed=ref.seed if seed is None else int(seed),

@@ -9,7 +9,7 @@ import torch
 from tensordict.nn import TensorDictSequential
 
 from permqn.learners.dqn import (
-    WORKER_SEED_STRIDE, InitFlag, _worker_env, make_actor, make_memory_module, make_qnet,
+    WORKER_SEED_STRIDE, InitFlag, worker_env, make_actor, make_memory_module, make_qnet,
 )
 from permqn.envs.collectors import WorkerMemoryRecall, as_rows, make_collector
 from permqn.common.config import load_config
@@ -42,7 +42,7 @@ def _parts(cfg, backend):
     if backend == "direct":
         fns, fpb = env, B * T
     else:
-        fns = [functools.partial(_worker_env, cfg.env, cfg.reward, w * WORKER_SEED_STRIDE, "cpu", key, cfg.memory,
+        fns = [functools.partial(worker_env, cfg.env, cfg.reward, w * WORKER_SEED_STRIDE, "cpu", key, cfg.memory,
                                  list(env.channel_names)) for w in range(WORKERS)]
         fpb = FPB
     collector = make_collector(backend, fns, policy, frames_per_batch=fpb)

@@ -108,7 +108,7 @@ def test_replay_buffers_store_and_sample(sampler):
     col.shutdown()
     rb, kind = dqn.make_replay_buffer(cfg.replay, seed=0)
     assert kind.startswith(sampler)
-    rb.extend(dqn._transitions(data, cfg.replay, kind))
+    rb.extend(dqn.transitions(data, cfg.replay, kind))
     assert len(rb) == 40
     batch = rb.sample()
     assert batch["observation"].shape == (8, env.n_channels, 5, 5)
