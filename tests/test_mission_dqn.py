@@ -146,7 +146,7 @@ def test_home_closer_plane_marks_a_step_towards_home():
     assert seen == [0, 0, 0, 255, 255, 0, 255, 0]
     td = env.reset()
     assert int(td["observation"][0, c, 0, 0]) == 0
-    with pytest.raises(ValueError, match="obs_home_closer needs obs_home_guide"):
+    with pytest.raises(ValueError, match="obs_home_closer: needs obs_home_guide"):
         CoverageEnv(grid, batch_size=(1,), obs_home_closer=True)
 
 

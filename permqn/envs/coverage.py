@@ -9,6 +9,12 @@ this module builds them from the user's arguments, writes the specs, and packs e
 TensorDict. Maps of different sizes in one batch are padded (top-left aligned) to a common ``H x W``
 with out-of-map cells, which the robot knows as obstacles from the start.
 
+Options: the episode's basics (batch, start, budget, sensor, return to base, seed, device) are the
+constructor's arguments; everything else (observation, missions, terrain, rewards, ...) is an
+:class:`EnvOptions`, given as ``options=`` or as keyword arguments of the same names. The constructor
+estimates the world's memory first (:func:`permqn.common.maps.check_memory`, ``memory_limit_gb``) and
+stops with a one-line InputError before allocating a world that would not fit.
+
 Energy missions (:mod:`permqn.world.missions`, docs/missions.md): with ``dock`` the action space gains
 action 4 (dock); with ``recharge`` the robot recharges at the base; with any mission option
 (``dock``, ``recharge``, ``return_to_base``) every step also holds ``"stranded"``, ``"charges"``,
@@ -20,8 +26,13 @@ The cell codes (``UNKNOWN``, ``FREE``, ``OBSTACLE``, ``VISITED``), ``ACTION_NAME
 
 from __future__ import annotations
 
+import dataclasses
+import difflib
+import math
+import numbers
+from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any, Optional, Sequence
+from typing import Any, Optional, Sequence, Union
 
 import numpy as np
 import torch
@@ -42,7 +53,7 @@ from permqn.world.components import ChunkLabeller
 from permqn.world.guide import Guide
 from permqn.world.observation import ObservationBuilder, observation_channels, pool_from_scratch
 
-__all__ = ["CoverageEnv", "make_env", "observation_channels", "UNKNOWN", "FREE", "OBSTACLE", "VISITED",
+__all__ = ["CoverageEnv", "EnvOptions", "make_env", "env_options", "observation_channels", "UNKNOWN", "FREE", "OBSTACLE", "VISITED",
            "CELL_CODES", "ACTION_NAMES", "MOVES", "REWARD_PART_KEYS", "STAT_KEYS"]
 
 REWARD_PART_KEYS = ("r_coverage", "r_energy", "r_path", "r_penalty", "r_terminal", "r_shaping", "w1", "w2", "w3")
@@ -52,6 +63,141 @@ STAT_KEYS = (
     "step_count", "path_length", "bumps", "revisits", "n_visited", "n_free",
     "t90", "t99", "energy_used", "at_base",
 )
+
+
+@dataclass
+class EnvOptions:
+    """Every option of a :class:`CoverageEnv` beyond the episode's basics (typed, with defaults).
+
+    ``CoverageEnv(MAP, options=EnvOptions(obs_crop=3))`` and ``CoverageEnv(MAP, obs_crop=3)`` build the
+    same env: the keyword arguments of the constructor are these fields. :meth:`validate` checks the
+    ranges (one-line :class:`~permqn.common.errors.InputError` naming the option).
+
+    Args:
+        budget_factor: energy budget = ``budget_factor * n_free`` when no ``energy_budget`` is given
+            (default 3, as eval.py); a ``(lo, hi)`` pair draws a factor per episode (seeded;
+            :func:`permqn.world.missions.draw_budget_factors`).
+        max_steps: truncation horizon; ``None`` = twice the energy budget.
+        reward: a :class:`permqn.common.config.RewardConfig` (``None``: its defaults).
+        high_cost_density: fraction of free cells with terrain cost ``high_cost`` (0 = off).
+        high_cost: energy drained by entering a high-cost cell; every other action costs 1.
+        terrain_cost: explicit per-cell cost map ``[H, W]`` (overrides ``high_cost_density``).
+        dynamic_obstacles: number of obstacles moving by a seeded random walk (0 = off).
+        state_encoding: ``"position"`` (the paper's tabular state: cell index) or
+            ``"position_neighbours"`` (cell index x 16 + a bit per neighbour that is visited or known
+            obstacle).
+        obs_crop: side ``L`` of each observation view (odd, >= 3).
+        obs_scales: block sizes of the robot-centred views.
+        obs_global: add the whole-map pooled view.
+        obs_guide: add the ``guide`` channel (ours, off by default): the moves that start a shortest
+            path over the known map to the nearest unknown or unvisited known-free cell.
+        dock: add action 4, dock (:mod:`permqn.world.missions`; off = the paper's four actions).
+        recharge: maximum number of charges at the base (0 = off; implies ``dock`` and
+            ``return_to_base``).
+        charge_steps: steps one charge lasts (the docking step included).
+        recharge_fraction: with ``recharge``, the share of episodes that may charge; the others run
+            ``return_to_base`` with the dock (drawn per episode, seeded:
+            :func:`permqn.world.missions.draw_charge_limits`; 1 = all, no draw).
+        obs_home: add the ``home_distance`` observation channel.
+        obs_home_guide: add the ``home_guide`` channel and the ``home_spare`` plane, after the
+            others (:meth:`permqn.world.missions.HomeDistance.moves`,
+            :meth:`~permqn.world.missions.HomeDistance.spare`).
+        home_spare_steps: steps of spare energy that fill the ``home_spare`` plane.
+        obs_home_closer: with ``obs_home_guide``, add the ``home_closer`` plane (255 when the last
+            move brought the robot one step closer to the base along its known path home): a
+            one-step memory of having turned home, so a student can keep to its way home.
+        include_known_map: add ``"known_map"`` (int8 ``[H, W]`` cell codes) to every step, for the
+            classical baselines and plots (off by default: it costs ``H*W`` bytes per step).
+        map_name: name used in error messages when the map source is an array.
+        memory_limit_gb: the memory guard's limit (:func:`permqn.common.maps.check_memory`): the
+            constructor stops with an InputError, before allocating, when the world's estimated
+            memory is above it; ``None`` = half of the machine's memory.
+    """
+
+    budget_factor: Union[float, tuple] = 3.0
+    max_steps: Optional[int] = None
+    reward: Optional[RewardConfig] = None
+    high_cost_density: float = 0.0
+    high_cost: float = 3.0
+    terrain_cost: Any = None
+    dynamic_obstacles: int = 0
+    state_encoding: str = "position"
+    obs_crop: int = 11
+    obs_scales: Sequence[int] = (1, 3, 9)
+    obs_global: bool = True
+    obs_guide: bool = False
+    dock: bool = False
+    recharge: int = 0
+    charge_steps: int = 1
+    recharge_fraction: float = 1.0
+    obs_home: bool = False
+    obs_home_guide: bool = False
+    home_spare_steps: float = missions.HOME_SPARE_SCALE
+    obs_home_closer: bool = False
+    include_known_map: bool = False
+    map_name: Optional[str] = None
+    memory_limit_gb: Optional[float] = None
+
+    @classmethod
+    def from_kwargs(cls, options: Optional["EnvOptions"] = None, **kwargs) -> "EnvOptions":
+        """``options`` (default: the defaults) with the fields named in ``kwargs`` replaced; an unknown
+        name is a one-line InputError naming it and the closest option names."""
+        names = [f.name for f in fields(cls)]
+        for key in kwargs:
+            if key not in names:
+                close = difflib.get_close_matches(key, names, n=3)
+                hint = f"; did you mean {', '.join(close)}?" if close else f"; the options are {', '.join(names)}"
+                raise InputError(key, f"not an option of CoverageEnv{hint}")
+        if options is not None and not isinstance(options, cls):
+            raise InputError("options", f"must be an EnvOptions, got {type(options).__name__}")
+        return dataclasses.replace(options if options is not None else cls(), **kwargs)
+
+    def validate(self) -> "EnvOptions":
+        """Check every option's range; returns ``self``.
+
+        Raises:
+            InputError: ``OPTION: must be ..., got VALUE`` (a ValueError too).
+        """
+        def need(ok: bool, name: str, what: str) -> None:
+            if not ok:
+                raise InputError(name, f"must be {what}, got {getattr(self, name)!r}")
+
+        bf = self.budget_factor
+        pair = tuple(bf) if isinstance(bf, (tuple, list)) else (bf, bf)
+        need(len(pair) == 2 and all(_is_number(x) for x in pair) and 0 < pair[0] <= pair[1], "budget_factor",
+             "a number > 0 or a (lo, hi) pair with 0 < lo <= hi")
+        need(self.max_steps is None or (_is_int(self.max_steps) and self.max_steps >= 1), "max_steps",
+             "None or an integer >= 1")
+        need(_is_number(self.high_cost_density) and 0 <= self.high_cost_density <= 1, "high_cost_density",
+             "in [0, 1]")
+        need(_is_number(self.high_cost) and self.high_cost > 0, "high_cost", "a number > 0")
+        need(_is_int(self.dynamic_obstacles) and self.dynamic_obstacles >= 0, "dynamic_obstacles",
+             "an integer >= 0")
+        need(self.state_encoding in STATE_ENCODINGS, "state_encoding", f"one of {', '.join(STATE_ENCODINGS)}")
+        need(_is_int(self.obs_crop) and self.obs_crop >= 3 and self.obs_crop % 2 == 1, "obs_crop",
+             "an odd number >= 3")
+        need(all(_is_int(s) and int(s) >= 1 for s in self.obs_scales), "obs_scales", "positive integers")
+        need(_is_int(self.recharge) and self.recharge >= 0, "recharge", "an integer >= 0 (the maximum number of charges)")
+        need(_is_int(self.charge_steps) and self.charge_steps >= 1, "charge_steps", "an integer >= 1")
+        need(_is_number(self.recharge_fraction) and 0 <= self.recharge_fraction <= 1, "recharge_fraction", "in [0, 1]")
+        need(_is_number(self.home_spare_steps) and self.home_spare_steps > 0, "home_spare_steps", "a number > 0")
+        if self.obs_home_closer and not self.obs_home_guide:
+            raise InputError("obs_home_closer", "needs obs_home_guide (it follows the home_guide and home_spare planes)")
+        need(self.memory_limit_gb is None or (_is_number(self.memory_limit_gb) and self.memory_limit_gb > 0),
+             "memory_limit_gb", "None or a number > 0")
+        return self
+
+
+#: The tabular state encodings of :attr:`EnvOptions.state_encoding`.
+STATE_ENCODINGS = ("position", "position_neighbours")
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, numbers.Integral) and not isinstance(v, bool)
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v)
 
 
 class CoverageEnv(EnvBase):
@@ -68,39 +214,13 @@ class CoverageEnv(EnvBase):
         return_to_base: success also needs the robot back at the base.
         seed: seed of the env's private generators.
         device: torch device of all state (``"cuda"`` works when available).
-        budget_factor: see ``energy_budget`` (default 3, as eval.py); a ``(lo, hi)`` pair draws a
-            factor per episode (seeded; :func:`permqn.world.missions.draw_budget_factors`).
-        max_steps: truncation horizon; ``None`` = twice the energy budget.
-        reward: a :class:`permqn.common.config.RewardConfig` (default: its defaults).
-        high_cost_density: fraction of free cells with terrain cost ``high_cost`` (0 = off).
-        high_cost: energy drained by entering a high-cost cell; every other action costs 1.
-        terrain_cost: explicit per-cell cost map ``[H, W]`` (overrides ``high_cost_density``).
-        dynamic_obstacles: number of obstacles moving by a seeded random walk (0 = off).
-        state_encoding: ``"position"`` (the paper's tabular state: cell index) or
-            ``"position_neighbours"`` (cell index x 16 + a bit per neighbour that is visited or known
-            obstacle).
-        obs_crop: side ``L`` of each observation view (odd).
-        obs_scales: block sizes of the robot-centred views.
-        obs_global: add the whole-map pooled view.
-        obs_guide: add the ``guide`` channel (ours, off by default): the moves that start a shortest
-            path over the known map to the nearest unknown or unvisited known-free cell.
-        dock: add action 4, dock (:mod:`permqn.world.missions`; off = the paper's four actions).
-        recharge: maximum number of charges at the base (0 = off; implies ``dock`` and
-            ``return_to_base``).
-        charge_steps: steps one charge lasts (the docking step included).
-        recharge_fraction: with ``recharge``, the share of episodes that may charge; the others run
-            ``return_to_base`` with the dock (drawn per episode, seeded:
-            :func:`permqn.world.missions.draw_charge_limits`; 1 = all, no draw).
-        obs_home: add the ``home_distance`` observation channel.
-        obs_home_guide: add the ``home_guide`` channel and the ``home_spare`` plane, after the
-            others (:meth:`permqn.world.missions.HomeDistance.moves`, :meth:`~permqn.world.missions.HomeDistance.spare`).
-        home_spare_steps: steps of spare energy that fill the ``home_spare`` plane.
-        obs_home_closer: with ``obs_home_guide``, add the ``home_closer`` plane (255 when the last
-            move brought the robot one step closer to the base along its known path home): a
-            one-step memory of having turned home, so a student can keep to its way home.
-        include_known_map: add ``"known_map"`` (int8 ``[H, W]`` cell codes) to every step, for the
-            classical baselines and plots (off by default: it costs ``H*W`` bytes per step).
-        map_name: name used in error messages when ``map_source`` is an array.
+        options: an :class:`EnvOptions` (default: its defaults).
+        **kwargs: fields of :class:`EnvOptions` (``obs_crop=3``, ``dock=True``, ...), replacing those of
+            ``options``; an unknown name is an InputError naming the closest options.
+
+    Raises:
+        InputError: a bad option, map or start, or a world whose estimated memory is above
+            ``memory_limit_gb`` (checked before anything is allocated).
     """
 
     def __init__(
@@ -114,73 +234,68 @@ class CoverageEnv(EnvBase):
         return_to_base: bool = False,
         seed: Optional[int] = None,
         device: Any = None,
-        budget_factor: float = 3.0,
-        max_steps: Optional[int] = None,
-        reward: Optional[RewardConfig] = None,
-        high_cost_density: float = 0.0,
-        high_cost: float = 3.0,
-        terrain_cost: Any = None,
-        dynamic_obstacles: int = 0,
-        state_encoding: str = "position",
-        obs_crop: int = 11,
-        obs_scales: Sequence[int] = (1, 3, 9),
-        obs_global: bool = True,
-        obs_guide: bool = False,
-        dock: bool = False,
-        recharge: int = 0,
-        charge_steps: int = 1,
-        recharge_fraction: float = 1.0,
-        obs_home: bool = False,
-        obs_home_guide: bool = False,
-        home_spare_steps: float = missions.HOME_SPARE_SCALE,
-        obs_home_closer: bool = False,
-        include_known_map: bool = False,
-        map_name: Optional[str] = None,
+        options: Optional[EnvOptions] = None,
+        **kwargs: Any,
     ):
+        opts = EnvOptions.from_kwargs(options, **kwargs).validate()
         batch_size = torch.Size(batch_size)
         if len(batch_size) > 1:
-            raise ValueError(f"CoverageEnv supports batch_size () or (B,), got {tuple(batch_size)}")
+            raise InputError("batch_size", f"must be () or (B,), got {tuple(batch_size)}")
+        if not sensor_range >= 1:
+            raise InputError("sensor_range", f"must be >= 1, got {sensor_range}")
         device = torch.device(device) if device is not None else torch.device("cpu")
         super().__init__(device=device, batch_size=batch_size)
-        if sensor_range < 1:
-            raise ValueError(f"sensor_range must be >= 1, got {sensor_range}")
-        if obs_crop < 3 or obs_crop % 2 == 0:
-            raise ValueError(f"obs_crop must be an odd number >= 3, got {obs_crop}")
-        if state_encoding not in ("position", "position_neighbours"):
-            raise ValueError(f"unknown state_encoding {state_encoding!r}")
-        if any(int(s) < 1 for s in obs_scales):
-            raise ValueError(f"obs_scales must be positive, got {list(obs_scales)}")
+        self.options = opts
         self.B = int(batch_size[0]) if len(batch_size) else 1
+        self._set_options(opts, energy_budget, sensor_range, return_to_base)
+        fixed = self._read_map_source(map_source, start)
+        maps_lib.check_memory(self.H, self.W, self.B, opts.memory_limit_gb, self.map_name)
+        self._check_maps(fixed, start)
+        self._build_world(device, opts.budget_factor, opts.terrain_cost)
+        self._build_views()
+        self._init_step_state(fixed)
+        self._cpu_gen = torch.Generator()
+        self._gen = torch.Generator(device=device)
+        self._make_specs()
+        self.set_seed(0 if seed is None else int(seed))
+        self._initialised = False
+
+    # ------------------------------------------------------------------------------------------
+    # construction steps
+    # ------------------------------------------------------------------------------------------
+
+    def _set_options(self, opts: EnvOptions, energy_budget, sensor_range, return_to_base) -> None:
+        """The options as the env's attributes (the mission rules resolved: recharge implies dock and
+        return_to_base)."""
         self.sensor_range = int(sensor_range)
-        self.return_to_base = bool(return_to_base)
         self.fixed_budget = None if energy_budget is None else float(energy_budget)
-        self.fixed_max_steps = max_steps
-        self.reward_cfg = reward if reward is not None else RewardConfig()
-        self.high_cost_density = float(high_cost_density)
-        self.high_cost = float(high_cost)
-        self.n_dynamic = int(dynamic_obstacles)
-        self.state_encoding = state_encoding
-        self.obs_crop = int(obs_crop)
-        self.obs_scales = tuple(int(s) for s in obs_scales)
-        self.obs_global = bool(obs_global)
-        self.obs_guide = bool(obs_guide)
-        self.include_known_map = bool(include_known_map)
-        # the mission rules (permqn.world.missions): recharge implies dock and return_to_base
-        self.missions = missions.MissionRules(bool(dock), self.return_to_base, int(recharge), int(charge_steps),
-                                              float(recharge_fraction))
+        self.fixed_max_steps = opts.max_steps
+        self.reward_cfg = opts.reward if opts.reward is not None else RewardConfig()
+        self.high_cost_density = float(opts.high_cost_density)
+        self.high_cost = float(opts.high_cost)
+        self.n_dynamic = int(opts.dynamic_obstacles)
+        self.state_encoding = opts.state_encoding
+        self.obs_crop = int(opts.obs_crop)
+        self.obs_scales = tuple(int(s) for s in opts.obs_scales)
+        self.obs_global = bool(opts.obs_global)
+        self.obs_guide = bool(opts.obs_guide)
+        self.include_known_map = bool(opts.include_known_map)
+        self.missions = missions.MissionRules(bool(opts.dock), bool(return_to_base), int(opts.recharge),
+                                              int(opts.charge_steps), float(opts.recharge_fraction))
         self.return_to_base, self.dock = self.missions.return_to_base, self.missions.dock
-        self.obs_home = bool(obs_home)
-        self.obs_home_guide = bool(obs_home_guide)
-        self.home_spare_steps = float(home_spare_steps)
-        if obs_home_closer and not self.obs_home_guide:
-            raise ValueError("obs_home_closer needs obs_home_guide (it follows the home_guide and home_spare planes)")
-        self.obs_home_closer = bool(obs_home_closer)
+        self.obs_home = bool(opts.obs_home)
+        self.obs_home_guide = bool(opts.obs_home_guide)
+        self.home_spare_steps = float(opts.home_spare_steps)
+        self.obs_home_closer = bool(opts.obs_home_closer)
         self._track_home = self.obs_home or self.obs_home_guide or self.missions.active
         self._needs_guide = self.obs_guide or self.reward_cfg.guide_shaping > 0
+        self.map_name = opts.map_name or "array"
 
-        # ---- map source -------------------------------------------------------------------
+    def _read_map_source(self, map_source: Any, start) -> Optional[torch.Tensor]:
+        """``self.H``, ``self.W``, ``self.random_maps``, ``self.map_name`` and ``self.start`` from the
+        map source; returns the fixed maps ``[B, H, W]`` (a view, nothing allocated per robot) or
+        ``None`` for generated ones."""
         self.random_maps: Optional[maps_lib.RandomMaps] = None
-        self.map_name = map_name or "array"
         if isinstance(map_source, maps_lib.RandomMaps):
             self.random_maps = map_source
             H, W = map_source.max_shape
@@ -195,25 +310,30 @@ class CoverageEnv(EnvBase):
             if fixed.dim() == 2:
                 fixed = fixed.expand(self.B, *fixed.shape)
             if fixed.dim() != 3 or fixed.shape[0] != self.B:
-                raise ValueError(
-                    f"map array must be [H, W] or [B, H, W] with B = {self.B}, got {tuple(fixed.shape)}"
-                )
+                raise InputError(self.map_name,
+                                 f"map array must be [H, W] or [B, H, W] with B = {self.B}, got {tuple(fixed.shape)}")
             H, W = fixed.shape[-2:]
-            for grid in fixed[:1] if _all_same(fixed) else fixed:
-                maps_lib.validate_map(grid.numpy(), self.map_name, start)
         self.H, self.W = int(H), int(W)
         self.start = None if start is None else (int(start[0]), int(start[1]))
+        self.n_states = self.H * self.W * (16 if self.state_encoding == "position_neighbours" else 1)
+        return fixed
+
+    def _check_maps(self, fixed: Optional[torch.Tensor], start) -> None:
+        """Every fixed map can host an episode (once when all are the same) and the start is on the grid."""
+        self._fixed_same = fixed is not None and _all_same(fixed)
+        if fixed is not None:
+            for grid in fixed[:1] if self._fixed_same else fixed:
+                maps_lib.validate_map(grid.numpy(), self.map_name, start)
         if self.start is not None and not (0 <= self.start[0] < self.H and 0 <= self.start[1] < self.W):
             raise InputError(self.map_name, f"start {self.start} is outside the {self.H}x{self.W} map")
-        self.n_states = self.H * self.W * (16 if state_encoding == "position_neighbours" else 1)
 
+    def _build_world(self, device: torch.device, budget_factor, terrain_cost) -> None:
+        """The batched world core (:class:`permqn.world.core.World`)."""
         if terrain_cost is not None:
             terrain_cost = torch.as_tensor(np.asarray(terrain_cost), dtype=torch.float32)
             if terrain_cost.shape[-2:] != (self.H, self.W):
-                raise ValueError(f"terrain_cost must be [{self.H}, {self.W}], got {tuple(terrain_cost.shape)}")
+                raise InputError("terrain_cost", f"must be [{self.H}, {self.W}], got {tuple(terrain_cost.shape)}")
         self._explicit_cost = terrain_cost
-
-        # ---- the world and its views ----------------------------------------------------------
         self.world = World(
             self.B, self.H, self.W, device=device, sensor_range=self.sensor_range,
             dynamic_obstacles=self.n_dynamic, start=self.start, budget_factor=budget_factor,
@@ -222,6 +342,9 @@ class CoverageEnv(EnvBase):
             return_to_base=self.return_to_base, rules=self.missions,
         )
         self.budget_factor = self.world.budget_factor  # a number or a (lo, hi) range, as the core holds it
+
+    def _build_views(self) -> None:
+        """The views on the world (observation, guide, home field and planes) and the reward path."""
         self.views = ObservationBuilder(self.world, self.obs_crop, self.obs_scales, self.obs_global, self.obs_guide,
                                         self.obs_home)
         self.guide = Guide(self.world)
@@ -231,28 +354,24 @@ class CoverageEnv(EnvBase):
         self.channel_names = list(self.views.channel_names) + (self.home_planes.names if self.home_planes else [])
         self.n_channels = len(self.channel_names)
         rc = self.reward_cfg
-        self._mission_reward = self.missions.active and (
-            rc.stranded_penalty > 0 or rc.dock_bonus > 0)
+        self._mission_reward = self.missions.active and (rc.stranded_penalty > 0 or rc.dock_bonus > 0)
         self._home_shaping = self.home is not None and rc.home_shaping > 0
         check_config(rc)
         # The reward terms in one compiled pass where the kernels apply and no mission term is paid
         # (kernels.reward_terms: the same equations in float64, equal to float32 rounding).
-        self._reward_consts = (kernels.reward_constants(rc) if kernels.on(device) and not self._mission_reward
+        self._reward_consts = (kernels.reward_constants(rc) if kernels.on(self.device) and not self._mission_reward
                                and not self._home_shaping else None)
         self.fused_reward = True  # kernels.set_enabled switches it
+
+    def _init_step_state(self, fixed: Optional[torch.Tensor]) -> None:
+        """The glue's own per-step state: the fixed maps, the guide's and home shaping's potentials."""
+        device = self.device
         self._deficit = torch.zeros(self.B, device=device)  # home_shaping's potential
         self._fixed = None if fixed is None else fixed.to(device).clone()
-        self._fixed_same = fixed is not None and _all_same(fixed)
         self._gdist = torch.zeros(self.B, dtype=torch.long, device=device)  # distance to the nearest target
         self._guide_now: Optional[torch.Tensor] = None
         self._views_stale = False  # set by fast_step(observation=False)
         self._bits = torch.tensor(NEIGHBOUR_BITS, device=device)
-
-        self._cpu_gen = torch.Generator()
-        self._gen = torch.Generator(device=device)
-        self._make_specs()
-        self.set_seed(0 if seed is None else int(seed))
-        self._initialised = False
 
     # ------------------------------------------------------------------------------------------
     # specs and seeding
@@ -591,7 +710,7 @@ def make_env(
         seed: env seed.
         device: torch device.
         batch_size: overrides ``env_cfg.batch_size`` (0 = unbatched).
-        overrides: further :class:`CoverageEnv` keyword arguments.
+        overrides: further :class:`CoverageEnv` keyword arguments (its basics or :class:`EnvOptions` fields).
     """
     bs = env_cfg.batch_size if batch_size is None else batch_size
     if env_cfg.map == "random":
@@ -604,17 +723,19 @@ def make_env(
         source = maps_lib.load_map(env_cfg.map, env_cfg.cell_size)
         shape, name = source.shape, env_cfg.map
         overrides.setdefault("map_name", str(env_cfg.map))
-    maps_lib.check_memory(shape[0], shape[1], bs, env_cfg.memory_limit_gb, name)
-    kwargs = dict(
-        batch_size=(bs,) if bs else (),
-        start=env_cfg.start,
-        energy_budget=env_cfg.energy_budget,
-        sensor_range=env_cfg.sensor_range,
-        return_to_base=env_cfg.return_to_base,
-        seed=seed,
-        device=device,
-        budget_factor=(tuple(env_cfg.budget_factor) if isinstance(env_cfg.budget_factor, (list, tuple))
-                       else env_cfg.budget_factor),
+    maps_lib.check_memory(shape[0], shape[1], bs, env_cfg.memory_limit_gb, name)  # naming the config key
+    options = env_options(env_cfg, reward_cfg)
+    basics = dict(batch_size=(bs,) if bs else (), start=env_cfg.start, energy_budget=env_cfg.energy_budget,
+                  sensor_range=env_cfg.sensor_range, return_to_base=env_cfg.return_to_base, seed=seed, device=device)
+    basics.update({key: overrides.pop(key) for key in list(overrides) if key in basics})
+    return CoverageEnv(source, options=options, **basics, **overrides)
+
+
+def env_options(env_cfg, reward_cfg: Optional[RewardConfig] = None) -> EnvOptions:
+    """The :class:`EnvOptions` of an :class:`permqn.common.config.EnvConfig` (and a reward group)."""
+    bf = env_cfg.budget_factor
+    return EnvOptions(
+        budget_factor=tuple(bf) if isinstance(bf, (list, tuple)) else bf,
         max_steps=env_cfg.max_steps,
         reward=reward_cfg,
         high_cost_density=env_cfg.high_cost_density,
@@ -633,6 +754,5 @@ def make_env(
         obs_home_guide=env_cfg.obs_home_guide,
         home_spare_steps=env_cfg.home_spare_steps,
         obs_home_closer=env_cfg.obs_home_closer,
+        memory_limit_gb=env_cfg.memory_limit_gb,
     )
-    kwargs.update(overrides)
-    return CoverageEnv(source, **kwargs)

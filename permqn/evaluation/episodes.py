@@ -196,7 +196,7 @@ def evaluate_map(task: dict, i: int, name: str, source) -> tuple[dict, dict]:
     env = CoverageEnv(
         source, batch_size=[episodes], start=task["start"], budget_factor=task["budget_factor"],
         return_to_base=task["return_to_base"], seed=task["seed"] + i, device=task["device"], reward=task["reward"],
-        map_name=label, **task["env_kwargs"],
+        map_name=label, memory_limit_gb=task["memory_limit_gb"], **task["env_kwargs"],
     )
     policy = task["make_policy"](env)
     animate = task["animate"]

@@ -456,7 +456,7 @@ def _env_kwargs(cfg: Config, encoder: StateEncoder, start) -> dict:
                 return_to_base=e.return_to_base, budget_factor=e.budget_factor, max_steps=e.max_steps,
                 reward=cfg.reward, high_cost_density=e.high_cost_density, high_cost=e.high_cost,
                 dynamic_obstacles=e.dynamic_obstacles, state_encoding=encoder.env_encoding,
-                include_known_map=encoder.needs_known_map)
+                include_known_map=encoder.needs_known_map, memory_limit_gb=e.memory_limit_gb)
 
 
 def epsilon_at(cfg: Config, round_index: int) -> float:
