@@ -16,7 +16,7 @@ mission work at all.
 
 from __future__ import annotations
 
-from typing import Optional
+from typing import NamedTuple, Optional
 
 import numpy as np
 import torch
@@ -28,6 +28,18 @@ from permqn.world.components import ComponentCache
 from permqn.world.events import Events, Outcome
 
 assert OBSTACLE == FREE + 1  # World._sense writes a sensed cell's code as FREE + blocked
+
+
+class KernelConstants(NamedTuple):
+    """The constants the compiled step (:func:`permqn.world.kernels.world_step`) reads besides the state.
+
+    ``no_cost``: a ``[1, 1, 1]`` ones grid, the cost of a world without terrain cost; ``th90`` /
+    ``th99``: the coverage thresholds of ``t90`` / ``t99``, as :meth:`World._update_t_marks` compares.
+    """
+
+    no_cost: torch.Tensor
+    th90: np.float32
+    th99: np.float32
 
 
 class World:
@@ -125,9 +137,10 @@ class World:
         self._strides = torch.tensor([W, 1], device=device)
         # The fused CPU kernels of the step (permqn.world.kernels): the same state and events in one pass.
         self.fused = kernels.enabled_for(device, dock=rules.dock, n_dynamic=self.n_dynamic)
-        self.moves_np = MOVES.numpy().copy()
-        self.no_cost = torch.ones(1, 1, 1)
-        self.th90, self.th99 = np.float32(0.9 - 1e-9), np.float32(0.99 - 1e-9)  # as _update_t_marks compares
+        self.moves_np = MOVES.numpy().copy()  # the moves as numpy, for compiled code (kernels, rollouts)
+        self.kernel_consts = KernelConstants(no_cost=torch.ones(1, 1, 1), th90=np.float32(0.9 - 1e-9),
+                                             th99=np.float32(0.99 - 1e-9))
+        self.kernel_views: Optional[tuple] = None  # the step kernel's numpy views of the state, cached there
 
     # ------------------------------------------------------------------------------------------
     # reset

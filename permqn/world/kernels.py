@@ -690,14 +690,14 @@ if numba is not None:
 def observe(builder, home, guide_moves, out: torch.Tensor) -> None:
     """See ``_observe``: :meth:`ObservationBuilder.observe` of CPU tensors into ``out`` (contiguous
     uint8 ``[B, C, L, L]``); ``home`` is the ``home_distance`` fraction (float32 ``[B]``) or None."""
-    b = builder
+    b, t = builder, builder.kernel_tables
     w = b.world
-    moves = b.no_moves_np if guide_moves is None else _np(guide_moves.contiguous())
+    moves = t.no_moves if guide_moves is None else _np(guide_moves.contiguous())
     home = _np(w.energy) if home is None else _np(home.float().contiguous())  # (read only with obs_home)
-    _observe(_np(b.src), b.R, _np(w.pos), _np(w.base), w.W, b.pos_lut_np, 1 + len(b.centred), _np(w.energy),
-             _np(w.budget), _np(w.steps), _np(w.max_steps), home, b.n_groups, b.group_np, b.const_roff_np,
-             b.kind_np, b.key_channel0, b.key_channels_np, b.ov_a_np, b.ov_b_np, b.ov_h_np, b.ov_chan_np, -1 if guide_moves is None else b.guide_ch,
-             b.guide_px_np, moves, _np(out))
+    _observe(_np(b.src), b.R, _np(w.pos), _np(w.base), w.W, t.pos_lut, 1 + len(b.centred), _np(w.energy),
+             _np(w.budget), _np(w.steps), _np(w.max_steps), home, t.n_groups, t.group, t.const_roff,
+             t.kind, t.key_channel0, t.key_channels, t.ov_a, t.ov_b, t.ov_h, t.ov_chan,
+             -1 if guide_moves is None else t.guide_ch, t.guide_px, moves, _np(out))
 
 
 def reward_constants(cfg) -> np.ndarray:
@@ -845,7 +845,8 @@ def world_step(world, action: torch.Tensor):
     touched_old = torch.empty(B, K, dtype=torch.int8)
     touched_first = torch.empty(B, K, dtype=torch.bool)
     f, x = _np(flags), _np(floats)
-    _world_step(_np(action.contiguous()), *_state_arrays(w), w.th90, w.th99, w.sensor_range,
+    c = w.kernel_consts
+    _world_step(_np(action.contiguous()), *_state_arrays(w), c.th90, c.th99, w.sensor_range,
                 f[0], f[1], f[2], f[3], x[0], x[1], _np(touched), _np(touched_old), _np(touched_first))
     return Events(moved=flags[0], bump=flags[1], new_cell=flags[2], revisit=flags[3], cost=floats[0],
                   p_prev=floats[1], touched=touched, touched_old=touched_old, touched_first=touched_first)
@@ -854,24 +855,24 @@ def world_step(world, action: torch.Tensor):
 def _state_arrays(w) -> tuple:
     """The world-state arguments of ``_world_step``, as numpy views cached while the world keeps
     the same tensors (a test or a reset that replaces one gets fresh views)."""
-    tensors = (w.pos, w.obstacle, w.known, w.visited, w.codes, w.cost if w.varying_cost else w.no_cost,
+    tensors = (w.pos, w.obstacle, w.known, w.visited, w.codes, w.cost if w.varying_cost else w.kernel_consts.no_cost,
                w.energy, w.budget, w.heading, w.steps, w.path, w.bumps, w.revisits, w.n_visited, w.n_free,
                w.t90, w.t99)
-    cached = getattr(w, "fused_views", None)
+    cached = w.kernel_views
     # identity, and the same memory (a deep copy keeps identities in its memo but not the memory)
     if (cached is None or any(a is not b for a, b in zip(cached[0], tensors))
             or cached[1][0].ctypes.data != tensors[0].data_ptr()):
         arrays = [_np(t) for t in tensors]
         arrays[1:1] = [w.moves_np]
         arrays[7:7] = [w.varying_cost]
-        cached = w.fused_views = (tensors, tuple(arrays))
+        cached = w.kernel_views = (tensors, tuple(arrays))
     return cached[1]
 
 
 def obs_update(builder, cells: torch.Tensor, old: torch.Tensor, first: torch.Tensor) -> None:
     """:meth:`ObservationBuilder.update` of every robot (``idx=None``) on the CPU."""
-    b = builder
+    b, t = builder, builder.kernel_tables
     w = b.world
     _obs_update(_np(cells.contiguous()), _np(old.contiguous()), _np(first.contiguous()), _np(w.codes.view(-1)),
-                w.H * w.W, b.cell_lut_np, b.delta_lut_np, b.chan3_np, _np(b.counts), b.Rc, _np(b.lut),
-                b.lut_max_np, b.lut_off_np, _np(b.src), b.R, _np(b.kpad), b.Pk, b.k25_np, b.p5_np)
+                w.H * w.W, t.cell_lut, t.delta_lut, t.chan3, _np(b.counts), b.Rc, _np(b.lut),
+                t.lut_max, t.lut_off, _np(b.src), b.R, _np(b.kpad), b.Pk, t.k25, t.p5)

@@ -35,7 +35,7 @@ Coarse views use world-aligned blocks (block ``(r // s, c // s)``).
 from __future__ import annotations
 
 import math
-from typing import Optional, Sequence
+from typing import NamedTuple, Optional, Sequence
 
 import numpy as np
 import torch
@@ -86,6 +86,43 @@ def _to_byte(fraction: torch.Tensor) -> torch.Tensor:
 _CONTRIB = torch.tensor([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 0, 1]], dtype=torch.int32)
 
 
+class KernelTables(NamedTuple):
+    """The builder's lookup tables as numpy arrays, read by the compiled CPU kernels
+    (:func:`permqn.world.kernels.observe` and :func:`permqn.world.kernels.obs_update`); views of the
+    builder's torch tables, built once.
+
+    The whole observation (``observe``): ``pos_lut`` (per grid cell: row starts and overlay blocks),
+    ``n_groups``, ``group`` and ``const_roff`` (the row gather), ``kind`` (per channel: 0 rows copied,
+    1 zero filled, 2 left to the ``s1`` expansion), ``key_channel0`` and ``key_channels`` (the ``s1``
+    expansion), ``ov_a`` / ``ov_b`` / ``ov_h`` / ``ov_chan`` (the single-pixel overlays), ``guide_ch``
+    and ``guide_px`` (the guide pixels), ``no_moves`` (no guide: all False ``[B, 4]``). The
+    incremental update (``obs_update``): ``cell_lut``, ``delta_lut``, ``chan3``, ``lut_max``,
+    ``lut_off``, ``k25``, ``p5``.
+    """
+
+    pos_lut: np.ndarray
+    n_groups: int
+    group: np.ndarray
+    const_roff: np.ndarray
+    kind: np.ndarray
+    key_channel0: int
+    key_channels: np.ndarray
+    ov_a: np.ndarray
+    ov_b: np.ndarray
+    ov_h: np.ndarray
+    ov_chan: np.ndarray
+    guide_ch: int
+    guide_px: np.ndarray
+    no_moves: np.ndarray
+    cell_lut: np.ndarray
+    delta_lut: np.ndarray
+    chan3: np.ndarray
+    lut_max: np.ndarray
+    lut_off: np.ndarray
+    k25: np.ndarray
+    p5: np.ndarray
+
+
 class ObservationBuilder:
     """Builds the observation of a :class:`permqn.world.core.World` (see the module docstring).
 
@@ -96,6 +133,9 @@ class ObservationBuilder:
         obs_global: add the whole-map pooled view.
         obs_guide: add the guide channel (its moves are passed to :meth:`observe`).
         obs_home: add the ``home_distance`` plane (its fraction is passed to :meth:`observe`).
+
+    With the compiled CPU kernels (``fused``), :attr:`kernel_tables` holds the numpy tables they read
+    (:class:`KernelTables`); else it is ``None``.
     """
 
     def __init__(self, world, obs_crop: int, obs_scales: Sequence[int], obs_global: bool, obs_guide: bool,
@@ -109,12 +149,26 @@ class ObservationBuilder:
         self.global_scale = max(1, math.ceil(max(H, W) / L)) if obs_global else None
         self.obs_home = bool(obs_home)
         self.channel_names = observation_channels(self.obs_scales, self.obs_global, self.obs_guide, self.obs_home)
-        self.n_channels = C = len(self.channel_names)
+        self.n_channels = len(self.channel_names)
         self.device = dev
-        half = self.half
+        self._buffers(B, H, W)
+        self._templates(H, W)
+        self._update_tables(W)
+        self._row_gather()
+        self._cell_tables(B, H, W)
+        self._py_tables: Optional[dict] = None  # built by _py() on the first small-batch observe
+        self.fused = kernels.on(dev)
+        self.kernel_tables: Optional[KernelTables] = self._kernel_tables(B) if self.fused else None
 
-        # ---- layout of one robot's segment: pooled scales (counts and bytes), then s1 planes ----
-        pooled = sorted({s for s in self.obs_scales if s > 1} | ({self.global_scale} if obs_global else set()))
+    # ------------------------------------------------------------------------------------------
+    # construction steps
+    # ------------------------------------------------------------------------------------------
+
+    def _buffers(self, B: int, H: int, W: int) -> None:
+        """The layout of one robot's segment (pooled scales: counts and bytes, then the s1 planes) and
+        the rendered buffers: ``src`` (bytes, then a row of each constant byte), ``counts``, ``kpad``."""
+        L, half, dev = self.L, self.half, self.device
+        pooled = sorted({s for s in self.obs_scales if s > 1} | ({self.global_scale} if self.obs_global else set()))
         self.pool_scales = pooled
         self.geom = {}  # s -> (offset in segment, Hs, Ws, Hp, Wp)
         off = 0
@@ -140,13 +194,16 @@ class ObservationBuilder:
         self.kpad = torch.full((B * self.Pk,), OBSTACLE, dtype=torch.int8, device=dev)
         self._robot_k = torch.arange(B, device=dev) * self.Pk
 
-        # Templates of a fresh episode's segment when every cell is inside the map: obstacle counts
-        # of the padding and of partial blocks (which count as obstacle), and their bytes.
+    def _templates(self, H: int, W: int) -> None:
+        """Templates of a fresh episode's segment when every cell is inside the map (obstacle counts
+        of the padding and of partial blocks, which count as obstacle, and their bytes) and the
+        count -> byte lookup tables of the pooled scales."""
+        half, dev = self.half, self.device
         tmpl_counts = torch.zeros(max(self.Rc, 1), dtype=torch.int32)
         tmpl_bytes = torch.zeros(self.R, dtype=torch.uint8)
         luts, lut_off = [], []
         n_lut = 0
-        for s in pooled:
+        for s in self.pool_scales:
             o, Hs, Ws, Hp, Wp = self.geom[s]
             rows = torch.clamp(H - torch.arange(0, H, s), max=s)
             cols = torch.clamp(W - torch.arange(0, W, s), max=s)
@@ -167,7 +224,12 @@ class ObservationBuilder:
         self.tmpl_bytes = tmpl_bytes.to(dev)
         self.lut = torch.cat(luts).to(dev) if luts else torch.zeros(1, dtype=torch.uint8, device=dev)
         self.lut_off = torch.tensor(lut_off, dtype=torch.long, device=dev)
-        self.lut_max = torch.tensor([s * s for s in pooled], dtype=torch.long, device=dev)
+        self.lut_max = torch.tensor([s * s for s in self.pool_scales], dtype=torch.long, device=dev)
+
+    def _update_tables(self, W: int) -> None:
+        """The tables of the incremental :meth:`update`: count changes per code change, the pooled
+        scales' geometry as tensors, the s1 planes per key, the offsets of a cell's neighbours."""
+        dev, pooled = self.device, self.pool_scales
         self.contrib = _CONTRIB.to(dev)
         # Count change per (old code, new code) pair, row old * 4 + new.
         self._delta_lut = (_CONTRIB[None, :, :] - _CONTRIB[:, None, :]).reshape(16, 3).to(dev, self.count_dtype)
@@ -193,9 +255,13 @@ class ObservationBuilder:
         self._p5 = (nb5[:, 0] * self.Wp1 + nb5[:, 1]).to(dev)  # [5] offsets in the full-resolution plane
         self._moves = MOVES.to(dev)
 
-        # ---- the row gather: per channel a source group and a constant offset ----------------
-        # groups: 0 zero row, 1 battery, 2 step fraction, 3 s1, 4 global, 5+ pooled centred scales,
-        # then (with obs_home) the home-distance constant plane
+    def _row_gather(self) -> None:
+        """The row gather's channel layout: per channel a source group and a constant offset, and
+        the single-pixel overlays (``(kind, s, channel)``).
+
+        Groups: 0 zero row, 1 battery, 2 step fraction, 3 s1, 4 global, 5+ pooled centred scales,
+        then (with obs_home) the home-distance constant plane."""
+        L, half, dev = self.L, self.half, self.device
         group, const, roff, overlays = [], [], [], []
         zero_row = self.const_base
         ar_L = torch.arange(L)
@@ -226,7 +292,7 @@ class ObservationBuilder:
                 add(0, zero_row, 0)
                 overlays.append(("base", s, ch + 3))
                 ch += 4
-        if obs_global:
+        if self.obs_global:
             gs = self.global_scale
             o, Hs, Ws, Hp, Wp = self.geom[gs]
             for p in (0, 1, 2):
@@ -237,7 +303,7 @@ class ObservationBuilder:
             overlays.append(("gbase", gs, ch + 4))
             ch += 5
         self.guide_channel = None
-        if obs_guide:
+        if self.obs_guide:
             self.guide_channel = ch
             add(0, zero_row, 0)
             ch += 1
@@ -246,19 +312,25 @@ class ObservationBuilder:
             ch += 1
         add(1, self.const_base, 0)
         add(2, self.const_base, 0)
-        assert ch + 2 == C
+        assert ch + 2 == self.n_channels
         self._group = torch.tensor(group, dtype=torch.long, device=dev)
         self._const = torch.tensor(const, dtype=torch.long, device=dev)
         self._roff = torch.stack(roff).to(dev)  # [C, L]
         self._overlays = overlays
         self._chan_px = torch.tensor([c for _, _, c in overlays], dtype=torch.long, device=dev) * (L * L)
+        self._const_roff = self._const[:, None] + self._roff  # [C, L]
+
+    def _cell_tables(self, B: int, H: int, W: int) -> None:
+        """Per-robot offsets and the per-grid-cell lookups: the observation's (row starts, overlay
+        blocks, overlay coefficients) and the update's (a cell's block at every pooled scale, its
+        kpad and plane offsets)."""
+        L, half, dev, overlays = self.L, self.half, self.device, self._overlays
         self._robot_base = torch.arange(B, device=dev) * self.R
         self._robot_count = torch.arange(B, device=dev) * self.Rc
-        self._obs_stride = C * L * L
+        self._obs_stride = self.n_channels * L * L
         self._obs_base = torch.arange(B, device=dev) * self._obs_stride
-        self._const_roff = self._const[:, None] + self._roff  # [C, L]
         # Overlay pixel (i, j) = a * (base // s) + b * (robot // s) + h, per overlay.
-        coef = {"base": (1, -1, self.half), "gbase": (1, 0, 0), "grobot": (0, 1, 0)}
+        coef = {"base": (1, -1, half), "gbase": (1, 0, 0), "grobot": (0, 1, 0)}
         # Per grid cell: its row start in the s1 plane and in every centred scale's planes (relative to
         # the robot's segment), then (row // s, col // s) for every overlay's s; int32 [H * W, 1 + S + 2 * O].
         rr, cc = torch.arange(H).repeat_interleave(W), torch.arange(W).repeat(H)
@@ -272,48 +344,37 @@ class ObservationBuilder:
         self._chan3 = torch.arange(3, device=dev)[:, None] * self._scale_plane  # [3, S]
         # Per grid cell (flat row * W + col): its block in every pooled scale's counts (with the scale's
         # offset), its offset in kpad and in the full-resolution plane; int32 [H * W, S + 2].
-        rr, cc = torch.arange(H).repeat_interleave(W), torch.arange(W).repeat(H)
-        cols = [(rr // s + half) * self.geom[s][4] + (cc // s + half) + self.geom[s][0] for s in pooled]
+        cols = [(rr // s + half) * self.geom[s][4] + (cc // s + half) + self.geom[s][0] for s in self.pool_scales]
         cols += [(rr + 2) * self.Wk + (cc + 2), self.Rc + (rr + half) * self.Wp1 + (cc + half)]
         self._cell_lut = torch.stack(cols, 1).int().to(dev)
         self._all_cell_off = (torch.arange(B, device=dev) * (H * W))[:, None]
         self._all_rcount = self._robot_count[:, None, None]
         self._all_rbase = self._robot_base[:, None, None]
         self._all_rk = self._robot_k[:, None]
-        if obs_guide:
+        if self.obs_guide:
             self._guide_px = torch.tensor(crop_neighbour_pixels(L), device=dev)
-        self._py_tables: Optional[dict] = None  # built by _py() on the first small-batch observe
-        # The fused CPU kernel of update() (permqn.world.kernels) reads numpy copies of the lookup tables.
-        self.fused = kernels.on(dev)
-        if self.fused:
-            self.cell_lut_np = self._cell_lut.numpy()
-            self.delta_lut_np = self._delta_lut.numpy()
-            self.chan3_np = self._chan3.numpy().copy()
-            self.lut_max_np = self.lut_max.numpy()
-            self.lut_off_np = self.lut_off.numpy()
-            self.k25_np = self._k25.numpy()
-            self.p5_np = self._p5.numpy()
-            self.group_np = self._group.numpy()
-            self.const_roff_np = self._const_roff.numpy()
-            # the s1 expansion's planes: obstacle, visited, frontier, then the key's own (free) channel
-            c1 = -1 if self._s1_channel is None else self._s1_channel
-            self.key_channels_np = np.array([c1 + 1, c1 + 2, c1 + 4, c1], dtype=np.int64)
-            # the whole-observation kernel (kernels.observe): per channel 0 = rows copied, 1 = zero
-            # filled, 2 = left to the s1 expansion
-            kind = (self._group == 0).to(torch.int8)
-            if self._s1_channel is not None:
-                kind[self.key_channels_np[:3]] = 2
-            self.kind_np = kind.numpy()
-            self.key_channel0 = c1
-            self.n_groups = 5 + len(self.centred) + int(self.obs_home)
-            self.pos_lut_np = self._pos_lut.numpy()
-            self.ov_a_np, self.ov_b_np, self.ov_h_np = (self._ov_a.numpy(), self._ov_b.numpy(),
-                                                           self._ov_h.numpy())
-            self.ov_chan_np = np.array([c for _, _, c in overlays], dtype=np.int64)
-            self.guide_ch = -1 if self.guide_channel is None else self.guide_channel
-            self.guide_px_np = (self._guide_px.numpy() if obs_guide
-                                 else np.zeros(4, dtype=np.int64))
-            self.no_moves_np = np.zeros((B, 4), dtype=np.bool_)
+
+    def _kernel_tables(self, B: int) -> KernelTables:
+        """The numpy copies of the lookup tables the compiled CPU kernels read (CPU tensors only)."""
+        # the s1 expansion's planes: obstacle, visited, frontier, then the key's own (free) channel
+        c1 = -1 if self._s1_channel is None else self._s1_channel
+        key_channels = np.array([c1 + 1, c1 + 2, c1 + 4, c1], dtype=np.int64)
+        # per channel 0 = rows copied, 1 = zero filled, 2 = left to the s1 expansion
+        kind = (self._group == 0).to(torch.int8)
+        if self._s1_channel is not None:
+            kind[key_channels[:3]] = 2
+        return KernelTables(
+            pos_lut=self._pos_lut.numpy(), n_groups=5 + len(self.centred) + int(self.obs_home),
+            group=self._group.numpy(), const_roff=self._const_roff.numpy(), kind=kind.numpy(),
+            key_channel0=c1, key_channels=key_channels,
+            ov_a=self._ov_a.numpy(), ov_b=self._ov_b.numpy(), ov_h=self._ov_h.numpy(),
+            ov_chan=np.array([c for _, _, c in self._overlays], dtype=np.int64),
+            guide_ch=-1 if self.guide_channel is None else self.guide_channel,
+            guide_px=self._guide_px.numpy() if self.obs_guide else np.zeros(4, dtype=np.int64),
+            no_moves=np.zeros((B, 4), dtype=np.bool_),
+            cell_lut=self._cell_lut.numpy(), delta_lut=self._delta_lut.numpy(), chan3=self._chan3.numpy().copy(),
+            lut_max=self.lut_max.numpy(), lut_off=self.lut_off.numpy(), k25=self._k25.numpy(), p5=self._p5.numpy(),
+        )
 
     # ------------------------------------------------------------------------------------------
     # keeping the rendered views up to date
