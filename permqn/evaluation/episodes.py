@@ -148,14 +148,7 @@ def evaluate_maps(
     """
     env_kwargs = dict(env_kwargs or {})
     env_kwargs.setdefault("include_known_map", True)
-    sources: list = [(maps_lib.map_name(p), str(p)) for p in map_paths]
-    if random_maps is not None:
-        h, w, density, count, *rest = random_maps
-        style = rest[0] if rest else "iid"
-        gen = torch.Generator().manual_seed(seed)
-        grids = maps_lib.RandomMaps(int(h), int(w), float(density), style=style).sample(int(count), gen)
-        prefix = "random" if style == "iid" else style
-        sources += [(f"{prefix}-{h}-{w}-{density}-{i}", grids[i].numpy()) for i in range(int(count))]
+    sources = _map_sources(map_paths, random_maps, seed)
     task = dict(make_policy=make_policy, episodes=episodes, seed=seed, start=start, budget_factor=budget_factor,
                 return_to_base=return_to_base, reward=reward, plot=plot_dir is not None, animate=animate,
                 device=device, env_kwargs=env_kwargs, cell_size=cell_size, memory_limit_gb=memory_limit_gb)
@@ -170,6 +163,20 @@ def evaluate_maps(
         "aggregate": combine(per_map),
     }
     return result, figures
+
+
+def _map_sources(map_paths: Sequence[Path | str], random_maps: Optional[tuple], seed: int) -> list:
+    """``[(name, source)]`` of a run: the map files (``source`` their path), then the generated maps
+    of ``random_maps`` (``source`` the obstacle array, drawn from ``seed``)."""
+    sources: list = [(maps_lib.map_name(p), str(p)) for p in map_paths]
+    if random_maps is not None:
+        h, w, density, count, *rest = random_maps
+        style = rest[0] if rest else "iid"
+        gen = torch.Generator().manual_seed(seed)
+        grids = maps_lib.RandomMaps(int(h), int(w), float(density), style=style).sample(int(count), gen)
+        prefix = "random" if style == "iid" else style
+        sources += [(f"{prefix}-{h}-{w}-{density}-{i}", grids[i].numpy()) for i in range(int(count))]
+    return sources
 
 
 def evaluate_map(task: dict, i: int, name: str, source) -> tuple[dict, dict]:

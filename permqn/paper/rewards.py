@@ -450,54 +450,13 @@ def reward_terms(
                             full_coverage, at_base, battery_empty))
     )
     zero = torch.zeros(shape, dtype=dt, device=p.device)
-
-    # Eq 2, paid only on entering a never-visited cell.
-    coverage = coverage_reward if cfg.coverage_modulation == "literal" else periodic_coverage_reward
-    r_coverage = torch.where(new_cell, coverage(s, cfg.decay_factor, cfg.period), zero)
-
-    # Eq 4, or its change (potential-based shaping: telescopes to Eq4(end) - Eq4(start)).
-    energy_args = (cfg.a1, cfg.b1, cfg.c2, cfg.energy_k, cfg.n)
-    r_energy = energy_reward(p, *energy_args)
-    if cfg.energy_mode == "delta":
-        r_energy = r_energy - energy_reward(p_battery_prev.to(dt), *energy_args)
-
-    # Eq 3; in step mode PathLength is the length of the move just made (1 if the robot moved).
-    if cfg.path_length_mode == "step":
-        length = (new_cell | revisit).to(dt)
-    else:
-        length = path_length.to(dt)
-    r_path = path_length_reward(length, s, cfg.path_k)
-
-    if cfg.energy_aware:
-        w1, w2, w3 = reward_weights(
-            p, cfg.k1, cfg.k2, cfg.n, cfg.weight_gamma, cfg.weight_epsilon,
-            cfg.eta1, cfg.eta2, cfg.eta3,
-        )
-    else:
-        w1, w2, w3 = (zero + float(w) for w in cfg.constant_weights)
-
+    r_coverage = _coverage_term(cfg, new_cell, s, zero)
+    r_energy = _energy_term(cfg, p, p_battery_prev)
+    r_path = _path_term(cfg, new_cell, revisit, path_length, s)
+    w1, w2, w3 = _weights(cfg, p, zero)
     r_penalty = -cfg.revisit_penalty * revisit.to(dt) - cfg.bump_penalty * bump.to(dt)
-    r_terminal = (
-        cfg.coverage_bonus * full_coverage.to(dt)
-        + cfg.return_bonus * (full_coverage & at_base).to(dt)
-        - cfg.empty_battery_penalty * battery_empty.to(dt)
-    )
-
-    stranded_penalty = getattr(cfg, "stranded_penalty", 0.0)
-    if stranded is not None and stranded_penalty > 0:
-        r_terminal = r_terminal - stranded_penalty * stranded.to(dt)
-    dock_bonus = getattr(cfg, "dock_bonus", 0.0)
-    if dock_home is not None and dock_bonus > 0:
-        r_terminal = r_terminal + dock_bonus * dock_home.to(dt) * (1.0 - p_battery_prev.to(dt)).clamp(0, 1)
-
-    r_shaping = zero
-    home_shaping = getattr(cfg, "home_shaping", 0.0)
-    if home_shaping > 0 and home_deficit_prev is not None and home_deficit is not None:
-        r_shaping = r_shaping + home_shaping * (home_deficit_prev.to(dt) - home_deficit.to(dt))
-    if cfg.guide_shaping > 0:
-        if guide_dist_prev is None or guide_dist is None:
-            raise ValueError("reward.guide_shaping > 0 needs guide_dist_prev and guide_dist")
-        r_shaping = r_shaping + guide_shaping_reward(guide_dist_prev, guide_dist, cfg.guide_shaping).to(p.device)
+    r_terminal = _terminal_term(cfg, full_coverage, at_base, battery_empty, p_battery_prev, stranded, dock_home)
+    r_shaping = _shaping_term(cfg, zero, guide_dist_prev, guide_dist, home_deficit_prev, home_deficit)
 
     reward = total_reward(r_coverage, r_energy, cfg.path_sign * r_path, w1, w2, w3)
     reward = reward + r_penalty + r_terminal + r_shaping
@@ -518,3 +477,72 @@ def reward_terms(
         key: value if value.shape == shape and value.dtype == dt else (zero + value).to(dt)
         for key, value in out.items()
     }
+
+
+def _coverage_term(cfg, new_cell: Tensor, s: Tensor, zero: Tensor) -> Tensor:
+    """Eq 2 (or its periodic form), paid only on entering a never-visited cell."""
+    coverage = coverage_reward if cfg.coverage_modulation == "literal" else periodic_coverage_reward
+    return torch.where(new_cell, coverage(s, cfg.decay_factor, cfg.period), zero)
+
+
+def _energy_term(cfg, p: Tensor, p_prev: Tensor) -> Tensor:
+    """Eq 4, or its change (potential-based shaping: telescopes to Eq4(end) - Eq4(start))."""
+    energy_args = (cfg.a1, cfg.b1, cfg.c2, cfg.energy_k, cfg.n)
+    r_energy = energy_reward(p, *energy_args)
+    if cfg.energy_mode == "delta":
+        r_energy = r_energy - energy_reward(p_prev.to(torch.float32), *energy_args)
+    return r_energy
+
+
+def _path_term(cfg, new_cell: Tensor, revisit: Tensor, path_length: Tensor, s: Tensor) -> Tensor:
+    """Eq 3, unsigned; in step mode PathLength is the length of the move just made (1 if the robot moved)."""
+    if cfg.path_length_mode == "step":
+        length = (new_cell | revisit).to(torch.float32)
+    else:
+        length = path_length.to(torch.float32)
+    return path_length_reward(length, s, cfg.path_k)
+
+
+def _weights(cfg, p: Tensor, zero: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """``(w1, w2, w3)``: Eqs 8-10 with ``energy_aware``, else the constant weights."""
+    if cfg.energy_aware:
+        return reward_weights(
+            p, cfg.k1, cfg.k2, cfg.n, cfg.weight_gamma, cfg.weight_epsilon,
+            cfg.eta1, cfg.eta2, cfg.eta3,
+        )
+    w1, w2, w3 = (zero + float(w) for w in cfg.constant_weights)
+    return w1, w2, w3
+
+
+def _terminal_term(cfg, full_coverage: Tensor, at_base: Tensor, battery_empty: Tensor, p_prev: Tensor,
+                   stranded: Optional[Tensor], dock_home: Optional[Tensor]) -> Tensor:
+    """The terminal terms (ours): coverage and return bonuses, the empty-battery penalty, and the
+    missions' stranded penalty and dock bonus."""
+    dt = torch.float32
+    r_terminal = (
+        cfg.coverage_bonus * full_coverage.to(dt)
+        + cfg.return_bonus * (full_coverage & at_base).to(dt)
+        - cfg.empty_battery_penalty * battery_empty.to(dt)
+    )
+    stranded_penalty = getattr(cfg, "stranded_penalty", 0.0)
+    if stranded is not None and stranded_penalty > 0:
+        r_terminal = r_terminal - stranded_penalty * stranded.to(dt)
+    dock_bonus = getattr(cfg, "dock_bonus", 0.0)
+    if dock_home is not None and dock_bonus > 0:
+        r_terminal = r_terminal + dock_bonus * dock_home.to(dt) * (1.0 - p_prev.to(dt)).clamp(0, 1)
+    return r_terminal
+
+
+def _shaping_term(cfg, zero: Tensor, guide_dist_prev: Optional[Tensor], guide_dist: Optional[Tensor],
+                  home_deficit_prev: Optional[Tensor], home_deficit: Optional[Tensor]) -> Tensor:
+    """The potential-based shaping terms (ours): home shaping, then guide shaping."""
+    dt = torch.float32
+    r_shaping = zero
+    home_shaping = getattr(cfg, "home_shaping", 0.0)
+    if home_shaping > 0 and home_deficit_prev is not None and home_deficit is not None:
+        r_shaping = r_shaping + home_shaping * (home_deficit_prev.to(dt) - home_deficit.to(dt))
+    if cfg.guide_shaping > 0:
+        if guide_dist_prev is None or guide_dist is None:
+            raise ValueError("reward.guide_shaping > 0 needs guide_dist_prev and guide_dist")
+        r_shaping = r_shaping + guide_shaping_reward(guide_dist_prev, guide_dist, cfg.guide_shaping).to(zero.device)
+    return r_shaping
