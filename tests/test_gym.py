@@ -69,3 +69,25 @@ def test_vector_env(num_envs):
                 assert env.single_observation_space.contains(info["final_obs"][i])
     assert ended >= num_envs  # budget 0.05 x n_free: every robot finishes at least one episode
     env.close()
+
+
+def test_a_world_too_large_for_memory_is_a_one_line_error_before_allocating():
+    import time
+
+    from permqn.common.errors import InputError
+    from permqn.common.maps import RandomMaps
+
+    t0 = time.perf_counter()
+    with pytest.raises(InputError, match=r"needs about .* GiB for a 100000x100000 map"):
+        gymnasium.make("permqn/Coverage-v0", map_source=RandomMaps(100000, 100000, 0.2))
+    with pytest.raises(InputError, match="above the limit of 0.0 GiB"):
+        gymnasium.make_vec("permqn/Coverage-v0", num_envs=4, vectorization_mode="vector_entry_point",
+                           map_source=MAP, memory_limit_gb=1e-6)
+    assert time.perf_counter() - t0 < 5
+
+
+def test_an_unknown_option_names_the_closest():
+    from permqn.common.errors import InputError
+
+    with pytest.raises(InputError, match="obs_crp: not an option of CoverageEnv; did you mean obs_crop"):
+        gymnasium.make("permqn/Coverage-v0", map_source=MAP, obs_crp=5)
