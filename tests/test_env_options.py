@@ -47,7 +47,8 @@ def test_every_field_is_a_keyword_and_make_env_builds_the_options():
 
 @pytest.mark.parametrize("kwargs,match", [
     (dict(obs_crop=4), "obs_crop: must be an odd number >= 3, got 4"),
-    (dict(obs_scales=(1, 0)), "obs_scales: must be positive integers"),
+    (dict(obs_scales=(1, 0)), "obs_scales: must be a list of positive integers"),
+    (dict(obs_scales=3), "obs_scales: must be a list of positive integers, got 3"),
     (dict(state_encoding="grid"), "state_encoding: must be one of position, position_neighbours"),
     (dict(recharge=-1), "recharge: must be an integer >= 0"),
     (dict(charge_steps=0), "charge_steps: must be an integer >= 1"),

@@ -32,7 +32,8 @@ import math
 import numbers
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any, Optional, Sequence, Union
+from collections.abc import Sequence
+from typing import Any, Optional, Union
 
 import numpy as np
 import torch
@@ -176,7 +177,9 @@ class EnvOptions:
         need(self.state_encoding in STATE_ENCODINGS, "state_encoding", f"one of {', '.join(STATE_ENCODINGS)}")
         need(_is_int(self.obs_crop) and self.obs_crop >= 3 and self.obs_crop % 2 == 1, "obs_crop",
              "an odd number >= 3")
-        need(all(_is_int(s) and int(s) >= 1 for s in self.obs_scales), "obs_scales", "positive integers")
+        scales_ok = isinstance(self.obs_scales, (Sequence, np.ndarray)) and not isinstance(self.obs_scales, str)
+        need(scales_ok and all(_is_int(s) and s >= 1 for s in self.obs_scales),
+             "obs_scales", "a list of positive integers")
         need(_is_int(self.recharge) and self.recharge >= 0, "recharge", "an integer >= 0 (the maximum number of charges)")
         need(_is_int(self.charge_steps) and self.charge_steps >= 1, "charge_steps", "an integer >= 1")
         need(_is_number(self.recharge_fraction) and 0 <= self.recharge_fraction <= 1, "recharge_fraction", "in [0, 1]")

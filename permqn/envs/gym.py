@@ -21,8 +21,12 @@ Importing this module registers ``permqn/Coverage-v0``::
 
 Both wrap :class:`~permqn.envs.coverage.CoverageEnv` through its public torchrl interface only (``reset`` /
 ``step`` TensorDicts, specs, ``n_channels``, ``obs_crop``), with the same rules and observation.
-Keyword arguments are :class:`~permqn.envs.coverage.CoverageEnv`'s; ``map_source`` defaults to the
-config's default generator (``RandomMaps(16, 16, 0.2)``: a fresh map per episode).
+Keyword arguments are :class:`~permqn.envs.coverage.CoverageEnv`'s (its basics, ``options=`` an
+:class:`~permqn.envs.coverage.EnvOptions`, or that dataclass's fields by name: an unknown name is a
+one-line InputError naming the closest); ``map_source`` defaults to the config's default generator
+(``RandomMaps(16, 16, 0.2)``: a fresh map per episode). The env's constructor estimates the world's
+memory before allocating it (``memory_limit_gb``; default half the machine's memory), so a map too
+large is an InputError from ``gymnasium.make`` itself.
 Gymnasium is the optional extra ``permqn[gym]``.
 """
 
@@ -80,8 +84,9 @@ class CoverageGymEnv(gymnasium.Env):
         map_source: a map file, a bool ``[H, W]`` array or a :class:`~permqn.common.maps.RandomMaps`
             (default ``RandomMaps(16, 16, 0.2)``).
         seed: the world's seed until ``reset(seed=...)`` gives another.
-        **env_kwargs: further :class:`~permqn.envs.coverage.CoverageEnv` options (``budget_factor``,
-            ``return_to_base``, ``obs_crop``, ...).
+        **env_kwargs: further :class:`~permqn.envs.coverage.CoverageEnv` arguments (``return_to_base``,
+            ``options``, or :class:`~permqn.envs.coverage.EnvOptions` fields: ``budget_factor``,
+            ``obs_crop``, ``memory_limit_gb``, ...).
     """
 
     metadata = {"render_modes": []}
