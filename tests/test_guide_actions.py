@@ -81,7 +81,7 @@ def test_shipped_guided_model_covers_a_real_map_without_breaker():
     from permqn.learners import checkpoint_policy
     from permqn.evaluation.episodes import evaluate_maps
 
-    path = Path(__file__).resolve().parents[1] / "checkpoints" / "cnn-guided.pt"
+    path = Path(__file__).resolve().parents[1] / "permqn" / "data" / "models" / "cnn-guided.pt"
     cfg = read_checkpoint(path)["config"]
     assert cfg["dqn"]["guide_actions"] and cfg["dqn"]["eval_epsilon"] == 0 and not cfg["memory"]["enabled"]
     env_kwargs, make_policy = checkpoint_policy(path)
@@ -128,7 +128,7 @@ def test_shipped_mission_model_comes_home_by_itself(mission):
     from permqn.evaluation.episodes import evaluate_maps
 
     root = Path(__file__).resolve().parents[1]
-    env_kwargs, make_policy = checkpoint_policy(root / "checkpoints" / "cnn-mission-guided.pt")
+    env_kwargs, make_policy = checkpoint_policy(root / "permqn" / "data" / "models" / "cnn-mission-guided.pt")
     assert env_kwargs["dock"] and env_kwargs["obs_home_guide"]
     recharge = mission.pop("recharge", 0)
     env_kwargs.update(recharge=recharge)
@@ -151,7 +151,7 @@ def test_shipped_mission_model_is_an_ensemble_and_the_shield_check_runs():
     from permqn.common.checkpoint import read_checkpoint
 
     root = Path(__file__).resolve().parents[1]
-    ckpt = read_checkpoint(root / "checkpoints" / "cnn-mission-guided.pt")
+    ckpt = read_checkpoint(root / "permqn" / "data" / "models" / "cnn-mission-guided.pt")
     assert ckpt["ensemble"] == 3 and [m["seed"] for m in ckpt["members"]] == [0, 1, 2]
     proc = subprocess.run([sys.executable, "scripts/mission_shield_check.py", "permqn/data/models/cnn-mission-guided.pt",
                            "--random", "16", "0.1", "2", "--seed", "5"], capture_output=True, text=True, cwd=root,
