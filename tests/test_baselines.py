@@ -7,6 +7,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from permqn.planners import make_baseline
 from permqn.planners.classical import (
     KNOWN_FREE,
     NOT_OBSTACLE,
@@ -14,10 +15,9 @@ from permqn.planners.classical import (
     BoustrophedonPolicy,
     FrontierPolicy,
     RandomPolicy,
-    SafeReturn,
-    make_baseline,
-    shortest_path,
 )
+from permqn.planners.safety import SafeReturn
+from permqn.world.search import shortest_path
 from permqn.envs.coverage import FREE, OBSTACLE, UNKNOWN, VISITED, CoverageEnv
 from permqn.evaluation.episodes import run_episodes
 
