@@ -119,8 +119,10 @@ def main(argv=None) -> None:
     from permqn.common import names
     from permqn.learners import checkpoint_policy
     from permqn.evaluation.episodes import evaluate_maps
-    from permqn.common.maps import list_maps
+    from permqn.common.maps import check_memory, list_maps
 
+    if random_maps is not None:  # before the maps are drawn (evaluate_maps checks too, naming its argument)
+        check_memory(*random_maps[:2], args.episodes, args.memory_limit_gb, "--random", generated=random_maps[3])
     map_paths = list_maps(args.maps)
     if not map_paths and random_maps is None:
         raise InputError("--maps", "no maps given (use --maps FILE_OR_DIR or --random H W DENSITY COUNT)")

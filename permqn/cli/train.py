@@ -102,8 +102,14 @@ def preflight(cfg: Config) -> None:
         grid = maps.load_map(cfg.env.map, cfg.env.cell_size)
         maps.validate_map(grid, cfg.env.map, cfg.env.start)
         maps.check_memory(*grid.shape, batch, cfg.env.memory_limit_gb, cfg.env.map)
+    episodes = cfg.train.eval_episodes  # the greedy evaluations: an env of this batch per map
     for path in maps.list_maps(cfg.train.eval_maps) if cfg.train.eval_maps else []:
-        maps.validate_map(maps.load_map(path, cfg.env.cell_size), path)
+        grid = maps.load_map(path, cfg.env.cell_size)
+        maps.validate_map(grid, path)
+        maps.check_memory(*grid.shape, episodes, cfg.env.memory_limit_gb, path)
+    if cfg.mode == "dqn":
+        for h, w, _, count in cfg.dqn.eval_random:
+            maps.check_memory(h, w, episodes, cfg.env.memory_limit_gb, "dqn.eval_random", generated=count)
 
 
 def next_steps(run_dir: Path, cfg: Config, metrics: dict) -> str:

@@ -87,13 +87,13 @@ class EnvConfig:
     """
 
     map: str = "random"
-    random_height: Union[int, list] = 16
-    random_width: Union[int, list] = 16
-    obstacle_density: Union[float, list] = 0.2
+    random_height: Union[int, list[int]] = 16
+    random_width: Union[int, list[int]] = 16
+    obstacle_density: Union[float, list[float]] = 0.2
     map_style: Literal["iid", "rooms", "mixed"] = "iid"
     batch_size: int = 0
-    start: Optional[list] = None
-    budget_factor: Union[float, list] = 3.0
+    start: Optional[list[int]] = None
+    budget_factor: Union[float, list[float]] = 3.0
     energy_budget: Optional[float] = None
     sensor_range: int = 1
     return_to_base: bool = False
@@ -103,7 +103,7 @@ class EnvConfig:
     dynamic_obstacles: int = 0
     state_encoding: Literal["position", "position_neighbours"] = "position"
     obs_crop: int = 11
-    obs_scales: list = field(default_factory=lambda: [1, 3, 9])
+    obs_scales: list[int] = field(default_factory=lambda: [1, 3, 9])
     obs_global: bool = True
     obs_guide: bool = False
     cell_size: Optional[float] = None
@@ -178,7 +178,7 @@ class RewardConfig:
     eta1: float = 0.0
     eta2: float = 0.0
     eta3: float = 0.0
-    constant_weights: list = field(default_factory=lambda: [1.0, 0.1, 0.1])
+    constant_weights: list[float] = field(default_factory=lambda: [1.0, 0.1, 0.1])
     revisit_penalty: float = 0.1
     bump_penalty: float = 0.3
     guide_shaping: float = 0.0
@@ -199,8 +199,29 @@ def _type_name(tp: Any) -> str:
     return getattr(tp, "__name__", str(tp))
 
 
-def _coerce(value: Any, tp: Any, where: str, source: str) -> Any:
-    """Check (and lightly coerce) ``value`` against the annotation ``tp``."""
+def _is_sequence_type(tp: Any) -> bool:
+    return tp in (list, tuple) or typing.get_origin(tp) in (list, tuple)
+
+
+def _coerce(value: Any, tp: Any, where: str, source: str, at: str = "") -> Any:
+    """Check (and lightly coerce) ``value`` against the annotation ``tp``.
+
+    Lists and tuples are checked element by element (``list[float]``, ``tuple[int, ...]``, a
+    fixed-length ``tuple[int, float]``, nested and inside ``Optional``/``Union``); a bad element is
+    named by its index: ``KEY: entry [i][j]: PROBLEM``. Both come back as lists (YAML has no
+    tuples), and an element keeps the value YAML gave it: an integer in a list of numbers stays an
+    integer, so a config reads back as written.
+
+    Args:
+        value: the value read from YAML or an override.
+        tp: the field's annotation.
+        where: the dotted key, for error messages.
+        source: the file, for error messages.
+        at: the index path of ``value`` inside the key's value (``"[1][0]"``), ``""`` at the top.
+    """
+    def fail(problem: str) -> InputError:
+        return InputError(source, f"{where}: {f'entry {at}: ' if at else ''}{problem}")
+
     origin = typing.get_origin(tp)
     args = typing.get_args(tp)
     if tp is Any:
@@ -208,46 +229,57 @@ def _coerce(value: Any, tp: Any, where: str, source: str) -> Any:
     if origin is Union or origin is types.UnionType:
         if value is None and type(None) in args:
             return None
+        options = [arg for arg in args if arg is not type(None)]
+        sequences = [arg for arg in options if _is_sequence_type(arg)]
+        if isinstance(value, (list, tuple)) and len(sequences) == 1:
+            # a list against the one list type: its own error, which names the bad element
+            return _coerce(value, sequences[0], where, source, at)
         errors = []
-        for arg in args:
-            if arg is type(None):
-                continue
+        for arg in options:
             try:
-                return _coerce(value, arg, where, source)
+                return _coerce(value, arg, where, source, at)
             except InputError as err:
-                errors.append(err.problem.removeprefix(f"{where}: "))
-        raise InputError(source, f"{where}: {value!r} is not a valid value ({'; '.join(errors)})")
+                errors.append(err.problem.removeprefix(f"{where}: ").removeprefix(f"entry {at}: "))
+        raise fail(f"{value!r} is not a valid value ({'; '.join(errors)})")
     if origin is Literal:
         if value not in args:
-            raise InputError(source, f"{where}: {value!r} is not one of {list(args)}")
+            raise fail(f"{value!r} is not one of {list(args)}")
         return value
-    if origin in (list, tuple) or tp in (list, tuple):
+    if _is_sequence_type(tp):
         if not isinstance(value, (list, tuple)):
-            raise InputError(source, f"{where}: expected a list, got {value!r}")
-        if args:
-            return [_coerce(v, args[0], f"{where}[{i}]", source) for i, v in enumerate(value)]
-        return list(value)
+            raise fail(f"expected a list, got {value!r}")
+        if origin is tuple and args and args[-1] is not Ellipsis:  # fixed length, a type per entry
+            if len(value) != len(args):
+                raise fail(f"expected a list of {len(args)} entries, got {value!r}")
+            element_types = args
+        else:
+            element_types = (args[0] if args else Any,) * len(value)
+        out = []
+        for i, (v, element_tp) in enumerate(zip(value, element_types)):
+            checked = _coerce(v, element_tp, where, source, f"{at}[{i}]")
+            out.append(v if isinstance(checked, float) else checked)  # checked, kept as written
+        return out
     if dataclasses.is_dataclass(tp):
         return from_dict(tp, value, source, prefix=where)
     if tp is bool:
         if not isinstance(value, bool):
-            raise InputError(source, f"{where}: expected true or false, got {value!r}")
+            raise fail(f"expected true or false, got {value!r}")
         return value
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise InputError(source, f"{where}: expected an integer, got {value!r}")
+            raise fail(f"expected an integer, got {value!r}")
         return value
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise InputError(source, f"{where}: expected a number, got {value!r}")
+            raise fail(f"expected a number, got {value!r}")
         if not math.isfinite(value):
-            raise InputError(source, f"{where}: expected a finite number, got {value!r}")
+            raise fail(f"expected a finite number, got {value!r}")
         return float(value)
     if tp is str:
         if not isinstance(value, str):
-            raise InputError(source, f"{where}: expected a string, got {value!r}")
+            raise fail(f"expected a string, got {value!r}")
         return value
-    raise InputError(source, f"{where}: unsupported type {_type_name(tp)}")
+    raise fail(f"unsupported type {_type_name(tp)}")
 
 
 def from_dict(cls: type, data: Any, source: str = "<config>", prefix: str = "") -> Any:
@@ -378,7 +410,7 @@ class MemoryConfig:
 
     enabled: bool = True
     capacity: int = 20
-    mu: list = field(default_factory=lambda: [0.5, 0.3, 0.2])
+    mu: list[float] = field(default_factory=lambda: [0.5, 0.3, 0.2])
     retrieve_k: int = 3
     window: int = 10
     repeat_limit: int = 3
@@ -518,7 +550,7 @@ class DQNConfig:
             the held-out quality of a long run drifts once epsilon is at its floor.
     """
 
-    channels: list = field(default_factory=lambda: [32, 64, 64])
+    channels: list[int] = field(default_factory=lambda: [32, 64, 64])
     hidden: int = 256
     lr: float = 5e-4
     gamma: float = 0.97
@@ -534,7 +566,7 @@ class DQNConfig:
     frames_per_batch: int = 512
     updates_per_batch: int = 4
     warmup_frames: int = 2000
-    eval_random: list = field(default_factory=lambda: [[24, 24, 0.1, 2], [40, 40, 0.2, 2]])
+    eval_random: list[tuple[int, int, float, int]] = field(default_factory=lambda: [[24, 24, 0.1, 2], [40, 40, 0.2, 2]])
     eval_epsilon: float = 0.0
     eval_breaker: Literal["random", "guide"] = "random"
     threads: int = 0
@@ -543,9 +575,9 @@ class DQNConfig:
     n_step: int = 1
     fused_forward: bool = False
     dueling: bool = False
-    eval_missions: list = field(default_factory=list)
+    eval_missions: list[tuple[float, int]] = field(default_factory=list)
     init_from: Optional[str] = None
-    ignore_channels: list = field(default_factory=list)
+    ignore_channels: list[str] = field(default_factory=list)
     guide_actions: bool = False
     lr_end: Optional[float] = None
 
@@ -573,7 +605,7 @@ class TrainConfig:
     total_frames: int = 200000
     eval_every: int = 50
     eval_episodes: int = 3
-    eval_maps: list = field(default_factory=list)
+    eval_maps: list[str] = field(default_factory=list)
     checkpoint_every: int = 0
     stop_at: int = 0
     keep_best: bool = False
@@ -874,7 +906,8 @@ def check_config(cfg: "Config", source: str = "<config>", overridden: frozenset 
         problem = rule(value)
         if problem:
             problems.append((key, problem))
-    problems += _cross_checks(cfg)
+    if not problems:  # the cross-field checks read values of good types and ranges only
+        problems += _cross_checks(cfg)
     if problems:
         key, problem = problems[0]
         raise InputError(key, problem) if key in overridden else InputError(source, f"{key}: {problem}")

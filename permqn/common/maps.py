@@ -491,6 +491,9 @@ def _read_pgm(path: Path) -> tuple[np.ndarray, int]:
 BYTES_PER_CELL = 32
 #: Share of the machine's memory a run may plan to use when no limit is given (ours).
 DEFAULT_MEMORY_SHARE = 0.5
+#: Bytes per cell of a generated map held until it is evaluated (:meth:`RandomMaps.sample`: the
+#: map and its in-map mask, one bool each).
+GENERATED_BYTES_PER_CELL = 2
 
 
 def estimate_env_bytes(height: int, width: int, batch: int) -> int:
@@ -508,7 +511,7 @@ def machine_memory_bytes() -> Optional[int]:
 
 
 def check_memory(height: int, width: int, batch: int, limit_gb: Optional[float] = None,
-                 source: object = "map") -> int:
+                 source: object = "map", generated: int = 0) -> int:
     """Stop before allocating an env whose estimated memory exceeds the limit.
 
     Args:
@@ -517,6 +520,8 @@ def check_memory(height: int, width: int, batch: int, limit_gb: Optional[float] 
         limit_gb: the limit in GiB; ``None`` = :data:`DEFAULT_MEMORY_SHARE` of the machine's memory
             (no check where that cannot be told).
         source: what the error names (the map file, or the config key).
+        generated: generated maps of this size drawn at once and held beside the env (eval.py's
+            ``--random`` count; :data:`GENERATED_BYTES_PER_CELL` each cell).
 
     Returns:
         The estimate in bytes.
@@ -524,7 +529,7 @@ def check_memory(height: int, width: int, batch: int, limit_gb: Optional[float] 
     Raises:
         InputError: ``needs about X GiB for a HxW map x B envs, above the limit of Y GiB``.
     """
-    need = estimate_env_bytes(height, width, batch)
+    need = estimate_env_bytes(height, width, batch) + GENERATED_BYTES_PER_CELL * int(height) * int(width) * int(generated)
     if limit_gb is None:
         total = machine_memory_bytes()
         limit = None if total is None else DEFAULT_MEMORY_SHARE * total
@@ -535,7 +540,8 @@ def check_memory(height: int, width: int, batch: int, limit_gb: Optional[float] 
     if limit is not None and need > limit:
         raise InputError(
             source,
-            f"needs about {need / 2**30:.1f} GiB for a {height}x{width} map x {max(batch, 1)} envs, "
+            f"needs about {need / 2**30:.1f} GiB for a {height}x{width} map x {max(batch, 1)} envs"
+            f"{f' and {generated} generated maps' if generated else ''}, "
             f"above the limit of {limit / 2**30:.1f} GiB ({how}); use a smaller map, batch or a "
             "coarser cell_size",
         )

@@ -152,6 +152,8 @@ def evaluate_maps(
     if random_maps is not None:
         h, w, density, count, *rest = random_maps
         style = rest[0] if rest else "iid"
+        # before the maps are drawn: all of them at once, then an env of `episodes` per map
+        maps_lib.check_memory(int(h), int(w), episodes, memory_limit_gb, "random_maps", generated=int(count))
         gen = torch.Generator().manual_seed(seed)
         grids = maps_lib.RandomMaps(int(h), int(w), float(density), style=style).sample(int(count), gen)
         prefix = "random" if style == "iid" else style
