@@ -20,7 +20,7 @@ cost) and then through the raw ``env._step``. Both reuse one input TensorDict wh
 step replaces, so the previous step's output is freed (as in a collector's loop or
 ``td = step_mdp(env.step(td))``): keeping every step's 2.6 MB of output alive instead (a list of
 TensorDicts, this bench until 2026-12-16) makes every step's allocation fresh pages, about 0.3 ms a
-step at B = 1024. The numpy reference (``bench/numpy_reference.py``,
+step at B = 1024. The numpy reference (``tests/numpy_reference.py``,
 one robot per object, Python loop over robots) and the lean numpy loop (``bench/lean_numpy.py``: move,
 bump, sensor, visited, a 5-channel full-map observation; the strongest simple alternative) step copies
 of a few of the same maps; their rate
@@ -49,7 +49,8 @@ from tensordict import TensorDict
 
 from bench.frontier_loop import run_frontier
 from bench.lean_numpy import LeanRobot
-from bench.numpy_reference import from_env
+sys.path.insert(0, str(common.ROOT / "tests"))  # the numpy reference is the tests' oracle: tests/numpy_reference.py
+from numpy_reference import from_env  # noqa: E402
 from permqn.envs.coverage import CoverageEnv
 from permqn.common.maps import RandomMaps
 from permqn.world import kernels
@@ -379,7 +380,7 @@ def run(args) -> None:
           "fused/torch ops = their ratio")
     print(f"every rate is the best of {ROUNDS} rounds, torch and numpy interleaved (other jobs share the machine)")
     print("steps/s lean: bench/lean_numpy.py, one robot at a time (move, bump, sensor, visited, 5-channel "
-          "full-map observation); ratio lean = torch / lean. steps/s numpy: bench/numpy_reference.py (the "
+          "full-map observation); ratio lean = torch / lean. steps/s numpy: tests/numpy_reference.py (the "
           "full observation recomputed each step); ratio numpy = torch / numpy. Neither computes a reward.")
     if args.guide:
         print("steps/s +guide: the same env with obs_guide=True (random actions). On the CPU the guide is one compiled "

@@ -1,6 +1,6 @@
 """Cross-check of the batched torch ``CoverageEnv`` against the plain numpy one-robot reference.
 
-``bench/numpy_reference.py`` is the obvious per-robot implementation of SPEC section 1 and the
+``tests/numpy_reference.py`` is the obvious per-robot implementation of SPEC section 1 and the
 ``permqn.envs.coverage`` observation; both are stepped with the same maps, bases and seeded actions and must
 agree exactly (positions, bumps, coverage, counters, uint8 observations). A hand-computed episode
 pins both to the specification itself, so an error shared by the two would still be caught.
@@ -16,9 +16,9 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # numpy_reference.py lives beside this file
 
-from bench.numpy_reference import NumpyCoverageEnv, from_env  # noqa: E402
+from numpy_reference import NumpyCoverageEnv, from_env  # noqa: E402
 from permqn.envs.coverage import CoverageEnv  # noqa: E402
 from permqn.common.maps import RandomMaps, load_map, shipped_map  # noqa: E402
 

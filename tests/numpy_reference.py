@@ -3,8 +3,8 @@
 This is the *obvious* implementation, written to be easy to check against SPEC section 1 and the
 ``permqn.envs.coverage`` module docstring, not to be fast: one robot per object, Python ``if``/``for`` for
 the move, the bump and the sensor, and every pooled view recomputed from the known map at every
-step (``reshape``/``sum`` over the whole map) instead of being maintained incrementally. It serves
-two purposes:
+step (``reshape``/``sum`` over the whole map) instead of being maintained incrementally. It is owned by
+the tests (it is the oracle of a test, so it lives beside it) and serves two purposes:
 
 * a cross-check of the batched torch env (``tests/test_numpy_reference.py`` steps both with the same
   maps, starts and actions and requires identical positions, bumps, coverage and observations);
