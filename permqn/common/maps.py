@@ -99,7 +99,7 @@ DIRECTORY_EXTENSIONS = (".map", ".yaml", ".yml", ".npy", ".png")
 _IMAGE_EXTENSIONS_ALONE = (".png", ".pgm")
 _ROS_KEYS_REQUIRED = ("image", "occupied_thresh", "free_thresh")
 _ROS_KEYS_OPTIONAL = ("negate", "mode", "resolution", "origin")
-_MAPS_DIR = Path(__file__).parent / "data" / "maps"
+_MAPS_DIR = Path(__file__).resolve().parents[1] / "data" / "maps"  # permqn/data/maps
 # Largest width/height accepted from a header before allocating anything (a corrupt header must
 # not make us allocate gigabytes).
 _MAX_SIDE = 1 << 15
