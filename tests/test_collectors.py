@@ -88,10 +88,12 @@ def _check_backend(backend, rows):
         collector.shutdown()
 
 
+@pytest.mark.slow
 def test_direct_backend():
     _check_backend("direct", B)
 
 
+@pytest.mark.slow
 def test_multi_backend():
     _check_backend("multi", B * WORKERS)
 
@@ -104,6 +106,7 @@ def local_ray():
     ray.shutdown()
 
 
+@pytest.mark.slow
 def test_ray_backend(local_ray):
     _check_backend("ray", B * WORKERS)
 
@@ -139,6 +142,7 @@ def test_missing_ray_is_a_one_line_error(monkeypatch):
     assert "\n" not in str(err.value)
 
 
+@pytest.mark.slow
 def test_train_with_multi_backend(tmp_path):
     """train.py end to end on 2 worker processes: batches of both workers' robots, learning, counts."""
     from permqn.cli import train

@@ -137,6 +137,7 @@ def test_cross_field_checks():
         C.load_config(None, ["memory.mu=[0.2, 0.2, 0.2]"])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("override,expected", [
     ("env.sensor_range=0", "error: env.sensor_range: must be >= 1, got 0"),
     ("memory.capacity=0", "error: memory.capacity: must be >= 1, got 0"),
@@ -152,6 +153,7 @@ def test_cli_bad_override_exit_2_no_traceback(override, expected, tmp_path):
     assert not (tmp_path / "runs").exists()
 
 
+@pytest.mark.slow
 def test_failure_after_start_removes_the_run_dir(tmp_path):
     # a base outside the generated map is found when the trainer draws the map (after the checks
     # that need no map): the run dir made by then must be gone

@@ -236,6 +236,7 @@ def test_dueling_head_is_value_plus_centred_advantage(batch):
     torch.testing.assert_close(q.mean(-1, keepdim=True), v)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("batch", [1, 3])
 def test_eval_policy_chain_matches_the_torchrl_actor(batch):
     """GreedyQ + PolicyChain (the evaluated policy) act exactly as QValueActor in a

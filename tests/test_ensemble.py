@@ -67,6 +67,7 @@ def test_ensemble_checkpoint_acts_on_the_mean_of_the_members(tmp_path):
         dqn.single_network_state(read_checkpoint(out), out)
 
 
+@pytest.mark.slow
 def test_members_must_see_the_same_observation(tmp_path):
     a, _, _ = _student(tmp_path, 0)
     b, _, _ = _student(tmp_path, 1, extra=["env.obs_home_closer=true"])

@@ -116,6 +116,7 @@ def _without_wall(result: dict) -> dict:
     return result
 
 
+@pytest.mark.slow
 def test_frontier_json_shape_and_full_coverage(runs):
     result = _json(runs["frontier32"])
     assert result["policy"] == "frontier" and result["seed"] == 0
@@ -131,6 +132,7 @@ def test_frontier_json_shape_and_full_coverage(runs):
     assert row["steps_ratio"] >= 1.0  # steps / (n_free - 1) cannot be below 1 at full coverage
 
 
+@pytest.mark.slow
 def test_frontier_writes_one_png(runs):
     assert runs["frontier32"]["rc"] == 0
     pngs = sorted((runs["frontier32"]["dir"] / "plots").iterdir())
@@ -138,18 +140,21 @@ def test_frontier_writes_one_png(runs):
     assert pngs[0].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.slow
 def test_same_seed_same_json(runs):
     a, b = _json(runs["frontier_small_a"]), _json(runs["frontier_small_b"])
     assert _without_wall(a) == _without_wall(b)
     assert a["per_map"][0]["map"] == "small"
 
 
+@pytest.mark.slow
 def test_random_policy_depends_on_seed(runs):
     a, b = _json(runs["random_seed0"]), _json(runs["random_seed1"])
     assert a["policy"] == "random" and (a["seed"], b["seed"]) == (0, 1)
     assert _without_wall(a)["per_map"] != _without_wall(b)["per_map"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "case, named, problem",
     [
@@ -175,6 +180,7 @@ def test_bad_input_exits_2_with_one_line(runs, case, named, problem):
     assert not plots.exists() or not any(plots.iterdir())
 
 
+@pytest.mark.slow
 def test_random_style_rooms_names_and_covers_floor_plans(runs):
     result = _json(runs["rooms"])
     assert [r["map"] for r in result["per_map"]] == ["rooms-14-14-0.0-0", "rooms-14-14-0.0-1"]

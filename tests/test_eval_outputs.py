@@ -18,6 +18,7 @@ sys.path.insert(0, str(ROOT))
 from permqn.cli import eval as eval_cli  # noqa: E402
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("random_args,expected", [
     (["8", "8", "1.5", "4"], "error: --random: DENSITY must lie in [0, 1), got 1.5"),
     (["8", "8", "0.2", "0"], "error: --random: COUNT must be at least 1, got 0"),

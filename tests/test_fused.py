@@ -64,14 +64,21 @@ MAPS = {
 }
 
 
-@pytest.mark.parametrize("batch", [1, 3, 64])
-@pytest.mark.parametrize("maps", list(MAPS))
-@pytest.mark.parametrize("options", [
+FUSED_OPTIONS = [
     dict(),
     dict(sensor_range=3, obs_guide=True),
     dict(obs_scales=(1, 3), obs_global=False, high_cost_density=0.3, state_encoding="position_neighbours"),
     dict(return_to_base=True, obs_home=True, obs_crop=7),
     dict(obs_crop=19, obs_scales=(1, 5)),  # crop rows longer than the kernel's two 8-byte moves
+]
+#: The fast tier steps each option set on one map and batch; the slow tier runs every combination.
+FUSED_FAST = {(0, "tiny", 3), (1, "random", 3), (2, "generated", 3), (3, "random", 1), (4, "random", 3)}
+
+
+@pytest.mark.parametrize("options,maps,batch", [
+    pytest.param(options, maps, batch, id=f"options{i}-{maps}-{batch}",
+                 marks=() if (i, maps, batch) in FUSED_FAST else pytest.mark.slow)
+    for i, options in enumerate(FUSED_OPTIONS) for maps in MAPS for batch in (1, 3, 64)
 ])
 def test_fused_step_is_the_torch_step(batch, maps, options):
     source = MAPS[maps](batch)

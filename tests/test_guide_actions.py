@@ -73,6 +73,7 @@ def test_guided_config_loads():
     assert cfg.dqn.guide_actions and cfg.env.obs_guide and not cfg.memory.enabled and cfg.dqn.eval_epsilon == 0
 
 
+@pytest.mark.slow
 def test_shipped_guided_model_covers_a_real_map_without_breaker():
     """permqn/data/models/cnn-guided.pt: guide actions on, no loop breaker, no memory; full coverage."""
     from pathlib import Path
@@ -117,6 +118,7 @@ def test_mission_guided_config_allows_the_home_guide_channel():
     assert home_guide_action_channel(load_config("configs/dqn-guided.yaml")) is None
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mission", [dict(return_to_base=True, budget_factor=1.0),
                                      dict(return_to_base=True, budget_factor=0.5, recharge=20)])
 def test_shipped_mission_model_comes_home_by_itself(mission):
@@ -139,6 +141,7 @@ def test_shipped_mission_model_comes_home_by_itself(mission):
     assert row["coverage"] == 1.0 if recharge else row["coverage"] > 0.8
 
 
+@pytest.mark.slow
 def test_shipped_mission_model_is_an_ensemble_and_the_shield_check_runs():
     """The shipped mission model is the ensemble of three seeds; scripts/mission_shield_check.py
     counts its shield states and off-home moves on generated maps (never more off-home moves than

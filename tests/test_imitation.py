@@ -63,6 +63,7 @@ def test_cost_regression_by_hand():
     assert float(imitation.cost_regression(torch.tensor([[10.5, 9.5, 0.0, 0.0]]), costs[:1])) < 1e-10
     assert float(imitation.cost_regression(q[1:], costs[1:])) == 0.0
 
+@pytest.mark.slow
 def test_tiny_dagger_run_writes_a_checkpoint_eval_loads(tmp_path):
     out = tmp_path / "student.pt"
     cmd = [sys.executable, "scripts/train_imitation.py", "--iterations", "2", "--steps", "6", "--out", str(out),
@@ -81,6 +82,7 @@ def test_tiny_dagger_run_writes_a_checkpoint_eval_loads(tmp_path):
     assert "(mean over maps)" in ev.stdout
 
 
+@pytest.mark.slow
 def test_bad_arguments_are_one_line_errors(tmp_path):
     run = subprocess.run([sys.executable, "scripts/train_imitation.py", "--steps", "0", "--out", str(tmp_path / "x.pt")],
                          cwd=ROOT, capture_output=True, text=True, timeout=120)
@@ -148,6 +150,7 @@ def test_safe_planner_teacher_turns_home_and_docks(batch):
     (["--monotone-spare"], "error: --monotone-spare: needs --safe-return (it redraws the spare energy of the shield's steps)"),
 ])
 
+@pytest.mark.slow
 def test_mission_teacher_arguments_are_one_line_errors(tmp_path, args, message):
     run = subprocess.run([sys.executable, "scripts/train_imitation.py", *args, "--out", str(tmp_path / "x.pt")],
                          cwd=ROOT, capture_output=True, text=True, timeout=120)
@@ -171,6 +174,7 @@ def test_redraw_spare_is_monotone_in_the_teachers_choice():
     assert (v[flagged] < 100).any() and (v[~flagged] > 100).any() and (v == 100).sum() >= 150  # half kept
 
 
+@pytest.mark.slow
 def test_monotone_spare_needs_the_home_spare_plane(tmp_path):
     run = subprocess.run([sys.executable, "scripts/train_imitation.py", "--config", "configs/dqn-guided.yaml",
                           "--teacher", "warnsdorff", "--safe-return", "2", "--monotone-spare",
@@ -180,6 +184,7 @@ def test_monotone_spare_needs_the_home_spare_plane(tmp_path):
     assert len(run.stderr.strip().splitlines()) == 1 and not (tmp_path / "x.pt").exists()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("extra", [[], ["--rollout-samples", "2", "--rollout-margin", "1"]])
 def test_tiny_rollout_teacher_run(tmp_path, extra):
     """``--teacher rollout`` end to end on the guided config (tiny): it trains and writes a checkpoint."""
@@ -195,6 +200,7 @@ def test_tiny_rollout_teacher_run(tmp_path, extra):
     assert checkpoint.load(out)["kind"] == "dqn"
 
 
+@pytest.mark.slow
 def test_tiny_window_teacher_run(tmp_path):
     """``--teacher window`` end to end: DAgger of the shipped ES window scorer by the guided CNN (tiny)."""
     out = tmp_path / "student.pt"
@@ -209,6 +215,7 @@ def test_tiny_window_teacher_run(tmp_path):
     assert ckpt["kind"] == "dqn" and ckpt["teacher"] == "permqn/data/models/window-es.pt"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("args", [["--teacher", "window"], ["--teacher-checkpoint", "permqn/data/models/window-es.pt"],
                                   ["--teacher", "window", "--teacher-checkpoint", "permqn/data/models/cnn-guided.pt"]])
 def test_window_teacher_arguments(tmp_path, args):

@@ -612,6 +612,7 @@ def test_bad_style_is_an_input_error():
         RandomMaps(8, 8, 0.1, style="caves")
 
 
+@pytest.mark.slow
 def test_env_draws_floor_plans_from_config():
     from permqn.common.config import load_config
     from permqn.envs.coverage import make_env

@@ -64,6 +64,7 @@ def test_config_budget_range_reaches_the_env():
     assert env.action_spec.n == 5 and env.channel_names[-2:] == ["home_guide", "home_spare"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("value", ["[2, 1]", "[0, 1]", "[1, 2, 3]"])
 def test_bad_budget_range_is_a_one_line_error_exit_2(value, tmp_path):
     proc = subprocess.run([sys.executable, str(ROOT / "train.py"), "--config", str(ROOT / "configs/dqn-mission.yaml"),
@@ -178,6 +179,7 @@ def test_home_spare_steps_is_stored_only_when_not_the_default(tmp_path):
     assert make(own)(own.reset())["action"].shape == (2,)
 
 
+@pytest.mark.slow
 def test_home_spare_steps_out_of_range_is_a_one_line_error(tmp_path):
     proc = subprocess.run([sys.executable, "train.py", "--config", "configs/dqn-mission.yaml", "--run-dir",
                            str(tmp_path / "r"), "env.home_spare_steps=0"],
@@ -187,6 +189,7 @@ def test_home_spare_steps_out_of_range_is_a_one_line_error(tmp_path):
     assert not (tmp_path / "r").exists()
 
 
+@pytest.mark.slow
 def test_mission_checkpoint_has_five_actions_and_mission_options(mission_run):
     ckpt = read_checkpoint(mission_run / "checkpoint.pt")
     assert ckpt["qnet"]["head.3.weight"].shape[0] == 5  # up, down, left, right, dock
@@ -198,6 +201,7 @@ def test_mission_checkpoint_has_five_actions_and_mission_options(mission_run):
     assert "stranded" in metrics["aggregate"]
 
 
+@pytest.mark.slow
 def test_eval_cli_on_the_mission_checkpoint(mission_run, tmp_path):
     out = tmp_path / "out.json"
     grid = tmp_path / "m.npy"
@@ -263,6 +267,7 @@ def test_four_action_checkpoint_runs_in_a_dock_env(tmp_path):
     assert json.loads(out.read_text())["aggregate"]["charges"] == 0  # it never docks (4 outputs)
 
 
+@pytest.mark.slow
 def test_stage2_config_mixes_recharge_episodes_and_evaluates_full_missions(tmp_path):
     # configs/dqn-mission2.yaml: warm start from cnn-mission.pt, 30 % of the training episodes may
     # charge (env.recharge_fraction); the held-out evaluation runs each mission whole (fraction 1).

@@ -19,6 +19,7 @@ def _without_times(result: dict) -> dict:
     return {**result, "per_map": [{k: v for k, v in row.items() if k != "wall_s"} for row in result["per_map"]]}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("policy", ["frontier"])
 def test_workers_give_the_serial_result(policy):
     make = lambda env: make_baseline(policy, env, seed=4)  # noqa: E731  (a closure, as eval.py's)
@@ -30,6 +31,7 @@ def test_workers_give_the_serial_result(policy):
     assert _without_times(parallel) == _without_times(serial)
 
 
+@pytest.mark.slow
 def test_eval_cli_workers(tmp_path, capsys):
     args = ["--policy", "permqn/data/models/cnn-dqn.pt", "--maps", *map(str, MAPS), "--episodes", "2", "--seed", "1",
             "--budget-factor", "0.3"]

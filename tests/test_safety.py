@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from permqn.planners.classical import RandomPolicy, make_baseline
+from permqn.planners import make_baseline
+from permqn.planners.classical import RandomPolicy
 from permqn.evaluation.episodes import run_episodes
 from permqn.common.maps import RandomMaps
 from permqn.world.missions import DOCK

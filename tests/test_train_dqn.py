@@ -31,6 +31,7 @@ def run(tmp_path_factory):
     return run_dir
 
 
+@pytest.mark.slow
 def test_stopped_run_writes_checkpoint_and_metrics(run):
     ckpt = read_checkpoint(run / "checkpoint.pt")  # weights_only=True
     assert ckpt["kind"] == "dqn" and ckpt["frames"] == 192 and not ckpt["final"]
@@ -43,6 +44,7 @@ def test_stopped_run_writes_checkpoint_and_metrics(run):
     assert list((run / "tensorboard").rglob("events.out.tfevents.*"))
 
 
+@pytest.mark.slow
 def test_resume_continues_to_total_frames(run):
     train.main(["--resume", str(run), "train.stop_at=0"])  # the stored config stopped at 192
     ckpt = read_checkpoint(run / "checkpoint.pt")
@@ -56,6 +58,7 @@ def test_resume_continues_to_total_frames(run):
         assert tag in tags, tag
 
 
+@pytest.mark.slow
 def test_checkpoint_runs_on_any_map_size(run):
     from permqn.evaluation.episodes import evaluate_maps
 
@@ -78,6 +81,7 @@ def test_bad_config_value_is_an_input_error(tmp_path):
                     "dqn.frames_per_batch=63", *TINY[:2]])
 
 
+@pytest.mark.slow
 def test_keep_best_writes_the_best_evaluation(tmp_path):
     from permqn.learners.dqn import selection_score
 
@@ -103,6 +107,7 @@ def test_selection_score():
     assert selection_score({"coverage": None, "steps_ratio": None}) == float("-inf")
 
 
+@pytest.mark.slow
 def test_replay_ratio_and_n_step_run(tmp_path):
     # replay ratio 0.02 updates per frame over 6 batches of 64 frames: floor(384 * 0.02) = 7 updates
     run_dir = tmp_path / "rr"
@@ -113,6 +118,7 @@ def test_replay_ratio_and_n_step_run(tmp_path):
     assert ckpt["update_debt"] == pytest.approx(384 * 0.02 - 7)
 
 
+@pytest.mark.slow
 def test_learning_rate_falls_linearly_to_lr_end(tmp_path):
     from permqn.learners.dqn import learning_rate_at
 

@@ -6,6 +6,10 @@ import sys
 from pathlib import Path
 
 import torch
+import pytest
+
+#: subprocess runs only (train.py / benchmark scripts): the slow tier
+pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["env.random_height=8", "env.random_width=8", "env.budget_factor=1.0", "tabular.robots=2",

@@ -174,6 +174,7 @@ def test_checkpoint_round_trip_and_malformed(tmp_path):
         checkpoint_policy(tmp_path / "bad.pt")
 
 
+@pytest.mark.slow
 def test_train_window_cli_and_eval(tmp_path):
     out = tmp_path / "w.pt"
     r = subprocess.run([sys.executable, "scripts/train_window.py", "--radius", "1", "--generations", "3",
@@ -228,6 +229,7 @@ def test_window_teacher_uses_the_robots_heading(tmp_path):
     assert moves.reshape(-1).nonzero().reshape(-1).tolist() == [RIGHT] and not bool(flag.any())
 
 
+@pytest.mark.slow
 def test_selection_sets_script_prints_a_row_per_policy():
     r = subprocess.run([sys.executable, "scripts/selection_sets.py", "frontier", "--sets", "iid"], cwd=ROOT,
                        capture_output=True, text=True, timeout=300)
