@@ -142,6 +142,7 @@ def test_simulator_on_a_corridor_by_hand():
     assert (window.simulate(state, w, 1) * 7).round().tolist() == [10]
 
 
+@pytest.mark.slow
 def test_evolve_improves_on_its_training_maps_and_is_seeded():
     from permqn.learners import window
 
