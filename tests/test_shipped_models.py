@@ -3,7 +3,8 @@
 The policy and its env are built the way :mod:`permqn.cli.eval` builds them (the checkpoint's own
 observation options, eval.py's defaults: energy budget 3 x n_free, no mission), so a model that
 cannot be loaded, no longer matches the observation it was trained on, or has lost its skill fails
-here. The fast test runs a few steps of every model; the slow ones run whole episodes and eval.py.
+here. Every model runs a few steps in the fast tier, and a whole episode where that takes a second;
+the mission models' whole episodes and eval.py itself are slow.
 """
 
 from __future__ import annotations
@@ -60,8 +61,12 @@ def test_shipped_model_loads_by_name_and_explores(name):
     assert row["coverage"] > 15 / (32 * 32)  # a new cell on most steps of an empty room
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("name", names.model_names())
+#: Whole episodes that take seconds: the mission models (an ensemble; a long unfinished episode).
+SLOW_EPISODES = {"cnn-mission", "cnn-mission-guided"}
+
+
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n in SLOW_EPISODES else n
+                                  for n in names.model_names()])
 def test_shipped_model_covers_a_shipped_map(name):
     assert _evaluate(name)["coverage"] >= COVERAGE.get(name, 1.0)
 
