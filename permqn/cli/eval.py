@@ -16,14 +16,14 @@ from pathlib import Path
 from permqn.common import names
 from permqn.common.errors import InputError, cli_errors
 
-#: The classical planners by name (as :data:`permqn.planners.classical.BASELINES`, not imported here so that
-#: a typo in an argument is reported before torch loads).
-BASELINES = ("random", "frontier", "warnsdorff", "boustrophedon", "known-map")
+BASELINES = names.PLANNERS
 
 
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--policy", required=True, help="random | frontier | warnsdorff | boustrophedon | known-map (privileged reference: sees the true map) | "
+    p.add_argument("--policy", required=True,
+                   help="a planner (random | frontier | warnsdorff | boustrophedon; known-map, the near-optimal tour, "
+                        "and known-map-greedy are privileged references that see the true map) | "
                         f"a shipped model ({', '.join(names.model_names())}) | PATH/TO/checkpoint.pt")
     p.add_argument("--maps", nargs="*", default=[], help="map files or directories")
     p.add_argument("--random", nargs=4, metavar=("H", "W", "DENSITY", "COUNT"), help="also generated maps")

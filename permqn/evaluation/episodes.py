@@ -19,7 +19,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from permqn.common import maps as maps_lib
 from permqn.common.config import RewardConfig
 from permqn.envs.coverage import CoverageEnv
-from permqn.evaluation.metrics import METRICS, MISSION_METRICS, aggregate, combine, episode_metrics
+from permqn.evaluation.metrics import BOUND_METRICS, METRICS, MISSION_METRICS, aggregate, combine, episode_metrics
 
 Policy = Callable[[TensorDictBase], TensorDictBase]
 
@@ -215,7 +215,8 @@ def evaluate_map(task: dict, i: int, name: str, source) -> tuple[dict, dict]:
     eps, paths = run_episodes(env, policy, record_paths=task["plot"] or animate, on_step=record)
     agg = aggregate(eps)
     row = {"map": name, "n_free": eps[0]["n_free"], "episodes": episodes}
-    metric_keys = METRICS + tuple(k for k in MISSION_METRICS if k in agg)  # mission metrics when present
+    agg.update(_bounds(source, env.world.base.cpu().tolist(), [e["n_free"] for e in eps]))
+    metric_keys = METRICS + tuple(k for k in MISSION_METRICS if k in agg) + BOUND_METRICS
     for suffix in ("", "_std", "_count"):
         row.update({f"{k}{suffix}": agg[f"{k}{suffix}"] for k in metric_keys})
     row["wall_s"] = time.perf_counter() - t0
@@ -231,6 +232,20 @@ def evaluate_map(task: dict, i: int, name: str, source) -> tuple[dict, dict]:
         figures[f"{name}.gif"] = animation_frames(known[: steps0 + 1], paths[: steps0 + 1, 0].cpu().numpy(),
                                                   env.coverable[0].cpu().numpy())
     return row, figures
+
+
+def _bounds(grid: np.ndarray, bases: list, n_free: list) -> dict:
+    """:data:`permqn.evaluation.metrics.BOUND_METRICS` of one map over its episodes' bases, in the
+    shape of :func:`permqn.evaluation.metrics.aggregate` (mean, std, count)."""
+    from permqn.planners.tour import steps_lower_bound
+
+    steps = [float(steps_lower_bound(grid, base)) for base in bases]
+    ratio = [s / max(float(n) - 1.0, 1.0) for s, n in zip(steps, n_free)]
+    out = {}
+    for key, values in (("steps_lower_bound", steps), ("steps_ratio_lower_bound", ratio)):
+        v = np.asarray(values)
+        out.update({key: float(v.mean()), f"{key}_std": float(v.std()), f"{key}_count": len(values)})
+    return out
 
 
 def _known_map(env) -> torch.Tensor:

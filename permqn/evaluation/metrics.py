@@ -95,17 +95,24 @@ def aggregate(episodes: Iterable[Mapping[str, Optional[float]]]) -> dict:
     return out
 
 
+#: Per-map properties of the episodes' maps and bases, not of the policy: the simple lower bound on
+#: the steps of any covering walk (:func:`permqn.planners.tour.steps_lower_bound`), in steps and as a
+#: steps_ratio. Every eval.py row carries them, so a policy's steps_ratio reads against the bound.
+BOUND_METRICS = ("steps_lower_bound", "steps_ratio_lower_bound")
+
+
 def combine(per_map: Iterable[Mapping[str, Optional[float]]]) -> dict:
     """The aggregate over maps of per-map rows holding ``METRIC``, ``METRIC_std``, ``METRIC_count``.
 
-    ``METRIC`` is the mean over maps of the per-map means (maps where the metric is defined; docs/spec.md#metrics
-    section 7: "mean over maps"), so every map weighs the same; ``METRIC_std`` is the standard
+    ``METRIC`` is the mean over maps of the per-map means (maps where the metric is defined; "mean over
+    maps", docs/spec.md#command-line), so every map weighs the same; ``METRIC_std`` is the standard
     deviation over all episodes of all maps (pooled from the per-map means, stds and counts) and
     ``METRIC_count`` the number of episodes where the metric is defined.
     """
     rows = list(per_map)
     out: dict = {}
-    for key in METRICS + tuple(k for k in MISSION_METRICS if any(k in r for r in rows)):
+    extra = tuple(k for k in MISSION_METRICS + BOUND_METRICS if any(k in r for r in rows))
+    for key in METRICS + extra:
         parts = [(float(r[key]), float(r.get(f"{key}_std") or 0.0), int(r.get(f"{key}_count", 1)))
                  for r in rows if key in r and r[key] is not None and r.get(f"{key}_count", 1) > 0]
         n = sum(c for _, _, c in parts)

@@ -48,6 +48,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
+from permqn.common.names import PLANNERS
 from permqn.world.search import shortest_path
 from permqn.world.cells import FREE, NEIGHBOUR_OFFSETS, OBSTACLE, UNKNOWN, VISITED
 
@@ -60,7 +61,7 @@ NOT_OBSTACLE = tuple(code != OBSTACLE for code in range(4))  # frontier paths: u
 KNOWN_FREE = tuple(code in (FREE, VISITED) for code in range(4))  # paths home: sensed free only
 OPEN = tuple(code in (UNKNOWN, FREE) for code in range(4))  # cells still to cover
 
-BASELINES = ("random", "frontier", "warnsdorff", "boustrophedon", "known-map")
+BASELINES = PLANNERS  # every planner make_baseline builds, by name
 
 
 # ----------------------------------------------------------------------------------------------
