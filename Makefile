@@ -6,7 +6,9 @@
 # The default lets pip pick a build for this machine; on a CPU-only machine that
 # has a local CPU wheel (as CI does) use e.g. `make test TORCH=torch==2.13.0`.
 # Each set of requirements has its own stamp, so `make train` then `make test` adds the extras.
+# JOBS is the number of pytest-xdist workers (test files with module-scoped fixtures stay in one).
 PYTHON ?= python3
+JOBS ?= 2
 VENV ?= .venv
 TORCH ?= torch
 PY := $(VENV)/bin/python
@@ -40,10 +42,10 @@ train: setup
 	$(PY) train.py
 
 test: setup-test
-	$(PY) -m pytest
+	$(PY) -m pytest -n $(JOBS) --dist loadgroup
 
 test-fast: setup-test
-	$(PY) -m pytest -m "not slow"
+	$(PY) -m pytest -m "not slow" -n $(JOBS) --dist loadgroup
 
 bench: setup
 	$(PY) bench/env_throughput.py

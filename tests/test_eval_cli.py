@@ -20,6 +20,9 @@ import torch
 
 from permqn.evaluation.metrics import METRICS
 
+# module-scoped fixtures: the whole file runs in one xdist worker (make test: pytest -n 2 --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("test_eval_cli")
+
 REPO = Path(__file__).resolve().parents[1]
 MAP_32 = REPO / "permqn" / "data" / "maps" / "random-32-32-20.map"
 

@@ -20,6 +20,9 @@ from permqn.common.errors import InputError
 from permqn.common.maps import RandomMaps
 from permqn.paper.rewards import reward_terms
 
+# module-scoped fixtures: the whole file runs in one xdist worker (make test: pytest -n 2 --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("test_mission_dqn")
+
 ROOT = Path(__file__).resolve().parents[1]
 
 

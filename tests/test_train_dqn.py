@@ -12,6 +12,9 @@ from permqn.common.checkpoint import read_checkpoint
 from permqn.learners import checkpoint_policy
 from permqn.common.config import load_config
 
+# module-scoped fixtures: the whole file runs in one xdist worker (make test: pytest -n 2 --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("test_train_dqn")
+
 ROOT = Path(__file__).resolve().parents[1]
 
 TINY = [
