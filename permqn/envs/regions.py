@@ -273,7 +273,14 @@ class RegionEnv(EnvBase):
         return region_of(path[-1] // self.W, path[-1] % self.W, self.region, self.n_cols)
 
     def mask_of(self, b: int) -> np.ndarray:
+        """Bool ``[R]``: the valid targets of robot ``b`` now."""
         return self._mask[b]
+
+    def nearest_regions(self) -> torch.Tensor:
+        """Long ``[B]``: the region of each robot's nearest open cell (by known shortest path; 0 where
+        nothing is left): the choice of a nearest-frontier rule at the level of regions."""
+        out = [self._valid_target(b, -1) for b in range(self.B)]
+        return torch.tensor([0 if t is None else t for t in out], dtype=torch.long, device=self.device)
 
     def _explore(self, b: int, codes: np.ndarray, pos: np.ndarray, heading: int, t: int) -> Optional[int]:
         """The next action of robot ``b`` working on region ``t``, or ``None`` when the region has no

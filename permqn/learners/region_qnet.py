@@ -45,8 +45,8 @@ from permqn.paper.replay import make_perm_replay_buffer, perm_priority
 from permqn.planners import make_baseline
 
 __all__ = ["RegionQNet", "masked_q", "greedy_regions", "double_dqn_target", "macro_priority", "make_region_buffer",
-           "RegionTrainConfig", "train_regions", "RegionPolicy", "evaluate_region_policy", "compare_on_maps",
-           "load_region_net", "CHECKPOINT_KIND"]
+           "RegionTrainConfig", "train_regions", "RegionPolicy", "NearestRegionPolicy", "evaluate_region_policy",
+           "compare_on_maps", "load_region_net", "CHECKPOINT_KIND"]
 
 #: The ``kind`` of a region checkpoint.
 CHECKPOINT_KIND = "region-dqn"
@@ -387,22 +387,48 @@ class RegionPolicy(nn.Module):
         return td
 
 
+class NearestRegionPolicy(nn.Module):
+    """The region of the nearest open cell (:meth:`permqn.envs.regions.RegionEnv.nearest_regions`): the
+    nearest-frontier rule at the level of regions, with the region finished before the next choice.
+    A reference for what the Q-network's choices add."""
+
+    def __init__(self, env: RegionEnv):
+        super().__init__()
+        self.env = env
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        td["action"] = self.env.nearest_regions().reshape(self.env.batch_size)
+        return td
+
+
 def _episode_env(grid: np.ndarray, episodes: int, seed: int, budget_factor: float, **kwargs) -> CoverageEnv:
     return CoverageEnv(torch.as_tensor(grid), batch_size=(episodes,), seed=seed, budget_factor=budget_factor, **kwargs)
 
 
 def evaluate_region_policy(net_or_policy: Any, grids: Sequence[np.ndarray], *, episodes: int = 3, seed: int = 0,
                            region: Optional[int] = None, budget_factor: float = 3.0) -> list[dict]:
-    """Whole greedy episodes of the region agent on each map (map ``i`` seeded ``seed + i``, its
-    ``episodes`` bases drawn by the env as for every policy); one dict per episode with ``map``,
-    ``base``, ``steps``, ``steps_ratio`` (``steps / (n_free - 1)``), ``coverage`` and ``decisions``."""
-    policy = net_or_policy if isinstance(net_or_policy, RegionPolicy) else RegionPolicy(net_or_policy)
-    region = region or policy.net.region
+    """Whole greedy episodes of the region agent (a :class:`RegionQNet`, a :class:`RegionPolicy`, or
+    ``"nearest-region"`` for :class:`NearestRegionPolicy`, which needs ``region``) on each map (map
+    ``i`` seeded ``seed + i``, its ``episodes`` bases drawn by the env as for every policy); one dict
+    per episode with ``map``, ``base``, ``steps``, ``steps_ratio`` (``steps / (n_free - 1)``),
+    ``coverage`` and ``decisions``."""
+    nearest = net_or_policy == "nearest-region"
+    if nearest:
+        if region is None:
+            raise ValueError("the nearest-region policy needs the region side")
+        net = None
+    else:
+        policy = net_or_policy if isinstance(net_or_policy, RegionPolicy) else RegionPolicy(net_or_policy)
+        net = policy.net
+        region = region or net.region
     rows = []
-    was_training = policy.net.training
-    policy.net.eval()
+    was_training = net.training if net is not None else False
+    if net is not None:
+        net.eval()
     for i, grid in enumerate(grids):
         env = RegionEnv(_episode_env(grid, episodes, seed + i, budget_factor), region=region)
+        if nearest:
+            policy = NearestRegionPolicy(env)
         td = env.reset()
         base = env.base.base.tolist()
         finals: list = [None] * episodes
@@ -418,7 +444,8 @@ def evaluate_region_policy(net_or_policy: Any, grids: Sequence[np.ndarray], *, e
                                  "decisions": int(decisions[b])}
             td = nxt
         rows += finals
-    policy.net.train(was_training)
+    if net is not None:
+        net.train(was_training)
     return rows
 
 
@@ -444,11 +471,14 @@ def aggregate(rows: Sequence[dict]) -> dict:
 
 def compare_on_maps(net: RegionQNet, grids: Sequence[np.ndarray], *, episodes: int = 3, seed: int = 0,
                     baselines: Sequence[str] = ("frontier", "warnsdorff"), budget_factor: float = 3.0) -> dict:
-    """Mean ``steps_ratio`` and ``coverage`` of the region agent and the ``baselines`` on the same
-    maps and bases: ``{policy: {"steps_ratio", "coverage", "per_map"}}``; checks the bases agree."""
+    """Mean ``steps_ratio`` and ``coverage`` of the region agent, :class:`NearestRegionPolicy` and the
+    ``baselines`` on the same maps and bases: ``{policy: {"steps_ratio", "coverage", "per_map"}}``
+    (raises if a policy ran from other bases)."""
     out = {}
     region_rows = evaluate_region_policy(net, grids, episodes=episodes, seed=seed, budget_factor=budget_factor)
-    for name, rows in [("regions", region_rows)] + [
+    nearest_rows = evaluate_region_policy("nearest-region", grids, episodes=episodes, seed=seed,
+                                          region=net.region, budget_factor=budget_factor)
+    for name, rows in [("regions", region_rows), ("nearest-region", nearest_rows)] + [
             (b, evaluate_baseline(b, grids, episodes=episodes, seed=seed, budget_factor=budget_factor))
             for b in baselines]:
         if [r["base"] for r in rows] != [r["base"] for r in region_rows]:
