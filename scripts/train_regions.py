@@ -61,7 +61,7 @@ def main(argv=None) -> int:
         result = compare_on_maps(net, grids, episodes=args.episodes, seed=args.seed)
         for name, row in result.items():
             per_map = " ".join(f"{v:.3f}" for v in row["per_map"])
-            print(f"{name:12s} steps_ratio {row['steps_ratio']:.3f} coverage {row['coverage']:.3f}  per map {per_map}")
+            print(f"{name:15s} steps_ratio {row['steps_ratio']:.3f} coverage {row['coverage']:.3f}  per map {per_map}")
         write_json(run_dir / "compare.json", {"maps": args.compare_maps, "episodes": args.episodes,
                                                "seed": args.seed, "map_size": cfg.map_size,
                                                "density": list(cfg.density), "results": result})
