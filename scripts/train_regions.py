@@ -12,7 +12,6 @@ and warnsdorff on the same maps and bases (maps drawn from seed + 2000, never tr
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
