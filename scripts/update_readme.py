@@ -69,8 +69,7 @@ def run_eval(policy: str, map_name: str, episodes: int) -> dict:
     digest = policy_digest(policy)
     out = EVAL_DIR / f"{policy}__{map_name}.json"
     cached = json.loads(out.read_text()) if out.is_file() else None
-    stale = (cached is None or cached.get("episodes") != episodes or cached.get("policy_sha256") != digest
-             or "steps_ratio_lower_bound" not in cached["per_map"][0])
+    stale = cached is None or cached.get("episodes") != episodes or cached.get("policy_sha256") != digest
     if RERUN or stale:
         print(f"evaluating {policy} on {map_name} ({episodes} episodes)", file=sys.stderr)
         EVAL_DIR.mkdir(parents=True, exist_ok=True)
@@ -91,7 +90,8 @@ def mean(rows: list, key: str) -> float:
 
 
 def table() -> str:
-    """The README's results block: one row per policy, then the simple lower bound."""
+    """The README's results block: one row per policy, then the simple lower bound (a property of the
+    maps and the seeded bases, the same for every policy: read off the known-map evaluations)."""
     results = {p: ([run_eval(p, m, EPISODES) for m in MAPS], run_eval(p, BIG, BIG_EPISODES)) for p in POLICIES}
     planner, optimum = mean(results[PLANNER][0], "steps_ratio"), mean(results[OPTIMUM][0], "steps_ratio")
     rows, low = [], []
