@@ -1,4 +1,4 @@
-"""How much a student could learn about the guide's ties from rollouts (issue 9, docs/research/neural.md).
+"""How much a student could learn about the guide's ties from rollouts (docs/research/neural.md).
 
     python bench/tie_signal.py [--steps 300] [--seed 77] [--style iid|rooms|mixed] [--actor permqn/data/models/cnn-guided.pt]
         [STUDENT.pt ...]

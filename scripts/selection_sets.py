@@ -1,4 +1,4 @@
-"""Score policies on the generated model-selection sets (issue 9; docs/research/neural.md).
+"""Score policies on the generated model-selection sets (docs/research/neural.md).
 
     python scripts/selection_sets.py POLICY [POLICY ...] [--sets iid rooms]
 

@@ -1,4 +1,4 @@
-"""Train the window scorer by evolution strategies on whole episodes (permqn.learners.window; issue 9).
+"""Train the window scorer by evolution strategies on whole episodes (permqn.learners.window).
 
     python scripts/train_window.py [--radius 2] [--far] [--generations 300] [--population 16]
         [--sigma 0.3] [--lr 0.03] [--robots 256] [--holdout 512] [--size 16 48] [--density 0 0.3]

@@ -1,4 +1,4 @@
-"""The network choosing among the guide's moves only (dqn.guide_actions, issue 9)."""
+"""The network choosing among the guide's moves only (dqn.guide_actions)."""
 
 import numpy as np
 import pytest

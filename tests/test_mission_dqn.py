@@ -1,4 +1,4 @@
-"""The mission DQN (issue 10, point 4): budget ranges, the mission channels and reward terms, and a
+"""The mission DQN: budget ranges, the mission channels and reward terms, and a
 tiny ``configs/dqn-mission.yaml`` run end to end (5 actions, eval.py with ``--return-to-base``)."""
 
 import json

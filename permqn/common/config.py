@@ -46,7 +46,7 @@ class EnvConfig:
         obstacle_density: obstacle density of generated maps, a float or ``[lo, hi]``.
         map_style: generated maps are ``iid`` (independent cells), ``rooms`` (floor plans: rooms,
             walls with doorways, the density as clutter inside the rooms;
-            :func:`permqn.common.maps.room_map`) or ``mixed`` (half and half). Ours (issue 9).
+            :func:`permqn.common.maps.room_map`) or ``mixed`` (half and half). Ours.
         batch_size: number of robots stepped together (0 = an unbatched env).
         start: base cell ``[row, col]``; ``None`` = seeded random cell of the largest free component.
         budget_factor: energy budget = ``budget_factor * n_free`` (used when ``energy_budget`` is None);
@@ -607,11 +607,11 @@ class DQNConfig:
             the other moves' values are pushed down by ``MASK_PENALTY`` inside the network and
             exploration never picks them (when no guide move is left, nothing is masked by it).
             The planner proposes, the network picks; since every guide move shortens the way to a
-            target, no loop breaker is needed for coverage. Ours (issue 9); needs ``env.obs_guide``.
+            target, no loop breaker is needed for coverage. Ours; needs ``env.obs_guide``.
             With ``env.obs_home_guide`` (a mission model) the moves of a shortest known path home
-            are allowed too, so the network decides when to turn home (issue 10).
+            are allowed too, so the network decides when to turn home.
         lr_end: the learning rate falls linearly from ``lr`` at frame 0 to this at
-            ``train.total_frames`` (``None``: constant ``lr``). Ours (issue 9): with a constant rate
+            ``train.total_frames`` (``None``: constant ``lr``). Ours: with a constant rate
             the held-out quality of a long run drifts once epsilon is at its floor.
     """
 

@@ -718,7 +718,7 @@ def room_map(height: int, width: int, clutter: float, rng: np.random.Generator,
     on both sides of a doorway kept free, and ``clutter`` (the share of obstacle cells, furniture)
     drawn independently inside the rooms.
 
-    Why (ours, issue 9): real maps have structure, corridors and rooms that an explorer can learn
+    Why (ours): real maps have structure, corridors and rooms that an explorer can learn
     to expect; the independent-cell maps have none, so nothing there rewards a learned prior.
     Rooms are ``min_room``-``max_room`` cells a side, or larger when a split would leave one
     thinner than ``min_room`` (a split stops with probability 1/2 once a region fits ``max_room``)."""

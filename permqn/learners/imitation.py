@@ -1,4 +1,4 @@
-"""Imitation of a teacher: DAgger pretraining of the CNN Q-network (issue 9, item 4).
+"""Imitation of a teacher: DAgger pretraining of the CNN Q-network.
 
 The default *teacher* is the known-map reference's rule (:mod:`permqn.planners.reference`): the moves that start a
 shortest path over the **true** map to the nearest coverable cell not yet visited. It is

@@ -1,4 +1,4 @@
-"""A rollout teacher: one step of policy improvement over a Warnsdorff-like planner (issue 9).
+"""A rollout teacher: one step of policy improvement over a Warnsdorff-like planner.
 
 The guide-restricted student of ``configs/dqn-guided.yaml`` picks one of the guide's moves (the first
 moves of the shortest known paths to the nearest unknown or unvisited cell). Imitating Warnsdorff's

@@ -1,4 +1,4 @@
-"""A learned explorer trained on whole episodes: a window scorer fitted by evolution strategies (issue 9).
+"""A learned explorer trained on whole episodes: a window scorer fitted by evolution strategies.
 
 Why this model. The guide-restricted CNN of ``configs/dqn-guided.yaml`` learns whatever its
 teacher does and no more (docs/research/neural.md, "Guide actions"): per-decision labels from rollouts are
