@@ -1,12 +1,15 @@
-"""Subprocess tests of ``eval.py`` (docs/spec.md#command-line): outputs, reproducibility and bad input.
+"""Tests of ``eval.py`` (docs/spec.md#command-line): outputs, reproducibility and bad input.
 
-Every command line of this file is started at once by one module fixture (each process spends
-seconds importing torch, so running them side by side keeps the file's wall time down); the
-tests then read each run's exit code, output and files.
+One module fixture runs every command line of this file: a few as real processes, started at once
+(the exit code and stderr of the command itself), the rest through the same entry point in this
+process (each process would spend seconds importing torch); the tests then read each run's exit
+code, output and files.
 """
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import os
 import subprocess
@@ -83,19 +86,42 @@ def _cases(root: Path, files: dict) -> dict:
     }
 
 
+#: The cases run as real processes (the exit code and stderr of the command itself); the others call
+#: the same entry point in this process, which is what a process would run after importing torch.
+SUBPROCESS = {"frontier32", "err_malformed", "err_corrupt_ckpt"}
+
+
+def _in_process(args: list) -> tuple[int, str, str]:
+    """``permqn.cli.eval.run`` on ``args``: ``(exit code, stdout, stderr)``."""
+    from permqn.cli import eval as eval_cli
+    from permqn.common.errors import cli_errors
+
+    out, err, rc = io.StringIO(), io.StringIO(), 0
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            with cli_errors():
+                eval_cli.main(args)
+        except SystemExit as stop:
+            rc = stop.code
+    return rc, out.getvalue(), err.getvalue()
+
+
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory) -> dict:
     root = tmp_path_factory.mktemp("eval_cli")
     files = _write_inputs(root)
     env = {**os.environ, "OMP_NUM_THREADS": "1"}  # many processes share few cores
-    procs = {}
+    procs, results = {}, {}
     for name, args in _cases(root, files).items():
         out = root / name
         out.mkdir()
-        cmd = [sys.executable, "eval.py", *args, "--json", str(out / "out.json"), "--plot", str(out / "plots")]
-        procs[name] = (out, subprocess.Popen(cmd, cwd=REPO, env=env, text=True,
-                                             stdout=subprocess.PIPE, stderr=subprocess.PIPE))
-    results = {}
+        args = [*args, "--json", str(out / "out.json"), "--plot", str(out / "plots")]
+        if name in SUBPROCESS:
+            procs[name] = (out, subprocess.Popen([sys.executable, "eval.py", *args], cwd=REPO, env=env, text=True,
+                                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE))
+        else:
+            rc, stdout, stderr = _in_process(args)
+            results[name] = {"rc": rc, "stdout": stdout, "stderr": stderr, "dir": out, "files": files}
     deadline = time.monotonic() + 600
     for name, (out, proc) in procs.items():
         try:
