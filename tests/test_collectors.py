@@ -16,8 +16,6 @@ from permqn.common.config import load_config
 from permqn.envs.coverage import make_env
 from permqn.common.errors import InputError
 
-# module-scoped fixtures: the whole file runs in one xdist worker (make test: pytest -n 2 --dist loadgroup)
-pytestmark = pytest.mark.xdist_group("test_collectors")
 
 B, WORKERS, T = 3, 2, 8
 FPB = B * WORKERS * T
