@@ -44,7 +44,7 @@ from permqn.envs.coverage import CoverageEnv
 from permqn.world.cells import FREE, NEIGHBOUR_OFFSETS, OBSTACLE, UNKNOWN, VISITED
 from permqn.world.search import shortest_path
 
-__all__ = ["RegionEnv", "REGION_CHANNELS", "region_observation", "region_masks", "region_of"]
+__all__ = ["RegionEnv", "RegionExplorer", "DEFAULT_MARGIN", "REGION_CHANNELS", "region_observation", "region_masks", "region_of"]
 
 #: The observation's channels, in order: known free not visited, known obstacle (and padding),
 #: visited, unknown, the robot, its base, the frontier (unknown cells next to a known free or visited
@@ -60,6 +60,9 @@ _PASS = (True, True, False, True, True)
 _OPEN_IN_REGION = (True, True, False, False, False)
 _OPEN = (True, True, False, False, True)
 _OUTSIDE = 4
+
+#: How far outside its region the explorer takes an adjacent open cell (None: anywhere).
+DEFAULT_MARGIN: Optional[int] = None
 
 
 def padded_size(n: int, region: int) -> int:
@@ -120,6 +123,109 @@ def region_observation(codes: torch.Tensor, pos: torch.Tensor, base: torch.Tenso
     planes = (pad == FREE, pad == OBSTACLE, pad == VISITED, unknown, robot, home, unknown & near, reach)
     return torch.stack(planes, 1).to(torch.uint8)
 
+class RegionExplorer:
+    """The low-level explorer of :class:`RegionEnv`, per robot: the actions that work one region.
+
+    Working region ``t`` (its *core*, the ``G x G`` block), the robot takes an adjacent open cell
+    (unknown, or known free and not visited) whenever one lies within ``margin`` cells of the core
+    (``None``: anywhere), chosen by Warnsdorff's tie-break over all open cells -- the fewest open
+    neighbours of its own, then a cell inside the core, then the current heading, then action
+    order -- so a pocket or a row just across the region's edge is taken on the way instead of
+    being left behind for a walk back later. With no such neighbour it walks the shortest path
+    (over cells not known to be obstacles) to the core's nearest open cell. The region is finished
+    -- :meth:`next_action` returns ``None`` -- when its core holds no open cell the robot can reach.
+
+    The state kept per robot is its cached path (``plans``), replanned when the robot is off it,
+    its next cell turned out to be an obstacle or its end got covered. :class:`RegionEnv` and the
+    per-step policies of :mod:`permqn.planners.regions` share this class, so both walk the same steps.
+    """
+
+    def __init__(self, height: int, width: int, region: int, margin: Optional[int] = None):
+        self.H, self.W, self.region = int(height), int(width), int(region)
+        self.margin = None if margin is None else int(margin)
+        self.n_cols = padded_size(self.W, self.region) // self.region
+        self.plans: dict[int, list[int]] = {}
+
+    def reset(self, b: Optional[int] = None) -> None:
+        """Forget robot ``b``'s cached path (every robot's with ``None``)."""
+        if b is None:
+            self.plans.clear()
+        else:
+            self.plans.pop(b, None)
+
+    def bounds(self, t: int) -> tuple[int, int, int, int]:
+        """``(r0, r1, c0, c1)``: the rows ``r0 <= r < r1`` and columns of region ``t``'s core."""
+        r, c = divmod(t, self.n_cols)
+        G = self.region
+        return r * G, min((r + 1) * G, self.H), c * G, min((c + 1) * G, self.W)
+
+    def nearest_region(self, codes: np.ndarray, pos) -> Optional[int]:
+        """The region of the nearest open cell (known shortest path) from ``pos``; ``None`` when no
+        open cell is reachable."""
+        r, c = int(pos[0]), int(pos[1])
+        path = shortest_path(codes.tobytes(), self.H, self.W, r * self.W + c, _PASS, target=_OPEN)
+        if not path:
+            return None
+        return region_of(path[-1] // self.W, path[-1] % self.W, self.region, self.n_cols)
+
+    def next_action(self, b: int, codes: np.ndarray, pos, heading: int, t: int) -> Optional[int]:
+        """The next action of robot ``b`` (known map ``codes`` ``[H, W]`` with ``VISITED``, at ``pos``,
+        heading ``heading``) working on region ``t``, or ``None`` when the region is finished."""
+        H, W = self.H, self.W
+        r0, r1, c0, c1 = self.bounds(t)
+        core = codes[r0:r1, c0:c1]
+        if not ((core == UNKNOWN) | (core == FREE)).any():
+            self.plans.pop(b, None)
+            return None
+        r, c = int(pos[0]), int(pos[1])
+        cell = r * W + c
+        m = self.margin
+
+        def open_at(rr: int, cc: int) -> bool:
+            return 0 <= rr < H and 0 <= cc < W and (codes[rr, cc] == UNKNOWN or codes[rr, cc] == FREE)
+
+        def in_core(rr: int, cc: int) -> bool:
+            return r0 <= rr < r1 and c0 <= cc < c1
+
+        best, best_key, core_adjacent = None, None, False
+        for a, (dr, dc) in enumerate(NEIGHBOUR_OFFSETS):
+            rr, cc = r + dr, c + dc
+            if not open_at(rr, cc):
+                continue
+            inside = in_core(rr, cc)
+            core_adjacent |= inside
+            if not inside and m is not None and not (r0 - m <= rr < r1 + m and c0 - m <= cc < c1 + m):
+                continue
+            n_open = sum(open_at(rr + er, cc + ec) for er, ec in NEIGHBOUR_OFFSETS)
+            key = (n_open, not inside, a != heading)
+            if best_key is None or key < best_key:
+                best, best_key = a, key
+        plan = self.plans.get(b, [])
+        if plan and plan[-1] == cell:
+            plan.pop()
+        if plan:  # the cached path holds while its next cell is adjacent and its end still open
+            nxt, end = plan[-1], plan[0]
+            adjacent = abs(nxt - cell) == W or (abs(nxt - cell) == 1 and nxt // W == r)
+            er, ec = divmod(end, W)
+            if not adjacent or codes[nxt // W, nxt % W] == OBSTACLE or not (open_at(er, ec) and in_core(er, ec)):
+                plan = []
+        if not plan and not core_adjacent:  # is an open cell of the core still reachable?
+            remapped = codes.copy()
+            outside = np.ones((H, W), dtype=bool)
+            outside[r0:r1, c0:c1] = False
+            remapped[outside & ((codes == UNKNOWN) | (codes == FREE))] = _OUTSIDE
+            path = shortest_path(remapped.tobytes(), H, W, cell, _PASS, target=_OPEN_IN_REGION)
+            if not path:
+                self.plans.pop(b, None)
+                return None
+            plan = path[::-1]
+        if best is not None:
+            self.plans.pop(b, None)
+            return best
+        self.plans[b] = plan
+        nxt = plan[-1]
+        return NEIGHBOUR_OFFSETS.index((nxt // W - r, nxt % W - c))
+
 
 class RegionEnv(EnvBase):
     """Coverage with one decision per region (module docstring): a torchrl env over a ``CoverageEnv``.
@@ -136,7 +242,8 @@ class RegionEnv(EnvBase):
     after the macro step.
     """
 
-    def __init__(self, base: CoverageEnv, *, region: int = 8, step_cap: Optional[int] = None):
+    def __init__(self, base: CoverageEnv, *, region: int = 8, step_cap: Optional[int] = None,
+                 margin: Optional[int] = DEFAULT_MARGIN):
         if base.missions.active or base.n_dynamic or base.reward_cfg.guide_shaping > 0:
             raise ValueError("RegionEnv supports the paper's task only (no missions, no dynamic obstacles, "
                              "no guide shaping)")
@@ -150,7 +257,7 @@ class RegionEnv(EnvBase):
         self.Hp, self.Wp = padded_size(self.H, self.region), padded_size(self.W, self.region)
         self.n_rows, self.n_cols = self.Hp // self.region, self.Wp // self.region
         self.n_regions = self.n_rows * self.n_cols
-        self._plans: list[list[int]] = [[] for _ in range(self.B)]
+        self.explorer = RegionExplorer(self.H, self.W, self.region, margin=margin)
         self._open: Optional[np.ndarray] = None
         #: per robot, the low-level actions of the last macro step (for tests and plots)
         self.last_actions: list[list[int]] = [[] for _ in range(self.B)]
@@ -200,7 +307,7 @@ class RegionEnv(EnvBase):
             self.base.reset(TensorDict(_reset=reset.reshape(*self.batch_size, 1), batch_size=self.batch_size,
                                        device=self.device))
         for b in reset.nonzero().reshape(-1).tolist():
-            self._plans[b] = []
+            self.explorer.reset(b)
         zeros = torch.zeros(self.B, 1, dtype=torch.long, device=self.device)
         done = torch.zeros(self.B, 1, dtype=torch.bool, device=self.device)
         return self._output(zeros, done=done, terminated=done.clone(), truncated=done.clone())
@@ -222,7 +329,7 @@ class RegionEnv(EnvBase):
             heading = w.heading.cpu().tolist()
             actions = [0] * B
             for b in active.nonzero().reshape(-1).tolist():
-                a = None if int(k[b]) >= self.step_cap else self._explore(b, codes[b], pos[b], heading[b], target[b])
+                a = None if int(k[b]) >= self.step_cap else self.explorer.next_action(b, codes[b], pos[b], heading[b], target[b])
                 if a is None:
                     active[b] = False
                 else:
@@ -253,24 +360,14 @@ class RegionEnv(EnvBase):
     # the low-level explorer
     # ------------------------------------------------------------------------------------------
 
-    def _bounds(self, t: int) -> tuple[int, int, int, int]:
-        r, c = divmod(t, self.n_cols)
-        G = self.region
-        return r * G, min((r + 1) * G, self.H), c * G, min((c + 1) * G, self.W)
-
     def _valid_target(self, b: int, a: int) -> Optional[int]:
         """The region robot ``b`` works on for action ``a``: ``a`` if valid, else the region of its
         nearest open cell (``None`` when nothing is left to cover)."""
         if self._open is not None and 0 <= a < self.n_regions and self.mask_of(b)[a]:
             return a
         w = self.base.world
-        codes = w.codes[b].cpu().numpy()
-        r, c = w.pos[b].tolist()
-        path = shortest_path(codes.tobytes(), self.H, self.W, r * self.W + c, _PASS, target=_OPEN)
-        if not path:
-            return None
-        self._plans[b] = []
-        return region_of(path[-1] // self.W, path[-1] % self.W, self.region, self.n_cols)
+        self.explorer.reset(b)
+        return self.explorer.nearest_region(w.codes[b].cpu().numpy(), w.pos[b].tolist())
 
     def mask_of(self, b: int) -> np.ndarray:
         """Bool ``[R]``: the valid targets of robot ``b`` now."""
@@ -281,52 +378,6 @@ class RegionEnv(EnvBase):
         nothing is left): the choice of a nearest-frontier rule at the level of regions."""
         out = [self._valid_target(b, -1) for b in range(self.B)]
         return torch.tensor([0 if t is None else t for t in out], dtype=torch.long, device=self.device)
-
-    def _explore(self, b: int, codes: np.ndarray, pos: np.ndarray, heading: int, t: int) -> Optional[int]:
-        """The next action of robot ``b`` working on region ``t``, or ``None`` when the region has no
-        reachable open cell left."""
-        H, W = self.H, self.W
-        r0, r1, c0, c1 = self._bounds(t)
-        r, c = int(pos[0]), int(pos[1])
-        cell = r * W + c
-
-        def open_in(rr: int, cc: int) -> bool:
-            return r0 <= rr < r1 and c0 <= cc < c1 and (codes[rr, cc] == UNKNOWN or codes[rr, cc] == FREE)
-
-        best, best_key = None, None
-        for a, (dr, dc) in enumerate(NEIGHBOUR_OFFSETS):
-            rr, cc = r + dr, c + dc
-            if not open_in(rr, cc):
-                continue
-            n_open = sum(open_in(rr + er, cc + ec) for er, ec in NEIGHBOUR_OFFSETS)
-            key = (n_open, a != heading)
-            if best_key is None or key < best_key:
-                best, best_key = a, key
-        if best is not None:
-            self._plans[b] = []
-            return best
-        plan = self._plans[b]
-        if plan and plan[-1] == cell:
-            plan.pop()
-        if plan:  # the cached path holds while its next cell is adjacent and its end still open
-            nxt, end = plan[-1], plan[0]
-            adjacent = abs(nxt - cell) == W or (abs(nxt - cell) == 1 and nxt // W == r)
-            er, ec = divmod(end, W)
-            if not adjacent or codes[nxt // W, nxt % W] == OBSTACLE or not open_in(er, ec):
-                plan = []
-        if not plan:
-            remapped = codes.copy()
-            outside = np.ones((H, W), dtype=bool)
-            outside[r0:r1, c0:c1] = False
-            remapped[outside & ((codes == UNKNOWN) | (codes == FREE))] = _OUTSIDE
-            path = shortest_path(remapped.tobytes(), H, W, cell, _PASS, target=_OPEN_IN_REGION)
-            if not path:
-                self._plans[b] = []
-                return None
-            plan = path[::-1]
-        self._plans[b] = plan
-        nxt = plan[-1]
-        return NEIGHBOUR_OFFSETS.index((nxt // W - r, nxt % W - c))
 
     # ------------------------------------------------------------------------------------------
     # what a step returns

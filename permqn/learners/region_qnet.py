@@ -39,7 +39,7 @@ from permqn.common import checkpoint as ckpt_lib
 from permqn.common.logging import RunLogger
 from permqn.common.maps import RandomMaps
 from permqn.envs.coverage import CoverageEnv
-from permqn.envs.regions import REGION_CHANNELS, RegionEnv
+from permqn.envs.regions import DEFAULT_MARGIN, REGION_CHANNELS, RegionEnv
 from permqn.evaluation.episodes import run_episodes
 from permqn.paper.replay import make_perm_replay_buffer, perm_priority
 from permqn.planners import make_baseline
@@ -406,12 +406,13 @@ def _episode_env(grid: np.ndarray, episodes: int, seed: int, budget_factor: floa
 
 
 def evaluate_region_policy(net_or_policy: Any, grids: Sequence[np.ndarray], *, episodes: int = 3, seed: int = 0,
-                           region: Optional[int] = None, budget_factor: float = 3.0) -> list[dict]:
+                           region: Optional[int] = None, budget_factor: float = 3.0,
+                           margin: Optional[int] = DEFAULT_MARGIN) -> list[dict]:
     """Whole greedy episodes of the region agent (a :class:`RegionQNet`, a :class:`RegionPolicy`, or
     ``"nearest-region"`` for :class:`NearestRegionPolicy`, which needs ``region``) on each map (map
     ``i`` seeded ``seed + i``, its ``episodes`` bases drawn by the env as for every policy); one dict
     per episode with ``map``, ``base``, ``steps``, ``steps_ratio`` (``steps / (n_free - 1)``),
-    ``coverage`` and ``decisions``."""
+    ``coverage`` and ``decisions``. ``margin``: the explorer's (:class:`permqn.envs.regions.RegionExplorer`)."""
     nearest = net_or_policy == "nearest-region"
     if nearest:
         if region is None:
@@ -426,7 +427,7 @@ def evaluate_region_policy(net_or_policy: Any, grids: Sequence[np.ndarray], *, e
     if net is not None:
         net.eval()
     for i, grid in enumerate(grids):
-        env = RegionEnv(_episode_env(grid, episodes, seed + i, budget_factor), region=region)
+        env = RegionEnv(_episode_env(grid, episodes, seed + i, budget_factor), region=region, margin=margin)
         if nearest:
             policy = NearestRegionPolicy(env)
         td = env.reset()
@@ -469,20 +470,24 @@ def aggregate(rows: Sequence[dict]) -> dict:
             "coverage": float(np.mean([r["coverage"] for r in rows]))}
 
 
-def compare_on_maps(net: RegionQNet, grids: Sequence[np.ndarray], *, episodes: int = 3, seed: int = 0,
-                    baselines: Sequence[str] = ("frontier", "warnsdorff"), budget_factor: float = 3.0) -> dict:
-    """Mean ``steps_ratio`` and ``coverage`` of the region agent, :class:`NearestRegionPolicy` and the
-    ``baselines`` on the same maps and bases: ``{policy: {"steps_ratio", "coverage", "per_map"}}``
-    (raises if a policy ran from other bases)."""
+def compare_on_maps(net: Optional[RegionQNet], grids: Sequence[np.ndarray], *, episodes: int = 3, seed: int = 0,
+                    baselines: Sequence[str] = ("frontier", "warnsdorff"), budget_factor: float = 3.0,
+                    region: Optional[int] = None, margin: Optional[int] = DEFAULT_MARGIN) -> dict:
+    """Mean ``steps_ratio`` and ``coverage`` of the region agent (left out when ``net`` is ``None``; then
+    ``region`` is needed), :class:`NearestRegionPolicy` and the ``baselines`` on the same maps and bases:
+    ``{policy: {"steps_ratio", "coverage", "per_map"}}`` (raises if a policy ran from other bases)."""
     out = {}
-    region_rows = evaluate_region_policy(net, grids, episodes=episodes, seed=seed, budget_factor=budget_factor)
-    nearest_rows = evaluate_region_policy("nearest-region", grids, episodes=episodes, seed=seed,
-                                          region=net.region, budget_factor=budget_factor)
-    for name, rows in [("regions", region_rows), ("nearest-region", nearest_rows)] + [
-            (b, evaluate_baseline(b, grids, episodes=episodes, seed=seed, budget_factor=budget_factor))
-            for b in baselines]:
-        if [r["base"] for r in rows] != [r["base"] for r in region_rows]:
-            raise RuntimeError(f"{name} ran from other bases than the region agent")
+    region = region or net.region
+    kw = dict(episodes=episodes, seed=seed, budget_factor=budget_factor)
+    runs = []
+    if net is not None:
+        runs.append(("regions", evaluate_region_policy(net, grids, margin=margin, **kw)))
+    runs.append(("nearest-region", evaluate_region_policy("nearest-region", grids, region=region, margin=margin, **kw)))
+    runs += [(b, evaluate_baseline(b, grids, **kw)) for b in baselines]
+    first = runs[0][1]
+    for name, rows in runs:
+        if [r["base"] for r in rows] != [r["base"] for r in first]:
+            raise RuntimeError(f"{name} ran from other bases than {runs[0][0]}")
         per_map = [float(np.mean([r["steps_ratio"] for r in rows if r["map"] == i])) for i in range(len(grids))]
         out[name] = {**aggregate(rows), "per_map": per_map}
     return out
