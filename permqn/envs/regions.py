@@ -2,13 +2,11 @@
 
 :class:`RegionEnv` wraps a batched :class:`permqn.envs.coverage.CoverageEnv`. A ``G x G``-cell grid of
 regions is laid over the map (padded with obstacles to a multiple of ``G``, so any map size works:
-``ceil(H / G) x ceil(W / G)`` regions). One macro step: the robot's low-level explorer walks to the
-chosen region's nearest *open* cell (unknown, or known free and not visited) over cells not known to
-be obstacles, and keeps covering inside it -- an adjacent open cell of the region first (the one with
-the fewest open neighbours inside the region, then the current heading, then action order: the
-Warnsdorff tie-break of the classical planner), else the shortest path to the region's nearest open
-cell -- until the region has no reachable open cell left, the episode ends, or ``step_cap`` steps
-were walked. Then the next decision.
+``ceil(H / G) x ceil(W / G)`` regions). One macro step: the robot's low-level explorer (:class:`RegionExplorer`) walks to the chosen region's
+nearest *open* cell (unknown, or known free and not visited) and covers from there by Warnsdorff's
+rule (an adjacent open cell with the fewest open neighbours, on either side of the region's edge)
+until it reaches a dead end (no adjacent open cell), the region has no open cell left, the episode
+ends, or ``step_cap`` steps were walked. Then the next decision.
 
 A macro step's ``reward`` is the sum of the underlying env's per-step rewards (the paper's Eqs 2-10
 as :func:`permqn.paper.rewards.reward_terms` computes them) and ``macro_steps`` its number of steps
@@ -124,34 +122,43 @@ def region_observation(codes: torch.Tensor, pos: torch.Tensor, base: torch.Tenso
     return torch.stack(planes, 1).to(torch.uint8)
 
 class RegionExplorer:
-    """The low-level explorer of :class:`RegionEnv`, per robot: the actions that work one region.
+    """The low-level explorer of :class:`RegionEnv`, per robot: the actions of one macro step.
 
-    Working region ``t`` (its *core*, the ``G x G`` block), the robot takes an adjacent open cell
-    (unknown, or known free and not visited) whenever one lies within ``margin`` cells of the core
-    (``None``: anywhere), chosen by Warnsdorff's tie-break over all open cells -- the fewest open
-    neighbours of its own, then a cell inside the core, then the current heading, then action
-    order -- so a pocket or a row just across the region's edge is taken on the way instead of
-    being left behind for a walk back later. With no such neighbour it walks the shortest path
-    (over cells not known to be obstacles) to the core's nearest open cell. The region is finished
-    -- :meth:`next_action` returns ``None`` -- when its core holds no open cell the robot can reach.
+    A macro step on region ``t`` (its *core*: the ``G x G`` block) has two phases. *Reaching*: unless an
+    open cell (unknown, or known free and not visited) of the core is adjacent, the robot walks the
+    shortest path (over cells not known to be obstacles) to the core's nearest open cell; if the path
+    breaks (its next cell or its end turned out to be an obstacle) the macro step ends, so the next
+    decision sees what was found. *Working*: once an open cell of the core was adjacent, the robot
+    takes an adjacent open cell by Warnsdorff's tie-break over all open cells -- the fewest open
+    neighbours of its own, then (with ``prefer_inside``) a cell of the core, then the current heading,
+    then action order -- so a pocket or a row just across the region's edge is taken on the way
+    instead of being walked back for later; only cells within ``margin`` cells of the core count
+    (``None``: any). The macro step ends when no such cell is adjacent (a dead end: where to go next
+    is the decision) or when the core holds no open cell (the region is finished).
 
-    The state kept per robot is its cached path (``plans``), replanned when the robot is off it,
-    its next cell turned out to be an obstacle or its end got covered. :class:`RegionEnv` and the
-    per-step policies of :mod:`permqn.planners.regions` share this class, so both walk the same steps.
+    With the nearest region as the decision (:meth:`nearest_region`), the defaults walk exactly the
+    steps of :class:`permqn.planners.classical.WarnsdorffPolicy`: the decisions fall where that
+    planner's nearest-frontier jumps are, so a learned choice changes only where to go from a dead
+    end or a finished region. The state kept per robot is the reaching path and the phase.
     """
 
-    def __init__(self, height: int, width: int, region: int, margin: Optional[int] = None):
+    def __init__(self, height: int, width: int, region: int, margin: Optional[int] = DEFAULT_MARGIN,
+                 prefer_inside: bool = False):
         self.H, self.W, self.region = int(height), int(width), int(region)
         self.margin = None if margin is None else int(margin)
         self.n_cols = padded_size(self.W, self.region) // self.region
+        self.prefer_inside = bool(prefer_inside)
         self.plans: dict[int, list[int]] = {}
+        self.arrived: dict[int, bool] = {}
 
     def reset(self, b: Optional[int] = None) -> None:
         """Forget robot ``b``'s cached path (every robot's with ``None``)."""
         if b is None:
             self.plans.clear()
+            self.arrived.clear()
         else:
             self.plans.pop(b, None)
+            self.arrived.pop(b, None)
 
     def bounds(self, t: int) -> tuple[int, int, int, int]:
         """``(r0, r1, c0, c1)``: the rows ``r0 <= r < r1`` and columns of region ``t``'s core."""
@@ -168,9 +175,14 @@ class RegionExplorer:
             return None
         return region_of(path[-1] // self.W, path[-1] % self.W, self.region, self.n_cols)
 
+    def begin(self, b: int) -> None:
+        """Start a macro step of robot ``b``: it first walks to its target."""
+        self.arrived[b] = False
+        self.plans.pop(b, None)
+
     def next_action(self, b: int, codes: np.ndarray, pos, heading: int, t: int) -> Optional[int]:
         """The next action of robot ``b`` (known map ``codes`` ``[H, W]`` with ``VISITED``, at ``pos``,
-        heading ``heading``) working on region ``t``, or ``None`` when the region is finished."""
+        heading ``heading``) working on region ``t``, or ``None`` when the macro step is over."""
         H, W = self.H, self.W
         r0, r1, c0, c1 = self.bounds(t)
         core = codes[r0:r1, c0:c1]
@@ -197,35 +209,37 @@ class RegionExplorer:
             if not inside and m is not None and not (r0 - m <= rr < r1 + m and c0 - m <= cc < c1 + m):
                 continue
             n_open = sum(open_at(rr + er, cc + ec) for er, ec in NEIGHBOUR_OFFSETS)
-            key = (n_open, not inside, a != heading)
+            key = (n_open, self.prefer_inside and not inside, a != heading)
             if best_key is None or key < best_key:
                 best, best_key = a, key
-        plan = self.plans.get(b, [])
-        if plan and plan[-1] == cell:
-            plan.pop()
-        if plan:  # the cached path holds while its next cell is adjacent and its end still open
+        if core_adjacent:
+            self.arrived[b] = True
+        if self.arrived.get(b, True):  # working: an adjacent open cell, else the macro step is over
+            self.plans.pop(b, None)
+            return best
+        plan = self.plans.get(b)
+        if plan is not None:  # walking to the target: the path holds while its next cell is adjacent
+            if plan and plan[-1] == cell:  # and its end still open, else the macro step is over
+                plan.pop()
+            if not plan:
+                return None
             nxt, end = plan[-1], plan[0]
             adjacent = abs(nxt - cell) == W or (abs(nxt - cell) == 1 and nxt // W == r)
-            er, ec = divmod(end, W)
-            if not adjacent or codes[nxt // W, nxt % W] == OBSTACLE or not (open_at(er, ec) and in_core(er, ec)):
-                plan = []
-        if not plan and not core_adjacent:  # is an open cell of the core still reachable?
+            if not adjacent or codes[nxt // W, nxt % W] == OBSTACLE or not open_at(*divmod(end, W)):
+                self.plans.pop(b, None)
+                return None
+        else:
             remapped = codes.copy()
             outside = np.ones((H, W), dtype=bool)
             outside[r0:r1, c0:c1] = False
             remapped[outside & ((codes == UNKNOWN) | (codes == FREE))] = _OUTSIDE
             path = shortest_path(remapped.tobytes(), H, W, cell, _PASS, target=_OPEN_IN_REGION)
             if not path:
-                self.plans.pop(b, None)
                 return None
             plan = path[::-1]
-        if best is not None:
-            self.plans.pop(b, None)
-            return best
         self.plans[b] = plan
         nxt = plan[-1]
         return NEIGHBOUR_OFFSETS.index((nxt // W - r, nxt % W - c))
-
 
 class RegionEnv(EnvBase):
     """Coverage with one decision per region (module docstring): a torchrl env over a ``CoverageEnv``.
@@ -235,6 +249,8 @@ class RegionEnv(EnvBase):
             obstacles, ``guide_shaping = 0``). The wrapper drives its world directly.
         region: side ``G`` of a region in cells.
         step_cap: most steps of one macro step (default ``4 * G * G``).
+        margin: how far outside the region the explorer takes adjacent open cells (``None``: any;
+            :class:`RegionExplorer`).
 
     Keys of a step (besides ``done``/``terminated``/``truncated`` and ``reward``): ``observation``
     (uint8 ``[C, Hp, Wp]``), ``action_mask`` (bool ``[R]``), ``macro_steps`` (long ``[1]``, 0 at a
@@ -323,6 +339,8 @@ class RegionEnv(EnvBase):
         terminated = torch.zeros(B, dtype=torch.bool)
         truncated = torch.zeros(B, dtype=torch.bool)
         self.last_actions = [[] for _ in range(B)]
+        for b in active.nonzero().reshape(-1).tolist():
+            self.explorer.begin(b)
         while True:
             codes = w.codes.cpu().numpy()
             pos = w.pos.cpu().numpy()
