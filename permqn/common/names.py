@@ -17,7 +17,7 @@ PACKAGE_DIR = Path(__file__).resolve().parents[1]
 #: then the privileged references that see the true map (``known-map``, the near-optimal tour, and
 #: ``known-map-greedy``, the nearest-unvisited walk). Here, in a module with no heavy imports, so
 #: that the command line checks a name before torch loads.
-PLANNERS = ("random", "frontier", "warnsdorff", "boustrophedon", "known-map", "known-map-greedy")
+PLANNERS = ("random", "frontier", "warnsdorff", "boustrophedon", "known-map", "known-map-greedy", "nearest-region")
 #: The shipped models (package data in both layouts).
 MODEL_DIR = PACKAGE_DIR / "data" / "models"
 

@@ -18,6 +18,10 @@ def checkpoint_policy(path: str | Path) -> tuple[dict, Callable]:
         from permqn.learners import tabular
 
         return tabular.policy_from_checkpoint(ckpt, Path(path))
+    if ckpt["kind"] == "region-dqn":
+        from permqn.learners import region_qnet
+
+        return region_qnet.policy_from_checkpoint(ckpt, Path(path))
     if ckpt["kind"] == "window":
         from permqn.learners import window
 

@@ -43,10 +43,12 @@ from permqn.envs.regions import DEFAULT_MARGIN, REGION_CHANNELS, RegionEnv
 from permqn.evaluation.episodes import run_episodes
 from permqn.paper.replay import make_perm_replay_buffer, perm_priority
 from permqn.planners import make_baseline
+from permqn.planners.regions import RegionStepPolicy
 
 __all__ = ["RegionQNet", "masked_q", "greedy_regions", "double_dqn_target", "macro_priority", "make_region_buffer",
            "RegionTrainConfig", "train_regions", "RegionPolicy", "NearestRegionPolicy", "evaluate_region_policy",
-           "compare_on_maps", "load_region_net", "CHECKPOINT_KIND"]
+           "compare_on_maps", "load_region_net", "CHECKPOINT_KIND", "QRegionStepPolicy",
+           "policy_from_checkpoint"]
 
 #: The ``kind`` of a region checkpoint.
 CHECKPOINT_KIND = "region-dqn"
@@ -399,6 +401,37 @@ class NearestRegionPolicy(nn.Module):
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         td["action"] = self.env.nearest_regions().reshape(self.env.batch_size)
         return td
+
+
+class QRegionStepPolicy(RegionStepPolicy):
+    """The greedy region agent of a :class:`RegionQNet` as a per-step policy over a ``CoverageEnv``
+    (:class:`permqn.planners.regions.RegionStepPolicy`): at each decision it builds the region
+    observation of the deciding robots and takes the valid target of highest Q. What ``eval.py`` runs
+    for a ``kind: region-dqn`` checkpoint."""
+
+    def __init__(self, net: RegionQNet, env: Any, **kwargs):
+        super().__init__(env, region=net.region, **kwargs)
+        self.net = net.eval()
+
+    @torch.no_grad()
+    def decide(self, robots, codes, pos, base, open_cells, mask) -> list[int]:
+        idx = torch.tensor(robots, dtype=torch.long)
+        obs = self.observation(codes[idx], pos[idx], base[idx], open_cells[robots])
+        q = self.net(obs)
+        return greedy_regions(q, torch.from_numpy(mask[robots])).tolist()
+
+
+def policy_from_checkpoint(ckpt: dict, path: Path) -> tuple[dict, Any]:
+    """``(env_kwargs, make_policy)`` for a ``kind: region-dqn`` checkpoint (used by ``eval.py``): the
+    policy reads the world, so the env renders a minimal observation."""
+    from permqn.common.errors import InputError
+
+    try:
+        net = load_region_net(ckpt)
+    except (KeyError, TypeError, RuntimeError) as e:
+        raise InputError(path, f"region checkpoint is malformed ({e})") from None
+    env_kwargs = dict(obs_crop=3, obs_scales=(1,), obs_global=False)
+    return env_kwargs, lambda env: QRegionStepPolicy(net, env)
 
 
 def _episode_env(grid: np.ndarray, episodes: int, seed: int, budget_factor: float, **kwargs) -> CoverageEnv:

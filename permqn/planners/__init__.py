@@ -20,7 +20,7 @@ __all__ = ["BASELINES", "BoustrophedonPolicy", "FrontierPolicy", "KnownMapGreedy
 def make_baseline(name: str, env: Any = None, seed: int = 0) -> TensorDictModuleBase:
     """Build a baseline by name (``random``, ``frontier``, ``warnsdorff``, ``boustrophedon``, or ``known-map``, the
     privileged reference of :mod:`permqn.planners.reference`: the known-map tour; ``known-map-greedy``
-    is that module's nearest-unvisited walk).
+    is that module's nearest-unvisited walk; ``nearest-region`` is :mod:`permqn.planners.regions`' rule).
 
     Args:
         name: the baseline.
@@ -37,6 +37,10 @@ def make_baseline(name: str, env: Any = None, seed: int = 0) -> TensorDictModule
         return BoustrophedonPolicy(env)
     if name == "known-map":  # the privileged reference (it reads env.true_map): permqn.planners.reference
         return KnownMapPolicy(env)
+    if name == "nearest-region":  # region decisions by the nearest open cell: permqn.planners.regions
+        from permqn.planners.regions import NearestRegionStepPolicy
+
+        return NearestRegionStepPolicy(env)
     if name == "known-map-greedy":  # privileged too: the nearest-unvisited walk on the true map
         return KnownMapGreedyPolicy(env)
     raise ValueError(f"unknown baseline {name!r}; expected one of {', '.join(BASELINES)}")
