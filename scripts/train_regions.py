@@ -3,10 +3,12 @@ classical planners on held-out generated maps.
 
     python scripts/train_regions.py --macro-steps 300 --seed 0
     python scripts/train_regions.py --compare-only runs/regions/checkpoint.pt
+    python scripts/train_regions.py --compare-only          # the rules only: nearest-region, frontier, warnsdorff
 
 Writes RUN_DIR/checkpoint.pt (kind "region-dqn"), TensorBoard scalars under RUN_DIR/tensorboard
-(train/, eval/) and RUN_DIR/compare.json: mean steps_ratio and coverage of the region agent, frontier
-and warnsdorff on the same maps and bases (maps drawn from seed + 2000, never trained on).
+(train/, eval/) and RUN_DIR/compare.json: mean steps_ratio and coverage of the region agent, the
+nearest-region rule, frontier and warnsdorff on the same maps and bases (maps drawn from seed + 2000,
+never trained on).
 """
 
 from __future__ import annotations
@@ -38,7 +40,8 @@ def main(argv=None) -> int:
     p.add_argument("--run-dir", default="runs/regions")
     p.add_argument("--compare-maps", type=int, default=3, help="held-out generated maps of the comparison (0 = none)")
     p.add_argument("--episodes", type=int, default=3, help="episodes (bases) per comparison map")
-    p.add_argument("--compare-only", metavar="CHECKPOINT", help="skip training; compare this checkpoint")
+    p.add_argument("--compare-only", metavar="CHECKPOINT", nargs="?", const="",
+                   help="skip training; compare this checkpoint (none given: the rules only)")
     p.add_argument("--no-tensorboard", action="store_true")
     p.add_argument("--threads", type=int, default=1, help="torch threads (1 keeps runs reproducible and small)")
     args = p.parse_args(argv)
@@ -48,8 +51,8 @@ def main(argv=None) -> int:
                             macro_steps=args.macro_steps, replay=args.replay, eval_every=args.eval_every,
                             seed=args.seed)
     t0 = time.time()
-    if args.compare_only:
-        net = load_region_net(args.compare_only)
+    if args.compare_only is not None:
+        net = load_region_net(args.compare_only) if args.compare_only else None
     else:
         out = train_regions(cfg, run_dir=run_dir, tensorboard=not args.no_tensorboard, progress=print)
         net = out["net"].eval()
@@ -57,7 +60,7 @@ def main(argv=None) -> int:
     if args.compare_maps:
         maps = RandomMaps(cfg.map_size, cfg.map_size, tuple(cfg.density))
         grids = [g.numpy() for g in maps.sample(args.compare_maps, torch.Generator().manual_seed(args.seed + 2000))]
-        result = compare_on_maps(net, grids, episodes=args.episodes, seed=args.seed)
+        result = compare_on_maps(net, grids, episodes=args.episodes, seed=args.seed, region=args.region)
         for name, row in result.items():
             per_map = " ".join(f"{v:.3f}" for v in row["per_map"])
             print(f"{name:15s} steps_ratio {row['steps_ratio']:.3f} coverage {row['coverage']:.3f}  per map {per_map}")
