@@ -2,11 +2,12 @@
 
 :class:`RegionEnv` wraps a batched :class:`permqn.envs.coverage.CoverageEnv`. A ``G x G``-cell grid of
 regions is laid over the map (padded with obstacles to a multiple of ``G``, so any map size works:
-``ceil(H / G) x ceil(W / G)`` regions). One macro step: the robot's low-level explorer (:class:`RegionExplorer`) walks to the chosen region's
-nearest *open* cell (unknown, or known free and not visited) and covers from there by Warnsdorff's
-rule (an adjacent open cell with the fewest open neighbours, on either side of the region's edge)
-until it reaches a dead end (no adjacent open cell), the region has no open cell left, the episode
-ends, or ``step_cap`` steps were walked. Then the next decision.
+``ceil(H / G) x ceil(W / G)`` regions). One macro step: the robot's low-level explorer
+(:class:`RegionExplorer`) walks to the chosen region's nearest *open* cell (unknown, or known free
+and not visited) and covers from there by Warnsdorff's rule (an adjacent open cell with the fewest
+open neighbours, on either side of the region's edge) until it reaches a dead end (no adjacent open
+cell), the region has no open cell left, the episode ends, or ``step_cap`` steps were walked. Then
+the next decision. :mod:`permqn.planners.regions` emits the same steps one action at a time.
 
 A macro step's ``reward`` is the sum of the underlying env's per-step rewards (the paper's Eqs 2-10
 as :func:`permqn.paper.rewards.reward_terms` computes them) and ``macro_steps`` its number of steps

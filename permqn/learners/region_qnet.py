@@ -17,6 +17,8 @@
   TensorBoard scalars (``train/``, ``eval/``), a checkpoint (``kind`` :data:`CHECKPOINT_KIND`).
 * :class:`RegionPolicy`, :func:`evaluate_region_policy`, :func:`compare_on_maps` -- greedy episodes and
   their ``steps_ratio`` / ``coverage``, beside the classical planners on the same maps and bases.
+* :class:`QRegionStepPolicy`, :func:`policy_from_checkpoint` -- the greedy agent as a per-step policy
+  over a ``CoverageEnv`` (:mod:`permqn.planners.regions`): what ``eval.py`` runs for a checkpoint.
 
 Every default here is ours (small, CPU-sized).
 """
