@@ -43,7 +43,8 @@ from permqn.envs.coverage import CoverageEnv
 from permqn.world.cells import FREE, NEIGHBOUR_OFFSETS, OBSTACLE, UNKNOWN, VISITED
 from permqn.world.search import shortest_path
 
-__all__ = ["RegionEnv", "RegionExplorer", "DEFAULT_MARGIN", "REGION_CHANNELS", "region_observation", "region_masks", "region_of"]
+__all__ = ["RegionEnv", "RegionExplorer", "DEFAULT_MARGIN", "REGION_CHANNELS", "region_observation", "region_masks",
+           "region_of"]
 
 #: The observation's channels, in order: known free not visited, known obstacle (and padding),
 #: visited, unknown, the robot, its base, the frontier (unknown cells next to a known free or visited
@@ -348,7 +349,8 @@ class RegionEnv(EnvBase):
             heading = w.heading.cpu().tolist()
             actions = [0] * B
             for b in active.nonzero().reshape(-1).tolist():
-                a = None if int(k[b]) >= self.step_cap else self.explorer.next_action(b, codes[b], pos[b], heading[b], target[b])
+                a = None if int(k[b]) >= self.step_cap else self.explorer.next_action(
+                    b, codes[b], pos[b], heading[b], target[b])
                 if a is None:
                     active[b] = False
                 else:
