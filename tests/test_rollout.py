@@ -118,3 +118,34 @@ def test_cost_teacher_gives_centred_costs_of_the_tied_moves():
     assert flag.tolist() == [True]
     assert costs[0, LEFT].item() == -1.0 and costs[0, RIGHT].item() == 1.0
     assert torch.isnan(costs[0, [UP, DOWN]]).all()
+
+
+def test_region_rollout_costs_are_the_hand_computed_walks():
+    from permqn.learners.rollout import region_rollout_costs
+
+    env = _corridor(14, length=16)  # regions of 8 cells: 0 = cols 0-7, 1 = cols 8-15; 15 cells to visit
+    # region 1 (the robot's own): cell 15 first (no open neighbour of its own), then back left to 0:
+    # 1 + 15 = 16. Region 0: the planned path 13, 12, ..., 8 (6 steps) until a cell of region 0 is
+    # adjacent, then Warnsdorff's rule down to 0 (8 steps), then back to 15 (15 steps) = 29.
+    bounds = np.array([[0, 1, 8, 16], [0, 1, 0, 8]])
+    assert region_rollout_costs(env.world, [0, 0], bounds, step_cap=256).tolist() == [16, 29]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_region_rollout_of_the_nearest_region_is_warnsdorffs_episode(seed):
+    """At an episode's first decision the nearest region's rollout walks warnsdorff's whole episode."""
+    from permqn.envs.regions import RegionExplorer
+    from permqn.evaluation.episodes import run_episodes
+    from permqn.learners.rollout import region_rollout_costs
+    from permqn.planners import make_baseline
+
+    grid = RandomMaps(20, 20, 0.2).sample(1, torch.Generator().manual_seed(seed))[0]
+    env = CoverageEnv(grid, batch_size=(3,), seed=seed, budget_factor=3.0)
+    env.reset()
+    explorer = RegionExplorer(env.H, env.W, 8)
+    bounds = np.array([explorer.bounds(explorer.nearest_region(env.world.codes[b].numpy(), env.world.pos[b].tolist()))
+                       for b in range(3)])
+    predicted = region_rollout_costs(env.world, [0, 1, 2], bounds, step_cap=256).tolist()
+    other = CoverageEnv(grid, batch_size=(3,), seed=seed, budget_factor=3.0, include_known_map=True)
+    finals, _ = run_episodes(other, make_baseline("warnsdorff", other))
+    assert predicted == [int(f["steps"]) for f in finals]

@@ -23,6 +23,8 @@ costs its steps plus ``2 x`` the cells it left.
 
 from __future__ import annotations
 
+from typing import Sequence
+
 import numpy as np
 import torch
 
@@ -261,3 +263,179 @@ def rollout_cost_teacher(samples: int = 0, seed: int = 0):
         return costs, tie
 
     return teach
+
+
+# ----------------------------------------------------------------------------------------------
+# Rollouts at the level of regions
+# ----------------------------------------------------------------------------------------------
+
+if kernels.numba is not None:
+
+    @kernels.njit()
+    def _plan_to_core(known, visited, r, c, r0, r1, c0, c1, parent, queue, path):
+        """The explorer's reaching path (:class:`permqn.envs.regions.RegionExplorer`, through
+        :func:`permqn.world.search.shortest_path`): breadth-first over cells not known to be
+        obstacles, neighbours in action order, stopping at the first open cell of the core
+        ``r0 <= row < r1, c0 <= col < c1`` it discovers. Writes the cells after the start into
+        ``path`` (first step first) and returns their number (0: no such cell reachable)."""
+        H, W = known.shape
+        parent[:] = -2
+        start = r * W + c
+        parent[start] = -1
+        head, tail = 0, 1
+        queue[0] = start
+        while head < tail:
+            cell = queue[head]
+            head += 1
+            cr, cc = cell // W, cell % W
+            for j in range(4):
+                if j == 0:
+                    if cr == 0:
+                        continue
+                    nb = cell - W
+                elif j == 1:
+                    if cr == H - 1:
+                        continue
+                    nb = cell + W
+                elif j == 2:
+                    if cc == 0:
+                        continue
+                    nb = cell - 1
+                else:
+                    if cc == W - 1:
+                        continue
+                    nb = cell + 1
+                if parent[nb] != -2:
+                    continue
+                nr, nc = nb // W, nb % W
+                if known[nr, nc] == OBSTACLE:
+                    continue
+                parent[nb] = cell
+                if r0 <= nr < r1 and c0 <= nc < c1 and not visited[nr, nc]:
+                    n = 0
+                    q = nb
+                    while q != start:
+                        n += 1
+                        q = parent[q]
+                    q = nb
+                    for t in range(n - 1, -1, -1):
+                        path[t] = q
+                        q = parent[q]
+                    return n
+                queue[tail] = nb
+                tail += 1
+        return 0
+
+    @kernels.njit()
+    def _region_rollout_costs(obstacle, known0, visited0, pos0, heading0, remaining0, energy0, robot, bounds,
+                              step_cap, sensor_range, moves, out):
+        """``out[j]``: the steps robot ``robot[j]`` needs to cover every cell left when its next macro
+        step targets the region of core ``bounds[j] = (r0, r1, c0, c1)`` and it then follows the
+        rollout base planner (Warnsdorff's rule, which is what the nearest region decides at every
+        later decision). The macro step's reaching phase is the explorer's: a planned shortest path
+        to the core's nearest open cell, followed while its next cell is adjacent and not an
+        obstacle and its end still open; it ends when an open cell of the core is adjacent (the
+        robot works on from there by the base planner's rule), when the core holds no open cell,
+        when the path breaks, or after ``step_cap`` steps."""
+        n = robot.shape[0]
+        _, H, W = obstacle.shape
+        known = np.empty((H, W), dtype=np.int8)
+        visited = np.empty((H, W), dtype=np.bool_)
+        parent = np.empty(H * W, dtype=np.int64)
+        queue = np.empty(H * W, dtype=np.int64)
+        path = np.empty(H * W, dtype=np.int64)
+        p1 = np.empty((1, 2), dtype=np.int64)
+        mv = np.empty((1, 4), dtype=np.bool_)
+        dist = np.empty(1, dtype=np.int64)
+        for j in range(n):
+            b = robot[j]
+            r0, r1, c0, c1 = bounds[j, 0], bounds[j, 1], bounds[j, 2], bounds[j, 3]
+            known[:, :] = known0[b]
+            visited[:, :] = visited0[b]
+            r, c = pos0[b, 0], pos0[b, 1]
+            heading = heading0[b]
+            remaining = remaining0[b]
+            energy = energy0[b]
+            steps = 0
+            reaching = True
+            length, at = 0, 0
+            while remaining > 0 and steps < energy:
+                a = -1
+                if reaching and steps < step_cap:
+                    core_open = False
+                    for rr in range(r0, r1):
+                        for cc in range(c0, c1):
+                            if _is_open(known, visited, rr, cc, H, W):
+                                core_open = True
+                    adjacent = False
+                    for q in range(4):
+                        rr, cc = r + moves[q, 0], c + moves[q, 1]
+                        if r0 <= rr < r1 and c0 <= cc < c1 and _is_open(known, visited, rr, cc, H, W):
+                            adjacent = True
+                    if core_open and not adjacent:
+                        cell = r * W + c
+                        if length > 0:  # follow the plan while it holds
+                            if path[at] == cell:
+                                at += 1
+                            if at < length:
+                                nxt, end = path[at], path[length - 1]
+                                near = abs(nxt - cell) == W or (abs(nxt - cell) == 1 and nxt // W == r)
+                                if near and known[nxt // W, nxt % W] != OBSTACLE and _is_open(
+                                        known, visited, end // W, end % W, H, W):
+                                    a = 0
+                        else:
+                            length = _plan_to_core(known, visited, r, c, r0, r1, c0, c1, parent, queue, path)
+                            at = 0
+                            if length > 0:
+                                a = 0
+                        if a == 0:
+                            nxt = path[at]
+                            dr, dc = nxt // W - r, nxt % W - c
+                            for q in range(4):
+                                if moves[q, 0] == dr and moves[q, 1] == dc:
+                                    a = q
+                    if a < 0:
+                        reaching = False
+                if a < 0:
+                    reaching = False
+                    best = 1 << 30
+                    for q in range(4):
+                        rr, cc = r + moves[q, 0], c + moves[q, 1]
+                        if _is_open(known, visited, rr, cc, H, W):
+                            on = 0
+                            for e in range(4):
+                                if _is_open(known, visited, rr + moves[e, 0], cc + moves[e, 1], H, W):
+                                    on += 1
+                            key = 2 * on + (1 if q != heading else 0)
+                            if key < best:
+                                a, best = q, key
+                    if a < 0:
+                        p1[0, 0], p1[0, 1] = r, c
+                        _nearest(known.reshape(1, H, W), visited.reshape(1, H, W), p1, mv, dist)
+                        for q in range(4):
+                            if mv[0, q]:
+                                a = q
+                                break
+                        if a < 0:
+                            break
+                steps += 1
+                heading = a
+                r, c, gained = _move(obstacle[b], known, visited, r, c, a, sensor_range, moves)
+                remaining -= gained
+            out[j] = steps + 2 * remaining
+
+
+def region_rollout_costs(world, robots: Sequence[int], bounds: np.ndarray, step_cap: int) -> np.ndarray:
+    """Steps (long ``[n]``) to cover what robot ``robots[j]`` of ``world`` (a CPU
+    :class:`permqn.world.core.World`) has left when its next macro step targets the region of core
+    ``bounds[j] = (r0, r1, c0, c1)`` and it then follows Warnsdorff's rule, on its true map: the
+    privileged value of each region choice (a one-step lookahead over the nearest-region rule)."""
+    _need_numba()
+    w = world
+    out = np.empty(len(robots), dtype=np.int64)
+    remaining = (w.n_free - w.n_visited).numpy()
+    energy = torch.floor(w.energy).long().numpy()
+    _region_rollout_costs(w.obstacle.numpy(), w.known.numpy(), w.visited.numpy(), w.pos.numpy(), w.heading.numpy(),
+                          remaining, energy, np.asarray(robots, dtype=np.int64),
+                          np.ascontiguousarray(bounds, dtype=np.int64), int(step_cap), w.sensor_range, w.moves_np, out)
+    return out
