@@ -35,3 +35,32 @@ def pytest_configure(config) -> None:
     if getattr(config.option, "numprocesses", None) and not hasattr(config, "workerinput"):
         if not os.environ.get("PERMQN_NO_WARMUP"):
             _warm_numba_cache()
+
+
+def run_script(path: str, argv: list) -> tuple[int, str, str]:
+    """Run ``main(argv)`` of the script at ``path`` (relative to the repository; or of a module, by
+    its dotted name) in this process, as its ``__main__`` block does (under
+    :func:`permqn.common.errors.cli_errors`): ``(exit code, stdout, stderr)``. For the tests of a script's own behaviour (its arguments, its errors, its output), where
+    a new process would only add the seconds of importing torch again."""
+    import contextlib
+    import importlib.util
+    import io
+    from pathlib import Path
+
+    from permqn.common.errors import cli_errors
+
+    if path.endswith(".py"):
+        file = Path(__file__).resolve().parents[1] / path
+        spec = importlib.util.spec_from_file_location(f"_script_{file.stem}", file)
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+    else:
+        module = importlib.import_module(path)
+    out, err, rc = io.StringIO(), io.StringIO(), 0
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            with cli_errors():
+                module.main(argv)
+        except SystemExit as stop:
+            rc = stop.code if isinstance(stop.code, int) else 1
+    return rc, out.getvalue(), err.getvalue()

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import run_script
 from permqn.common import checkpoint
 from permqn.planners.classical import WarnsdorffPolicy
 from permqn.envs.coverage import CoverageEnv
@@ -186,27 +187,28 @@ def test_train_window_cli_and_eval(tmp_path):
     # the run's progress checkpoint holds the last logged weights: those of the output
     progress = torch.load(tmp_path / "run" / "window.pt", weights_only=True)
     assert torch.equal(progress["weights"], torch.load(out, weights_only=True)["weights"])
-    r = subprocess.run([sys.executable, "eval.py", "--policy", str(out), "--maps", "permqn/data/maps/empty-32-32.map",
-                        "--episodes", "1", "--seed", "0"], cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr[-2000:]
-    assert "empty-32-32" in r.stdout and "1.000" in r.stdout
+    rc, stdout, stderr = run_script("permqn.cli.eval", ["--policy", str(out), "--maps",
+                                                        str(ROOT / "permqn/data/maps/empty-32-32.map"),
+                                                        "--episodes", "1", "--seed", "0"])
+    assert rc == 0, stderr[-2000:]
+    assert "empty-32-32" in stdout and "1.000" in stdout
     # the run's curve and weights, read back by the two reading scripts
     fig = tmp_path / "curves.png"
-    r = subprocess.run([sys.executable, "scripts/plot_window_curves.py", str(out), "--out", str(fig)], cwd=ROOT,
-                       capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr[-2000:]
+    rc, stdout, stderr = run_script("scripts/plot_window_curves.py", [str(out), "--out", str(fig)])
+    assert rc == 0, stderr[-2000:]
     history = torch.load(out, weights_only=True)["history"]
     curve = json.loads(fig.with_suffix(".json").read_text())
     assert fig.stat().st_size > 0 and [[h["generation"], h["ratio_to_start"]] for h in history] == next(iter(curve.values()))
-    r = subprocess.run([sys.executable, "scripts/window_weights.py", str(out)], cwd=ROOT, capture_output=True,
-                       text=True, timeout=300)
+    rc, stdout, stderr = run_script("scripts/window_weights.py", [str(out)])
     w = torch.load(out, weights_only=True)["weights"]
-    assert r.returncode == 0 and f"heading: {float(w[-1]):+.2f}" in r.stdout and "far moves" not in r.stdout
-    for argv in (["scripts/train_window.py", "--size", "10", "2"], ["scripts/train_window.py", "--threads", "9999"],
-                 ["scripts/plot_window_curves.py", "permqn/data/models/cnn-guided.pt", "--out", str(tmp_path / "x.png")],
-                 ["scripts/window_weights.py", "permqn/data/models/cnn-guided.pt"]):
-        r = subprocess.run([sys.executable, *argv], cwd=ROOT, capture_output=True, text=True, timeout=120)
-        assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and r.stderr.startswith("error: "), (argv, r.stderr)
+    assert rc == 0 and f"heading: {float(w[-1]):+.2f}" in stdout and "far moves" not in stdout
+    for script, argv in (("scripts/train_window.py", ["--size", "10", "2"]),
+                         ("scripts/train_window.py", ["--threads", "9999"]),
+                         ("scripts/plot_window_curves.py", [str(ROOT / "permqn/data/models/cnn-guided.pt"), "--out",
+                                                            str(tmp_path / "x.png")]),
+                         ("scripts/window_weights.py", [str(ROOT / "permqn/data/models/cnn-guided.pt")])):
+        rc, _, stderr = run_script(script, argv)
+        assert rc == 2 and stderr.strip().count("\n") == 0 and stderr.startswith("error: "), (argv, stderr)
     assert not (tmp_path / "x.png").exists()
 
 

@@ -227,6 +227,25 @@ def wavefront_moves(passable: torch.Tensor, target: torch.Tensor, pos: torch.Ten
     return moves, dist
 
 
+def distance_field(passable: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
+    """Shortest 4-connected path lengths (long ``[B, H, W]``) from each robot ``pos`` ``[B, 2]`` to every
+    cell through ``passable`` (bool ``[B, H, W]``) cells, by the same wavefront as
+    :func:`wavefront_moves`; -1 where a cell cannot be reached (or is not passable)."""
+    B, H, W = passable.shape
+    reached = torch.zeros_like(passable)
+    idx = torch.arange(B, device=passable.device)
+    reached[idx, pos[:, 0], pos[:, 1]] = True
+    dist = torch.where(reached, 0, -1).long()
+    for it in range(1, H * W):
+        grown = _dilate(reached, passable)
+        new = grown & ~reached
+        if not bool(new.any()):
+            break
+        dist[new] = it
+        reached = grown
+    return dist
+
+
 def _window(codes: torch.Tensor, visited: Optional[torch.Tensor], pos: torch.Tensor, radius: int):
     """``(passable, target)`` of the ``(2r+1)^2`` windows centred on ``pos`` (off-map: neither)."""
     B, H, W = codes.shape
