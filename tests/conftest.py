@@ -57,7 +57,8 @@ def run_script(path: str, argv: list) -> tuple[int, str, str]:
     else:
         module = importlib.import_module(path)
     out, err, rc = io.StringIO(), io.StringIO(), 0
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+    root = Path(__file__).resolve().parents[1]  # the subprocess tests' cwd, for relative paths
+    with contextlib.chdir(root), contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
         try:
             with cli_errors():
                 module.main(argv)

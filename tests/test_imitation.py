@@ -4,15 +4,23 @@ import math
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
 
+from conftest import run_script
 from permqn.learners import imitation
 from permqn.envs.coverage import CoverageEnv
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run(script: str, argv: list) -> SimpleNamespace:
+    """``script ARGV`` in this process (:func:`conftest.run_script`), as ``subprocess.run`` reports it."""
+    rc, stdout, stderr = run_script(script, argv)
+    return SimpleNamespace(returncode=rc, stdout=stdout, stderr=stderr)
 
 
 def test_teacher_walks_the_true_map_to_the_nearest_unvisited_cell():
@@ -68,7 +76,7 @@ def test_tiny_dagger_run_writes_a_checkpoint_eval_loads(tmp_path):
     out = tmp_path / "student.pt"
     cmd = [sys.executable, "scripts/train_imitation.py", "--iterations", "2", "--steps", "6", "--out", str(out),
            "env.batch_size=4", "env.random_height=[8,12]", "env.random_width=[8,12]"]
-    run = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    run = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)  # the one real process
     assert run.returncode == 0, run.stderr
     assert "iteration 1: beta 0.500, 48 samples" in run.stderr
     from permqn.common import checkpoint
@@ -76,16 +84,13 @@ def test_tiny_dagger_run_writes_a_checkpoint_eval_loads(tmp_path):
     ckpt = checkpoint.load(out)
     assert ckpt["kind"] == "dqn" and len(ckpt["imitation"]) == 2
     assert ckpt["config"]["memory"]["enabled"] is False and ckpt["config"]["dqn"]["eval_epsilon"] == 0
-    ev = subprocess.run([sys.executable, "eval.py", "--policy", str(out), "--random", "10", "10", "0.1", "1",
-                         "--episodes", "1"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    ev = _run("permqn.cli.eval", ["--policy", str(out), "--random", "10", "10", "0.1", "1", "--episodes", "1"])
     assert ev.returncode == 0, ev.stderr
     assert "(mean over maps)" in ev.stdout
 
 
-@pytest.mark.slow
 def test_bad_arguments_are_one_line_errors(tmp_path):
-    run = subprocess.run([sys.executable, "scripts/train_imitation.py", "--steps", "0", "--out", str(tmp_path / "x.pt")],
-                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    run = _run("scripts/train_imitation.py", ["--steps", "0", "--out", str(tmp_path / "x.pt")])
     assert run.returncode == 2 and run.stderr.strip() == "error: --steps: must be >= 1, got 0"
     assert not (tmp_path / "x.pt").exists()
 
@@ -150,10 +155,8 @@ def test_safe_planner_teacher_turns_home_and_docks(batch):
     (["--monotone-spare"], "error: --monotone-spare: needs --safe-return (it redraws the spare energy of the shield's steps)"),
 ])
 
-@pytest.mark.slow
 def test_mission_teacher_arguments_are_one_line_errors(tmp_path, args, message):
-    run = subprocess.run([sys.executable, "scripts/train_imitation.py", *args, "--out", str(tmp_path / "x.pt")],
-                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    run = _run("scripts/train_imitation.py", [*args, "--out", str(tmp_path / "x.pt")])
     assert run.returncode == 2 and run.stderr.strip() == message
     assert not (tmp_path / "x.pt").exists()
 
@@ -174,11 +177,10 @@ def test_redraw_spare_is_monotone_in_the_teachers_choice():
     assert (v[flagged] < 100).any() and (v[~flagged] > 100).any() and (v == 100).sum() >= 150  # half kept
 
 
-@pytest.mark.slow
 def test_monotone_spare_needs_the_home_spare_plane(tmp_path):
-    run = subprocess.run([sys.executable, "scripts/train_imitation.py", "--config", "configs/dqn-guided.yaml",
-                          "--teacher", "warnsdorff", "--safe-return", "2", "--monotone-spare",
-                          "--out", str(tmp_path / "x.pt")], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    run = _run("scripts/train_imitation.py", ["--config", "configs/dqn-guided.yaml", "--teacher", "warnsdorff",
+                                              "--safe-return", "2", "--monotone-spare",
+                                              "--out", str(tmp_path / "x.pt")])
     assert run.returncode == 2 and run.stderr.strip().endswith(
         "--monotone-spare needs env.obs_home_guide: true (the home_spare plane)")
     assert len(run.stderr.strip().splitlines()) == 1 and not (tmp_path / "x.pt").exists()
@@ -192,7 +194,7 @@ def test_tiny_rollout_teacher_run(tmp_path, extra):
     cmd = [sys.executable, "scripts/train_imitation.py", "--config", "configs/dqn-guided.yaml", "--teacher", "rollout",
            *extra, "--iterations", "1", "--steps", "5", "--out", str(out),
            "env.batch_size=4", "env.random_height=[8,12]", "env.random_width=[8,12]"]
-    run = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    run = _run("scripts/train_imitation.py", cmd[2:])
     assert run.returncode == 0, run.stderr
     assert "iteration 0: beta 1.000, 20 samples" in run.stderr
     from permqn.common import checkpoint
@@ -207,7 +209,7 @@ def test_tiny_window_teacher_run(tmp_path):
     cmd = [sys.executable, "scripts/train_imitation.py", "--config", "configs/dqn-guided.yaml", "--teacher", "window",
            "--teacher-checkpoint", "permqn/data/models/window-es.pt", "--iterations", "1", "--steps", "5", "--out", str(out),
            "env.batch_size=4", "env.random_height=[8,12]", "env.random_width=[8,12]"]
-    run = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    run = _run("scripts/train_imitation.py", cmd[2:])
     assert run.returncode == 0, run.stderr
     from permqn.common import checkpoint
 
@@ -215,11 +217,9 @@ def test_tiny_window_teacher_run(tmp_path):
     assert ckpt["kind"] == "dqn" and ckpt["teacher"] == "permqn/data/models/window-es.pt"
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("args", [["--teacher", "window"], ["--teacher-checkpoint", "permqn/data/models/window-es.pt"],
                                   ["--teacher", "window", "--teacher-checkpoint", "permqn/data/models/cnn-guided.pt"]])
 def test_window_teacher_arguments(tmp_path, args):
-    run = subprocess.run([sys.executable, "scripts/train_imitation.py", *args, "--out", str(tmp_path / "x.pt")],
-                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    run = _run("scripts/train_imitation.py", [*args, "--out", str(tmp_path / "x.pt")])
     assert run.returncode == 2 and len(run.stderr.strip().splitlines()) == 1 and not (tmp_path / "x.pt").exists()
     assert "teacher" in run.stderr

@@ -1,14 +1,18 @@
-"""Subprocess smoke tests of train.py in tabular mode (tiny overrides)."""
+"""Smoke tests of train.py in tabular mode (tiny overrides): real processes where the process is what
+is tested (the first run, the kill), the command's entry point in this process elsewhere."""
 
 import json
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import torch
 import pytest
 
-#: subprocess runs only (train.py / benchmark scripts): the slow tier
+from conftest import run_script
+
+#: whole training runs: the slow tier
 pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -17,14 +21,20 @@ TINY = ["env.random_height=8", "env.random_width=8", "env.budget_factor=1.0", "t
         "logging.image_every=2", "logging.progress=false"]
 
 
-def _train(*args):
-    return subprocess.run([sys.executable, str(ROOT / "train.py"), *args], capture_output=True, text=True,
-                          cwd=ROOT, timeout=240)
+def _train(*args, process: bool = False):
+    """``train.py ARGS``: a real process with ``process``, else the same entry point in this one
+    (:func:`conftest.run_script`; the first run of each test is a process, the others need only
+    the command's behaviour)."""
+    if process:
+        return subprocess.run([sys.executable, str(ROOT / "train.py"), *args], capture_output=True, text=True,
+                              cwd=ROOT, timeout=240)
+    rc, stdout, stderr = run_script("permqn.cli.train", list(args))
+    return SimpleNamespace(returncode=rc, stdout=stdout, stderr=stderr)
 
 
 def test_run_outputs_resume_and_events(tmp_path):
     full, part = tmp_path / "full", tmp_path / "part"
-    r = _train("--run-dir", str(full), *TINY)
+    r = _train("--run-dir", str(full), *TINY, process=True)
     assert r.returncode == 0, r.stderr
     for name in ("config.yaml", "checkpoint.pt", "metrics.json"):
         assert (full / name).is_file()
