@@ -37,11 +37,12 @@ def pytest_configure(config) -> None:
             _warm_numba_cache()
 
 
-def run_script(path: str, argv: list) -> tuple[int, str, str]:
+def run_script(path: str, argv: list, cwd=None) -> tuple[int, str, str]:
     """Run ``main(argv)`` of the script at ``path`` (relative to the repository; or of a module, by
     its dotted name) in this process, as its ``__main__`` block does (under
     :func:`permqn.common.errors.cli_errors`): ``(exit code, stdout, stderr)``. For the tests of a script's own behaviour (its arguments, its errors, its output), where
-    a new process would only add the seconds of importing torch again."""
+    a new process would only add the seconds of importing torch again. It runs in ``cwd`` (default:
+    the repository root, where the subprocess tests ran)."""
     import contextlib
     import importlib.util
     import io
@@ -58,7 +59,7 @@ def run_script(path: str, argv: list) -> tuple[int, str, str]:
         module = importlib.import_module(path)
     out, err, rc = io.StringIO(), io.StringIO(), 0
     root = Path(__file__).resolve().parents[1]  # the subprocess tests' cwd, for relative paths
-    with contextlib.chdir(root), contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+    with contextlib.chdir(cwd or root), contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
         try:
             with cli_errors():
                 module.main(argv)

@@ -2,12 +2,13 @@
 with a one-line error naming the key before it writes anything (docs/spec.md#command-line)."""
 
 import dataclasses
-import subprocess
 import sys
 import typing
 from pathlib import Path
 
 import pytest
+
+from conftest import run_script
 import yaml
 
 from permqn.common import config as C
@@ -146,11 +147,10 @@ def test_cross_field_checks():
 ])
 def test_cli_bad_override_exit_2_no_traceback(override, expected, tmp_path):
     run_dir = tmp_path / "run"
-    r = subprocess.run([sys.executable, str(ROOT / "train.py"), "--run-dir", str(run_dir), override],
-                       capture_output=True, text=True, cwd=tmp_path, timeout=120)
-    assert r.returncode == 2
-    assert r.stderr.strip() == expected
-    assert "Traceback" not in r.stderr and not run_dir.exists()
+    rc, _, stderr = run_script("permqn.cli.train", ["--run-dir", str(run_dir), override], cwd=tmp_path)
+    assert rc == 2
+    assert stderr.strip() == expected
+    assert "Traceback" not in stderr and not run_dir.exists()
     assert not (tmp_path / "runs").exists()
 
 

@@ -1,11 +1,11 @@
 """Ensembles of Q-networks (permqn.learners.ensemble, scripts/ensemble_models.py)."""
 
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import torch
+
+from conftest import run_script
 
 from permqn.common.checkpoint import read_checkpoint
 from permqn.learners import checkpoint_policy, dqn, imitation
@@ -81,8 +81,7 @@ def test_members_must_see_the_same_observation(tmp_path):
     with pytest.raises(InputError, match="config differs"):
         ensemble_checkpoint([_student(tmp_path, 3)[0], c])
     out = tmp_path / "ens.pt"
-    proc = subprocess.run([sys.executable, "scripts/ensemble_models.py", str(a), str(b), "--out", str(out)],
-                          capture_output=True, text=True, cwd=ROOT, timeout=120)
-    assert proc.returncode == 2
-    assert proc.stderr.strip().count("\n") == 0 and str(b) in proc.stderr and "Traceback" not in proc.stderr
+    rc, _, stderr = run_script("scripts/ensemble_models.py", [str(a), str(b), "--out", str(out)])
+    assert rc == 2
+    assert stderr.strip().count("\n") == 0 and str(b) in stderr and "Traceback" not in stderr
     assert not out.exists()

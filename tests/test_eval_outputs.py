@@ -2,12 +2,13 @@
 cropped --plot, --cell-size and the complete aggregate."""
 
 import json
-import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+from conftest import run_script
 from PIL import Image
 
 from permqn.common.errors import InputError
@@ -25,9 +26,9 @@ from permqn.cli import eval as eval_cli  # noqa: E402
 ])
 def test_cli_bad_random_exit_2(tmp_path, random_args, expected):
     out = tmp_path / "out.json"
-    r = subprocess.run([sys.executable, str(ROOT / "eval.py"), "--policy", "frontier", "--random", *random_args,
-                        "--json", str(out)], capture_output=True, text=True, cwd=tmp_path, timeout=120)
-    assert r.returncode == 2 and r.stderr.strip() == expected and not out.exists()
+    rc, _, stderr = run_script("permqn.cli.eval", ["--policy", "frontier", "--random", *random_args, "--json", str(out)],
+                               cwd=tmp_path)
+    assert rc == 2 and stderr.strip() == expected and not out.exists()
 
 
 @pytest.mark.parametrize("argv,fragment", [

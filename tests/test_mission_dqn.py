@@ -2,13 +2,13 @@
 tiny ``configs/dqn-mission.yaml`` run end to end (5 actions, eval.py with ``--return-to-base``)."""
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+
+from conftest import run_script
 
 from permqn.cli import eval as eval_cli
 from permqn.cli import train
@@ -70,11 +70,10 @@ def test_config_budget_range_reaches_the_env():
 @pytest.mark.slow
 @pytest.mark.parametrize("value", ["[2, 1]", "[0, 1]", "[1, 2, 3]"])
 def test_bad_budget_range_is_a_one_line_error_exit_2(value, tmp_path):
-    proc = subprocess.run([sys.executable, str(ROOT / "train.py"), "--config", str(ROOT / "configs/dqn-mission.yaml"),
-                           "--run-dir", str(tmp_path / "r"), f"env.budget_factor={value}"],
-                          capture_output=True, text=True, cwd=ROOT, timeout=120)
-    assert proc.returncode == 2
-    assert proc.stderr.strip().count("\n") == 0 and "env.budget_factor" in proc.stderr
+    rc, _, stderr = run_script("permqn.cli.train", ["--config", str(ROOT / "configs/dqn-mission.yaml"),
+                                                    "--run-dir", str(tmp_path / "r"), f"env.budget_factor={value}"])
+    assert rc == 2
+    assert stderr.strip().count("\n") == 0 and "env.budget_factor" in stderr
     assert not (tmp_path / "r").exists()
 
 
@@ -184,11 +183,10 @@ def test_home_spare_steps_is_stored_only_when_not_the_default(tmp_path):
 
 @pytest.mark.slow
 def test_home_spare_steps_out_of_range_is_a_one_line_error(tmp_path):
-    proc = subprocess.run([sys.executable, "train.py", "--config", "configs/dqn-mission.yaml", "--run-dir",
-                           str(tmp_path / "r"), "env.home_spare_steps=0"],
-                          capture_output=True, text=True, cwd=ROOT, timeout=120)
-    assert proc.returncode == 2
-    assert proc.stderr.strip().count("\n") == 0 and "env.home_spare_steps" in proc.stderr
+    rc, _, stderr = run_script("permqn.cli.train", ["--config", "configs/dqn-mission.yaml", "--run-dir",
+                                                    str(tmp_path / "r"), "env.home_spare_steps=0"])
+    assert rc == 2
+    assert stderr.strip().count("\n") == 0 and "env.home_spare_steps" in stderr
     assert not (tmp_path / "r").exists()
 
 

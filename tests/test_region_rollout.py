@@ -1,6 +1,5 @@
 """The privileged rollout choice of region and the cost regression (permqn.learners.region_rollout)."""
 
-import numpy as np
 import pytest
 import torch
 
