@@ -17,7 +17,6 @@ PY := $(VENV)/bin/python
 
 $(VENV)/.venv-created:
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --upgrade pip
 	touch $@
 
 $(VENV)/.torch: $(VENV)/.venv-created

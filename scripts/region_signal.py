@@ -3,6 +3,7 @@ learns from rollouts (permqn.learners.region_rollout).
 
     python scripts/region_signal.py oracle --style iid --size 24 --maps 6
     python scripts/region_signal.py signal --style rooms --size 32 --train-maps 45 --test-maps 15
+    python scripts/region_signal.py table docs/research/regions/signal-iid.json docs/research/regions/signal-rooms.json
 
 ``oracle``: mean steps_ratio of warnsdorff and of the privileged rollout choice of region on the same
 generated maps (drawn from seed 2000) and bases (3 episodes a map, budget 3 x n_free), per map.
@@ -11,6 +12,8 @@ with probability 0.15) on generated training maps (seed 100) and held-out maps (
 labelled with every valid region's rollout cost; a RegionQNet with a distance channel fitted to the
 costs by least squares; its held-out loss against the zero predictor's and the steps its greedy
 choice gains per decision over the nearest region, beside the oracle's gain.
+``table``: the markdown table of docs/research/regions.md from the JSON of ``signal`` runs (the last
+epoch of each).
 """
 
 from __future__ import annotations
@@ -95,12 +98,29 @@ def signal(args) -> dict:
         print(json.dumps({k: round(v, 3) if isinstance(v, float) else v for k, v in row.items()}), flush=True)
 
     fit_region_costs(net, train, epochs=args.epochs, seed=args.seed, progress=report)
-    return {"train_decisions": len(train["y"]), "test_decisions": len(test["y"]), "epochs": rows}
+    return {"style": args.style, "size": args.size, "train_maps": args.train_maps, "test_maps": args.test_maps,
+            "train_decisions": len(train["y"]), "test_decisions": len(test["y"]), "epochs": rows}
+
+
+def table(paths: list) -> str:
+    margins = (0, 1, 2, 4, 8)
+    lines = ["| maps | decisions (train / held-out) | held-out loss (zero predictor) | oracle gain | "
+             + " | ".join(f"gain, margin {m}" for m in margins) + " |",
+             "| --- | ---: | ---: | ---: | " + " | ".join("---:" for _ in margins) + " |"]
+    for path in paths:
+        data = json.loads(Path(path).read_text())
+        last = data["epochs"][-1]
+        gains = " | ".join(f"{last[f'gain_margin_{m}']:+.2f} ({100 * last[f'deviates_margin_{m}']:.1f} %)"
+                           for m in margins)
+        lines.append(f"| {Path(path).stem} | {data['train_decisions']} / {data['test_decisions']} | "
+                     f"{last['loss']:.3f} ({last['zero_loss']:.3f}) | {last['oracle_gain']:.2f} | {gains} |")
+    return "\n".join(lines)
 
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("what", choices=("oracle", "signal"))
+    p.add_argument("what", choices=("oracle", "signal", "table"))
+    p.add_argument("inputs", nargs="*", help="table: the JSON files of signal runs")
     p.add_argument("--style", choices=tuple(DENSITY), default="iid")
     p.add_argument("--size", type=int, default=24)
     p.add_argument("--region", type=int, default=8)
@@ -115,6 +135,12 @@ def main(argv=None) -> None:
     for key in ("size", "region", "maps", "train_maps", "test_maps", "epochs", "width"):
         if getattr(args, key) < 1:
             raise InputError(f"--{key.replace('_', '-')}", f"must be >= 1, got {getattr(args, key)}")
+    if args.what == "table":
+        for path in args.inputs:
+            if not Path(path).is_file():
+                raise InputError(path, "no such file")
+        print(table(args.inputs))
+        return
     torch.set_num_threads(1)
     out = oracle(args) if args.what == "oracle" else signal(args)
     if args.json:
