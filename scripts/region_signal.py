@@ -6,7 +6,8 @@ learns from rollouts (permqn.learners.region_rollout).
     python scripts/region_signal.py table docs/research/regions/signal-iid.json docs/research/regions/signal-rooms.json
 
 ``oracle``: mean steps_ratio of warnsdorff and of the privileged rollout choice of region on the same
-generated maps (drawn from seed 2000) and bases (3 episodes a map, budget 3 x n_free), per map.
+generated maps (drawn from seed 2000) and bases (3 episodes a map, budget 3 x n_free), per map
+(``--optimistic``: the rollouts on the known map with every unknown cell free instead).
 ``signal``: decisions of warnsdorff's own episodes (the nearest-region rule, a random valid region
 with probability 0.15) on generated training maps (seed 100) and held-out maps (seed 5000), each
 labelled with every valid region's rollout cost; a RegionQNet with a distance channel fitted to the
@@ -56,18 +57,19 @@ def _env(grid: np.ndarray, seed: int, episodes: int) -> CoverageEnv:
 def oracle(args) -> dict:
     grids = _grids(args.style, args.size, args.maps, 2000)
     out = {}
-    for name in ("warnsdorff", "rollout"):
+    rollout = "optimistic rollout" if args.optimistic else "rollout"
+    for name in ("warnsdorff", rollout):
         t0, per_map = time.time(), []
         for i, grid in enumerate(grids):
             env = _env(grid, i, 3)
             policy = make_baseline("warnsdorff", env) if name == "warnsdorff" else RolloutRegionStepPolicy(
-                env, region=args.region)
+                env, region=args.region, optimistic=args.optimistic)
             finals, _ = run_episodes(env, policy)
             per_map.append(float(np.mean([f["steps_ratio"] for f in finals])))
         out[name] = {"steps_ratio": float(np.mean(per_map)), "per_map": per_map, "seconds": time.time() - t0}
         print(f"| {name} | {np.mean(per_map):.4f} | {' '.join(f'{r:.3f}' for r in per_map)} |", flush=True)
-    ratio = np.mean(np.array(out["rollout"]["per_map"]) / np.array(out["warnsdorff"]["per_map"]))
-    print(f"rollout / warnsdorff, mean per map: {ratio:.3f}")
+    ratio = np.mean(np.array(out[rollout]["per_map"]) / np.array(out["warnsdorff"]["per_map"]))
+    print(f"{rollout} / warnsdorff, mean per map: {ratio:.3f}")
     return out
 
 
@@ -125,6 +127,8 @@ def main(argv=None) -> None:
     p.add_argument("--size", type=int, default=24)
     p.add_argument("--region", type=int, default=8)
     p.add_argument("--maps", type=int, default=6, help="oracle: maps")
+    p.add_argument("--optimistic", action="store_true",
+                   help="oracle: roll out on the known map with the unknown cells free (not privileged)")
     p.add_argument("--train-maps", type=int, default=150)
     p.add_argument("--test-maps", type=int, default=40)
     p.add_argument("--epochs", type=int, default=3)

@@ -149,3 +149,22 @@ def test_region_rollout_of_the_nearest_region_is_warnsdorffs_episode(seed):
     other = CoverageEnv(grid, batch_size=(3,), seed=seed, budget_factor=3.0, include_known_map=True)
     finals, _ = run_episodes(other, make_baseline("warnsdorff", other))
     assert predicted == [int(f["steps"]) for f in finals]
+
+
+def test_optimistic_region_rollouts_do_not_read_the_true_map():
+    """Two corridors that differ only in a cell the robot has not seen give the same optimistic
+    costs (the unknown cell counts as free in both), and different true-map costs."""
+    from permqn.learners.rollout import region_rollout_costs
+
+    grid = np.zeros((1, 16), dtype=bool)
+    blocked = grid.copy()
+    blocked[0, 0] = True  # far from the robot at 14: unknown at the start
+    costs = {}
+    for name, g in (("open", grid), ("blocked", blocked)):
+        env = CoverageEnv(g, batch_size=(1,), seed=0, start=(0, 14))
+        env.reset()
+        bounds = np.array([[0, 1, 8, 16], [0, 1, 0, 8]])
+        costs[name] = (region_rollout_costs(env.world, [0, 0], bounds, 256, optimistic=True).tolist(),
+                       region_rollout_costs(env.world, [0, 0], bounds, 256).tolist())
+    assert costs["open"][0] == costs["blocked"][0] == [16, 29]  # optimistic: as the open corridor
+    assert costs["blocked"][1] != costs["open"][1]

@@ -50,11 +50,14 @@ class RolloutRegionStepPolicy(RegionStepPolicy):
         seed: the seed of those random choices.
         follow_nearest: act by the nearest-region rule (the rollouts only label): the decisions
             then come from warnsdorff's own episodes, the states a one-step improvement over it sees.
+        optimistic: roll out on the known map with every unknown cell free instead of the true map
+            (not privileged; :func:`permqn.learners.rollout.region_rollout_costs`).
     """
 
     def __init__(self, env: Any, region: int = 8, record: bool = False, epsilon: float = 0.0, seed: int = 0,
-                 follow_nearest: bool = False, **kwargs):
+                 follow_nearest: bool = False, optimistic: bool = False, **kwargs):
         super().__init__(env, region=region, **kwargs)
+        self.optimistic = bool(optimistic)
         self.record, self.epsilon, self.follow_nearest = bool(record), float(epsilon), bool(follow_nearest)
         self.rng = np.random.default_rng(seed)
         self.records: list[dict] = []
@@ -69,7 +72,7 @@ class RolloutRegionStepPolicy(RegionStepPolicy):
                 continue
             near = self.explorer.nearest_region(codes[b].numpy(), pos[b].tolist())
             bounds = np.array([self.explorer.bounds(int(t)) for t in cand])
-            cost = region_rollout_costs(w, [b] * len(cand), bounds, self.step_cap)
+            cost = region_rollout_costs(w, [b] * len(cand), bounds, self.step_cap, optimistic=self.optimistic)
             if self.record and len(cand) >= 2:
                 obs = self.observation(codes[b:b + 1], pos[b:b + 1], base[b:b + 1], open_cells[b:b + 1])[0]
                 self.records.append({"observation": obs, "mask": torch.from_numpy(mask[b].copy()),

@@ -425,17 +425,28 @@ if kernels.numba is not None:
             out[j] = steps + 2 * remaining
 
 
-def region_rollout_costs(world, robots: Sequence[int], bounds: np.ndarray, step_cap: int) -> np.ndarray:
+def region_rollout_costs(world, robots: Sequence[int], bounds: np.ndarray, step_cap: int,
+                         optimistic: bool = False) -> np.ndarray:
     """Steps (long ``[n]``) to cover what robot ``robots[j]`` of ``world`` (a CPU
     :class:`permqn.world.core.World`) has left when its next macro step targets the region of core
     ``bounds[j] = (r0, r1, c0, c1)`` and it then follows Warnsdorff's rule, on its true map: the
-    privileged value of each region choice (a one-step lookahead over the nearest-region rule)."""
+    privileged value of each region choice (a one-step lookahead over the nearest-region rule).
+    With ``optimistic`` the rollouts run on the robot's known map with every unknown cell inside
+    the map free instead (nothing of the true map is read; the cells to cover are those of that
+    completion reachable from the robot)."""
     _need_numba()
     w = world
     out = np.empty(len(robots), dtype=np.int64)
-    remaining = (w.n_free - w.n_visited).numpy()
     energy = torch.floor(w.energy).long().numpy()
-    _region_rollout_costs(w.obstacle.numpy(), w.known.numpy(), w.visited.numpy(), w.pos.numpy(), w.heading.numpy(),
+    if optimistic:
+        obstacle = (~w.inside | (w.known == OBSTACLE)).numpy()
+        start = (w.pos[:, 0] * w.W + w.pos[:, 1]).numpy()
+        _, n_free = kernels.label_cover(obstacle, start)
+        remaining = (torch.from_numpy(n_free) - w.n_visited).numpy()
+    else:
+        obstacle = w.obstacle.numpy()
+        remaining = (w.n_free - w.n_visited).numpy()
+    _region_rollout_costs(obstacle, w.known.numpy(), w.visited.numpy(), w.pos.numpy(), w.heading.numpy(),
                           remaining, energy, np.asarray(robots, dtype=np.int64),
                           np.ascontiguousarray(bounds, dtype=np.int64), int(step_cap), w.sensor_range, w.moves_np, out)
     return out
