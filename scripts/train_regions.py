@@ -37,6 +37,10 @@ def main(argv=None) -> int:
     p.add_argument("--width", type=int, default=16, help="channels of the U-Net at full resolution")
     p.add_argument("--replay", choices=("perm", "uniform"), default="perm")
     p.add_argument("--eval-every", type=int, default=100)
+    p.add_argument("--demo-macro-steps", type=int, default=0,
+                   help="DQfD warm start: env steps of the nearest-region rule stored as demonstrations (0 = off)")
+    p.add_argument("--pretrain-updates", type=int, default=0, help="updates on the demonstrations alone")
+    p.add_argument("--margin-weight", type=float, default=1.0, help="weight of the large-margin loss")
     p.add_argument("--run-dir", default="runs/regions")
     p.add_argument("--compare-maps", type=int, default=3, help="held-out generated maps of the comparison (0 = none)")
     p.add_argument("--episodes", type=int, default=3, help="episodes (bases) per comparison map")
@@ -49,7 +53,8 @@ def main(argv=None) -> int:
     run_dir = Path(args.run_dir)
     cfg = RegionTrainConfig(map_size=args.map_size, region=args.region, batch=args.batch, width=args.width,
                             macro_steps=args.macro_steps, replay=args.replay, eval_every=args.eval_every,
-                            seed=args.seed)
+                            seed=args.seed, demo_macro_steps=args.demo_macro_steps,
+                            pretrain_updates=args.pretrain_updates, margin_weight=args.margin_weight)
     t0 = time.time()
     if args.compare_only is not None:
         net = load_region_net(args.compare_only) if args.compare_only else None

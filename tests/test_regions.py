@@ -119,3 +119,28 @@ def test_tiny_training_run_writes_a_loadable_checkpoint(tmp_path):
     assert 0.0 < out["eval"]["coverage"] <= 1.0
     assert any("train/loss" in row for row in out["history"])
     assert list((tmp_path / "tensorboard").rglob("events.out.tfevents.*"))
+
+
+def test_large_margin_loss_by_hand():
+    from permqn.learners.region_qnet import large_margin_loss
+
+    q = torch.tensor([[1.0, 0.5, 3.0], [2.0, 0.0, 0.0], [0.0, 9.0, 0.0]])
+    mask = torch.tensor([[True, True, False], [True, True, True], [True, True, True]])
+    action = torch.tensor([1, 0, 0])
+    demo = torch.tensor([True, True, False])
+    # row 0: max(1 + 0.8, 0.5 + 0) over the valid 0, 1 (3.0 is invalid) = 1.8, minus Q(a_E) 0.5 -> 1.3
+    # row 1: the demonstrated 0 leads by 2 > 0.8: max(2, 0.8, 0.8) - 2 = 0; row 2 is not a demonstration
+    got = large_margin_loss(q, mask, action, demo, margin=0.8)
+    assert torch.isclose(got, torch.tensor((1.3 + 0.0) / 2))
+    assert float(large_margin_loss(q, mask, action, torch.zeros(3, dtype=torch.bool), 0.8)) == 0.0
+
+
+def test_demonstrations_warm_start_the_net_towards_the_rule(tmp_path):
+    """A run with demonstrations of the nearest-region rule and pretraining updates on them trains,
+    evaluates and records its warm-start settings in the checkpoint."""
+    cfg = RegionTrainConfig(map_size=12, region=6, batch=2, macro_steps=4, warmup=4, batch_size=8,
+                            updates_per_step=1, target_every=2, width=4, eval_every=4, eval_maps=1, eval_episodes=1,
+                            demo_macro_steps=6, pretrain_updates=20)
+    out = train_regions(cfg, run_dir=tmp_path, tensorboard=False)
+    assert out["checkpoint"]["config"]["demo_macro_steps"] == 6
+    assert 0.0 < out["eval"]["coverage"] <= 1.0 and any("train/loss" in row for row in out["history"])

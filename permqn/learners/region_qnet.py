@@ -14,7 +14,9 @@
   ``R_multi`` its own reward, which already sums the ``k`` per-step rewards it spans (the Eq 12 window
   at the level of decisions).
 * :func:`train_regions` -- epsilon-greedy collection over generated maps, Double DQN updates,
-  TensorBoard scalars (``train/``, ``eval/``), a checkpoint (``kind`` :data:`CHECKPOINT_KIND`).
+  TensorBoard scalars (``train/``, ``eval/``), a checkpoint (``kind`` :data:`CHECKPOINT_KIND`);
+  optionally warm-started from the nearest-region rule's demonstrations (DQfD:
+  :func:`large_margin_loss` beside the TD loss).
 * :class:`RegionPolicy`, :func:`evaluate_region_policy`, :func:`compare_on_maps` -- greedy episodes and
   their ``steps_ratio`` / ``coverage``, beside the classical planners on the same maps and bases.
 * :class:`QRegionStepPolicy`, :func:`policy_from_checkpoint` -- the greedy agent as a per-step policy
@@ -48,6 +50,7 @@ from permqn.planners import make_baseline
 from permqn.planners.regions import RegionStepPolicy
 
 __all__ = ["RegionQNet", "masked_q", "greedy_regions", "double_dqn_target", "macro_priority", "make_region_buffer",
+           "large_margin_loss",
            "RegionTrainConfig", "train_regions", "RegionPolicy", "NearestRegionPolicy", "evaluate_region_policy",
            "compare_on_maps", "load_region_net", "CHECKPOINT_KIND", "QRegionStepPolicy",
            "policy_from_checkpoint"]
@@ -171,9 +174,10 @@ def make_region_buffer(capacity: int, batch_size: int, seed: int = 0, sampler: s
     raise ValueError(f"sampler must be 'perm' or 'uniform', got {sampler!r}")
 
 
-def transitions(td: TensorDictBase, time_decay: float, epsilon: float) -> TensorDictBase:
+def transitions(td: TensorDictBase, time_decay: float, epsilon: float, demo: bool = False) -> TensorDictBase:
     """The flat macro transitions ``[B]`` of one ``env.step`` output (observation, mask, action and
-    ``next``'s observation, mask, reward, k, terminated), with their Eq 11 ``priority``."""
+    ``next``'s observation, mask, reward, k, terminated), with their Eq 11 ``priority`` and ``demo``
+    (a demonstration's: the large-margin loss applies to it)."""
     nxt = td["next"]
     B = td.numel()
     flat = lambda t: t.reshape(B, *t.shape[len(td.batch_size):])  # noqa: E731
@@ -187,6 +191,7 @@ def transitions(td: TensorDictBase, time_decay: float, epsilon: float) -> Tensor
         }, batch_size=[B]),
     }, batch_size=[B])
     out["priority"] = macro_priority(nxt.reshape(B), time_decay, epsilon)
+    out["demo"] = torch.full((B,), bool(demo))
     return out
 
 
@@ -203,6 +208,12 @@ class RegionTrainConfig:
     drawn from ``density``; ``batch`` robots act side by side; ``macro_steps`` is the number of env
     steps of the batch (decisions per robot). Evaluation: ``eval_maps`` generated maps of the same
     kind from ``seed + 1000``, ``eval_episodes`` each.
+
+    Warm start from demonstrations (DQfD; off with ``demo_macro_steps = 0``): before the agent acts,
+    the nearest-region rule acts for ``demo_macro_steps`` env steps and its macro transitions enter
+    the buffer flagged ``demo``; ``pretrain_updates`` updates on them alone follow; every update
+    adds ``margin_weight`` times :func:`large_margin_loss` (margin ``margin``) over the demonstrations
+    in its batch to the TD loss.
     """
 
     map_size: int = 24
@@ -232,6 +243,10 @@ class RegionTrainConfig:
     eval_episodes: int = 2
     seed: int = 0
     budget_factor: float = 3.0
+    demo_macro_steps: int = 0
+    pretrain_updates: int = 0
+    margin: float = 0.8
+    margin_weight: float = 1.0
     extra: dict = field(default_factory=dict)
 
 
@@ -249,16 +264,37 @@ def _explore_actions(q: torch.Tensor, mask: torch.Tensor, eps: float, gen: torch
     return torch.where(pick, rand, greedy)
 
 
+def large_margin_loss(q: torch.Tensor, mask: torch.Tensor, action: torch.Tensor, demo: torch.Tensor,
+                      margin: float) -> torch.Tensor:
+    """DQfD's supervised loss (Hester et al. 2018, Eq 2) over the demonstrations of a batch:
+    ``max_a [Q(s, a) + margin * (a != a_E)] - Q(s, a_E)`` over the valid targets ``a``, averaged over
+    the rows with ``demo`` (0 when there are none). It is 0 once the demonstrated target ``a_E``
+    leads every other valid one by ``margin``."""
+    if not bool(demo.any()):
+        return q.new_zeros(())
+    q, mask, action = q[demo], mask[demo].bool(), action[demo].reshape(-1)
+    bonus = torch.full_like(q, float(margin)).scatter(1, action[:, None], 0.0)
+    best = masked_q(q + bonus, mask).max(1).values
+    return (best - q.gather(1, action[:, None])[:, 0]).mean()
+
+
 def dqn_loss(net: RegionQNet, target_net: RegionQNet, batch: TensorDictBase, gamma: float,
-             reward_scale: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
-    """Huber loss of a sampled batch against :func:`double_dqn_target`; returns ``(loss, td_error)``."""
+             reward_scale: float = 1.0, margin: float = 0.8,
+             margin_weight: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Huber loss of a sampled batch against :func:`double_dqn_target`, plus ``margin_weight`` times
+    :func:`large_margin_loss` over its demonstrations (key ``demo``); returns ``(loss, td_error)``."""
     nxt = batch["next"]
-    q = net(batch["observation"]).gather(1, batch["action"].reshape(-1, 1))[:, 0]
+    q_all = net(batch["observation"])
+    q = q_all.gather(1, batch["action"].reshape(-1, 1))[:, 0]
     with torch.no_grad():
         next_obs = nxt["observation"]
         target = double_dqn_target(nxt["reward"] * reward_scale, nxt["macro_steps"], nxt["terminated"],
                                    net(next_obs), target_net(next_obs), nxt["action_mask"], gamma)
-    return F.smooth_l1_loss(q, target), (target - q).detach()
+    loss = F.smooth_l1_loss(q, target)
+    if margin_weight > 0 and "demo" in batch.keys():
+        loss = loss + margin_weight * large_margin_loss(q_all, batch["action_mask"], batch["action"], batch["demo"],
+                                                        margin)
+    return loss, (target - q).detach()
 
 
 def make_train_env(cfg: RegionTrainConfig) -> RegionEnv:
@@ -301,6 +337,33 @@ def train_regions(cfg: RegionTrainConfig, run_dir: Optional[str | Path] = None, 
     last_eval: dict = {}
     td = env.reset()
     updates, t0 = 0, time.time()
+    margin_weight = cfg.margin_weight if cfg.demo_macro_steps > 0 else 0.0
+
+    def update() -> float:
+        nonlocal updates
+        batch = rb.sample()
+        loss, td_error = dqn_loss(net, target_net, batch, cfg.gamma, cfg.reward_scale, cfg.margin, margin_weight)
+        opt.zero_grad()
+        loss.backward()
+        nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
+        opt.step()
+        if cfg.replay == "perm":
+            rb.update_priority(batch["index"], td_error.abs())
+        updates += 1
+        if updates % cfg.target_every == 0:
+            target_net.load_state_dict(net.state_dict())
+        return float(loss.detach())
+
+    rule = NearestRegionPolicy(env)
+    for _ in range(cfg.demo_macro_steps):
+        td["action"] = rule(td)["action"]
+        td, root = env.step_and_maybe_reset(td)
+        rb.extend(transitions(td, cfg.time_decay, cfg.priority_epsilon, demo=True))
+        td = root
+    for k in range(cfg.pretrain_updates if len(rb) else 0):
+        loss = update()
+        if logger is not None and (k + 1) % 50 == 0:
+            logger.scalars({"train/pretrain_loss": loss}, k + 1)
     ep_reward = torch.zeros(cfg.batch)
     for step in range(1, cfg.macro_steps + 1):
         eps = _epsilon(cfg, step)
@@ -321,21 +384,7 @@ def train_regions(cfg: RegionTrainConfig, run_dir: Optional[str | Path] = None, 
                         "train/episode_reward": float(ep_reward[ended].mean())})
             ep_reward[ended] = 0
         if len(rb) >= cfg.warmup:
-            losses = []
-            for _ in range(cfg.updates_per_step):
-                batch = rb.sample()
-                loss, td_error = dqn_loss(net, target_net, batch, cfg.gamma, cfg.reward_scale)
-                opt.zero_grad()
-                loss.backward()
-                nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
-                opt.step()
-                if cfg.replay == "perm":
-                    rb.update_priority(batch["index"], td_error.abs())
-                losses.append(float(loss.detach()))
-                updates += 1
-                if updates % cfg.target_every == 0:
-                    target_net.load_state_dict(net.state_dict())
-            row["train/loss"] = float(np.mean(losses))
+            row["train/loss"] = float(np.mean([update() for _ in range(cfg.updates_per_step)]))
         if cfg.eval_every and (step % cfg.eval_every == 0 or step == cfg.macro_steps):
             last_eval = aggregate(evaluate_region_policy(net, grids, episodes=cfg.eval_episodes, seed=cfg.seed,
                                                          region=cfg.region, budget_factor=cfg.budget_factor))
