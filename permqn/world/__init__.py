@@ -5,6 +5,7 @@
 * :mod:`permqn.world.components` -- bases and coverable masks (batched component labelling).
 * :mod:`permqn.world.observation` -- the multi-scale uint8 observation, kept incrementally.
 * :mod:`permqn.world.guide` -- the guide moves (the nearest target's shortest known path).
+* :mod:`permqn.world.team` -- teams of robots on one map (shared knowledge, robot occupancy).
 
 :class:`permqn.envs.coverage.CoverageEnv` is the torchrl glue over these.
 """

@@ -1,0 +1,464 @@
+"""Teams of robots covering one map together: B teams of K robots on the batched world core.
+
+:class:`TeamWorld` runs ``B`` teams of ``K`` robots (``1 <= K <= MAX_ROBOTS``) as one
+:class:`permqn.world.core.World` of ``B * K`` rows (row ``b * K + k`` is robot ``k`` of team ``b``;
+every row of a team holds the team's true map). Around each world step it adds two things:
+
+* **Robot occupancy** (one rule): within a step the robots act in index order. A move into a cell
+  occupied by another robot -- after the robots before it moved, before the robots after it --
+  is a *blocked move*: it costs energy like a bump and leaves the robot in place, but the cell is
+  not recorded as an obstacle. Swaps therefore cannot happen and two robots never share a cell.
+  Another robot occludes a robot's sensor like an obstacle (the ray stops there) and, likewise,
+  is never recorded: the cells of the other robots, and the cell that blocked a move, are marked
+  as obstacles in the robot's row only for the world step and restored after it
+  (knowledge included), so the world's own move, bump, cost and sensing code does the rest.
+* **Shared knowledge**: with full communication (``comm_range=None``, the default) every robot's
+  sensing and bumps reach the whole team after each step: all rows of a team hold one known map.
+  With ``comm_range = r`` each robot keeps its own known map; after each step the robots are
+  grouped into the connected components of the graph "Chebyshev distance ``<= r`` cells" (a
+  relay through robots in range counts), and each group's maps are merged (a cell visited by a
+  member is visited, else an obstacle known to a member is an obstacle, else a free cell known to
+  a member is free). Discoveries thus reach another robot when the two meet, directly or via relays.
+
+Coverage is the team's: a row's ``n_visited`` is the number of cells visited by any robot of the
+team (the true union, whatever the robot knows), so the world's ``full`` and its ``t90`` /
+``t99`` marks are the team's. Each robot keeps its own battery, base, counters and mission state
+(:mod:`permqn.world.missions`). A robot whose own episode has ended (battery empty, stranded,
+docked for good, or, with a return to base, home after the team finished) is *out*: it stays in
+its cell (still an obstacle to the others), its counters and battery stay frozen, and its actions
+are ignored. The team's episode ends when every robot is out (:meth:`TeamWorld.outcome`): at the
+latest when the union coverage is complete (and, with a mission, every robot is home or out).
+
+Bases: robot 0's base is drawn as the world draws one (``start`` or a seeded cell of the largest
+free component); robot ``k > 0`` starts on the ``k``-th nearest free cell to it (a breadth-first
+search over the true free cells, :func:`permqn.world.search.shortest_path`, ties in action order),
+so a team leaves from one depot. With ``K = 1`` every state tensor and every event is exactly the
+world's (no mark, no merge, tested step by step).
+
+Dynamic obstacles are supported for ``K = 1`` only (their random walk is per world row, which a
+team would have to share).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+import torch
+
+from permqn.common.errors import InputError
+from permqn.world import missions
+from permqn.world.cells import ACTION_DELTAS, FREE, MOVES, OBSTACLE, UNKNOWN, VISITED
+from permqn.world.core import World
+from permqn.world.events import Events, Outcome
+from permqn.world.search import shortest_path
+
+__all__ = ["MAX_ROBOTS", "TeamEvents", "TeamOutcome", "TeamWorld", "team_bases", "comm_groups", "check_robots"]
+
+#: The most robots of one team.
+MAX_ROBOTS = 64
+
+# shortest_path's tables (by cell code) for the base search: free cells pass; a FREE cell is a
+# target, a cell already given to a robot is coded VISITED (passable, not a target).
+_PASS_FREE = (False, True, False, True)
+_FREE_TARGET = (False, True, False, False)
+
+
+def check_robots(robots: int, option: str = "robots") -> int:
+    """``robots`` as an int in ``[1, MAX_ROBOTS]``, else a one-line :class:`InputError` naming ``option``."""
+    if isinstance(robots, bool) or not isinstance(robots, (int, np.integer)) or not 1 <= robots <= MAX_ROBOTS:
+        raise InputError(option, f"must be an integer from 1 to {MAX_ROBOTS}, got {robots!r}")
+    return int(robots)
+
+
+def team_bases(free: np.ndarray, first: tuple[int, int], robots: int, map_name: str = "map") -> list[tuple[int, int]]:
+    """The bases of a team: ``first``, then the ``robots - 1`` free cells nearest to it.
+
+    Nearest by breadth-first search over the free cells of ``free`` (bool ``[H, W]``, True = free),
+    from ``first``, neighbours in action order (:func:`permqn.world.search.shortest_path`).
+
+    Raises:
+        InputError: fewer free cells reachable from ``first`` than ``robots``.
+    """
+    H, W = free.shape
+    codes = bytearray(np.where(free, FREE, OBSTACLE).astype(np.uint8).tobytes())
+    start = first[0] * W + first[1]
+    codes[start] = VISITED
+    out = [tuple(first)]
+    for _ in range(robots - 1):
+        path = shortest_path(codes, H, W, start, _PASS_FREE, target=_FREE_TARGET)
+        if not path:
+            raise InputError("robots", f"{robots} robots do not fit on the free component of {map_name} "
+                                       f"({len(out)} free cells)")
+        codes[path[-1]] = VISITED
+        out.append(divmod(path[-1], W))
+    return out
+
+
+def comm_groups(pos: torch.Tensor, comm_range: int) -> torch.Tensor:
+    """Bool ``[B, K, K]``: robots ``i`` and ``j`` of a team are in one communication group.
+
+    The groups are the connected components of "Chebyshev distance ``<= comm_range``" between the
+    robots' cells ``pos`` (long ``[B, K, 2]``): a chain of robots in range relays (transitive
+    closure by repeated squaring of the adjacency, ``ceil(log2 K)`` products)."""
+    d = (pos[:, :, None, :] - pos[:, None, :, :]).abs().amax(-1)
+    reach = (d <= comm_range).float()
+    K = pos.shape[1]
+    for _ in range(max(1, int(np.ceil(np.log2(max(K, 2)))))):
+        reach = (reach @ reach).clamp_(max=1.0)
+    return reach > 0
+
+
+@dataclass
+class TeamEvents:
+    """What one team step did: the world's :class:`Events` of the ``B * K`` rows (a frozen robot's
+    move, bump, new cell and cost are zeroed) and, bool ``[B, K]``, ``robot_blocked`` (a move
+    blocked by another robot) and ``team_new`` (the robot's cell was new to the whole team)."""
+
+    rows: Events
+    robot_blocked: torch.Tensor
+    team_new: torch.Tensor
+
+
+@dataclass
+class TeamOutcome:
+    """Episode end of the teams (bool ``[B]``) and of each robot's own episode (``robots``, the
+    world's :class:`Outcome` of the ``B * K`` rows). ``full``: the union coverage is complete;
+    ``success``: full and every robot's own success (with a return to base: every robot home)."""
+
+    full: torch.Tensor
+    success: torch.Tensor
+    terminated: torch.Tensor
+    truncated: torch.Tensor
+    robots: Outcome
+
+    @property
+    def done(self) -> torch.Tensor:
+        return self.terminated | self.truncated
+
+
+class TeamWorld:
+    """``teams`` teams of ``robots`` robots on one :class:`World` of ``teams * robots`` rows.
+
+    Args:
+        teams: number of teams B.
+        robots: robots per team K (1 .. :data:`MAX_ROBOTS`).
+        height, width: the (padded) grid.
+        device: torch device of every state tensor.
+        comm_range: ``None`` = full communication; else the Chebyshev distance in cells within
+            which two robots merge their known maps (see the module docstring).
+        **world_kwargs: the :class:`World` options (sensor range, budget, missions, ...).
+    """
+
+    def __init__(self, teams: int, robots: int, height: int, width: int, *, device, comm_range: Optional[int] = None,
+                 **world_kwargs):
+        K = check_robots(robots)
+        B = int(teams)
+        if comm_range is not None and (isinstance(comm_range, bool) or int(comm_range) < 0):
+            raise InputError("comm_range", f"must be None or an integer >= 0, got {comm_range!r}")
+        self.B, self.K, self.H, self.W, self.device = B, K, int(height), int(width), torch.device(device)
+        self.comm_range = None if comm_range is None else int(comm_range)
+        self.world = World(B * K, height, width, device=device, **world_kwargs)
+        if K > 1 and self.world.n_dynamic:
+            raise InputError("dynamic_obstacles", "is supported only with one robot per team")
+        w = self.world
+        z = lambda *shape, dtype=torch.long: torch.zeros(*shape, dtype=dtype, device=self.device)  # noqa: E731
+        if K == 1:  # the world's own tensors are the team's (no copy per step)
+            self.team_visited, self.team_n, self.team_steps = w.visited, w.n_visited, w.steps
+            self.first_visitor = self.shared = None
+        else:
+            self.team_visited = z(B, self.H, self.W, dtype=torch.bool)  # the union coverage
+            self.first_visitor = torch.full((B, self.H, self.W), -1, dtype=torch.int8, device=self.device)
+            self.shared = z(B, self.H, self.W, dtype=torch.bool)  # covered by more than one robot
+            self.team_n = z(B)
+            self.team_steps = z(B)
+        self.makespan = torch.full((B,), -1, dtype=torch.long, device=self.device)
+        self.out = z(B, K, dtype=torch.bool)
+        self.robot_blocks = z(B, K)  # moves blocked by another robot, this episode
+        self._robot_index = torch.arange(K, device=self.device).expand(B, K)
+        self._row_team = torch.arange(B * K, device=self.device) // K
+        self._deltas = (ACTION_DELTAS if w.rules.dock else MOVES).to(self.device)
+        self._hw = torch.tensor([self.H, self.W], device=self.device)
+        self._strides = torch.tensor([self.W, 1], device=self.device)
+        self._outcome: Optional[TeamOutcome] = None
+
+    # ------------------------------------------------------------------------------------------
+    # views
+    # ------------------------------------------------------------------------------------------
+
+    @property
+    def pos(self) -> torch.Tensor:
+        """Long ``[B, K, 2]``: the robots' cells (a view of the world's)."""
+        return self.world.pos.view(self.B, self.K, 2)
+
+    @property
+    def base(self) -> torch.Tensor:
+        return self.world.base.view(self.B, self.K, 2)
+
+    def known_map(self) -> torch.Tensor:
+        """Int8 ``[B, K, H, W]``: each robot's known map (cell codes, a copy; one map per team
+        with full communication)."""
+        return self.world.known_map().view(self.B, self.K, self.H, self.W)
+
+    def coverage(self) -> torch.Tensor:
+        """Float ``[B]``: the team's union coverage."""
+        n_free = self.world.n_free.view(self.B, self.K)[:, 0]
+        return self.team_n.float() / n_free.clamp(min=1).float()
+
+    def shared_cells(self) -> torch.Tensor:
+        """Long ``[B]``: cells covered by more than one robot of the team (0 with one robot)."""
+        if self.shared is None:
+            return torch.zeros(self.B, dtype=torch.long, device=self.device)
+        return self.shared.flatten(1).sum(1)
+
+    def rows(self, teams: torch.Tensor) -> torch.Tensor:
+        """The world rows of the robots of ``teams`` (long ``[n * K]``, team-major)."""
+        return (teams[:, None] * self.K + torch.arange(self.K, device=teams.device)).reshape(-1)
+
+    # ------------------------------------------------------------------------------------------
+    # reset
+    # ------------------------------------------------------------------------------------------
+
+    def reset(self, teams: torch.Tensor, grids: torch.Tensor, inside: torch.Tensor, map_name: str,
+              np_rng: np.random.Generator, cpu_gen: torch.Generator, cache: bool = False) -> tuple:
+        """New episodes for ``teams`` on maps ``grids`` ``[n, H, W]``: the world's reset of their
+        rows, the team's bases (:func:`team_bases`), the first sensing
+        (:meth:`World.sense_after_reset`, whose result is returned) and the first merge."""
+        w, K = self.world, self.K
+        rows = self.rows(teams)
+        g = grids.repeat_interleave(K, 0) if K > 1 else grids
+        ins = inside.repeat_interleave(K, 0) if K > 1 else inside
+        w.reset(rows, g, ins, map_name, np_rng, cpu_gen, cache=cache)
+        if K > 1:
+            self._place_team(teams, rows, grids, map_name)
+        sensed = w.sense_after_reset(rows)
+        n = teams.numel()
+        self.out[teams] = False
+        self.robot_blocks[teams] = 0
+        self.makespan[teams] = -1
+        self._outcome = None
+        if K == 1:
+            return sensed
+        self.team_steps[teams] = 0
+        vis = w.visited[rows].view(n, K, self.H, self.W)
+        self.team_visited[teams] = vis.any(1)
+        fv = torch.full((n, self.H, self.W), -1, dtype=torch.int8, device=self.device)
+        pos = w.pos[rows].view(n, K, 2)
+        ar = torch.arange(n, device=self.device)[:, None].expand(n, K)
+        fv[ar, pos[..., 0], pos[..., 1]] = self._robot_index[:n].to(torch.int8)
+        self.first_visitor[teams] = fv
+        self.shared[teams] = False
+        self.team_n[teams] = self.team_visited[teams].flatten(1).sum(1)
+        same = (torch.ones(n, K, K, dtype=torch.bool, device=self.device) if self.comm_range is None
+                else comm_groups(pos, self.comm_range))
+        self._merge_groups(teams, same)
+        self._team_counts(rows)
+        return sensed
+
+    def _place_team(self, teams: torch.Tensor, rows: torch.Tensor, grids: torch.Tensor, map_name: str) -> None:
+        """Move robots ``k > 0`` of each team from their drawn bases to robot 0's nearest free cells."""
+        w, K, H, W = self.world, self.K, self.H, self.W
+        n = teams.numel()
+        base0 = w.base[rows].view(n, K, 2)[:, 0].cpu().tolist()
+        free = (~grids).cpu().numpy()
+        new = torch.tensor([team_bases(free[i], tuple(base0[i]), K, map_name) for i in range(n)],
+                           dtype=torch.long, device=self.device).view(n * K, 2)
+        old = w.base[rows]
+        r_in = w.inside[rows, old[:, 0], old[:, 1]]
+        old_code = torch.where(r_in, UNKNOWN, OBSTACLE).to(torch.int8)
+        w.known[rows, old[:, 0], old[:, 1]] = old_code
+        w.codes[rows, old[:, 0], old[:, 1]] = old_code
+        w.visited[rows, old[:, 0], old[:, 1]] = False
+        w.base[rows] = new
+        w.pos[rows] = new
+        w.known[rows, new[:, 0], new[:, 1]] = FREE
+        w.codes[rows, new[:, 0], new[:, 1]] = VISITED
+        w.visited[rows, new[:, 0], new[:, 1]] = True
+        lead = rows.view(n, K)[:, :1].expand(n, K).reshape(-1)
+        w.coverable[rows] = w.coverable[lead]
+        w.n_free[rows] = w.n_free[lead]
+
+    # ------------------------------------------------------------------------------------------
+    # step
+    # ------------------------------------------------------------------------------------------
+
+    def step(self, action: torch.Tensor, gen: Optional[torch.Generator] = None) -> TeamEvents:
+        """One step of every team: ``action`` long ``[B, K]`` (or ``[B * K]``), robots in index order."""
+        w, B, K = self.world, self.B, self.K
+        action = action.reshape(B * K).to(self.device).long()
+        if K == 1:  # exactly the world's step (nothing to resolve, nothing to merge)
+            ev = w.step(action, gen)
+            self._finish_step()
+            no = torch.zeros(B, 1, dtype=torch.bool, device=self.device)
+            return TeamEvents(rows=ev, robot_blocked=no, team_new=ev.new_cell.view(B, 1))
+        out = self.out.view(-1)
+        action = action.masked_fill(out, 0)  # an out robot's action is ignored (made a marked bump)
+        frozen = self._snapshot() if bool(out.any()) else None
+        pos = w.pos.view(B, K, 2)
+        if w.rules.dock:
+            hold = missions.dock_phase(action, (w.pos == w.base).all(-1), w.charge_left, w.charges,
+                                       w.n_visited >= w.n_free, w.rules, w.max_charges)["hold"]
+        else:
+            hold = torch.zeros_like(out)
+        target = pos + self._deltas.index_select(0, action).view(B, K, 2)
+        target = torch.where(hold.view(B, K, 1), pos, target)
+        in_map = ((target >= 0) & (target < self._hw)).all(-1)
+        tcl = torch.minimum(target.clamp(min=0), self._hw - 1)
+        tflat = w.cell_offset.view(B, K) + (tcl * self._strides).sum(-1)
+        wants = in_map & ~w.obstacle.view(-1).take(tflat) & ~hold.view(B, K) & ~self.out
+        cur, blocked = self._resolve(pos, tcl, wants)
+        # The marks of each row: the other robots' cells after the step (sensor occlusion) and, in
+        # the row's own slot, the cell that blocked its move (or an out robot's target); a row
+        # with neither repeats another robot's cell there.
+        marks = cur[:, None].expand(B, K, K, 2).clone()
+        own = torch.where((blocked | self.out)[..., None], tcl, cur.roll(-1, 1))
+        diag = torch.arange(K, device=self.device)
+        marks[:, diag, diag] = own
+        mflat = (w.cell_offset.view(B, K, 1) + (marks * self._strides).sum(-1)).view(-1)
+        obst_f, known_f, codes_f = w.obstacle.view(-1), w.known.view(-1), w.codes.view(-1)
+        saved = obst_f.take(mflat), known_f.take(mflat), codes_f.take(mflat)
+        obst_f.put_(mflat, torch.ones_like(saved[0]))
+        ev = w.step(action, gen)
+        obst_f.put_(mflat, saved[0])
+        known_f.put_(mflat, saved[1])
+        codes_f.put_(mflat, saved[2])
+        if frozen is not None:
+            ev = self._freeze(frozen, ev, out)
+        self.robot_blocks += blocked.long()
+        team_new = self._cover(ev.moved.view(B, K))
+        if self.comm_range is None:
+            self._merge_touched(ev.touched.view(B, -1))
+        else:
+            same = comm_groups(w.pos.view(B, K, 2), self.comm_range)
+            merge = same.flatten(1).sum(1) > K  # a group of two or more robots
+            if bool(merge.any()):
+                teams = merge.nonzero().reshape(-1)
+                self._merge_groups(teams, same[teams])
+        self.team_steps += 1
+        self._team_counts(None)
+        self._finish_step()
+        return TeamEvents(rows=ev, robot_blocked=blocked, team_new=team_new)
+
+    def _resolve(self, pos: torch.Tensor, target: torch.Tensor, wants: torch.Tensor):
+        """The occupancy rule: robots in index order; a move into a cell another robot holds at that
+        moment is blocked. Returns the cells after the step ``[B, K, 2]`` and the blocked moves."""
+        cur = pos.clone()
+        blocked = torch.zeros_like(wants)
+        for k in range(self.K):  # a loop over robots of a team, vectorized over teams
+            tk = target[:, k]
+            occupied = (cur == tk[:, None]).all(-1)
+            occupied[:, k] = False
+            hit = occupied.any(1)
+            blocked[:, k] = wants[:, k] & hit
+            cur[:, k] = torch.where((wants[:, k] & ~hit)[:, None], tk, cur[:, k])
+        return cur, blocked
+
+    _FROZEN = ("heading", "energy", "steps", "path", "bumps", "revisits", "charges", "charge_left", "end_dock")
+
+    def _snapshot(self) -> dict:
+        return {k: getattr(self.world, k).clone() for k in self._FROZEN}
+
+    def _freeze(self, frozen: dict, ev: Events, out: torch.Tensor) -> Events:
+        """Out robots keep their pre-step counters and battery; their events are zeroed."""
+        w = self.world
+        for k, before in frozen.items():
+            now = getattr(w, k)
+            setattr(w, k, torch.where(out, before, now))
+        return Events(moved=ev.moved & ~out, bump=ev.bump & ~out, new_cell=ev.new_cell & ~out,
+                      revisit=ev.revisit & ~out, cost=torch.where(out, 0.0, ev.cost), p_prev=ev.p_prev,
+                      touched=ev.touched, touched_old=ev.touched_old, touched_first=ev.touched_first)
+
+    def _cover(self, moved: torch.Tensor) -> torch.Tensor:
+        """Record the robots' cells in the union coverage, first visitors and shared cells;
+        returns bool ``[B, K]``: the robot moved onto a cell new to the team."""
+        B, K, W = self.B, self.K, self.W
+        pos = self.world.pos.view(B, K, 2)
+        flat = (torch.arange(B, device=self.device)[:, None] * (self.H * W) + pos[..., 0] * W + pos[..., 1])
+        flat = flat[moved]
+        who = self._robot_index[moved].to(torch.int8)
+        tv, fv = self.team_visited.view(-1), self.first_visitor.view(-1)
+        new = ~tv.take(flat)
+        first = fv.take(flat)
+        self.shared.view(-1).put_(flat, self.shared.view(-1).take(flat) | ((first >= 0) & (first != who)))
+        fv.put_(flat, torch.where(first < 0, who, first))
+        tv.put_(flat, torch.ones_like(new))
+        team_new = torch.zeros_like(moved)
+        team_new[moved] = new
+        self.team_n += team_new.sum(1)
+        return team_new
+
+    def _merge_touched(self, cells: torch.Tensor) -> None:
+        """Full communication: the cells touched this step by any robot of a team (``[B, K * T]``)
+        take their merged code in every row of the team (visited by any; else the highest code:
+        an obstacle over free over unknown)."""
+        w, B, K = self.world, self.B, self.K
+        HW = self.H * self.W
+        idx = cells[:, None, :].expand(B, K, cells.shape[1])
+        known = w.known.view(B, K, HW)
+        vis = w.visited.view(B, K, HW)
+        k_m = known.gather(2, idx).amax(1, keepdim=True).expand_as(idx)
+        v_m = vis.gather(2, idx).any(1, keepdim=True).expand_as(idx)
+        known.scatter_(2, idx, k_m)
+        vis.scatter_(2, idx, v_m)
+        w.codes.view(B, K, HW).scatter_(2, idx, torch.where(v_m, torch.full_like(k_m, VISITED), k_m))
+
+    def _merge_groups(self, teams: torch.Tensor, same: torch.Tensor) -> None:
+        """Merge the whole known maps of every communication group of ``teams`` (``same``: bool
+        ``[n, K, K]``, :func:`comm_groups`)."""
+        w, K = self.world, self.K
+        n, HW = teams.numel(), self.H * self.W
+        rows = self.rows(teams)
+        known = w.known[rows].view(n, K, HW)
+        vis = w.visited[rows].view(n, K, HW)
+        s = same.float()
+        any_of = lambda m: (s @ m.float()) > 0  # noqa: E731
+        v = any_of(vis)
+        obst = any_of(known == OBSTACLE)
+        free = any_of(known == FREE)
+        code = torch.where(v | (free & ~obst), FREE, torch.where(obst, OBSTACLE, UNKNOWN)).to(torch.int8)
+        w.known[rows] = code.view(n * K, self.H, self.W)
+        w.visited[rows] = v.view(n * K, self.H, self.W)
+        w.codes[rows] = torch.where(v, torch.full_like(code, VISITED), code).view(n * K, self.H, self.W)
+
+    def _team_counts(self, rows: Optional[torch.Tensor]) -> None:
+        """Every row's ``n_visited`` is its team's union count; the t90/t99 marks follow it."""
+        w, K = self.world, self.K
+        if rows is None:
+            w.n_visited.copy_(self.team_n.repeat_interleave(K))
+            steps = self.team_steps.repeat_interleave(K)
+            cov = w.n_visited.float() / w.n_free.clamp(min=1).float()
+            for buf, level in ((w.t90, 0.9), (w.t99, 0.99)):
+                torch.where((buf < 0) & (cov >= level - 1e-9), steps, buf, out=buf)
+            return
+        w.n_visited[rows] = self.team_n[self._row_team[rows]]
+        cov = w.n_visited[rows].float() / w.n_free[rows].clamp(min=1).float()
+        for buf in (w.t90, w.t99):
+            buf[rows] = -1
+        for buf, level in ((w.t90, 0.9), (w.t99, 0.99)):
+            buf[rows] = torch.where(cov >= level - 1e-9, 0, -1)
+
+    def _finish_step(self) -> None:
+        """The step's outcome (cached for :meth:`outcome`), the robots now out and the makespan."""
+        self._outcome = None
+        o = self.outcome()
+        full = o.full & (self.makespan < 0)
+        self.makespan = torch.where(full, self.team_steps, self.makespan)
+        self.out |= o.robots.terminated.view(self.B, self.K)
+
+    def outcome(self) -> TeamOutcome:
+        """The teams' episode end after the last step (robots' own ends: the world's outcome)."""
+        if self._outcome is not None:
+            return self._outcome
+        w, B, K = self.world, self.B, self.K
+        o = w.outcome()
+        if K == 1:
+            self._outcome = TeamOutcome(full=o.full, success=o.success, terminated=o.terminated,
+                                        truncated=o.truncated, robots=o)
+            return self._outcome
+        term = (o.terminated.view(B, K) | self.out).all(1)
+        full = self.team_n >= w.n_free.view(B, K)[:, 0]
+        success = full & o.success.view(B, K).all(1)
+        truncated = (self.team_steps >= w.max_steps.view(B, K).amax(1)) & ~term
+        self._outcome = TeamOutcome(full=full, success=success, terminated=term, truncated=truncated, robots=o)
+        return self._outcome

@@ -1,0 +1,250 @@
+"""The team world (permqn.world.team): K = 1 is the world itself, the occupancy rule, shared and
+limited communication, and the team's episode end."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from permqn.common.errors import InputError
+from permqn.common.maps import RandomMaps, load_map
+from permqn.world.cells import DOCK, OBSTACLE, UNKNOWN, VISITED
+from permqn.world.core import World
+from permqn.world.missions import MissionRules
+from permqn.world.team import MAX_ROBOTS, TeamWorld, comm_groups, team_bases
+
+UP, DOWN, LEFT, RIGHT = 0, 1, 2, 3
+
+
+def _reset(world, grids, seed, team=False):
+    n = grids.shape[0]
+    args = (torch.arange(n), grids, torch.ones_like(grids), "m", np.random.default_rng(seed),
+            torch.Generator().manual_seed(seed))
+    if team:
+        return world.reset(*args)
+    world.reset(*args)
+    return world.sense_after_reset(torch.arange(n))
+
+
+def _state(world):
+    return {k: v.clone() for k, v in vars(world).items() if isinstance(v, torch.Tensor)}
+
+
+def _same(a, b, what):
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), f"{what}: {k} differs"
+
+
+MAP_FILES = ["permqn/data/maps/random-32-32-20.map", "permqn/data/maps/empty-32-32.map"]
+OPTIONS = [
+    {},
+    dict(return_to_base=True, rules=MissionRules(dock=True, return_to_base=True)),
+    dict(rules=MissionRules(recharge=2, charge_steps=3), budget_factor=0.3),
+    dict(dynamic_obstacles=3),
+    dict(sensor_range=3, budget_factor=(0.5, 2.0)),
+]
+
+
+@pytest.mark.parametrize("fused", [True, False])
+@pytest.mark.parametrize("options", OPTIONS)
+@pytest.mark.parametrize("map_file,seed,batch", [(MAP_FILES[0], 0, 3), (MAP_FILES[1], 1, 2), ("random", 2, 4)])
+def test_one_robot_is_the_world_step_by_step(map_file, seed, batch, options, fused):
+    if map_file == "random":
+        grids = RandomMaps(20, 24, 0.25).sample(batch, torch.Generator().manual_seed(seed))
+    else:
+        grids = torch.as_tensor(load_map(map_file)).expand(batch, -1, -1).clone()
+    H, W = grids.shape[-2:]
+    world = World(batch, H, W, device="cpu", **options)
+    team = TeamWorld(batch, 1, H, W, device="cpu", **options)
+    if not fused:  # the torch path of the world, forced on the CPU
+        world.fused = team.world.fused = False
+    s1, s2 = _reset(world, grids, seed), _reset(team, grids, seed, team=True)
+    for a, b in zip(s1, s2):
+        assert torch.equal(a, b)
+    _same(_state(world), _state(team.world), "reset")
+    n_act = world.rules.n_actions
+    gen = torch.Generator().manual_seed(seed + 10)
+    g1, g2 = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
+    for t in range(150):
+        a = torch.randint(0, n_act, (batch,), generator=gen)
+        e1 = world.step(a, g1)
+        e2 = team.step(a.view(batch, 1), g2).rows
+        for f in dataclasses.fields(e1):
+            assert torch.equal(getattr(e1, f.name), getattr(e2, f.name)), f"step {t}: event {f.name}"
+        _same(_state(world), _state(team.world), f"step {t}")
+        o1, o2 = world.outcome(), team.outcome()
+        for f in dataclasses.fields(o1):
+            assert torch.equal(getattr(o1, f.name), getattr(o2.robots, f.name))
+        assert torch.equal(o1.terminated, o2.terminated) and torch.equal(o1.truncated, o2.truncated)
+        if bool((o1.terminated | o1.truncated).all()):
+            break
+
+
+# ---------------------------------------------------------------------------------------------
+# hand-made maps
+# ---------------------------------------------------------------------------------------------
+
+
+def corridor(width=7):
+    """A 3 x width map whose middle row is free."""
+    g = torch.ones(1, 3, width, dtype=torch.bool)
+    g[0, 1] = False
+    return g
+
+
+def room(h=5, w=5):
+    return torch.zeros(1, h, w, dtype=torch.bool)
+
+
+def make(grids, K, start, **kw):
+    tw = TeamWorld(1, K, grids.shape[1], grids.shape[2], device="cpu", start=start, **kw)
+    _reset(tw, grids, 0, team=True)
+    return tw
+
+
+def cells(tw):
+    return [tuple(p) for p in tw.pos[0].tolist()]
+
+
+def test_team_bases_nearest_free_cells_in_action_order():
+    free = ~room(5, 5)[0].numpy()
+    assert team_bases(free, (2, 2), 5) == [(2, 2), (1, 2), (3, 2), (2, 1), (2, 3)]
+    with pytest.raises(InputError, match="robots"):
+        team_bases(~corridor(3)[0].numpy(), (1, 1), 4)
+
+
+def test_follow_the_leader_moves_but_moving_into_a_later_robot_is_blocked():
+    tw = make(corridor(), 2, (1, 2))
+    assert cells(tw) == [(1, 2), (1, 1)]
+    e0 = tw.world.energy.clone()
+    # robot 0 moves into robot 1's cell before robot 1 leaves it: blocked; robot 1 moves on
+    ev = tw.step(torch.tensor([[LEFT, LEFT]]))
+    assert cells(tw) == [(1, 2), (1, 0)]
+    assert ev.robot_blocked.tolist() == [[True, False]]
+    assert ev.rows.bump.tolist() == [True, False]
+    assert tw.world.energy.tolist() == (e0 - 1).tolist()  # a blocked move costs like a bump
+    assert tw.robot_blocks.tolist() == [[1, 0]]
+    # the blocking cell is not recorded as an obstacle (it is known free and visited)
+    assert tw.known_map()[0, 0, 1, 1] == VISITED
+    # robot 1 follows robot 0 into the cell robot 0 just left: allowed (robot 0 moved first)
+    tw.step(torch.tensor([[RIGHT, RIGHT]]))
+    assert cells(tw) == [(1, 3), (1, 1)]
+    # robot 0 takes (1, 2) first, so robot 1's move there is blocked
+    ev = tw.step(torch.tensor([[LEFT, RIGHT]]))
+    assert cells(tw) == [(1, 2), (1, 1)] and ev.robot_blocked.tolist() == [[False, True]]
+
+
+def test_swaps_are_blocked():
+    tw = make(corridor(), 2, (1, 2))
+    ev = tw.step(torch.tensor([[LEFT, RIGHT]]))  # robot 0 -> (1, 1), robot 1 -> (1, 2): a swap
+    assert cells(tw) == [(1, 2), (1, 1)]
+    assert ev.robot_blocked.tolist() == [[True, True]]
+    known = tw.known_map()[0]
+    assert (known[:, 1, 1:3] == VISITED).all()  # neither cell is taken for an obstacle
+
+
+def test_two_robots_into_one_cell_the_earlier_gets_it():
+    tw = make(room(), 3, (2, 2))
+    assert cells(tw) == [(2, 2), (1, 2), (3, 2)]
+    ev = tw.step(torch.tensor([[LEFT, DOWN, UP]]))  # robot 0 leaves (2, 2); robots 1 and 2 both want it
+    assert cells(tw) == [(2, 1), (2, 2), (3, 2)]
+    assert ev.robot_blocked.tolist() == [[False, False, True]]
+    assert tw.known_map()[0, 2, 2, 2] == VISITED
+
+
+def test_robots_never_share_a_cell_on_random_walks():
+    g = RandomMaps(12, 12, 0.2).sample(3, torch.Generator().manual_seed(3))
+    for K in (2, 5, 16):
+        tw = TeamWorld(3, K, 12, 12, device="cpu")
+        _reset(tw, g, 1, team=True)
+        gen = torch.Generator().manual_seed(K)
+        for _ in range(60):
+            tw.step(torch.randint(0, 4, (3, K), generator=gen))
+            for b in range(3):
+                p = tw.pos[b].tolist()
+                assert len({tuple(x) for x in p}) == K
+                assert not tw.world.obstacle[b * K, tw.pos[b, :, 0], tw.pos[b, :, 1]].any()
+            # full communication: one known map per team, and no robot cell is a known obstacle
+            known = tw.known_map()
+            assert (known == known[:, :1]).all()
+            assert (known[torch.arange(3)[:, None], 0, tw.pos[..., 0], tw.pos[..., 1]] == VISITED).all()
+
+
+@pytest.mark.parametrize("fused", [True, False])
+def test_full_communication_shares_every_discovery(fused):
+    tw = make(corridor(9), 2, (1, 4))
+    tw.world.fused = tw.world.fused and fused
+    assert cells(tw) == [(1, 4), (1, 3)]
+    tw.step(torch.tensor([[RIGHT, LEFT]]))
+    tw.step(torch.tensor([[RIGHT, LEFT]]))
+    known = tw.known_map()[0]
+    assert torch.equal(known[0], known[1])
+    assert known[0, 1, 6] == VISITED and known[0, 1, 1] == VISITED  # each robot's cells, in both maps
+    assert tw.team_n.item() == 6 and tw.world.n_visited.tolist() == [6, 6]
+
+
+def test_limited_communication_discoveries_arrive_when_robots_meet():
+    g = corridor(13)
+    tw = make(g, 2, (1, 6), comm_range=2)
+    assert cells(tw) == [(1, 6), (1, 5)]
+    for _ in range(3):  # apart: robot 0 goes right, robot 1 left
+        tw.step(torch.tensor([[RIGHT, LEFT]]))
+    assert cells(tw) == [(1, 9), (1, 2)]
+    known = tw.known_map()[0]
+    assert known[0, 1, 9] == VISITED and known[1, 1, 9] != VISITED  # robot 1 does not know yet
+    assert known[1, 1, 2] == VISITED and known[0, 1, 2] != VISITED
+    assert tw.team_n.item() == 8  # the union coverage counts both
+    for _ in range(2):  # come back: at distance 7 - 4 = 3, out of range
+        tw.step(torch.tensor([[LEFT, RIGHT]]))
+    known = tw.known_map()[0]
+    assert known[1, 1, 9] != VISITED
+    tw.step(torch.tensor([[LEFT, RIGHT]]))  # distance 1: in range, the maps merge
+    known = tw.known_map()[0]
+    assert torch.equal(known[0], known[1])
+    assert known[1, 1, 9] == VISITED and known[0, 1, 2] == VISITED
+
+
+def test_comm_groups_relay_through_robots_in_range():
+    pos = torch.tensor([[[0, 0], [0, 2], [0, 4], [0, 9]]])
+    g = comm_groups(pos, 2)[0]
+    assert g[0, 2] and g[2, 0] and not g[0, 3] and g[3, 3]
+
+
+def test_the_team_is_done_when_the_union_coverage_is_complete():
+    tw = make(corridor(5), 2, (1, 2))  # free cells (1, 0) .. (1, 4); robots at (1, 2) and (1, 1)
+    assert tw.team_n.item() == 2
+    tw.step(torch.tensor([[RIGHT, LEFT]]))
+    assert not tw.outcome().terminated.item()
+    ev = tw.step(torch.tensor([[RIGHT, LEFT]]))  # robot 1 at the left end, robot 0 at (1, 4)
+    o = tw.outcome()
+    assert tw.team_n.item() == 5 and o.full.item() and o.terminated.item() and o.success.item()
+    assert tw.makespan.item() == 2
+    assert ev.team_new.tolist() == [[True, False]]
+
+
+def test_an_out_robot_is_frozen_and_the_others_go_on():
+    tw = make(corridor(9), 2, (1, 4), energy_budget=2.0)
+    tw.step(torch.tensor([[UP, LEFT]]))  # robot 0 bumps, robot 1 moves
+    tw.step(torch.tensor([[UP, LEFT]]))  # both batteries empty now
+    assert tw.out.tolist() == [[True, True]] and tw.outcome().terminated.item()
+    tw = make(corridor(9), 2, (1, 4), rules=MissionRules(dock=True, return_to_base=True), energy_budget=20.0)
+    ev = tw.step(torch.tensor([[DOCK, LEFT]]))  # robot 0 docks at its base: its episode ends
+    assert tw.out.tolist() == [[True, False]] and not tw.outcome().terminated.item()
+    before = {k: getattr(tw.world, k).clone() for k in ("energy", "steps", "bumps", "path")}
+    ev = tw.step(torch.tensor([[RIGHT, LEFT]]))
+    assert cells(tw)[0] == (1, 4) and not ev.rows.moved[0] and not ev.rows.bump[0]
+    for k, v in before.items():
+        assert getattr(tw.world, k)[0] == v[0], k
+    assert tw.world.steps[1] == 2
+
+
+def test_bad_robot_counts():
+    for K in (0, MAX_ROBOTS + 1, 2.5):
+        with pytest.raises(InputError, match="robots"):
+            TeamWorld(1, K, 4, 4, device="cpu")
+    with pytest.raises(InputError, match="dynamic_obstacles"):
+        TeamWorld(1, 2, 4, 4, device="cpu", dynamic_obstacles=1)
