@@ -73,8 +73,11 @@ def episode_metrics(final: TensorDictBase, return_to_base: bool = False) -> dict
     return out
 
 
-def aggregate(episodes: Iterable[Mapping[str, Optional[float]]]) -> dict:
+def aggregate(episodes: Iterable[Mapping[str, Optional[float]]], keys: Optional[Iterable[str]] = None) -> dict:
     """Mean, std and count of each metric over episodes (or maps); ``None`` values are skipped.
+
+    ``keys``: the metrics to aggregate (default :data:`METRICS` and :data:`MISSION_METRICS`; the team
+    metrics pass theirs, :data:`permqn.evaluation.team_metrics.TEAM_METRICS`).
 
     Returns:
         ``{METRIC: mean, METRIC + "_std": std, METRIC + "_count": count}``; a metric that is
@@ -82,7 +85,7 @@ def aggregate(episodes: Iterable[Mapping[str, Optional[float]]]) -> dict:
     """
     episodes = list(episodes)
     out: dict = {}
-    keys = [k for k in METRICS + MISSION_METRICS if any(k in e for e in episodes)]
+    keys = [k for k in (METRICS + MISSION_METRICS if keys is None else tuple(keys)) if any(k in e for e in episodes)]
     for key in keys:
         vals = [float(e[key]) for e in episodes if e.get(key) is not None]
         out[key] = sum(vals) / len(vals) if vals else None
@@ -101,18 +104,20 @@ def aggregate(episodes: Iterable[Mapping[str, Optional[float]]]) -> dict:
 BOUND_METRICS = ("steps_lower_bound", "steps_ratio_lower_bound")
 
 
-def combine(per_map: Iterable[Mapping[str, Optional[float]]]) -> dict:
+def combine(per_map: Iterable[Mapping[str, Optional[float]]], keys: Optional[Iterable[str]] = None) -> dict:
     """The aggregate over maps of per-map rows holding ``METRIC``, ``METRIC_std``, ``METRIC_count``.
 
     ``METRIC`` is the mean over maps of the per-map means (maps where the metric is defined; "mean over
     maps", docs/spec.md#command-line), so every map weighs the same; ``METRIC_std`` is the standard
     deviation over all episodes of all maps (pooled from the per-map means, stds and counts) and
-    ``METRIC_count`` the number of episodes where the metric is defined.
+    ``METRIC_count`` the number of episodes where the metric is defined. ``keys``: the metrics
+    (default :data:`METRICS`, and the mission and bound metrics the rows have).
     """
     rows = list(per_map)
     out: dict = {}
-    extra = tuple(k for k in MISSION_METRICS + BOUND_METRICS if any(k in r for r in rows))
-    for key in METRICS + extra:
+    if keys is None:
+        keys = METRICS + tuple(k for k in MISSION_METRICS + BOUND_METRICS if any(k in r for r in rows))
+    for key in keys:
         parts = [(float(r[key]), float(r.get(f"{key}_std") or 0.0), int(r.get(f"{key}_count", 1)))
                  for r in rows if key in r and r[key] is not None and r.get(f"{key}_count", 1) > 0]
         n = sum(c for _, _, c in parts)
