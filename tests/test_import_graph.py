@@ -13,7 +13,8 @@ PACKAGE = Path(__file__).resolve().parents[1] / "permqn"
 #: Lowest first; a module may import its own layer and those before it.
 LAYERS = ("common", "world", "paper", "envs", "planners", "evaluation", "learners", "cli")
 #: The documented public modules (re-exports) sit above every layer; nothing inside imports them.
-FACADES = ("permqn", "permqn.maps", "permqn.rewards", "permqn.replay", "permqn.memory", "permqn.gym")
+FACADES = ("permqn", "permqn.maps", "permqn.rewards", "permqn.replay", "permqn.memory", "permqn.gym",
+           "permqn.pettingzoo")
 
 
 def _modules() -> dict[str, Path]:
