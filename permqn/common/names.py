@@ -18,6 +18,8 @@ PACKAGE_DIR = Path(__file__).resolve().parents[1]
 #: ``known-map-greedy``, the nearest-unvisited walk). Here, in a module with no heavy imports, so
 #: that the command line checks a name before torch loads.
 PLANNERS = ("random", "frontier", "warnsdorff", "boustrophedon", "known-map", "known-map-greedy", "nearest-region")
+#: The team planners eval.py runs by name with --robots (:func:`permqn.planners.team.make_team_policy`).
+TEAM_PLANNERS = ("frontier-team", "coordinated-frontier")
 #: The shipped models (package data in both layouts).
 MODEL_DIR = PACKAGE_DIR / "data" / "models"
 

@@ -6,6 +6,9 @@
   to the nearest *target* (an unknown cell or a known-free cell not yet visited), and that path's
   length. The guide channel (:mod:`permqn.world.guide`), the guide-shaping reward and the tabular
   ``frontier_neighbours`` encoding (:func:`permqn.learners.tabular.frontier_direction`) read it.
+* :func:`breadth_first_layers` -- one robot, plain Python: the layers of the search themselves (the
+  cells at distance 1, 2, ...), for a caller that scores cells as they come and stops when no
+  farther cell can win (the coordinated team planner, :mod:`permqn.planners.team`).
 * :func:`first_moves` -- the same answer as :func:`nearest_target_moves` for one robot, in plain
   Python (a layered search carrying first-move bit masks), giving up past a cell budget: the guide's
   path for small CPU batches, where a near target costs a few cells instead of ~100 torch ops.
@@ -89,6 +92,32 @@ def shortest_path(
                     nxt.append(nb)
         layer = nxt
     return None
+
+
+def breadth_first_layers(codes: bytes | Sequence[int], height: int, width: int, start: int,
+                         passable: Sequence[bool]):
+    """Yield the layers of a breadth-first search from ``start``: lists of the flat cells at
+    shortest-path distance 1, 2, ... through cells whose code is ``passable`` (neighbours in action
+    order, so each layer is in the order :func:`shortest_path` meets its cells). The caller stops
+    iterating when it has what it needs; the cost is the cells reached so far."""
+    seen = bytearray(height * width)
+    seen[start] = 1
+    layer = [start]
+    last = height * width - width
+    while layer:
+        nxt = []
+        for cell in layer:
+            col = cell % width
+            for nb, inside in ((cell - width, cell >= width), (cell + width, cell < last), (cell - 1, col > 0),
+                               (cell + 1, col < width - 1)):
+                if inside and not seen[nb]:
+                    seen[nb] = 1
+                    if passable[codes[nb]]:
+                        nxt.append(nb)
+        if not nxt:
+            return
+        yield nxt
+        layer = nxt
 
 
 #: Cell codes (index) that are targets of the guide: unknown, or known free and not visited (the
