@@ -66,6 +66,7 @@ class TeamEnv(EnvBase):
         energy_budget, budget_factor, max_steps, sensor_range, return_to_base, dock, recharge,
             charge_steps: as :class:`permqn.envs.coverage.CoverageEnv`, per robot.
         comm_range: ``None`` = full communication, else the Chebyshev range of map merging.
+        dynamic_obstacles: randomly walking obstacles (one robot per team only).
         obs_crop: side ``L`` of the observation (odd, >= 3).
         include_known_map: add ``("agents", "known_map")``.
         seed: seed of the env's generators (the same streams as a CoverageEnv's).
@@ -78,6 +79,7 @@ class TeamEnv(EnvBase):
                  budget_factor: float = 3.0, max_steps: Optional[int] = None, sensor_range: int = 1,
                  return_to_base: bool = False, dock: bool = False, recharge: int = 0, charge_steps: int = 1,
                  comm_range: Optional[int] = None, obs_crop: int = 11, include_known_map: bool = False,
+                 dynamic_obstacles: int = 0,
                  seed: Optional[int] = None, device: Any = None, map_name: Optional[str] = None):
         K = check_robots(robots)
         batch_size = torch.Size(batch_size)
@@ -123,7 +125,8 @@ class TeamEnv(EnvBase):
         self.rules, self.dock, self.return_to_base = rules, rules.dock, rules.return_to_base
         self.team = TeamWorld(self.B, K, self.H, self.W, device=device, comm_range=comm_range,
                               sensor_range=int(sensor_range), start=start, budget_factor=budget_factor,
-                              energy_budget=energy_budget, max_steps=max_steps, rules=rules)
+                              energy_budget=energy_budget, max_steps=max_steps, rules=rules,
+                              dynamic_obstacles=int(dynamic_obstacles))
         self.world = self.team.world
         self.comm_range = comm_range
         self.obs_crop = int(obs_crop)
@@ -217,24 +220,25 @@ class TeamEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         return self.fast_step(tensordict.get(("agents", "action")))
 
-    def fast_step(self, action: torch.Tensor) -> TensorDictBase:
-        """One step from the actions ``[B, K]``, returning what ``env.step(td)["next"]`` holds."""
+    def fast_step(self, action: torch.Tensor, observation: bool = True) -> TensorDictBase:
+        """One step from the actions ``[B, K]``, returning what ``env.step(td)["next"]`` holds,
+        without torchrl's checks; with ``observation=False`` the ``observation`` and
+        ``action_mask`` keys are left out (the planners read neither)."""
         ev = self.team.step(action.reshape(self.B, self.K), self._gen)
         reward = ev.team_new.float()
         self._returns += reward
         o = self.team.outcome()
-        out = self._observe(reward)
+        out = self._observe(reward, observation)
         out.update(terminated=o.terminated.reshape(self.B, 1), truncated=o.truncated.reshape(self.B, 1),
                    done=o.done.reshape(self.B, 1))
         return out
 
-    def _observe(self, reward: torch.Tensor) -> TensorDict:
+    def _observe(self, reward: torch.Tensor, observation: bool = True) -> TensorDict:
         tw, w, B, K = self.team, self.world, self.B, self.K
         pos = tw.pos
         one = lambda t: t.reshape(B, K, 1).clone()  # noqa: E731
         at_base = (w.pos == w.base).all(-1)
         agents = {
-            "observation": self._crops(),
             "position": pos.clone(),
             "base": tw.base.clone(),
             "team_position": pos[:, None].expand(B, K, K, 2).clone(),
@@ -243,11 +247,13 @@ class TeamEnv(EnvBase):
             "energy_used": one(1 - w.battery()),
             "at_base": one(at_base),
             "out": one(tw.out),
-            "action_mask": self.action_mask(),
             "robot_blocks": one(tw.robot_blocks),
             "reward": reward.reshape(B, K, 1),
             **{key: one(getattr(w, attr)) for key, attr in _COUNTERS},
         }
+        if observation:
+            agents["observation"] = self._crops()
+            agents["action_mask"] = self.action_mask()
         if self.rules.active:
             agents["charging"] = one(w.charge_left)
         if self.include_known_map:
@@ -261,9 +267,10 @@ class TeamEnv(EnvBase):
             "makespan": tw.makespan.reshape(B, 1).clone(),
             "team_step_count": (w.steps.view(B, K).amax(1) if K > 1 else w.steps).reshape(B, 1).clone(),
         }
-        return TensorDict(
-            {"agents": TensorDict(agents, batch_size=[B, K], device=self.device), **team},
-            batch_size=[B], device=self.device)
+        # every value is built here with the right shape and device: skip the validation
+        return TensorDict._new_unsafe(
+            {"agents": TensorDict._new_unsafe(agents, batch_size=torch.Size([B, K]), device=self.device), **team},
+            batch_size=torch.Size([B]), device=self.device)
 
     # ------------------------------------------------------------------------------------------
     # read-outs

@@ -182,6 +182,10 @@ def _map_sources(map_paths: Sequence[Path | str], random_maps: Optional[tuple], 
     return sources
 
 
+#: The public name of the map list of a run (the team evaluation builds its maps the same way).
+map_sources = _map_sources
+
+
 def evaluate_map(task: dict, i: int, name: str, source) -> tuple[dict, dict]:
     """Evaluate map ``i`` of a run: the unit of work, serial or parallel.
 

@@ -61,6 +61,49 @@ def animation_frames(known_maps: list, path: np.ndarray, coverable: np.ndarray,
     return [known_frame(known_maps[t], path[: t + 1], box, scale) for t in idx]
 
 
+def robot_colours(robots: int) -> np.ndarray:
+    """``[K, 3]`` uint8: one distinct colour per robot of a team (matplotlib's ``tab10``, then ``hsv``)."""
+    cmap = plt.get_cmap("tab10" if robots <= 10 else "hsv")
+    picks = range(robots) if robots <= 10 else np.linspace(0, 1, robots, endpoint=False)
+    return np.array([[int(255 * c) for c in cmap(x)[:3]] for x in picks], dtype=np.uint8)
+
+
+def team_frame(known: np.ndarray, paths: np.ndarray, box: tuple[slice, slice], scale: int,
+               colours: np.ndarray) -> np.ndarray:
+    """One frame of a team's episode: the known map ``[H, W]``, each robot's path so far
+    (``paths`` ``[t + 1, K, 2]``) in a light shade of its colour and the robot in its colour with a
+    black centre, cropped to ``box`` and scaled ``scale`` times (RGB uint8)."""
+    img = KNOWN_COLOURS[np.clip(known, 0, 3)].copy()
+    light = (colours.astype(np.int32) + 2 * 255) // 3
+    for k in range(paths.shape[1]):
+        img[paths[:, k, 0], paths[:, k, 1]] = light[k]
+    img = img[box]
+    img = np.repeat(np.repeat(img, scale, axis=0), scale, axis=1)
+    r0, c0 = box[0].start or 0, box[1].start or 0
+    for k in range(paths.shape[1]):
+        r, c = (paths[-1, k, 0] - r0) * scale, (paths[-1, k, 1] - c0) * scale
+        img[r: r + scale, c: c + scale] = colours[k]
+        if scale >= 3:
+            m = scale // 3
+            img[r + m: r + scale - m, c + m: c + scale - m] = 0
+    return img
+
+
+def team_animation_frames(known_maps: list, paths: np.ndarray, coverable: np.ndarray, max_frames: int = 300,
+                          target_px: int = 360) -> list:
+    """Frames of a team episode's GIF: the known maps per step (``[H, W]`` codes after ``t`` steps)
+    and the robots' positions ``[T + 1, K, 2]``, one colour per robot (:func:`robot_colours`); at most
+    ``max_frames`` (evenly spaced, the last one kept)."""
+    box = crop_box(coverable)
+    h = len(range(*box[0].indices(coverable.shape[0])))
+    w = len(range(*box[1].indices(coverable.shape[1])))
+    scale = max(1, target_px // max(h, w, 1))
+    colours = robot_colours(paths.shape[1])
+    T = min(len(known_maps), len(paths))
+    idx = np.unique(np.linspace(0, T - 1, min(T, max_frames)).round().astype(int))
+    return [team_frame(known_maps[t], paths[: t + 1], box, scale, colours) for t in idx]
+
+
 def save_gif(frames: list, path, duration_ms: int = 60) -> None:
     """Write RGB frames as a looping GIF (Pillow), atomically."""
     from PIL import Image

@@ -101,6 +101,8 @@ class TeamPlanner(TensorDictModuleBase):
 
     #: Steps without a move after which a robot takes a random free neighbour (ours).
     STUCK_STEPS = 3
+    #: The planners never read the ``observation`` (the team evaluation then skips rendering it).
+    reads_observation = False
 
     def __init__(self, env: Any = None, seed: int = 0):
         super().__init__()
@@ -265,6 +267,7 @@ class TeamSafeReturn(TensorDictModuleBase):
         self.policy = policy
         self.shield = SafeReturn(lambda td: td, env, margin=margin)
         self.in_keys = list(policy.in_keys) + [("agents", "energy")]
+        self.reads_observation = getattr(policy, "reads_observation", True)
         self.out_keys = [("agents", "action"), ("agents", "shield")]
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
