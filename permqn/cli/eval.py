@@ -3,6 +3,11 @@
     python eval.py --policy frontier --maps permqn/data/maps/random-32-32-20.map --episodes 3 \
         --seed 0 --json out.json --plot plots/ --animate plots/
 
+A team of K robots covering each map together (docs/teams.md)::
+
+    python eval.py --policy coordinated-frontier --robots 4 --maps permqn/data/maps/random-32-32-20.map \
+        --json team.json --gif team.gif
+
 Every argument is checked before anything runs; outputs (JSON, PNGs, GIFs) are written only once
 every map has been evaluated, so a failed run leaves nothing half-written.
 """
@@ -17,6 +22,8 @@ from permqn.common import names
 from permqn.common.errors import InputError, cli_errors
 
 BASELINES = names.PLANNERS
+#: The most robots of a team (permqn.world.team.MAX_ROBOTS, here without importing torch).
+MAX_ROBOTS = 64
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -24,6 +31,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--policy", required=True,
                    help="a planner (random | frontier | warnsdorff | boustrophedon; known-map, the near-optimal tour, "
                         "and known-map-greedy are privileged references that see the true map) | "
+                        f"a team planner with --robots ({' | '.join(names.TEAM_PLANNERS)}) | "
                         f"a shipped model ({', '.join(names.model_names())}) | PATH/TO/checkpoint.pt")
     p.add_argument("--maps", nargs="*", default=[], help="map files or directories")
     p.add_argument("--random", nargs=4, metavar=("H", "W", "DENSITY", "COUNT"), help="also generated maps")
@@ -48,6 +56,14 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--memory-limit-gb", type=float, help="refuse maps whose estimated memory exceeds this "
                                                          "(default: half of this machine's memory)")
     p.add_argument("--device", default="cpu")
+    p.add_argument("--robots", type=int, metavar="K",
+                   help=f"robots per team (1-{MAX_ROBOTS}) for the team policies ({', '.join(names.TEAM_PLANNERS)}); "
+                        "with 1 and a single-robot policy the run is the plain one")
+    p.add_argument("--comm-range", type=int, metavar="CELLS",
+                   help="team policies: robots share their maps only within this Chebyshev distance "
+                        "(default: full communication)")
+    p.add_argument("--gif", type=Path, metavar="PATH",
+                   help="team policies: write the first map's first episode as a GIF, one colour per robot")
     p.add_argument("--workers", type=int, default=1,
                    help="maps evaluated in parallel: processes, or Ray tasks when RAY_ADDRESS is set (same JSON)")
     return p.parse_args(argv)
@@ -100,6 +116,23 @@ def check_args(args: argparse.Namespace) -> None:
         raise InputError("--cell-size", f"must be positive, got {args.cell_size}")
     if args.memory_limit_gb is not None and not args.memory_limit_gb > 0:
         raise InputError("--memory-limit-gb", f"must be positive, got {args.memory_limit_gb}")
+    if args.robots is not None and not 1 <= args.robots <= MAX_ROBOTS:
+        raise InputError("--robots", f"must be from 1 to {MAX_ROBOTS}, got {args.robots}")
+    if args.comm_range is not None and args.comm_range < 0:
+        raise InputError("--comm-range", f"must be >= 0, got {args.comm_range}")
+    team = args.policy in names.TEAM_PLANNERS
+    if args.robots is not None and args.robots > 1 and not team:
+        raise InputError("--policy", f"{args.policy} drives one robot; with --robots {args.robots} use one of "
+                                     f"{', '.join(names.TEAM_PLANNERS)}")
+    for opt, value in (("--comm-range", args.comm_range), ("--gif", args.gif)):
+        if value is not None and not team:
+            raise InputError(opt, f"needs a team policy ({', '.join(names.TEAM_PLANNERS)})")
+    if team and args.plot is not None:
+        raise InputError("--plot", "is not drawn for teams (use --gif or --animate)")
+    if team and args.workers > 1:
+        raise InputError("--workers", "team evaluation runs in one process (use --workers 1)")
+    if args.gif is not None and args.gif.exists() and args.gif.is_dir():
+        raise InputError("--gif", f"{args.gif} exists and is a directory")
     for opt in ("json", "plot", "animate"):
         path = getattr(args, opt)
         if path is not None and path.exists() and (path.is_dir() if opt == "json" else not path.is_dir()):
@@ -132,6 +165,8 @@ def main(argv=None) -> None:
     if args.device == "cpu":
         # Evaluation steps small batches: torch's per-op threading costs more than it gains there.
         torch.set_num_threads(1)
+    if args.policy in names.TEAM_PLANNERS:
+        return main_team(args, map_paths, random_maps)
     env_kwargs: dict = {}
     if args.policy in BASELINES:
         # The classical baselines read the known map, not the network observation: keep it tiny.
@@ -174,6 +209,58 @@ def main(argv=None) -> None:
             if name.endswith(".gif"):
                 save_gif(frames, args.animate / name)
                 print(f"wrote {args.animate / name}", file=sys.stderr)
+
+
+def main_team(args: argparse.Namespace, map_paths: list, random_maps) -> None:
+    """``eval.py --policy TEAM-PLANNER --robots K``: the team evaluation (docs/teams.md)."""
+    from permqn.common import checkpoint
+    from permqn.evaluation.team_episodes import evaluate_team_maps
+    from permqn.planners.team import make_team_policy
+
+    robots = 1 if args.robots is None else args.robots
+    mission = args.return_to_base or args.recharge > 0
+    env_kwargs = dict(dock=mission, recharge=args.recharge, charge_steps=args.charge_steps,
+                      dynamic_obstacles=args.dynamic_obstacles, comm_range=args.comm_range)
+    animate = args.animate is not None or args.gif is not None
+    try:
+        result, figures = evaluate_team_maps(
+            lambda env: make_team_policy(args.policy, env, seed=args.seed, safe_return=args.safe_return),
+            map_paths, robots=robots, episodes=args.episodes, seed=args.seed, start=args.start,
+            budget_factor=args.budget_factor, return_to_base=args.return_to_base, random_maps=random_maps,
+            device=args.device, env_kwargs=env_kwargs, animate=animate, cell_size=args.cell_size,
+            memory_limit_gb=args.memory_limit_gb, progress=lambda name: print(f"evaluated {name}", file=sys.stderr))
+    except InputError as err:  # the team's options under their command-line names
+        if err.source in ("robots", "dynamic_obstacles", "comm_range"):
+            raise InputError("--" + err.source.replace("_", "-"), err.problem) from None
+        raise
+    result = {"policy": args.policy, "robots": robots, "comm_range": args.comm_range, "seed": args.seed,
+              "episodes": args.episodes, "budget_factor": args.budget_factor, "return_to_base": mission,
+              "recharge": args.recharge, "charge_steps": args.charge_steps, "safe_return": args.safe_return,
+              "dynamic_obstacles": args.dynamic_obstacles, **result}
+    print_team_table(result)
+    if args.json:
+        checkpoint.write_json(args.json, result)
+    gifs = [(name, frames) for name, frames in figures.items()]
+    if gifs:
+        from permqn.evaluation.plotting import save_gif
+
+        if args.gif is not None:
+            save_gif(gifs[0][1], args.gif)
+            print(f"wrote {args.gif}", file=sys.stderr)
+        if args.animate is not None:
+            for name, frames in gifs:
+                save_gif(frames, args.animate / name)
+                print(f"wrote {args.animate / name}", file=sys.stderr)
+
+
+def print_team_table(result: dict) -> None:
+    cols = ("coverage", "makespan", "makespan_ratio", "total_steps", "overlap", "idle_share", "robot_blocks",
+            "success")
+    w = max(12, *(len(c) + 1 for c in cols))
+    print(f"{'map':<28}" + "".join(f"{c:>{w}}" for c in cols))
+    for row in result["per_map"] + [dict(result["aggregate"], map="(mean over maps)")]:
+        cells = [row.get(c) for c in cols]
+        print(f"{row['map'][:27]:<28}" + "".join(f"{'-':>{w}}" if v is None else f"{v:>{w}.3f}" for v in cells))
 
 
 def run() -> None:
