@@ -62,3 +62,10 @@ def test_tie_signal_quick():
     student = next(line for line in text.splitlines() if line.startswith("permqn/data/models/cnn-guided.pt"))
     # the actor itself as the student: its greedy pick is what it just did, Warnsdorff's in most ties
     assert float(student.split()[-1]) > 0.5
+
+
+def test_team_throughput_quick():
+    text = _run("bench/team_throughput.py", "--quick", "--env", "--comm-range", "2")
+    assert "settings: 16 robots" in text
+    rows = [line.split() for line in text.splitlines() if line.startswith(("World", "TeamWorld", "TeamEnv"))]
+    assert len(rows) == 2 + 2 * 2 + 2 + 2  # World, K = 1, K = 4 (full and limited), TeamEnv x 2; fused on/off
