@@ -24,7 +24,6 @@ TINY = ["--random", "8", "8", "0.1", "1"]
     (["--policy", "frontier-team", "--robots", "2", "--comm-range", "-1"], "--comm-range"),
     (["--policy", "frontier-team", "--robots", "70", "--random", "3", "3", "0.0", "1"], "--robots"),
     (["--policy", "frontier-team", "--robots", "10", "--random", "3", "3", "0.0", "1"], "--robots"),
-    (["--policy", "frontier-team", "--robots", "2", "--dynamic-obstacles", "1"] + TINY, "--dynamic-obstacles"),
     (["--policy", "frontier-team", "--robots", "2", "--workers", "2"] + TINY, "--workers"),
 ])
 def test_bad_team_inputs_name_the_option(argv, option):

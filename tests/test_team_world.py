@@ -246,5 +246,22 @@ def test_bad_robot_counts():
     for K in (0, MAX_ROBOTS + 1, 2.5):
         with pytest.raises(InputError, match="robots"):
             TeamWorld(1, K, 4, 4, device="cpu")
-    with pytest.raises(InputError, match="dynamic_obstacles"):
-        TeamWorld(1, 2, 4, 4, device="cpu", dynamic_obstacles=1)
+
+
+@pytest.mark.parametrize("K", [2, 5])
+def test_a_team_shares_its_moving_obstacles(K):
+    g = RandomMaps(12, 12, 0.1).sample(3, torch.Generator().manual_seed(2))
+    tw = TeamWorld(3, K, 12, 12, device="cpu", dynamic_obstacles=4)
+    _reset(tw, g, 0, team=True)
+    gen, walk = torch.Generator().manual_seed(1), torch.Generator().manual_seed(2)
+    for _ in range(80):
+        dyn = tw.world.dyn.view(3, K, 4, 2)
+        assert (dyn == dyn[:, :1]).all()  # one set per team
+        on_robot = (dyn[:, 0, None, :, :] == tw.pos[:, :, None, :]).all(-1)
+        on_base = (dyn[:, 0, None, :, :] == tw.base[:, :, None, :]).all(-1)
+        assert not on_robot.any() and not on_base.any()
+        tw.step(torch.randint(0, 4, (3, K), generator=gen), walk)
+        known = tw.known_map()
+        assert (known == known[:, :1]).all()
+        for b in range(3):
+            assert len({tuple(x) for x in tw.pos[b].tolist()}) == K

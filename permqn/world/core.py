@@ -121,6 +121,10 @@ class World:
         self.energy = z(B, dtype=torch.float32)
         self.budget = torch.ones(B, device=device)
         self.dyn = z(B, max(self.n_dynamic, 0), 2)
+        # Rows per team sharing their dynamic obstacles (permqn.world.team.TeamWorld sets it; 1 = every
+        # row its own world): the rows of a team draw one random walk and move an obstacle only where
+        # every row allows it.
+        self.team_size = 1
         # Missions: charges started, charging steps left, and whether the last step was a dock
         # that ends the episode (permqn.world.missions.dock_phase).
         self.charges = z(B)
@@ -337,8 +341,10 @@ class World:
 
     def _move_dynamic(self, gen: Optional[torch.Generator]) -> None:
         """Random-walk every dynamic obstacle one cell, never onto obstacles, the robot or the base."""
-        B, K = self.B, self.n_dynamic
-        d = torch.randint(0, 5, (B, K), generator=gen, device=self.device)
+        B, K, T = self.B, self.n_dynamic, self.team_size
+        d = torch.randint(0, 5, (B // T, K), generator=gen, device=self.device)
+        if T > 1:
+            d = d.repeat_interleave(T, 0)
         moves = torch.cat([self.moves, torch.zeros(1, 2, dtype=torch.long, device=self.device)])
         prop = self.dyn + moves[d]
         ok = (prop[..., 0] >= 0) & (prop[..., 0] < self.H) & (prop[..., 1] >= 0) & (prop[..., 1] < self.W)
@@ -346,6 +352,8 @@ class World:
         ok &= ~self.obstacle[self.batch_index[:, None], pr, pc]
         ok &= ~((pr == self.pos[:, None, 0]) & (pc == self.pos[:, None, 1]))
         ok &= ~((pr == self.base[:, None, 0]) & (pc == self.base[:, None, 1]))
+        if T > 1:  # never onto any robot or base of the team
+            ok = ok.view(B // T, T, K).all(1).repeat_interleave(T, 0)
         self.dyn = torch.where(ok[..., None], torch.stack([pr, pc], -1), self.dyn)
 
     def _sense(self, idx: Optional[torch.Tensor], pos: torch.Tensor, record: bool = False):

@@ -35,8 +35,10 @@ search over the true free cells, :func:`permqn.world.search.shortest_path`, ties
 so a team leaves from one depot. With ``K = 1`` every state tensor and every event is exactly the
 world's (no mark, no merge, tested step by step).
 
-Dynamic obstacles are supported for ``K = 1`` only (their random walk is per world row, which a
-team would have to share).
+Dynamic obstacles: a team has one set, robot 0's (an obstacle drawn on a team mate's base is
+drawn again); the team's rows draw one random walk and an obstacle moves only where no robot of
+the team and no base is (``World.team_size``). With full communication, a cell that two robots
+sensed differently in one step (one saw the obstacle, one did not) becomes a known obstacle.
 """
 
 from __future__ import annotations
@@ -160,9 +162,8 @@ class TeamWorld:
         self.B, self.K, self.H, self.W, self.device = B, K, int(height), int(width), torch.device(device)
         self.comm_range = None if comm_range is None else int(comm_range)
         self.world = World(B * K, height, width, device=device, **world_kwargs)
-        if K > 1 and self.world.n_dynamic:
-            raise InputError("dynamic_obstacles", "is supported only with one robot per team")
         w = self.world
+        w.team_size = K  # the team's rows share their moving obstacles
         z = lambda *shape, dtype=torch.long: torch.zeros(*shape, dtype=dtype, device=self.device)  # noqa: E731
         if K == 1:  # the world's own tensors are the team's (no copy per step)
             self.team_visited, self.team_n, self.team_steps = w.visited, w.n_visited, w.steps
@@ -231,7 +232,7 @@ class TeamWorld:
         ins = inside.repeat_interleave(K, 0) if K > 1 else inside
         w.reset(rows, g, ins, map_name, np_rng, cpu_gen, cache=cache)
         if K > 1:
-            self._place_team(teams, rows, grids, map_name)
+            self._place_team(teams, rows, grids, map_name, cpu_gen)
         sensed = w.sense_after_reset(rows)
         n = teams.numel()
         self.out[teams] = False
@@ -256,8 +257,10 @@ class TeamWorld:
         self._team_counts(rows)
         return sensed
 
-    def _place_team(self, teams: torch.Tensor, rows: torch.Tensor, grids: torch.Tensor, map_name: str) -> None:
-        """Move robots ``k > 0`` of each team from their drawn bases to robot 0's nearest free cells."""
+    def _place_team(self, teams: torch.Tensor, rows: torch.Tensor, grids: torch.Tensor, map_name: str,
+                    cpu_gen: torch.Generator) -> None:
+        """Move robots ``k > 0`` of each team from their drawn bases to robot 0's nearest free cells;
+        give the team robot 0's moving obstacles."""
         w, K, H, W = self.world, self.K, self.H, self.W
         n = teams.numel()
         base0 = w.base[rows].view(n, K, 2)[:, 0].cpu().tolist()
@@ -278,6 +281,20 @@ class TeamWorld:
         lead = rows.view(n, K)[:, :1].expand(n, K).reshape(-1)
         w.coverable[rows] = w.coverable[lead]
         w.n_free[rows] = w.n_free[lead]
+        if w.n_dynamic:  # one set of moving obstacles per team: robot 0's, none on a team base
+            dyn = w.dyn[lead].view(n, K, -1, 2)[:, 0]
+            bases = new.view(n, K, 2)
+            for i in range(n):
+                taken = {tuple(c) for c in bases[i].tolist()}
+                cells = [tuple(c) for c in dyn[i].tolist()]
+                if taken.isdisjoint(cells):
+                    continue
+                spare = [c for c in zip(*np.nonzero(free[i])) if tuple(c) not in taken]
+                for j, c in enumerate(cells):
+                    if c in taken:  # a seeded redraw among the free cells that are no base
+                        pick = int(torch.randint(len(spare), (1,), generator=cpu_gen))
+                        dyn[i, j] = torch.tensor(spare[pick])
+            w.dyn[rows] = dyn.repeat_interleave(K, 0)
 
     # ------------------------------------------------------------------------------------------
     # step
@@ -307,6 +324,10 @@ class TeamWorld:
         tcl = torch.minimum(target.clamp(min=0), self._hw - 1)
         tflat = w.cell_offset.view(B, K) + (tcl * self._strides).sum(-1)
         wants = in_map & ~w.obstacle.view(-1).take(tflat) & ~hold.view(B, K) & ~self.out
+        if w.n_dynamic:
+            on_dyn = ((w.dyn[:, None, :, 0] == tcl.view(B * K, 1, 2)[..., 0:1])
+                      & (w.dyn[:, None, :, 1] == tcl.view(B * K, 1, 2)[..., 1:2])).any(-1)
+            wants &= ~on_dyn.view(B, K)
         cur, blocked = self._resolve(pos, tcl, wants)
         # The marks of each row: the other robots' cells after the step (sensor occlusion) and, in
         # the row's own slot, the cell that blocked its move (or an out robot's target); a row
@@ -389,19 +410,26 @@ class TeamWorld:
         return team_new
 
     def _merge_touched(self, cells: torch.Tensor) -> None:
-        """Full communication: the cells touched this step by any robot of a team (``[B, K * T]``)
-        take their merged code in every row of the team (visited by any; else the highest code:
-        an obstacle over free over unknown)."""
+        """Full communication: every cell a robot of a team touched this step (``cells``
+        ``[B, K * T]``, robot-major) takes, in every row of the team, the code the robots that
+        touched it give it: visited if one visited it, else the highest of their codes (an obstacle
+        over free over unknown: only a moving obstacle seen by one and not by another can
+        disagree). The robots that did not touch a cell keep no say (their code is the old one)."""
         w, B, K = self.world, self.B, self.K
-        HW = self.H * self.W
-        idx = cells[:, None, :].expand(B, K, cells.shape[1])
-        known = w.known.view(B, K, HW)
-        vis = w.visited.view(B, K, HW)
-        k_m = known.gather(2, idx).amax(1, keepdim=True).expand_as(idx)
-        v_m = vis.gather(2, idx).any(1, keepdim=True).expand_as(idx)
-        known.scatter_(2, idx, k_m)
-        vis.scatter_(2, idx, v_m)
-        w.codes.view(B, K, HW).scatter_(2, idx, torch.where(v_m, torch.full_like(k_m, VISITED), k_m))
+        HW, n = self.H * self.W, cells.shape[1]
+        toucher = torch.arange(K, device=self.device).repeat_interleave(n // K) * HW
+        at = cells + toucher
+        known_v = w.known.view(B, K * HW).gather(1, at)
+        vis_v = w.visited.view(B, K * HW).gather(1, at)
+        same = cells[:, :, None] == cells[:, None, :]  # [B, n, n]: entries of one cell
+        k_m = torch.where(same, known_v[:, None, :], torch.full_like(known_v, -1)[:, None, :]).amax(-1)
+        v_m = (same & vis_v[:, None, :]).any(-1)
+        k_m = torch.where(v_m, torch.full_like(k_m, FREE), k_m)
+        idx = cells[:, None, :].expand(B, K, n)
+        w.known.view(B, K, HW).scatter_(2, idx, k_m[:, None, :].expand(B, K, n))
+        w.visited.view(B, K, HW).scatter_(2, idx, v_m[:, None, :].expand(B, K, n))
+        codes = torch.where(v_m, torch.full_like(k_m, VISITED), k_m)
+        w.codes.view(B, K, HW).scatter_(2, idx, codes[:, None, :].expand(B, K, n))
 
     def _merge_groups(self, teams: torch.Tensor, same: torch.Tensor) -> None:
         """Merge the whole known maps of every communication group of ``teams`` (``same``: bool
