@@ -55,9 +55,11 @@ __all__ = ["TEAM_POLICIES", "CoordinatedFrontierPolicy", "FrontierTeamPolicy", "
 TEAM_POLICIES = TEAM_PLANNERS
 
 #: Default ``beta`` (utility given up per cell of path) and ``radius`` (cells) of the coordinated
-#: frontier (ours: a target 50 cells further is worth it when it is free of others' targets).
-BETA = 0.02
-RADIUS = 8.0
+#: frontier (ours: the best of a small sweep, beta in {0.005, 0.02, 0.1, 0.5} x radius in {4, 8, 16},
+#: on generated maps, not the shipped ones: docs/teams.md#baselines). A target 10 cells further
+#: is worth it when it is free of the others' targets.
+BETA = 0.1
+RADIUS = 16.0
 
 
 def visit_probability(d: float, radius: float) -> float:
