@@ -265,3 +265,28 @@ def test_a_team_shares_its_moving_obstacles(K):
         assert (known == known[:, :1]).all()
         for b in range(3):
             assert len({tuple(x) for x in tw.pos[b].tolist()}) == K
+
+
+@pytest.mark.parametrize("comm_range", [0, 2, 5])
+def test_limited_communication_equals_merging_whole_maps_every_step(comm_range):
+    """The incremental merge (news within groups, whole maps when a group gains a member) gives
+    the maps that merging every group's whole maps after every step gives."""
+    from permqn.world.team import comm_groups
+
+    g = RandomMaps(14, 14, 0.2).sample(2, torch.Generator().manual_seed(5))
+    a = TeamWorld(2, 4, 14, 14, device="cpu", comm_range=comm_range, sensor_range=2)
+    b = TeamWorld(2, 4, 14, 14, device="cpu", comm_range=comm_range, sensor_range=2)
+    b._merge_touched = lambda cells, groups=None: None  # the reference: whole maps only, every step
+    _reset(a, g, 3, team=True)
+    _reset(b, g, 3, team=True)
+    gen = torch.Generator().manual_seed(0)
+    merged = 0
+    for _ in range(120):
+        act = torch.randint(0, 4, (2, 4), generator=gen)
+        a.step(act)
+        b.step(act)
+        b._merge_groups(torch.arange(2), comm_groups(b.pos, comm_range))
+        merged += int((comm_groups(b.pos, comm_range).flatten(1).sum(1) > 4).sum())
+        assert torch.equal(a.known_map(), b.known_map())
+        assert torch.equal(a.world.visited, b.world.visited)
+    assert comm_range == 0 or merged > 0  # groups did form

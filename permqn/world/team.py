@@ -183,6 +183,7 @@ class TeamWorld:
         self._hw = torch.tensor([self.H, self.W], device=self.device)
         self._strides = torch.tensor([self.W, 1], device=self.device)
         self._outcome: Optional[TeamOutcome] = None
+        self._groups = torch.ones(B, K, K, dtype=torch.bool, device=self.device)  # last step's groups
 
     # ------------------------------------------------------------------------------------------
     # views
@@ -254,6 +255,7 @@ class TeamWorld:
         same = (torch.ones(n, K, K, dtype=torch.bool, device=self.device) if self.comm_range is None
                 else comm_groups(pos, self.comm_range))
         self._merge_groups(teams, same)
+        self._groups[teams] = same
         self._team_counts(rows)
         return sensed
 
@@ -351,11 +353,15 @@ class TeamWorld:
         if self.comm_range is None:
             self._merge_touched(ev.touched.view(B, -1))
         else:
+            # Members of a group that were together last step hold one map already: their new
+            # cells suffice. A group that gained a member merges its whole maps.
             same = comm_groups(w.pos.view(B, K, 2), self.comm_range)
-            merge = same.flatten(1).sum(1) > K  # a group of two or more robots
-            if bool(merge.any()):
-                teams = merge.nonzero().reshape(-1)
+            met = (same & ~self._groups).flatten(1).any(1)
+            self._merge_touched(ev.touched.view(B, -1), same)
+            if bool(met.any()):
+                teams = met.nonzero().reshape(-1)
                 self._merge_groups(teams, same[teams])
+            self._groups = same
         self.team_steps += 1
         self._team_counts(None)
         self._finish_step()
@@ -409,27 +415,43 @@ class TeamWorld:
         self.team_n += team_new.sum(1)
         return team_new
 
-    def _merge_touched(self, cells: torch.Tensor) -> None:
-        """Full communication: every cell a robot of a team touched this step (``cells``
-        ``[B, K * T]``, robot-major) takes, in every row of the team, the code the robots that
-        touched it give it: visited if one visited it, else the highest of their codes (an obstacle
-        over free over unknown: only a moving obstacle seen by one and not by another can
-        disagree). The robots that did not touch a cell keep no say (their code is the old one)."""
+    def _merge_touched(self, cells: torch.Tensor, groups: Optional[torch.Tensor] = None) -> None:
+        """Share this step's news: every cell a robot touched this step (``cells`` ``[B, K * T]``,
+        robot-major) takes, in the rows of every robot of the toucher's group (``groups`` bool
+        ``[B, K, K]``, :func:`comm_groups`; ``None`` = the whole team), the code the group's robots
+        that touched it give it: visited if one visited it, else the highest of their codes (an
+        obstacle over free over unknown: only a moving obstacle seen by one and not by another can
+        disagree). Robots that did not touch a cell have no say (theirs is the old code)."""
         w, B, K = self.world, self.B, self.K
         HW, n = self.H * self.W, cells.shape[1]
-        toucher = torch.arange(K, device=self.device).repeat_interleave(n // K) * HW
-        at = cells + toucher
-        known_v = w.known.view(B, K * HW).gather(1, at)
-        vis_v = w.visited.view(B, K * HW).gather(1, at)
+        T = n // K
+        robot = torch.arange(K, device=self.device).repeat_interleave(T)
+        known_v = w.known.view(B, K * HW).gather(1, cells + robot * HW)
+        vis_v = w.visited.view(B, K * HW).gather(1, cells + robot * HW)
         same = cells[:, :, None] == cells[:, None, :]  # [B, n, n]: entries of one cell
-        k_m = torch.where(same, known_v[:, None, :], torch.full_like(known_v, -1)[:, None, :]).amax(-1)
-        v_m = (same & vis_v[:, None, :]).any(-1)
-        k_m = torch.where(v_m, torch.full_like(k_m, FREE), k_m)
         idx = cells[:, None, :].expand(B, K, n)
-        w.known.view(B, K, HW).scatter_(2, idx, k_m[:, None, :].expand(B, K, n))
-        w.visited.view(B, K, HW).scatter_(2, idx, v_m[:, None, :].expand(B, K, n))
-        codes = torch.where(v_m, torch.full_like(k_m, VISITED), k_m)
-        w.codes.view(B, K, HW).scatter_(2, idx, codes[:, None, :].expand(B, K, n))
+        if groups is None:
+            k_m = torch.where(same, known_v[:, None, :], torch.full_like(known_v, -1)[:, None, :]).amax(-1)
+            v_m = (same & vis_v[:, None, :]).any(-1)
+            k_m = torch.where(v_m, torch.full_like(k_m, FREE), k_m)
+            c_m = torch.where(v_m, torch.full_like(k_m, VISITED), k_m)
+            for buf, v in ((w.known, k_m), (w.visited, v_m), (w.codes, c_m)):
+                buf.view(B, K, HW).scatter_(2, idx, v[:, None, :].expand(B, K, n))
+            return
+        # Row j's value of entry e's cell: over the entries of that cell by robots of j's group
+        # (every entry of one cell in one row gets the same value, so the scatter is well defined).
+        reach = groups[:, robot, :].transpose(1, 2)  # [B, K (row j), n (entry)]: j in the toucher's group
+        mask = same[:, None, :, :] & reach[:, :, None, :]  # [B, K, n (e), n (e')]
+        any_ = mask.any(-1)
+        k_m = torch.where(mask, known_v[:, None, None, :], torch.full_like(known_v, -1)[:, None, None, :]).amax(-1)
+        v_m = (mask & vis_v[:, None, None, :]).any(-1)
+        known_r, vis_r = w.known.view(B, K, HW), w.visited.view(B, K, HW)
+        v_m |= vis_r.gather(2, idx)
+        k_m = torch.where(any_, k_m, known_r.gather(2, idx))
+        k_m = torch.where(v_m, torch.full_like(k_m, FREE), k_m)
+        c_m = torch.where(v_m, torch.full_like(k_m, VISITED), k_m)
+        for buf, v in ((w.known, k_m), (w.visited, v_m), (w.codes, c_m)):
+            buf.view(B, K, HW).scatter_(2, idx, v)
 
     def _merge_groups(self, teams: torch.Tensor, same: torch.Tensor) -> None:
         """Merge the whole known maps of every communication group of ``teams`` (``same``: bool
