@@ -1,7 +1,8 @@
 """Classical planners with the policy interface of the learned agents: the baselines
 (:mod:`~permqn.planners.classical`: random, frontier, warnsdorff, boustrophedon), the known-map
 reference (:mod:`~permqn.planners.reference`) and the safe-return shield
-(:mod:`~permqn.planners.safety`). :func:`make_baseline` builds any of them by name."""
+(:mod:`~permqn.planners.safety`). :func:`make_baseline` builds any of them by name. The team baselines
+(several robots on one map) are :mod:`permqn.planners.team` (:func:`permqn.planners.team.make_team_policy`)."""
 
 from __future__ import annotations
 
