@@ -19,6 +19,8 @@ every row of a team holds the team's true map). Around each world step it adds t
   relay through robots in range counts), and each group's maps are merged (a cell visited by a
   member is visited, else an obstacle known to a member is an obstacle, else a free cell known to
   a member is free). Discoveries thus reach another robot when the two meet, directly or via relays.
+  Robots that stay in one group share only each step's news (the cells they touched); a group that
+  gains a member merges its members' whole maps, which costs ``K * H * W`` per team.
 
 Coverage is the team's: a row's ``n_visited`` is the number of cells visited by any robot of the
 team (the true union, whatever the robot knows), so the world's ``full`` and its ``t90`` /
