@@ -45,7 +45,7 @@ from tensordict.nn import TensorDictModuleBase
 from permqn.common.names import TEAM_PLANNERS
 from permqn.planners.classical import KNOWN_FREE, NOT_OBSTACLE, OPEN, Plan, neighbour, stay_action, step_action
 from permqn.planners.safety import SafeReturn
-from permqn.world.cells import FREE, OBSTACLE, UNKNOWN, VISITED
+from permqn.world.cells import FREE, OBSTACLE, VISITED
 from permqn.world.search import breadth_first_layers, shortest_path
 
 __all__ = ["TEAM_POLICIES", "CoordinatedFrontierPolicy", "FrontierTeamPolicy", "TeamPlanner", "TeamSafeReturn",
