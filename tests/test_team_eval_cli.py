@@ -35,7 +35,7 @@ def test_bad_team_inputs_name_the_option(argv, option):
 def test_team_json_in_process(tmp_path):
     out = tmp_path / "team.json"
     main(["--policy", "coordinated-frontier", "--robots", "3", "--episodes", "2", "--json", str(out),
-          "--gif", str(tmp_path / "team.gif")] + TINY)
+          "--gif", str(tmp_path / "team.gif"), "--animate", str(tmp_path)] + TINY)
     res = json.loads(out.read_text())
     assert res["robots"] == 3 and res["policy"] == "coordinated-frontier"
     agg = res["aggregate"]
@@ -44,6 +44,7 @@ def test_team_json_in_process(tmp_path):
     ep = res["per_map"][0]["per_episode"][0]
     assert len(ep["robot_steps"]) == 3 and len(ep["robot_energy_used"]) == 3
     assert (tmp_path / "team.gif").stat().st_size > 0
+    assert (tmp_path / "random-8-8-0.1-0.gif").stat().st_size > 0  # --animate: one per map
 
 
 def _eval(*args, cwd):

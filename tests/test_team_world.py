@@ -156,10 +156,12 @@ def test_two_robots_into_one_cell_the_earlier_gets_it():
     assert tw.known_map()[0, 2, 2, 2] == VISITED
 
 
-def test_robots_never_share_a_cell_on_random_walks():
+@pytest.mark.parametrize("fused", [True, False])
+def test_robots_never_share_a_cell_on_random_walks(fused):
     g = RandomMaps(12, 12, 0.2).sample(3, torch.Generator().manual_seed(3))
     for K in (2, 5, 16):
         tw = TeamWorld(3, K, 12, 12, device="cpu")
+        tw.world.fused = tw.world.fused and fused
         _reset(tw, g, 1, team=True)
         gen = torch.Generator().manual_seed(K)
         for _ in range(60):
@@ -249,7 +251,7 @@ def test_bad_robot_counts():
 
 
 @pytest.mark.parametrize("K", [2, 5])
-def test_a_team_shares_its_moving_obstacles(K):
+def test_a_team_shares_its_moving_obstacles(K):  # (moving obstacles take the world's torch path)
     g = RandomMaps(12, 12, 0.1).sample(3, torch.Generator().manual_seed(2))
     tw = TeamWorld(3, K, 12, 12, device="cpu", dynamic_obstacles=4)
     _reset(tw, g, 0, team=True)
