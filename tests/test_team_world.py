@@ -162,6 +162,7 @@ def test_robots_never_share_a_cell_on_random_walks(fused):
     for K in (2, 5, 16):
         tw = TeamWorld(3, K, 12, 12, device="cpu")
         tw.world.fused = tw.world.fused and fused
+        tw.fused_resolve = tw.fused_resolve and fused
         _reset(tw, g, 1, team=True)
         gen = torch.Generator().manual_seed(K)
         for _ in range(60):
@@ -180,6 +181,7 @@ def test_robots_never_share_a_cell_on_random_walks(fused):
 def test_full_communication_shares_every_discovery(fused):
     tw = make(corridor(9), 2, (1, 4))
     tw.world.fused = tw.world.fused and fused
+    tw.fused_resolve = tw.fused_resolve and fused
     assert cells(tw) == [(1, 4), (1, 3)]
     tw.step(torch.tensor([[RIGHT, LEFT]]))
     tw.step(torch.tensor([[RIGHT, LEFT]]))
@@ -292,3 +294,25 @@ def test_limited_communication_equals_merging_whole_maps_every_step(comm_range):
         assert torch.equal(a.known_map(), b.known_map())
         assert torch.equal(a.world.visited, b.world.visited)
     assert comm_range == 0 or merged > 0  # groups did form
+
+
+@pytest.mark.parametrize("K", [2, 3, 8])
+def test_compiled_and_torch_occupancy_rule_agree(K):
+    """kernels.team_resolve and the torch loop give the same cells and blocked moves, on crowded
+    random inputs (targets onto each other's cells, swaps, shared targets)."""
+    from permqn.world import kernels
+
+    if not kernels.AVAILABLE:
+        pytest.skip("numba off")
+    tw = TeamWorld(50, K, 4, 4, device="cpu")
+    gen = torch.Generator().manual_seed(K)
+    for _ in range(20):
+        pos = torch.stack([torch.randperm(16, generator=gen)[:K] for _ in range(50)])
+        pos = torch.stack([pos // 4, pos % 4], -1)
+        target = (pos + torch.randint(-1, 2, (50, K, 2), generator=gen)).clamp(0, 3)
+        wants = torch.rand(50, K, generator=gen) < 0.8
+        tw.fused_resolve = True
+        a = tw._resolve(pos, target, wants)
+        tw.fused_resolve = False
+        b = tw._resolve(pos, target, wants)
+        assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])

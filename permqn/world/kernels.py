@@ -686,6 +686,39 @@ if numba is not None:
                     best = cnt
             out[b] = since_new[b] >= window or best > repeat_limit
 
+    @_jit
+    def _team_resolve(pos, target, wants, cur, blocked):
+        """:meth:`permqn.world.team.TeamWorld` occupancy rule per team: robots in index order; a
+        wanted move into a cell another robot holds at that moment is blocked."""
+        B, K = wants.shape
+        for b in range(B):
+            for k in range(K):
+                cur[b, k, 0], cur[b, k, 1] = pos[b, k, 0], pos[b, k, 1]
+            for k in range(K):
+                blocked[b, k] = False
+                if not wants[b, k]:
+                    continue
+                tr, tc = target[b, k, 0], target[b, k, 1]
+                hit = False
+                for j in range(K):
+                    if j != k and cur[b, j, 0] == tr and cur[b, j, 1] == tc:
+                        hit = True
+                        break
+                if hit:
+                    blocked[b, k] = True
+                else:
+                    cur[b, k, 0], cur[b, k, 1] = tr, tc
+
+
+def team_resolve(pos: torch.Tensor, target: torch.Tensor, wants: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The team occupancy rule of CPU tensors in one pass: ``(cells after the step [B, K, 2],
+    blocked [B, K])`` from the cells ``pos``, the targets and the wanted moves (the same answer as
+    the torch loop of :meth:`permqn.world.team.TeamWorld.step`, tested)."""
+    cur = torch.empty_like(pos)
+    blocked = torch.empty(wants.shape, dtype=torch.bool)
+    _team_resolve(_np(pos.contiguous()), _np(target.contiguous()), _np(wants.contiguous()), _np(cur), _np(blocked))
+    return cur, blocked
+
 
 def observe(builder, home, guide_moves, out: torch.Tensor) -> None:
     """See ``_observe``: :meth:`ObservationBuilder.observe` of CPU tensors into ``out`` (contiguous

@@ -52,7 +52,7 @@ import numpy as np
 import torch
 
 from permqn.common.errors import InputError
-from permqn.world import missions
+from permqn.world import kernels, missions
 from permqn.world.cells import ACTION_DELTAS, FREE, MOVES, OBSTACLE, UNKNOWN, VISITED
 from permqn.world.core import World
 from permqn.world.events import Events, Outcome
@@ -186,6 +186,7 @@ class TeamWorld:
         self._strides = torch.tensor([self.W, 1], device=self.device)
         self._outcome: Optional[TeamOutcome] = None
         self._groups = torch.ones(B, K, K, dtype=torch.bool, device=self.device)  # last step's groups
+        self.fused_resolve = kernels.on(self.device)
 
     # ------------------------------------------------------------------------------------------
     # views
@@ -371,7 +372,11 @@ class TeamWorld:
 
     def _resolve(self, pos: torch.Tensor, target: torch.Tensor, wants: torch.Tensor):
         """The occupancy rule: robots in index order; a move into a cell another robot holds at that
-        moment is blocked. Returns the cells after the step ``[B, K, 2]`` and the blocked moves."""
+        moment is blocked. Returns the cells after the step ``[B, K, 2]`` and the blocked moves (on
+        the CPU in one compiled pass, :func:`permqn.world.kernels.team_resolve`; else a loop over
+        the K robots of torch ops batched over the teams)."""
+        if self.fused_resolve:
+            return kernels.team_resolve(pos, target, wants)
         cur = pos.clone()
         blocked = torch.zeros_like(wants)
         for k in range(self.K):  # a loop over robots of a team, vectorized over teams
