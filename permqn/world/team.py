@@ -334,14 +334,15 @@ class TeamWorld:
                       & (w.dyn[:, None, :, 1] == tcl.view(B * K, 1, 2)[..., 1:2])).any(-1)
             wants &= ~on_dyn.view(B, K)
         cur, blocked = self._resolve(pos, tcl, wants)
-        # The marks of each row: the other robots' cells after the step (sensor occlusion) and, in
-        # the row's own slot, the cell that blocked its move (or an out robot's target); a row
-        # with neither repeats another robot's cell there.
+        # The marks of each row: the cells of the other robots after the step within sensor range
+        # (the farther ones cannot stop its ray) and, in the row's own slot, the cell that blocked
+        # its move (or an out robot's target).
         marks = cur[:, None].expand(B, K, K, 2).clone()
-        own = torch.where((blocked | self.out)[..., None], tcl, cur.roll(-1, 1))
         diag = torch.arange(K, device=self.device)
-        marks[:, diag, diag] = own
-        mflat = (w.cell_offset.view(B, K, 1) + (marks * self._strides).sum(-1)).view(-1)
+        marks[:, diag, diag] = tcl
+        near = (cur[:, :, None, :] - cur[:, None, :, :]).abs().amax(-1) <= w.sensor_range
+        near[:, diag, diag] = blocked | self.out
+        mflat = (w.cell_offset.view(B, K, 1) + (marks * self._strides).sum(-1))[near]
         obst_f, known_f, codes_f = w.obstacle.view(-1), w.known.view(-1), w.codes.view(-1)
         saved = obst_f.take(mflat), known_f.take(mflat), codes_f.take(mflat)
         obst_f.put_(mflat, torch.ones_like(saved[0]))
