@@ -8,7 +8,8 @@ Every row steps ``--total`` robots with pre-drawn random moves on random maps (`
 density 0.2, one map per team): first ``World`` itself at batch ``--total`` (the single-robot
 world, no team), then ``TeamWorld`` with K robots per team and ``--total / K`` teams (full
 communication; with ``--comm-range`` also limited communication). Both on the fused CPU kernels
-where they apply and on the torch ops (``fused off``), side by side. Resets are not timed.
+where they apply (the world step and the occupancy rule) and on the torch ops (``fused off``),
+side by side. Resets are not timed.
 A robot-step is one robot taking one action: ``B * K * steps / s``. With ``--env`` the
 ``TeamEnv`` (torchrl glue, observation crops and action masks) is timed too.
 """
@@ -86,6 +87,7 @@ def main(argv=None) -> None:
                 tw = TeamWorld(teams, K, S, S, device="cpu", comm_range=comm)
                 tw.reset(torch.arange(teams), grids, inside, "bench", np.random.default_rng(0), torch.Generator())
                 tw.world.fused = tw.world.fused and fused
+                tw.fused_resolve = tw.fused_resolve and fused
                 step = tw.step
             dt = _time(step, actions)
             rate = n * args.steps / dt
