@@ -73,6 +73,7 @@ from scipy import ndimage
 from permqn.common.errors import InputError
 
 __all__ = [
+    "read_map_source",
     "load_map",
     "coarsen",
     "estimate_env_bytes",
@@ -963,6 +964,31 @@ def list_maps(paths: Sequence[PathLike]) -> list[Path]:
             )
         found.extend(files)
     return found
+
+
+def read_map_source(map_source, batch: int,
+                    name: str = "array") -> tuple[Optional["RandomMaps"], Optional[torch.Tensor], str]:
+    """What an env's map source is: ``(random_maps, fixed, name)``. A :class:`RandomMaps` gives
+    itself, no fixed maps and its ``repr``; a map file (str or path) is loaded (:func:`load_map`) and
+    named by its path; an array (``[H, W]`` or ``[batch, H, W]``, truthy = obstacle) is read as bool
+    and keeps ``name``. Fixed maps come back as ``[batch, H, W]`` (an ``[H, W]`` map expanded, a
+    view).
+
+    Raises:
+        InputError: an array of another shape.
+    """
+    if isinstance(map_source, RandomMaps):
+        return map_source, None, repr(map_source)
+    if isinstance(map_source, (str, Path)):
+        name = str(map_source)
+        fixed = torch.as_tensor(load_map(map_source))
+    else:
+        fixed = torch.as_tensor(np.asarray(map_source)).bool()
+    if fixed.dim() == 2:
+        fixed = fixed.expand(batch, *fixed.shape)
+    if fixed.dim() != 3 or fixed.shape[0] != batch:
+        raise InputError(name, f"map array must be [H, W] or [B, H, W] with B = {batch}, got {tuple(fixed.shape)}")
+    return None, fixed, name
 
 
 def map_name(path: PathLike) -> str:

@@ -31,7 +31,6 @@ import difflib
 import math
 import numbers
 from dataclasses import dataclass, fields
-from pathlib import Path
 from collections.abc import Sequence
 from typing import Any, Optional, Union
 
@@ -298,24 +297,8 @@ class CoverageEnv(EnvBase):
         """``self.H``, ``self.W``, ``self.random_maps``, ``self.map_name`` and ``self.start`` from the
         map source; returns the fixed maps ``[B, H, W]`` (a view, nothing allocated per robot) or
         ``None`` for generated ones."""
-        self.random_maps: Optional[maps_lib.RandomMaps] = None
-        if isinstance(map_source, maps_lib.RandomMaps):
-            self.random_maps = map_source
-            H, W = map_source.max_shape
-            fixed = None
-            self.map_name = repr(map_source)
-        else:
-            if isinstance(map_source, (str, Path)):
-                self.map_name = str(map_source)
-                fixed = torch.as_tensor(maps_lib.load_map(map_source))
-            else:
-                fixed = torch.as_tensor(np.asarray(map_source)).bool()
-            if fixed.dim() == 2:
-                fixed = fixed.expand(self.B, *fixed.shape)
-            if fixed.dim() != 3 or fixed.shape[0] != self.B:
-                raise InputError(self.map_name,
-                                 f"map array must be [H, W] or [B, H, W] with B = {self.B}, got {tuple(fixed.shape)}")
-            H, W = fixed.shape[-2:]
+        self.random_maps, fixed, self.map_name = maps_lib.read_map_source(map_source, self.B, self.map_name)
+        H, W = self.random_maps.max_shape if fixed is None else fixed.shape[-2:]
         self.H, self.W = int(H), int(W)
         self.start = None if start is None else (int(start[0]), int(start[1]))
         self.n_states = self.H * self.W * (16 if self.state_encoding == "position_neighbours" else 1)

@@ -27,7 +27,6 @@ knows where its members are); the known maps follow the communication rule.
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any, Optional, Sequence
 
 import numpy as np
@@ -91,23 +90,11 @@ class TeamEnv(EnvBase):
         super().__init__(device=device, batch_size=batch_size)
         self.B, self.K = int(batch_size[0]), K
         self.map_name = map_name or "array"
-        self.random_maps: Optional[maps_lib.RandomMaps] = None
-        if isinstance(map_source, maps_lib.RandomMaps):
-            self.random_maps = map_source
-            H, W = map_source.max_shape
-            self._fixed = None
-            self.map_name = repr(map_source)
+        self.random_maps, fixed, self.map_name = maps_lib.read_map_source(map_source, self.B, self.map_name)
+        self._fixed = None
+        if fixed is None:
+            H, W = self.random_maps.max_shape
         else:
-            if isinstance(map_source, (str, Path)):
-                self.map_name = str(map_source)
-                fixed = torch.as_tensor(maps_lib.load_map(map_source))
-            else:
-                fixed = torch.as_tensor(np.asarray(map_source)).bool()
-            if fixed.dim() == 2:
-                fixed = fixed.expand(self.B, *fixed.shape)
-            if fixed.dim() != 3 or fixed.shape[0] != self.B:
-                raise InputError(self.map_name, f"map array must be [H, W] or [B, H, W] with B = {self.B}, "
-                                                f"got {tuple(fixed.shape)}")
             for grid in fixed[:1] if bool((fixed == fixed[:1]).all()) else fixed:
                 maps_lib.validate_map(grid.numpy(), self.map_name, start)
             H, W = fixed.shape[-2:]

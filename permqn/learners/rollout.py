@@ -40,6 +40,32 @@ if kernels.numba is not None:
         return 0 <= r < H and 0 <= c < W and not visited[r, c] and (known[r, c] == UNKNOWN or known[r, c] == FREE)
 
     @kernels.njit()
+    def _base_move(known, visited, r, c, heading, moves, p1, mv, dist):
+        """The rollout base planner's move at ``(r, c)`` (module docstring): the adjacent open cell
+        with the fewest open neighbours, then the heading, then action order; else the first move,
+        in action order, of a shortest known path to the nearest open cell; -1 when none is left.
+        ``p1``, ``mv``, ``dist``: scratch arrays of :func:`permqn.world.kernels.nearest_moves_np`."""
+        H, W = known.shape
+        a, best = -1, 1 << 30
+        for q in range(4):
+            rr, cc = r + moves[q, 0], c + moves[q, 1]
+            if _is_open(known, visited, rr, cc, H, W):
+                on = 0
+                for e in range(4):
+                    if _is_open(known, visited, rr + moves[e, 0], cc + moves[e, 1], H, W):
+                        on += 1
+                key = 2 * on + (1 if q != heading else 0)
+                if key < best:
+                    a, best = q, key
+        if a < 0:
+            p1[0, 0], p1[0, 1] = r, c
+            _nearest(known.reshape(1, H, W), visited.reshape(1, H, W), p1, mv, dist)
+            for q in range(4):
+                if mv[0, q]:
+                    return q
+        return a
+
+    @kernels.njit()
     def _rollout_costs(obstacle, known0, visited0, pos0, heading0, remaining0, energy0, first, sensor_range, moves,
                        robot, out):
         """``out[j]``: the steps rollout ``j`` needs to cover every cell left, starting with the move
@@ -65,26 +91,9 @@ if kernels.numba is not None:
                 if steps == 0:
                     a = first[j]
                 else:
-                    a, best = -1, 1 << 30
-                    for q in range(4):
-                        rr, cc = r + moves[q, 0], c + moves[q, 1]
-                        if _is_open(known, visited, rr, cc, H, W):
-                            on = 0
-                            for e in range(4):
-                                if _is_open(known, visited, rr + moves[e, 0], cc + moves[e, 1], H, W):
-                                    on += 1
-                            key = 2 * on + (1 if q != heading else 0)
-                            if key < best:
-                                a, best = q, key
-                    if a < 0:
-                        p1[0, 0], p1[0, 1] = r, c
-                        _nearest(known.reshape(1, H, W), visited.reshape(1, H, W), p1, mv, dist)
-                        for q in range(4):
-                            if mv[0, q]:
-                                a = q
-                                break
-                        if a < 0:  # nothing reachable left to cover
-                            break
+                    a = _base_move(known, visited, r, c, heading, moves, p1, mv, dist)
+                    if a < 0:  # nothing reachable left to cover
+                        break
                 steps += 1
                 heading = a
                 r, c, gained = _move(obstacle[b], known, visited, r, c, a, sensor_range, moves)
@@ -398,26 +407,9 @@ if kernels.numba is not None:
                         reaching = False
                 if a < 0:
                     reaching = False
-                    best = 1 << 30
-                    for q in range(4):
-                        rr, cc = r + moves[q, 0], c + moves[q, 1]
-                        if _is_open(known, visited, rr, cc, H, W):
-                            on = 0
-                            for e in range(4):
-                                if _is_open(known, visited, rr + moves[e, 0], cc + moves[e, 1], H, W):
-                                    on += 1
-                            key = 2 * on + (1 if q != heading else 0)
-                            if key < best:
-                                a, best = q, key
+                    a = _base_move(known, visited, r, c, heading, moves, p1, mv, dist)
                     if a < 0:
-                        p1[0, 0], p1[0, 1] = r, c
-                        _nearest(known.reshape(1, H, W), visited.reshape(1, H, W), p1, mv, dist)
-                        for q in range(4):
-                            if mv[0, q]:
-                                a = q
-                                break
-                        if a < 0:
-                            break
+                        break
                 steps += 1
                 heading = a
                 r, c, gained = _move(obstacle[b], known, visited, r, c, a, sensor_range, moves)

@@ -58,6 +58,20 @@ def must_return(energy: torch.Tensor, home_distance: torch.Tensor, margin: float
     return (home_distance >= 0) & (energy < home_distance + 2 + margin)
 
 
+def next_cell_home(plan, codes: bytes, height: int, width: int, cell: int, home: int) -> Optional[int]:
+    """The next cell of the walk home from ``cell`` over known free cells: the cached ``plan``'s while
+    it is a plan home that still holds, else a new shortest path (then cached); ``None`` when no
+    known way home exists."""
+    nxt = plan.next_cell(codes, width, cell, home) if plan.home else None
+    if nxt is None:
+        path = shortest_path(codes, height, width, cell, KNOWN_FREE, goal=home)
+        if not path:
+            return None
+        plan.set(path, home=True)
+        nxt = path[0]
+    return nxt
+
+
 class SafeReturn(TensorDictModuleBase):
     """Wrap any policy with the safe-return rule (see the module docstring).
 
@@ -154,11 +168,5 @@ class SafeReturn(TensorDictModuleBase):
             return DOCK if self.dock else stay_action(codes, height, width, cell)
         plan = self._plans[b]
         plan.home = True
-        nxt = plan.next_cell(codes, width, cell, home)
-        if nxt is None:
-            path = shortest_path(codes, height, width, cell, KNOWN_FREE, goal=home)
-            if not path:
-                return stay_action(codes, height, width, cell)
-            plan.set(path, home=True)
-            nxt = path[0]
-        return step_action(cell, nxt, width)
+        nxt = next_cell_home(plan, codes, height, width, cell, home)
+        return stay_action(codes, height, width, cell) if nxt is None else step_action(cell, nxt, width)

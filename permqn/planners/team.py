@@ -43,8 +43,8 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from permqn.common.names import TEAM_PLANNERS
-from permqn.planners.classical import KNOWN_FREE, NOT_OBSTACLE, OPEN, Plan, neighbour, stay_action, step_action
-from permqn.planners.safety import SafeReturn
+from permqn.planners.classical import NOT_OBSTACLE, OPEN, Plan, neighbour, stay_action, step_action
+from permqn.planners.safety import SafeReturn, next_cell_home
 from permqn.world.cells import FREE, OBSTACLE, VISITED
 from permqn.world.search import breadth_first_layers, shortest_path
 
@@ -169,13 +169,9 @@ class TeamPlanner(TensorDictModuleBase):
             if cell == home:
                 plan.clear()
                 return stay_action(codes, H, W, cell)
-            nxt = plan.next_cell(codes, W, cell, home) if plan.home else None
+            nxt = next_cell_home(plan, codes, H, W, cell, home)
             if nxt is None:
-                path = shortest_path(codes, H, W, cell, KNOWN_FREE, goal=home)
-                if not path:
-                    return stay_action(codes, H, W, cell)
-                plan.set(path, home=True)
-                nxt = path[0]
+                return stay_action(codes, H, W, cell)
         return step_action(cell, nxt, W)
 
     def plan(self, st, b, k, known, codes, blocked, H, W, cell) -> Optional[int]:
