@@ -316,3 +316,47 @@ def test_compiled_and_torch_occupancy_rule_agree(K):
         tw.fused_resolve = False
         b = tw._resolve(pos, target, wants)
         assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
+
+
+def _team_state(tw):
+    """Every state tensor of a team world and of its world (clones)."""
+    out = {f"team.{k}": v.clone() for k, v in vars(tw).items() if isinstance(v, torch.Tensor)}
+    out.update({f"world.{k}": v for k, v in _state(tw.world).items()})
+    return out
+
+
+@pytest.mark.parametrize("options", [dict(budget_factor=0.8), dict(sensor_range=3, budget_factor=(0.3, 1.5)),
+                                     dict(return_to_base=True, budget_factor=0.5)])
+@pytest.mark.parametrize("K", [2, 5, 16])
+def test_compiled_and_torch_team_step_agree_step_by_step(K, options):
+    """kernels.team_step (full communication, the world fused) and the torch ops give the same state,
+    events and outcome after every step of crowded random walks, robots going out on the way (small
+    budgets) and teams finishing (a small map)."""
+    from permqn.world import kernels
+
+    if not kernels.AVAILABLE:
+        pytest.skip("numba off")
+    B = 3
+    grids = RandomMaps(10, 12, 0.2).sample(B, torch.Generator().manual_seed(K))
+    fused, plain = (TeamWorld(B, K, 10, 12, device="cpu", **options) for _ in range(2))
+    assert fused.world.fused and fused.fused_resolve
+    plain.world.fused = plain.fused_resolve = False
+    for tw in (fused, plain):
+        _reset(tw, grids, K, team=True)
+    _same(_team_state(fused), _team_state(plain), "reset")
+    gen = torch.Generator().manual_seed(K + 1)
+    saw_out = False
+    for t in range(120):
+        a = torch.randint(0, 4, (B, K), generator=gen)
+        e1, e2 = fused.step(a), plain.step(a)
+        for f in dataclasses.fields(e1.rows):
+            assert torch.equal(getattr(e1.rows, f.name), getattr(e2.rows, f.name)), f"step {t}: event {f.name}"
+        assert torch.equal(e1.robot_blocked, e2.robot_blocked) and torch.equal(e1.team_new, e2.team_new)
+        _same(_team_state(fused), _team_state(plain), f"step {t}")
+        o1, o2 = fused.outcome(), plain.outcome()
+        for f in ("full", "success", "terminated", "truncated"):
+            assert torch.equal(getattr(o1, f), getattr(o2, f)), f"step {t}: outcome {f}"
+        for f in dataclasses.fields(o1.robots):
+            assert torch.equal(getattr(o1.robots, f.name), getattr(o2.robots, f.name)), f"step {t}: robots {f.name}"
+        saw_out |= bool(fused.out.any())
+    assert saw_out

@@ -686,28 +686,190 @@ if numba is not None:
                     best = cnt
             out[b] = since_new[b] >= window or best > repeat_limit
 
+    @njit(inline="always")
+    def _resolve_team(pos, target, wants, cur, blocked):
+        """One team's occupancy rule (``[K, 2]`` cells and targets, ``[K]`` wanted moves): robots in
+        index order; a wanted move into a cell another robot holds at that moment is blocked."""
+        K = wants.shape[0]
+        for k in range(K):
+            cur[k, 0], cur[k, 1] = pos[k, 0], pos[k, 1]
+        for k in range(K):
+            blocked[k] = False
+            if not wants[k]:
+                continue
+            tr, tc = target[k, 0], target[k, 1]
+            hit = False
+            for j in range(K):
+                if j != k and cur[j, 0] == tr and cur[j, 1] == tc:
+                    hit = True
+                    break
+            if hit:
+                blocked[k] = True
+            else:
+                cur[k, 0], cur[k, 1] = tr, tc
+
     @_jit
     def _team_resolve(pos, target, wants, cur, blocked):
-        """:meth:`permqn.world.team.TeamWorld` occupancy rule per team: robots in index order; a
-        wanted move into a cell another robot holds at that moment is blocked."""
-        B, K = wants.shape
+        """:meth:`permqn.world.team.TeamWorld` occupancy rule of every team (``_resolve_team``)."""
+        for b in range(wants.shape[0]):
+            _resolve_team(pos[b], target[b], wants[b], cur[b], blocked[b])
+
+    @_jit
+    def _team_step(action, out, K, pos, moves, obstacle, known, visited, codes, cost_map, varying, energy,
+                   budget, heading, steps, path, bumps, revisits, n_visited, n_free, t90, t99, th90, th99, R,
+                   max_steps, base, team_visited, first_visitor, shared, team_n, team_steps, robot_blocks,
+                   makespan, with_outcome, moved, bump, new_cell, revisit, cost_out, p_prev, touched, touched_old,
+                   touched_first, robot_blocked, team_new, row_out, team_out):
+        """:meth:`permqn.world.team.TeamWorld.step` with full communication, as the torch ops do it
+        but touching only the cells the step touches: per team the occupancy rule
+        (``_resolve_team``) and each row's marks (the other robots within sensor range, the blocked
+        target); the world step of every row (``_world_step``); per team the marks' restore, the
+        frozen counters of the robots out, the union coverage, the merge of the touched cells into
+        every row of the team, the team counts and (``with_outcome``) the outcome."""
+        n_rows, H, W = obstacle.shape
+        B = n_rows // K
+        T = R + 1
+        HW = H * W
+        kf = known.reshape(n_rows, HW)
+        vf = visited.reshape(n_rows, HW)
+        cf = codes.reshape(n_rows, HW)
+        of = obstacle.reshape(n_rows, HW)
+        tv, fv, sh = team_visited.reshape(B, HW), first_visitor.reshape(B, HW), shared.reshape(B, HW)
+        act = np.empty(n_rows, dtype=np.int64)
+        tpos = np.empty((K, 2), dtype=np.int64)
+        tcl = np.empty((K, 2), dtype=np.int64)
+        wants = np.empty(K, dtype=np.bool_)
+        cur = np.empty((K, 2), dtype=np.int64)
+        blk = np.empty((B, K), dtype=np.bool_)
+        n_marks = np.empty(n_rows, dtype=np.int64)
+        mcell = np.empty((n_rows, K), dtype=np.int64)
+        msave = np.empty((n_rows, K, 3), dtype=np.int8)
+        frozen_f = np.empty(n_rows, dtype=np.float32)
+        frozen_i = np.empty((n_rows, 5), dtype=np.int64)
+        ek = np.empty(K * T, dtype=np.int8)
+        ev = np.empty(K * T, dtype=np.bool_)
+        cell = np.empty(K * T, dtype=np.int64)
+        slot = np.full(HW, -1, dtype=np.int32)  # a touched cell's first entry in its team, -1 = none
         for b in range(B):
+            r0 = b * K
+            for k in range(K):  # targets and wanted moves (an out robot's action is 0, never wanted)
+                i = r0 + k
+                a = 0 if out[b, k] else action[i]
+                if a < 0 or a >= moves.shape[0]:
+                    raise ValueError("action out of range (0-3: up, down, left, right)")
+                act[i] = a
+                tpos[k, 0], tpos[k, 1] = pos[i, 0], pos[i, 1]
+                tr, tc = pos[i, 0] + moves[a, 0], pos[i, 1] + moves[a, 1]
+                in_map = 0 <= tr < H and 0 <= tc < W
+                tcl[k, 0], tcl[k, 1] = min(max(tr, 0), H - 1), min(max(tc, 0), W - 1)
+                wants[k] = in_map and not obstacle[i, tcl[k, 0], tcl[k, 1]] and not out[b, k]
+            _resolve_team(tpos, tcl, wants, cur, blk[b])
             for k in range(K):
-                cur[b, k, 0], cur[b, k, 1] = pos[b, k, 0], pos[b, k, 1]
-            for k in range(K):
-                blocked[b, k] = False
-                if not wants[b, k]:
-                    continue
-                tr, tc = target[b, k, 0], target[b, k, 1]
-                hit = False
+                i = r0 + k
+                # the row's marks: the other robots' cells within sensor range, its own blocked target
+                m = 0
                 for j in range(K):
-                    if j != k and cur[b, j, 0] == tr and cur[b, j, 1] == tc:
-                        hit = True
-                        break
-                if hit:
-                    blocked[b, k] = True
+                    if j == k:
+                        if blk[b, k] or out[b, k]:
+                            mcell[i, m] = tcl[k, 0] * W + tcl[k, 1]
+                            m += 1
+                    elif max(abs(cur[k, 0] - cur[j, 0]), abs(cur[k, 1] - cur[j, 1])) <= R:
+                        mcell[i, m] = cur[j, 0] * W + cur[j, 1]
+                        m += 1
+                n_marks[i] = m
+                for q in range(m):  # every save before any mark (a cell may be marked twice)
+                    c = mcell[i, q]
+                    msave[i, q, 0], msave[i, q, 1], msave[i, q, 2] = of[i, c], kf[i, c], cf[i, c]
+                for q in range(m):
+                    of[i, mcell[i, q]] = True
+                if out[b, k]:
+                    frozen_f[i] = energy[i]
+                    frozen_i[i, 0], frozen_i[i, 1], frozen_i[i, 2] = heading[i], steps[i], path[i]
+                    frozen_i[i, 3], frozen_i[i, 4] = bumps[i], revisits[i]
+        _world_step(act, pos, moves, obstacle, known, visited, codes, cost_map, varying, energy, budget,
+                    heading, steps, path, bumps, revisits, n_visited, n_free, t90, t99, th90, th99, R,
+                    moved, bump, new_cell, revisit, cost_out, p_prev, touched, touched_old, touched_first)
+        for b in range(B):
+            r0 = b * K
+            for k in range(K):
+                i = r0 + k
+                for q in range(n_marks[i]):
+                    c = mcell[i, q]
+                    of[i, c], kf[i, c], cf[i, c] = msave[i, q, 0], msave[i, q, 1], msave[i, q, 2]
+                if out[b, k]:  # an out robot keeps its counters and battery; its events are zeroed
+                    energy[i] = frozen_f[i]
+                    heading[i], steps[i], path[i] = frozen_i[i, 0], frozen_i[i, 1], frozen_i[i, 2]
+                    bumps[i], revisits[i] = frozen_i[i, 3], frozen_i[i, 4]
+                    moved[i] = bump[i] = new_cell[i] = revisit[i] = False
+                    cost_out[i] = 0.0
+                robot_blocked[b, k] = blk[b, k]
+                robot_blocks[b, k] += blk[b, k]
+            for k in range(K):  # the union coverage (no two robots share a cell: no write twice)
+                i = r0 + k
+                team_new[b, k] = False
+                if not moved[i]:
+                    continue
+                c = pos[i, 0] * W + pos[i, 1]
+                who = np.int8(k)
+                first = fv[b, c]
+                team_new[b, k] = not tv[b, c]
+                team_n[b] += not tv[b, c]
+                sh[b, c] = sh[b, c] or (first >= 0 and first != who)
+                if first < 0:
+                    fv[b, c] = who
+                tv[b, c] = True
+            # The merge of the touched cells: visited if a toucher visited it, else their highest code
+            # (entries of one cell combine in the slot of its first entry; a row is written only
+            # where its code differs from the merged one).
+            for e in range(K * T):
+                i = r0 + e // T
+                c = touched[i, e % T]
+                cell[e] = c
+                s0 = slot[c]
+                if s0 < 0:
+                    slot[c] = e
+                    ek[e], ev[e] = kf[i, c], vf[i, c]
                 else:
-                    cur[b, k, 0], cur[b, k, 1] = tr, tc
+                    ek[s0] = max(ek[s0], kf[i, c])
+                    ev[s0] = ev[s0] or vf[i, c]
+            for e in range(K * T):
+                c = cell[e]
+                if slot[c] != e:
+                    continue
+                slot[c] = -1
+                vm = ev[e]
+                kv = FREE if vm else ek[e]
+                cv = VISITED if vm else kv
+                for j in range(r0, r0 + K):
+                    if cf[j, c] != cv or kf[j, c] != kv or vf[j, c] != vm:
+                        kf[j, c], vf[j, c], cf[j, c] = kv, vm, cv
+            team_steps[b] += 1
+            for j in range(r0, r0 + K):  # every row's n_visited is the team's; the t-marks follow
+                n_visited[j] = team_n[b]
+                cov = np.float32(n_visited[j]) / np.float32(max(n_free[j], 1))
+                if t90[j] < 0 and cov >= th90:
+                    t90[j] = team_steps[b]
+                if t99[j] < 0 and cov >= th99:
+                    t99[j] = team_steps[b]
+        if not with_outcome:
+            return
+        _outcome(n_visited, n_free, pos, base, energy, steps, max_steps, row_out)
+        for b in range(B):  # full, success, terminated, truncated of the teams
+            r0 = b * K
+            full = team_n[b] >= n_free[r0]
+            success = full
+            term = True
+            horizon = max_steps[r0]
+            for j in range(r0, r0 + K):
+                success = success and row_out[0, j]
+                term = term and (row_out[3, j] or out[b, j - r0])
+                horizon = max(horizon, max_steps[j])
+            team_out[0, b], team_out[1, b], team_out[2, b] = full, success, term
+            team_out[3, b] = team_steps[b] >= horizon and not term
+            if full and makespan[b] < 0:
+                makespan[b] = team_steps[b]
+            for j in range(r0, r0 + K):
+                out[b, j - r0] = out[b, j - r0] or row_out[3, j]
 
 
 def team_resolve(pos: torch.Tensor, target: torch.Tensor, wants: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -718,6 +880,51 @@ def team_resolve(pos: torch.Tensor, target: torch.Tensor, wants: torch.Tensor) -
     blocked = torch.empty(wants.shape, dtype=torch.bool)
     _team_resolve(_np(pos.contiguous()), _np(target.contiguous()), _np(wants.contiguous()), _np(cur), _np(blocked))
     return cur, blocked
+
+
+def team_step(team, action: torch.Tensor) -> tuple:
+    """:meth:`permqn.world.team.TeamWorld.step` of CPU tensors with full communication, for a world
+    that steps fused (:func:`enabled_for`), in one pass (``_team_step``). ``action``: long
+    ``[B * K]``. Returns the rows' :class:`Events`, ``robot_blocked`` and ``team_new`` (bool
+    ``[B, K]``) and, without a mission (``world.rules.active`` off), the outcome rows: bool
+    ``[5, B * K]`` (full, at_base, empty, terminated, truncated of the rows, as :func:`outcome`) and
+    ``[4, B]`` (full, success, terminated, truncated of the teams); with a mission ``None, None``
+    (the caller decides the end)."""
+    t, w = team, team.world
+    n, K, T = w.B, team.K, 1 + w.sensor_range
+    flags = torch.empty(4, n, dtype=torch.bool)  # moved, bump, new_cell, revisit
+    floats = torch.empty(2, n, dtype=torch.float32)  # cost, p_prev
+    touched = torch.empty(n, T, dtype=torch.long)
+    touched_old = torch.empty(n, T, dtype=torch.int8)
+    touched_first = torch.empty(n, T, dtype=torch.bool)
+    per_robot = torch.empty(2, t.B, K, dtype=torch.bool)  # robot_blocked, team_new
+    row_out = torch.empty(5, n, dtype=torch.bool)
+    team_out = torch.empty(4, t.B, dtype=torch.bool)
+    with_outcome = not w.rules.active
+    f, x, r = _np(flags), _np(floats), _np(per_robot)
+    c = w.kernel_consts
+    state = _state_arrays(w)
+    _team_step(_np(action.contiguous()), _np(t.out), K, *state, c.th90, c.th99, w.sensor_range, *_team_arrays(t),
+               with_outcome, f[0], f[1], f[2], f[3], x[0], x[1], _np(touched), _np(touched_old),
+               _np(touched_first), r[0], r[1], _np(row_out), _np(team_out))
+    ev = Events(moved=flags[0], bump=flags[1], new_cell=flags[2], revisit=flags[3], cost=floats[0],
+                p_prev=floats[1], touched=touched, touched_old=touched_old, touched_first=touched_first)
+    if not with_outcome:
+        row_out = team_out = None
+    return ev, per_robot[0], per_robot[1], row_out, team_out
+
+
+def _team_arrays(t) -> tuple:
+    """The team-state arguments of ``_team_step`` after the world's, as numpy views cached while the
+    team keeps the same tensors (as :func:`_state_arrays`)."""
+    w = t.world
+    tensors = (w.max_steps, w.base, t.team_visited, t.first_visitor, t.shared, t.team_n, t.team_steps,
+               t.robot_blocks, t.makespan)
+    cached = t.kernel_views
+    if (cached is None or any(a is not b for a, b in zip(cached[0], tensors))
+            or cached[1][0].ctypes.data != tensors[0].data_ptr()):
+        cached = t.kernel_views = (tensors, tuple(_np(x) for x in tensors))
+    return cached[1]
 
 
 def observe(builder, home, guide_moves, out: torch.Tensor) -> None:

@@ -187,6 +187,10 @@ class TeamWorld:
         self._outcome: Optional[TeamOutcome] = None
         self._groups = torch.ones(B, K, K, dtype=torch.bool, device=self.device)  # last step's groups
         self.fused_resolve = kernels.on(self.device)
+        # The compiled team step (kernels.team_step) runs where the world steps fused and the rule is
+        # compiled, with full communication: its numpy views of the team state, cached there.
+        self.kernel_views: Optional[tuple] = None
+        self._nobody = torch.zeros(B * K, dtype=torch.bool, device=self.device)  # "stranded" without a mission
 
     # ------------------------------------------------------------------------------------------
     # views
@@ -314,6 +318,8 @@ class TeamWorld:
             self._finish_step()
             no = torch.zeros(B, 1, dtype=torch.bool, device=self.device)
             return TeamEvents(rows=ev, robot_blocked=no, team_new=ev.new_cell.view(B, 1))
+        if self.comm_range is None and w.fused and self.fused_resolve:
+            return self._fused_step(action)
         out = self.out.view(-1)
         action = action.masked_fill(out, 0)  # an out robot's action is ignored (made a marked bump)
         frozen = self._snapshot() if bool(out.any()) else None
@@ -369,6 +375,21 @@ class TeamWorld:
         self.team_steps += 1
         self._team_counts(None)
         self._finish_step()
+        return TeamEvents(rows=ev, robot_blocked=blocked, team_new=team_new)
+
+    def _fused_step(self, action: torch.Tensor) -> TeamEvents:
+        """:meth:`step` with full communication in one compiled pass over the cells the step touches
+        (:func:`permqn.world.kernels.team_step`; the same state, events and outcome as the torch ops,
+        tested): the torch ops' merge and marks cost ~100 small ops a step, ten times the world's."""
+        ev, blocked, team_new, row_out, team_out = kernels.team_step(self, action)
+        self._outcome = None
+        if team_out is None:  # a mission: the world's own outcome decides the robots' ends
+            self._finish_step()
+        else:
+            robots = Outcome(full=row_out[0], at_base=row_out[1], empty=row_out[2], success=row_out[0],
+                             terminated=row_out[3], truncated=row_out[4], stranded=self._nobody)
+            self._outcome = TeamOutcome(full=team_out[0], success=team_out[1], terminated=team_out[2],
+                                        truncated=team_out[3], robots=robots)
         return TeamEvents(rows=ev, robot_blocked=blocked, team_new=team_new)
 
     def _resolve(self, pos: torch.Tensor, target: torch.Tensor, wants: torch.Tensor):
