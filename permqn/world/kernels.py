@@ -749,6 +749,7 @@ if numba is not None:
         ek = np.empty(K * T, dtype=np.int8)
         ev = np.empty(K * T, dtype=np.bool_)
         cell = np.empty(K * T, dtype=np.int64)
+        chg = np.empty(K * T, dtype=np.bool_)
         slot = np.full(HW, -1, dtype=np.int32)  # a touched cell's first entry in its team, -1 = none
         for b in range(B):
             r0 = b * K
@@ -812,37 +813,46 @@ if numba is not None:
                 c = pos[i, 0] * W + pos[i, 1]
                 who = np.int8(k)
                 first = fv[b, c]
-                team_new[b, k] = not tv[b, c]
-                team_n[b] += not tv[b, c]
-                sh[b, c] = sh[b, c] or (first >= 0 and first != who)
-                if first < 0:
+                new = not tv[b, c]
+                team_new[b, k] = new
+                team_n[b] += new
+                if first >= 0 and first != who:
+                    sh[b, c] = True
+                elif first < 0:
                     fv[b, c] = who
-                tv[b, c] = True
+                if new:
+                    tv[b, c] = True
             # The merge of the touched cells: visited if a toucher visited it, else their highest code
-            # (entries of one cell combine in the slot of its first entry; a row is written only
-            # where its code differs from the merged one).
+            # (entries of one cell combine in the slot of its first entry). The rows of a team hold
+            # one known map before the step (the reset merges them, every step merges what it
+            # touched), so a cell that no toucher's row changed (its code is the one it had before
+            # the step: the old code of the row's first entry of it) already holds the merged value
+            # in every row; a changed cell takes it in all K rows.
             for e in range(K * T):
-                i = r0 + e // T
-                c = touched[i, e % T]
+                i, t = r0 + e // T, e % T
+                c = touched[i, t]
                 cell[e] = c
                 s0 = slot[c]
                 if s0 < 0:
-                    slot[c] = e
-                    ek[e], ev[e] = kf[i, c], vf[i, c]
+                    slot[c] = s0 = e
+                    ek[e], ev[e], chg[e] = kf[i, c], vf[i, c], False
                 else:
                     ek[s0] = max(ek[s0], kf[i, c])
                     ev[s0] = ev[s0] or vf[i, c]
+                if touched_first[i, t] and cf[i, c] != touched_old[i, t]:
+                    chg[s0] = True
             for e in range(K * T):
                 c = cell[e]
                 if slot[c] != e:
                     continue
                 slot[c] = -1
+                if not chg[e]:
+                    continue
                 vm = ev[e]
                 kv = FREE if vm else ek[e]
                 cv = VISITED if vm else kv
                 for j in range(r0, r0 + K):
-                    if cf[j, c] != cv or kf[j, c] != kv or vf[j, c] != vm:
-                        kf[j, c], vf[j, c], cf[j, c] = kv, vm, cv
+                    kf[j, c], vf[j, c], cf[j, c] = kv, vm, cv
             team_steps[b] += 1
             for j in range(r0, r0 + K):  # every row's n_visited is the team's; the t-marks follow
                 n_visited[j] = team_n[b]
