@@ -20,6 +20,7 @@ place, so the world's tensors stay the same objects.
 
 from __future__ import annotations
 
+import operator
 import os
 
 import numpy as np
@@ -902,26 +903,29 @@ def team_step(team, action: torch.Tensor) -> tuple:
     (the caller decides the end)."""
     t, w = team, team.world
     n, K, T = w.B, team.K, 1 + w.sensor_range
-    flags = torch.empty(4, n, dtype=torch.bool)  # moved, bump, new_cell, revisit
-    floats = torch.empty(2, n, dtype=torch.float32)  # cost, p_prev
-    touched = torch.empty(n, T, dtype=torch.long)
-    touched_old = torch.empty(n, T, dtype=torch.int8)
-    touched_first = torch.empty(n, T, dtype=torch.bool)
-    per_robot = torch.empty(2, t.B, K, dtype=torch.bool)  # robot_blocked, team_new
-    row_out = torch.empty(5, n, dtype=torch.bool)
-    team_out = torch.empty(4, t.B, dtype=torch.bool)
+    # One numpy block per dtype, one tensor per block, its rows by one unbind: a dozen separate
+    # tensors and their numpy views would cost more than the kernel's work at a few hundred robots.
+    flags = np.empty((11, n), dtype=np.bool_)  # moved, bump, new_cell, revisit; 5 outcome rows; 2 per robot
+    floats = np.empty((2, n), dtype=np.float32)  # cost, p_prev
+    touched = np.empty((n, T), dtype=np.int64)
+    touched_old = np.empty((n, T), dtype=np.int8)
+    touched_first = np.empty((n, T), dtype=np.bool_)
+    team_out = np.empty((4, t.B), dtype=np.bool_)
     with_outcome = not w.rules.active
-    f, x, r = _np(flags), _np(floats), _np(per_robot)
+    f, x, r = flags, floats, flags[9:].reshape(2, t.B, K)
     c = w.kernel_consts
-    state = _state_arrays(w)
-    _team_step(_np(action.contiguous()), _np(t.out), K, *state, c.th90, c.th99, w.sensor_range, *_team_arrays(t),
-               with_outcome, f[0], f[1], f[2], f[3], x[0], x[1], _np(touched), _np(touched_old),
-               _np(touched_first), r[0], r[1], _np(row_out), _np(team_out))
-    ev = Events(moved=flags[0], bump=flags[1], new_cell=flags[2], revisit=flags[3], cost=floats[0],
-                p_prev=floats[1], touched=touched, touched_old=touched_old, touched_first=touched_first)
+    _team_step(_np(action.contiguous()), _np(t.out), K, *_state_arrays(w), c.th90, c.th99, w.sensor_range,
+               *_team_arrays(t), with_outcome, f[0], f[1], f[2], f[3], x[0], x[1], touched, touched_old,
+               touched_first, r[0], r[1], f[4:9], team_out)
+    rows = torch.from_numpy(flags).unbind(0)
+    cost, p_prev = torch.from_numpy(floats).unbind(0)
+    ev = Events(moved=rows[0], bump=rows[1], new_cell=rows[2], revisit=rows[3], cost=cost, p_prev=p_prev,
+                touched=torch.from_numpy(touched), touched_old=torch.from_numpy(touched_old),
+                touched_first=torch.from_numpy(touched_first))
+    blocked, team_new = rows[9].view(t.B, K), rows[10].view(t.B, K)
     if not with_outcome:
-        row_out = team_out = None
-    return ev, per_robot[0], per_robot[1], row_out, team_out
+        return ev, blocked, team_new, None, None
+    return ev, blocked, team_new, rows[4:9], torch.from_numpy(team_out).unbind(0)
 
 
 def _team_arrays(t) -> tuple:
@@ -931,7 +935,7 @@ def _team_arrays(t) -> tuple:
     tensors = (w.max_steps, w.base, t.team_visited, t.first_visitor, t.shared, t.team_n, t.team_steps,
                t.robot_blocks, t.makespan)
     cached = t.kernel_views
-    if (cached is None or any(a is not b for a, b in zip(cached[0], tensors))
+    if (cached is None or not all(map(operator.is_, cached[0], tensors))
             or cached[1][0].ctypes.data != tensors[0].data_ptr()):
         cached = t.kernel_views = (tensors, tuple(_np(x) for x in tensors))
     return cached[1]
@@ -1110,7 +1114,7 @@ def _state_arrays(w) -> tuple:
                w.t90, w.t99)
     cached = w.kernel_views
     # identity, and the same memory (a deep copy keeps identities in its memo but not the memory)
-    if (cached is None or any(a is not b for a, b in zip(cached[0], tensors))
+    if (cached is None or not all(map(operator.is_, cached[0], tensors))
             or cached[1][0].ctypes.data != tensors[0].data_ptr()):
         arrays = [_np(t) for t in tensors]
         arrays[1:1] = [w.moves_np]
