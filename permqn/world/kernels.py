@@ -119,9 +119,10 @@ if numba is not None:
     @_jit
     def _world_step(action, pos, moves, obstacle, known, visited, codes, cost_map, varying, energy, budget,
                     heading, steps, path, bumps, revisits, n_visited, n_free, t90, t99, th90, th99, R,
-                    moved, bump, new_cell, revisit, cost_out, p_prev, touched, touched_old, touched_first):
+                    moved, bump, new_cell, revisit, cost_out, p_prev, touched, touched_old, touched_first, lo, hi):
+        """The world step of the rows ``lo .. hi - 1`` (:func:`world_step`: all; ``_team_step``: a chunk of teams)."""
         B, H, W = obstacle.shape
-        for b in range(B):
+        for b in range(lo, hi):
             p_prev[b] = energy[b] / budget[b]
             a = action[b]
             if a < 0 or a >= moves.shape[0]:
@@ -752,116 +753,122 @@ if numba is not None:
         cell = np.empty(K * T, dtype=np.int64)
         chg = np.empty(K * T, dtype=np.bool_)
         slot = np.full(HW, -1, dtype=np.int32)  # a touched cell's first entry in its team, -1 = none
-        for b in range(B):
-            r0 = b * K
-            for k in range(K):  # targets and wanted moves (an out robot's action is 0, never wanted)
-                i = r0 + k
-                a = 0 if out[b, k] else action[i]
-                if a < 0 or a >= moves.shape[0]:
-                    raise ValueError("action out of range (0-3: up, down, left, right)")
-                act[i] = a
-                tpos[k, 0], tpos[k, 1] = pos[i, 0], pos[i, 1]
-                tr, tc = pos[i, 0] + moves[a, 0], pos[i, 1] + moves[a, 1]
-                in_map = 0 <= tr < H and 0 <= tc < W
-                tcl[k, 0], tcl[k, 1] = min(max(tr, 0), H - 1), min(max(tc, 0), W - 1)
-                wants[k] = in_map and not obstacle[i, tcl[k, 0], tcl[k, 1]] and not out[b, k]
-            _resolve_team(tpos, tcl, wants, cur, blk[b])
-            for k in range(K):
-                i = r0 + k
-                # the row's marks: the other robots' cells within sensor range, its own blocked target
-                m = 0
-                for j in range(K):
-                    if j == k:
-                        if blk[b, k] or out[b, k]:
-                            mcell[i, m] = tcl[k, 0] * W + tcl[k, 1]
+        # Teams in chunks of about 64 rows: each pass over a chunk finds the cells of the pass before
+        # it in the cache (three passes over all B * K rows would fetch them three times).
+        chunk = max(1, 64 // K)
+        for b0 in range(0, B, chunk):
+            b1 = min(B, b0 + chunk)
+            for b in range(b0, b1):
+                r0 = b * K
+                for k in range(K):  # targets and wanted moves (an out robot's action is 0, never wanted)
+                    i = r0 + k
+                    a = 0 if out[b, k] else action[i]
+                    if a < 0 or a >= moves.shape[0]:
+                        raise ValueError("action out of range (0-3: up, down, left, right)")
+                    act[i] = a
+                    tpos[k, 0], tpos[k, 1] = pos[i, 0], pos[i, 1]
+                    tr, tc = pos[i, 0] + moves[a, 0], pos[i, 1] + moves[a, 1]
+                    in_map = 0 <= tr < H and 0 <= tc < W
+                    tcl[k, 0], tcl[k, 1] = min(max(tr, 0), H - 1), min(max(tc, 0), W - 1)
+                    wants[k] = in_map and not obstacle[i, tcl[k, 0], tcl[k, 1]] and not out[b, k]
+                _resolve_team(tpos, tcl, wants, cur, blk[b])
+                for k in range(K):
+                    i = r0 + k
+                    # the row's marks: the other robots' cells within sensor range, its own blocked target
+                    m = 0
+                    for j in range(K):
+                        if j == k:
+                            if blk[b, k] or out[b, k]:
+                                mcell[i, m] = tcl[k, 0] * W + tcl[k, 1]
+                                m += 1
+                        elif max(abs(cur[k, 0] - cur[j, 0]), abs(cur[k, 1] - cur[j, 1])) <= R:
+                            mcell[i, m] = cur[j, 0] * W + cur[j, 1]
                             m += 1
-                    elif max(abs(cur[k, 0] - cur[j, 0]), abs(cur[k, 1] - cur[j, 1])) <= R:
-                        mcell[i, m] = cur[j, 0] * W + cur[j, 1]
-                        m += 1
-                n_marks[i] = m
-                for q in range(m):  # every save before any mark (a cell may be marked twice)
-                    c = mcell[i, q]
-                    msave[i, q, 0], msave[i, q, 1], msave[i, q, 2] = of[i, c], kf[i, c], cf[i, c]
-                for q in range(m):
-                    of[i, mcell[i, q]] = True
-                if out[b, k]:
-                    frozen_f[i] = energy[i]
-                    frozen_i[i, 0], frozen_i[i, 1], frozen_i[i, 2] = heading[i], steps[i], path[i]
-                    frozen_i[i, 3], frozen_i[i, 4] = bumps[i], revisits[i]
-        _world_step(act, pos, moves, obstacle, known, visited, codes, cost_map, varying, energy, budget,
-                    heading, steps, path, bumps, revisits, n_visited, n_free, t90, t99, th90, th99, R,
-                    moved, bump, new_cell, revisit, cost_out, p_prev, touched, touched_old, touched_first)
-        for b in range(B):
-            r0 = b * K
-            for k in range(K):
-                i = r0 + k
-                for q in range(n_marks[i]):
-                    c = mcell[i, q]
-                    of[i, c], kf[i, c], cf[i, c] = msave[i, q, 0], msave[i, q, 1], msave[i, q, 2]
-                if out[b, k]:  # an out robot keeps its counters and battery; its events are zeroed
-                    energy[i] = frozen_f[i]
-                    heading[i], steps[i], path[i] = frozen_i[i, 0], frozen_i[i, 1], frozen_i[i, 2]
-                    bumps[i], revisits[i] = frozen_i[i, 3], frozen_i[i, 4]
-                    moved[i] = bump[i] = new_cell[i] = revisit[i] = False
-                    cost_out[i] = 0.0
-                robot_blocked[b, k] = blk[b, k]
-                robot_blocks[b, k] += blk[b, k]
-            for k in range(K):  # the union coverage (no two robots share a cell: no write twice)
-                i = r0 + k
-                team_new[b, k] = False
-                if not moved[i]:
-                    continue
-                c = pos[i, 0] * W + pos[i, 1]
-                who = np.int8(k)
-                first = fv[b, c]
-                new = not tv[b, c]
-                team_new[b, k] = new
-                team_n[b] += new
-                if first >= 0 and first != who:
-                    sh[b, c] = True
-                elif first < 0:
-                    fv[b, c] = who
-                if new:
-                    tv[b, c] = True
-            # The merge of the touched cells: visited if a toucher visited it, else their highest code
-            # (entries of one cell combine in the slot of its first entry). The rows of a team hold
-            # one known map before the step (the reset merges them, every step merges what it
-            # touched), so a cell that no toucher's row changed (its code is the one it had before
-            # the step: the old code of the row's first entry of it) already holds the merged value
-            # in every row; a changed cell takes it in all K rows.
-            for e in range(K * T):
-                i, t = r0 + e // T, e % T
-                c = touched[i, t]
-                cell[e] = c
-                s0 = slot[c]
-                if s0 < 0:
-                    slot[c] = s0 = e
-                    ek[e], ev[e], chg[e] = kf[i, c], vf[i, c], False
-                else:
-                    ek[s0] = max(ek[s0], kf[i, c])
-                    ev[s0] = ev[s0] or vf[i, c]
-                if touched_first[i, t] and cf[i, c] != touched_old[i, t]:
-                    chg[s0] = True
-            for e in range(K * T):
-                c = cell[e]
-                if slot[c] != e:
-                    continue
-                slot[c] = -1
-                if not chg[e]:
-                    continue
-                vm = ev[e]
-                kv = FREE if vm else ek[e]
-                cv = VISITED if vm else kv
-                for j in range(r0, r0 + K):
-                    kf[j, c], vf[j, c], cf[j, c] = kv, vm, cv
-            team_steps[b] += 1
-            for j in range(r0, r0 + K):  # every row's n_visited is the team's; the t-marks follow
-                n_visited[j] = team_n[b]
-                cov = np.float32(n_visited[j]) / np.float32(max(n_free[j], 1))
-                if t90[j] < 0 and cov >= th90:
-                    t90[j] = team_steps[b]
-                if t99[j] < 0 and cov >= th99:
-                    t99[j] = team_steps[b]
+                    n_marks[i] = m
+                    for q in range(m):  # every save before any mark (a cell may be marked twice)
+                        c = mcell[i, q]
+                        msave[i, q, 0], msave[i, q, 1], msave[i, q, 2] = of[i, c], kf[i, c], cf[i, c]
+                    for q in range(m):
+                        of[i, mcell[i, q]] = True
+                    if out[b, k]:
+                        frozen_f[i] = energy[i]
+                        frozen_i[i, 0], frozen_i[i, 1], frozen_i[i, 2] = heading[i], steps[i], path[i]
+                        frozen_i[i, 3], frozen_i[i, 4] = bumps[i], revisits[i]
+            _world_step(act, pos, moves, obstacle, known, visited, codes, cost_map, varying, energy, budget,
+                        heading, steps, path, bumps, revisits, n_visited, n_free, t90, t99, th90, th99, R,
+                        moved, bump, new_cell, revisit, cost_out, p_prev, touched, touched_old, touched_first,
+                        b0 * K, b1 * K)
+            for b in range(b0, b1):
+                r0 = b * K
+                for k in range(K):
+                    i = r0 + k
+                    for q in range(n_marks[i]):
+                        c = mcell[i, q]
+                        of[i, c], kf[i, c], cf[i, c] = msave[i, q, 0], msave[i, q, 1], msave[i, q, 2]
+                    if out[b, k]:  # an out robot keeps its counters and battery; its events are zeroed
+                        energy[i] = frozen_f[i]
+                        heading[i], steps[i], path[i] = frozen_i[i, 0], frozen_i[i, 1], frozen_i[i, 2]
+                        bumps[i], revisits[i] = frozen_i[i, 3], frozen_i[i, 4]
+                        moved[i] = bump[i] = new_cell[i] = revisit[i] = False
+                        cost_out[i] = 0.0
+                    robot_blocked[b, k] = blk[b, k]
+                    robot_blocks[b, k] += blk[b, k]
+                for k in range(K):  # the union coverage (no two robots share a cell: no write twice)
+                    i = r0 + k
+                    team_new[b, k] = False
+                    if not moved[i]:
+                        continue
+                    c = pos[i, 0] * W + pos[i, 1]
+                    who = np.int8(k)
+                    first = fv[b, c]
+                    new = not tv[b, c]
+                    team_new[b, k] = new
+                    team_n[b] += new
+                    if first >= 0 and first != who:
+                        sh[b, c] = True
+                    elif first < 0:
+                        fv[b, c] = who
+                    if new:
+                        tv[b, c] = True
+                # The merge of the touched cells: visited if a toucher visited it, else their highest code
+                # (entries of one cell combine in the slot of its first entry). The rows of a team hold
+                # one known map before the step (the reset merges them, every step merges what it
+                # touched), so a cell that no toucher's row changed (its code is the one it had before
+                # the step: the old code of the row's first entry of it) already holds the merged value
+                # in every row; a changed cell takes it in all K rows.
+                for e in range(K * T):
+                    i, t = r0 + e // T, e % T
+                    c = touched[i, t]
+                    cell[e] = c
+                    s0 = slot[c]
+                    if s0 < 0:
+                        slot[c] = s0 = e
+                        ek[e], ev[e], chg[e] = kf[i, c], vf[i, c], False
+                    else:
+                        ek[s0] = max(ek[s0], kf[i, c])
+                        ev[s0] = ev[s0] or vf[i, c]
+                    if touched_first[i, t] and cf[i, c] != touched_old[i, t]:
+                        chg[s0] = True
+                for e in range(K * T):
+                    c = cell[e]
+                    if slot[c] != e:
+                        continue
+                    slot[c] = -1
+                    if not chg[e]:
+                        continue
+                    vm = ev[e]
+                    kv = FREE if vm else ek[e]
+                    cv = VISITED if vm else kv
+                    for j in range(r0, r0 + K):
+                        kf[j, c], vf[j, c], cf[j, c] = kv, vm, cv
+                team_steps[b] += 1
+                for j in range(r0, r0 + K):  # every row's n_visited is the team's; the t-marks follow
+                    n_visited[j] = team_n[b]
+                    cov = np.float32(n_visited[j]) / np.float32(max(n_free[j], 1))
+                    if t90[j] < 0 and cov >= th90:
+                        t90[j] = team_steps[b]
+                    if t99[j] < 0 and cov >= th99:
+                        t99[j] = team_steps[b]
         if not with_outcome:
             return
         _outcome(n_visited, n_free, pos, base, energy, steps, max_steps, row_out)
@@ -1101,7 +1108,7 @@ def world_step(world, action: torch.Tensor):
     f, x = _np(flags), _np(floats)
     c = w.kernel_consts
     _world_step(_np(action.contiguous()), *_state_arrays(w), c.th90, c.th99, w.sensor_range,
-                f[0], f[1], f[2], f[3], x[0], x[1], _np(touched), _np(touched_old), _np(touched_first))
+                f[0], f[1], f[2], f[3], x[0], x[1], _np(touched), _np(touched_old), _np(touched_first), 0, B)
     return Events(moved=flags[0], bump=flags[1], new_cell=flags[2], revisit=flags[3], cost=floats[0],
                   p_prev=floats[1], touched=touched, touched_old=touched_old, touched_first=touched_first)
 
