@@ -326,7 +326,7 @@ def _team_state(tw):
 
 
 @pytest.mark.parametrize("options", [dict(budget_factor=0.8), dict(sensor_range=3, budget_factor=(0.3, 1.5)),
-                                     dict(return_to_base=True, budget_factor=0.5)])
+                                     dict(return_to_base=True, budget_factor=0.5, high_cost_density=0.3)])
 @pytest.mark.parametrize("K", [2, 5, 16])
 def test_compiled_and_torch_team_step_agree_step_by_step(K, options):
     """kernels.team_step (full communication, the world fused) and the torch ops give the same state,

@@ -10,6 +10,10 @@ robot, compiled by numba: same state, same events, same bytes (``tests/test_fuse
 paths side by side over random trajectories and compares every state tensor, event and
 observation; the reward terms, computed here in float64, agree with torch's float32 to rounding).
 
+:func:`team_step` runs :meth:`permqn.world.team.TeamWorld.step` with full communication the same
+way (the occupancy rule, the marks around the world step, the union coverage and the merge of the
+touched cells into every team mate's map).
+
 They cover the paper's task and the ``return_to_base`` mission: no dock action and no dynamic
 obstacles (those keep the torch path, as does every non-CPU device). ``PERMQN_FUSED=0`` in the
 environment turns them off; without numba installed they are off.

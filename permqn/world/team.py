@@ -22,6 +22,12 @@ every row of a team holds the team's true map). Around each world step it adds t
   Robots that stay in one group share only each step's news (the cells they touched); a group that
   gains a member merges its members' whole maps, which costs ``K * H * W`` per team.
 
+On the CPU, with full communication and the world on its compiled kernels
+(:func:`permqn.world.kernels.enabled_for`), a step is one compiled pass,
+:func:`permqn.world.kernels.team_step`, that touches only the cells the step touched (the same
+state, events and outcome as the torch operations, tested step by step); limited communication and
+other devices take the torch operations.
+
 Coverage is the team's: a row's ``n_visited`` is the number of cells visited by any robot of the
 team (the true union, whatever the robot knows), so the world's ``full`` and its ``t90`` /
 ``t99`` marks are the team's. Each robot keeps its own battery, base, counters and mission state
