@@ -750,6 +750,7 @@ if numba is not None:
         n_marks = np.empty(n_rows, dtype=np.int64)
         mcell = np.empty((n_rows, K), dtype=np.int64)
         msave = np.empty((n_rows, K, 3), dtype=np.int8)
+        mray = np.empty((n_rows, K), dtype=np.bool_)  # the mark is on the row's target or sensor ray
         frozen_f = np.empty(n_rows, dtype=np.float32)
         frozen_i = np.empty((n_rows, 5), dtype=np.int64)
         ek = np.empty(K * T, dtype=np.int8)
@@ -757,6 +758,8 @@ if numba is not None:
         cell = np.empty(K * T, dtype=np.int64)
         chg = np.empty(K * T, dtype=np.bool_)
         slot = np.full(HW, -1, dtype=np.int32)  # a touched cell's first entry in its team, -1 = none
+        by_box = (2 * R + 1) ** 2 < K
+        occ = np.zeros(HW if by_box else 1, dtype=np.bool_)  # the cells of the team's robots (by_box)
         # Teams in chunks of about 64 rows: each pass over a chunk finds the cells of the pass before
         # it in the cache (three passes over all B * K rows would fetch them three times).
         chunk = max(1, 64 // K)
@@ -776,28 +779,53 @@ if numba is not None:
                     tcl[k, 0], tcl[k, 1] = min(max(tr, 0), H - 1), min(max(tc, 0), W - 1)
                     wants[k] = in_map and not obstacle[i, tcl[k, 0], tcl[k, 1]] and not out[b, k]
                 _resolve_team(tpos, tcl, wants, cur, blk[b])
+                if by_box:  # the team's cells, for the look-ups around each robot
+                    for j in range(K):
+                        occ[cur[j, 0] * W + cur[j, 1]] = True
                 for k in range(K):
                     i = r0 + k
-                    # the row's marks: the other robots' cells within sensor range, its own blocked target
+                    # The row's marks: its own blocked target, the other robots' cells within sensor
+                    # range (pairwise, or with many robots the cells of the box around it).
                     m = 0
-                    for j in range(K):
-                        if j == k:
-                            if blk[b, k] or out[b, k]:
-                                mcell[i, m] = tcl[k, 0] * W + tcl[k, 1]
+                    if blk[b, k] or out[b, k]:
+                        mcell[i, m] = tcl[k, 0] * W + tcl[k, 1]
+                        m += 1
+                    if by_box:
+                        for r in range(max(cur[k, 0] - R, 0), min(cur[k, 0] + R, H - 1) + 1):
+                            for c in range(max(cur[k, 1] - R, 0), min(cur[k, 1] + R, W - 1) + 1):
+                                if occ[r * W + c] and not (r == cur[k, 0] and c == cur[k, 1]):
+                                    mcell[i, m] = r * W + c
+                                    m += 1
+                    else:
+                        for j in range(K):
+                            if j != k and max(abs(cur[k, 0] - cur[j, 0]), abs(cur[k, 1] - cur[j, 1])) <= R:
+                                mcell[i, m] = cur[j, 0] * W + cur[j, 1]
                                 m += 1
-                        elif max(abs(cur[k, 0] - cur[j, 0]), abs(cur[k, 1] - cur[j, 1])) <= R:
-                            mcell[i, m] = cur[j, 0] * W + cur[j, 1]
-                            m += 1
                     n_marks[i] = m
-                    for q in range(m):  # every save before any mark (a cell may be marked twice)
+                    # Every save before any mark (a cell may be marked twice). The world step writes
+                    # knowledge only on the row's target and sensor ray: elsewhere a mark's save and
+                    # restore are its obstacle bit alone.
+                    a = act[i]
+                    for q in range(m):
                         c = mcell[i, q]
-                        msave[i, q, 0], msave[i, q, 1], msave[i, q, 2] = of[i, c], kf[i, c], cf[i, c]
+                        msave[i, q, 0] = of[i, c]
+                        hit = c == tcl[k, 0] * W + tcl[k, 1]
+                        for t in range(1, R + 1):
+                            sr = min(max(cur[k, 0] + t * moves[a, 0], 0), H - 1)
+                            sc = min(max(cur[k, 1] + t * moves[a, 1], 0), W - 1)
+                            hit = hit or c == sr * W + sc
+                        mray[i, q] = hit
+                        if hit:
+                            msave[i, q, 1], msave[i, q, 2] = kf[i, c], cf[i, c]
                     for q in range(m):
                         of[i, mcell[i, q]] = True
                     if out[b, k]:
                         frozen_f[i] = energy[i]
                         frozen_i[i, 0], frozen_i[i, 1], frozen_i[i, 2] = heading[i], steps[i], path[i]
                         frozen_i[i, 3], frozen_i[i, 4] = bumps[i], revisits[i]
+                if by_box:
+                    for j in range(K):
+                        occ[cur[j, 0] * W + cur[j, 1]] = False
             _world_step(act, pos, moves, obstacle, known, visited, codes, cost_map, varying, energy, budget,
                         heading, steps, path, bumps, revisits, n_visited, n_free, t90, t99, th90, th99, R,
                         moved, bump, new_cell, revisit, cost_out, p_prev, touched, touched_old, touched_first,
@@ -808,7 +836,9 @@ if numba is not None:
                     i = r0 + k
                     for q in range(n_marks[i]):
                         c = mcell[i, q]
-                        of[i, c], kf[i, c], cf[i, c] = msave[i, q, 0], msave[i, q, 1], msave[i, q, 2]
+                        of[i, c] = msave[i, q, 0]
+                        if mray[i, q]:
+                            kf[i, c], cf[i, c] = msave[i, q, 1], msave[i, q, 2]
                     if out[b, k]:  # an out robot keeps its counters and battery; its events are zeroed
                         energy[i] = frozen_f[i]
                         heading[i], steps[i], path[i] = frozen_i[i, 0], frozen_i[i, 1], frozen_i[i, 2]
