@@ -12,13 +12,18 @@ family and of all; a set whose coverage is below 1 shows it as ``cov=...``.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import json
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from permqn.cli import eval as eval_cli  # noqa: E402
+from permqn.common.errors import cli_errors  # noqa: E402
 
 #: (family, eval.py arguments): the sets of docs/research/neural.md, "Guide actions" and "Whole episodes".
 SETS = [
@@ -32,11 +37,10 @@ SETS = [
 
 
 def score(policy: str, args: list, out: Path) -> dict:
-    cmd = [sys.executable, "eval.py", "--policy", policy, *args, "--episodes", "2", "--json", str(out)]
-    r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
-    if r.returncode != 0:
-        sys.stderr.write(r.stderr)
-        raise SystemExit(r.returncode)
+    """``eval.py --policy POLICY ARGS --episodes 2`` (its entry point, in this process; its table is not
+    printed): the aggregate of its JSON."""
+    with contextlib.redirect_stdout(io.StringIO()):
+        eval_cli.main(["--policy", policy, *args, "--episodes", "2", "--json", str(out)])
     return json.loads(out.read_text())["aggregate"]
 
 
@@ -64,4 +68,5 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    with cli_errors():
+        main()

@@ -6,9 +6,11 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
+from conftest import run_script
 from permqn.cli.eval import main
 from permqn.common.errors import InputError
 
@@ -47,9 +49,13 @@ def test_team_json_in_process(tmp_path):
     assert (tmp_path / "random-8-8-0.1-0.gif").stat().st_size > 0  # --animate: one per map
 
 
-def _eval(*args, cwd):
-    return subprocess.run([sys.executable, str(ROOT / "eval.py"), *args], cwd=cwd, capture_output=True, text=True,
-                          timeout=300)
+def _eval(*args, cwd, process: bool = False):
+    """``eval.py ARGS`` in ``cwd``: a real process with ``process``, else its entry point in this one."""
+    if process:
+        return subprocess.run([sys.executable, str(ROOT / "eval.py"), *args], cwd=cwd, capture_output=True,
+                              text=True, timeout=300)
+    rc, stdout, stderr = run_script("permqn.cli.eval", list(args), cwd=cwd)
+    return SimpleNamespace(returncode=rc, stdout=stdout, stderr=stderr)
 
 
 @pytest.mark.slow
@@ -67,7 +73,8 @@ def test_one_robot_with_a_single_robot_policy_keeps_todays_json(tmp_path):
 
 @pytest.mark.slow
 def test_team_eval_subprocess_gif_and_error(tmp_path):
-    r = _eval("--policy", "frontier-team", "--robots", "2", "--json", "t.json", "--gif", "t.gif", *TINY, cwd=tmp_path)
+    r = _eval("--policy", "frontier-team", "--robots", "2", "--json", "t.json", "--gif", "t.gif", *TINY, cwd=tmp_path,
+              process=True)
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "t.gif").is_file() and json.loads((tmp_path / "t.json").read_text())["robots"] == 2
     r = _eval("--policy", "frontier-team", "--robots", "65", *TINY, cwd=tmp_path)

@@ -234,9 +234,8 @@ def test_window_teacher_uses_the_robots_heading(tmp_path):
 
 @pytest.mark.slow
 def test_selection_sets_script_prints_a_row_per_policy():
-    r = subprocess.run([sys.executable, "scripts/selection_sets.py", "frontier", "--sets", "iid"], cwd=ROOT,
-                       capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr[-2000:]
-    row = next(line for line in r.stdout.splitlines() if line.startswith("| frontier"))
+    rc, stdout, stderr = run_script("scripts/selection_sets.py", ["frontier", "--sets", "iid"])
+    assert rc == 0, stderr[-2000:]
+    row = next(line for line in stdout.splitlines() if line.startswith("| frontier"))
     cells = [c.strip() for c in row.strip("|").split("|")]
     assert len(cells) == 1 + 3 + 1 + 1 and all(1.0 <= float(c) < 3.0 for c in cells[1:])
