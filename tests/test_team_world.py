@@ -11,7 +11,7 @@ import torch
 
 from permqn.common.errors import InputError
 from permqn.common.maps import RandomMaps, load_map
-from permqn.world.cells import DOCK, OBSTACLE, UNKNOWN, VISITED
+from permqn.world.cells import DOCK, VISITED
 from permqn.world.core import World
 from permqn.world.missions import MissionRules
 from permqn.world.team import MAX_ROBOTS, TeamWorld, comm_groups, team_bases
