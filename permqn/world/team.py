@@ -276,7 +276,7 @@ class TeamWorld:
                     cpu_gen: torch.Generator) -> None:
         """Move robots ``k > 0`` of each team from their drawn bases to robot 0's nearest free cells;
         give the team robot 0's moving obstacles."""
-        w, K, H, W = self.world, self.K, self.H, self.W
+        w, K = self.world, self.K
         n = teams.numel()
         base0 = w.base[rows].view(n, K, 2)[:, 0].cpu().tolist()
         free = (~grids).cpu().numpy()

@@ -9,7 +9,6 @@ size depends on the view settings only, never on the map, so one network runs on
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Optional, Sequence
 
 import torch
