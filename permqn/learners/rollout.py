@@ -40,6 +40,13 @@ if kernels.numba is not None:
         return 0 <= r < H and 0 <= c < W and not visited[r, c] and (known[r, c] == UNKNOWN or known[r, c] == FREE)
 
     @kernels.njit()
+    def _walk_scratch(H, W):
+        """The scratch arrays of one simulated robot on an ``H x W`` map: its ``known`` and ``visited``
+        copies, and ``p1``, ``mv``, ``dist`` for :func:`_base_move`'s search."""
+        return (np.empty((H, W), dtype=np.int8), np.empty((H, W), dtype=np.bool_), np.empty((1, 2), dtype=np.int64),
+                np.empty((1, 4), dtype=np.bool_), np.empty(1, dtype=np.int64))
+
+    @kernels.njit()
     def _base_move(known, visited, r, c, heading, moves, p1, mv, dist):
         """The rollout base planner's move at ``(r, c)`` (module docstring): the adjacent open cell
         with the fewest open neighbours, then the heading, then action order; else the first move,
@@ -73,11 +80,7 @@ if kernels.numba is not None:
         ``visited0``, ``pos0``, ``heading0``, ``remaining0`` cells to cover, ``energy0`` left)."""
         n = first.shape[0]
         _, H, W = obstacle.shape
-        known = np.empty((H, W), dtype=np.int8)
-        visited = np.empty((H, W), dtype=np.bool_)
-        p1 = np.empty((1, 2), dtype=np.int64)
-        mv = np.empty((1, 4), dtype=np.bool_)
-        dist = np.empty(1, dtype=np.int64)
+        known, visited, p1, mv, dist = _walk_scratch(H, W)
         for j in range(n):
             b = robot[j]
             known[:, :] = known0[b]
@@ -348,14 +351,10 @@ if kernels.numba is not None:
         when the path breaks, or after ``step_cap`` steps."""
         n = robot.shape[0]
         _, H, W = obstacle.shape
-        known = np.empty((H, W), dtype=np.int8)
-        visited = np.empty((H, W), dtype=np.bool_)
+        known, visited, p1, mv, dist = _walk_scratch(H, W)
         parent = np.empty(H * W, dtype=np.int64)
         queue = np.empty(H * W, dtype=np.int64)
         path = np.empty(H * W, dtype=np.int64)
-        p1 = np.empty((1, 2), dtype=np.int64)
-        mv = np.empty((1, 4), dtype=np.bool_)
-        dist = np.empty(1, dtype=np.int64)
         for j in range(n):
             b = robot[j]
             r0, r1, c0, c1 = bounds[j, 0], bounds[j, 1], bounds[j, 2], bounds[j, 3]
