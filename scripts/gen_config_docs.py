@@ -16,7 +16,7 @@ OUT = ROOT / "docs" / "configuration.md"
 
 GROUPS = [("(top level)", C.Config), ("env", C.EnvConfig), ("reward", C.RewardConfig),
           ("replay", C.ReplayConfig), ("memory", C.MemoryConfig), ("tabular", C.TabularConfig),
-          ("dqn", C.DQNConfig), ("train", C.TrainConfig), ("collector", C.CollectorConfig),
+          ("dqn", C.DQNConfig), ("team", C.TeamConfig), ("train", C.TrainConfig), ("collector", C.CollectorConfig),
           ("logging", C.LoggingConfig)]
 
 

@@ -77,7 +77,7 @@ def test_compiled_scores_equal_the_reference():
     for cell in [(4, 4), (0, 0), (8, 3)]:
         for move in range(4):
             fr, fc = [(-1, 0), (1, 0), (0, -1), (0, 1)][move]
-            got = window._score(known.numpy(), visited.numpy(), cell[0], cell[1], fr, fc, 9, 9, w.numpy(), 0, R)
+            got = window.score_at(known.numpy(), visited.numpy(), cell[0], cell[1], fr, fc, 9, 9, w.numpy(), 0, R)
             want = window.window_score(window.window_classes(known, visited, cell, move, R), w, R)
             assert got == pytest.approx(want)
 

@@ -120,13 +120,14 @@ def check_args(args: argparse.Namespace) -> None:
         raise InputError("--robots", f"must be from 1 to {MAX_ROBOTS}, got {args.robots}")
     if args.comm_range is not None and args.comm_range < 0:
         raise InputError("--comm-range", f"must be >= 0, got {args.comm_range}")
-    team = args.policy in names.TEAM_PLANNERS
+    team = args.policy in names.TEAM_PLANNERS or names.is_team_model(args.policy)
+    args.team = team
     if args.robots is not None and args.robots > 1 and not team:
         raise InputError("--policy", f"{args.policy} drives one robot; with --robots {args.robots} use one of "
-                                     f"{', '.join(names.TEAM_PLANNERS)}")
+                                     f"{', '.join(names.TEAM_PLANNERS)} or a team model")
     for opt, value in (("--comm-range", args.comm_range), ("--gif", args.gif)):
         if value is not None and not team:
-            raise InputError(opt, f"needs a team policy ({', '.join(names.TEAM_PLANNERS)})")
+            raise InputError(opt, f"needs a team policy ({', '.join(names.TEAM_PLANNERS)}) or a team model")
     if team and args.plot is not None:
         raise InputError("--plot", "is not drawn for teams (use --gif or --animate)")
     if team and args.workers > 1:
@@ -165,7 +166,7 @@ def main(argv=None) -> None:
     if args.device == "cpu":
         # Evaluation steps small batches: torch's per-op threading costs more than it gains there.
         torch.set_num_threads(1)
-    if args.policy in names.TEAM_PLANNERS:
+    if args.team:
         return main_team(args, map_paths, random_maps)
     env_kwargs: dict = {}
     if args.policy in BASELINES:
@@ -212,11 +213,18 @@ def main(argv=None) -> None:
 
 
 def main_team(args: argparse.Namespace, map_paths: list, random_maps) -> None:
-    """``eval.py --policy TEAM-PLANNER --robots K``: the team evaluation (docs/teams.md)."""
+    """``eval.py --policy TEAM-PLANNER|TEAM-MODEL --robots K``: the team evaluation (docs/teams.md)."""
     from permqn.common import checkpoint
     from permqn.evaluation.team_episodes import evaluate_team_maps
-    from permqn.planners.team import make_team_policy
+    from permqn.planners.team import TeamSafeReturn, make_team_policy
 
+    if args.policy in names.TEAM_PLANNERS:
+        make = lambda env: make_team_policy(args.policy, env, seed=args.seed, safe_return=args.safe_return)  # noqa: E731
+    else:
+        from permqn.learners import team_checkpoint_policy
+
+        model = team_checkpoint_policy(names.model_path(args.policy))
+        make = (lambda env: TeamSafeReturn(model(env), env)) if args.safe_return else model
     robots = 1 if args.robots is None else args.robots
     mission = args.return_to_base or args.recharge > 0
     env_kwargs = dict(dock=mission, recharge=args.recharge, charge_steps=args.charge_steps,
@@ -224,8 +232,7 @@ def main_team(args: argparse.Namespace, map_paths: list, random_maps) -> None:
     animate = args.animate is not None or args.gif is not None
     try:
         result, figures = evaluate_team_maps(
-            lambda env: make_team_policy(args.policy, env, seed=args.seed, safe_return=args.safe_return),
-            map_paths, robots=robots, episodes=args.episodes, seed=args.seed, start=args.start,
+            make, map_paths, robots=robots, episodes=args.episodes, seed=args.seed, start=args.start,
             budget_factor=args.budget_factor, return_to_base=args.return_to_base, random_maps=random_maps,
             device=args.device, env_kwargs=env_kwargs, animate=animate, cell_size=args.cell_size,
             memory_limit_gb=args.memory_limit_gb, progress=lambda name: print(f"evaluated {name}", file=sys.stderr))

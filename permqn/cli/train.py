@@ -101,7 +101,7 @@ def preflight(cfg: Config, resume: bool = False) -> None:
 
         if not torch.cuda.is_available():
             raise InputError("device", "CUDA was asked for but is not available")
-    batch = cfg.tabular.robots if cfg.mode == "tabular" else cfg.env.batch_size
+    batch = {"tabular": cfg.tabular.robots, "team": cfg.team.teams * max(cfg.team.robots)}.get(cfg.mode, cfg.env.batch_size)
     if cfg.env.map == "random":
         h, w = maps.RandomMaps(cfg.env.random_height, cfg.env.random_width, cfg.env.obstacle_density).max_shape
         maps.check_memory(h, w, batch, cfg.env.memory_limit_gb, "env.random_height")
@@ -117,6 +117,12 @@ def preflight(cfg: Config, resume: bool = False) -> None:
     if cfg.mode == "dqn":
         for h, w, _, count in cfg.dqn.eval_random:
             maps.check_memory(h, w, episodes, cfg.env.memory_limit_gb, "dqn.eval_random", generated=count)
+    if cfg.mode == "team":
+        if resume:
+            raise InputError("--resume", "a team run (mode: team) cannot be resumed: start a new run")
+        init = names.model_path(cfg.team.init_from, "team.init_from")
+        if not init.is_file():
+            raise InputError("team.init_from", f"no such checkpoint: {init}")
     if cfg.mode == "dqn" and cfg.dqn.init_from and not resume:
         init = names.model_path(cfg.dqn.init_from, "dqn.init_from")
         if not init.is_file():
@@ -126,6 +132,11 @@ def preflight(cfg: Config, resume: bool = False) -> None:
 def next_steps(run_dir: Path, cfg: Config, metrics: dict) -> str:
     """The lines printed after a run: where its outputs are and what to try next."""
     training = metrics.get("training", {})
+    if cfg.mode == "team":
+        return (f"  TensorBoard: tensorboard --logdir {run_dir / 'tensorboard'}\n"
+                f"  checkpoint:  {run_dir / 'checkpoint.pt'}   metrics: {run_dir / 'metrics.json'}\n"
+                f"  next:        permqn-eval --policy {run_dir / 'checkpoint.pt'} --robots 4 --random 32 32 0.2 3 "
+                f"--episodes 1 --seed 0 --gif team.gif")
     if "train_map" in training:  # a Q-table: its own map, from its base
         start = " ".join(str(v) for v in training["start"])
         maps_arg = f"--maps {training['train_map']} --start {start} --episodes 1"
@@ -143,6 +154,8 @@ def main(argv=None) -> None:
     preflight(cfg, resume)
     if cfg.mode == "tabular":
         from permqn.learners.tabular import train as run
+    elif cfg.mode == "team":
+        from permqn.learners.team_train import train as run
     else:
         from permqn.learners.dqn import train as run
     from permqn.common.logging import RunLogger, flatten
@@ -166,7 +179,8 @@ def main(argv=None) -> None:
         raise
     agg = metrics["aggregate"]
     ok = "success" if agg["success"] >= 0.99 else "done"
-    print(f"{ok}: {run_dir}: coverage {agg['coverage']:.3f}, steps_ratio {agg['steps_ratio']:.3f}, "
+    ratio = ("makespan_ratio", agg["makespan_ratio"]) if cfg.mode == "team" else ("steps_ratio", agg["steps_ratio"])
+    print(f"{ok}: {run_dir}: coverage {agg['coverage']:.3f}, {ratio[0]} {ratio[1]:.3f}, "
           f"success {agg['success']:.2f} (greedy evaluation, metrics.json)")
     print(next_steps(run_dir, cfg, metrics))
 

@@ -113,6 +113,7 @@ def repair_json(path: str | Path, json_path: str | Path) -> bool:
 def read_checkpoint(path: str | Path) -> dict:
     """Load a permqn checkpoint with ``weights_only=True``; problems become :class:`InputError`."""
     ckpt = load(path)
-    if ckpt.get("kind") not in ("tabular", "dqn", "window", "region-dqn"):
-        raise InputError(path, "not a permqn checkpoint (no 'kind' of tabular, dqn, window or region-dqn)")
+    if ckpt.get("kind") not in ("tabular", "dqn", "window", "region-dqn", "team-window"):
+        raise InputError(path, "not a permqn checkpoint (no 'kind' of tabular, dqn, window, region-dqn or "
+                               "team-window)")
     return ckpt

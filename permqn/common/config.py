@@ -648,6 +648,41 @@ class DQNConfig:
 
 
 @dataclass
+class TeamConfig:
+    """The learned team explorer (``mode: team``; :mod:`permqn.learners.team_window`,
+    docs/teams.md#the-learned-team): evolution strategies on whole team episodes of generated maps
+    (``env``'s random maps), minimising the mean makespan ratio.
+
+    Args:
+        robots: team sizes trained on, one per generation in turn (a generation's pairs all run
+            the same maps with the same K).
+        teams: teams (generated maps, fresh each generation) per generation.
+        generations: ES generations.
+        population: antithetic pairs per generation.
+        sigma: perturbation scale, times each weight's own scale (1 for the window scorer's
+            weights, ``team_window.PARAM_SCALES`` for the team weights).
+        lr: Adam step size, in the same units.
+        init_from: the ``kind: window`` model whose first block starts the local scorer (a shipped
+            model's name or a checkpoint file).
+        learn_window: also fit the window scorer's weights (else only the team weights).
+        holdout_teams: fixed held-out generated maps per team size (another seed), scored every
+            ``eval_every`` generations and used for ``metrics.json``.
+        eval_every: generations between held-out scores (and ``checkpoint.pt`` writes).
+    """
+
+    robots: list[int] = field(default_factory=lambda: [2, 4, 8])
+    teams: int = 32
+    generations: int = 90
+    population: int = 8
+    sigma: float = 0.3
+    lr: float = 0.03
+    init_from: str = "window-es"
+    learn_window: bool = True
+    holdout_teams: int = 32
+    eval_every: int = 6
+
+
+@dataclass
 class TrainConfig:
     """The training run.
 
@@ -717,19 +752,21 @@ class Config:
         name: run name prefix (run dirs are ``runs/{name}__{seed}__{time}``).
         seed: the one seed of the run.
         device: ``cpu`` or ``cuda``.
-        mode: ``tabular`` (exact PERM-QN) or ``dqn`` (neural).
+        mode: ``tabular`` (exact PERM-QN), ``dqn`` (neural) or ``team`` (the learned team
+            explorer, :class:`TeamConfig`).
     """
 
     name: str = "default"
     seed: int = 0
     device: str = "cpu"
-    mode: Literal["tabular", "dqn"] = "tabular"
+    mode: Literal["tabular", "dqn", "team"] = "tabular"
     env: EnvConfig = field(default_factory=EnvConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
     replay: ReplayConfig = field(default_factory=ReplayConfig)
     memory: MemoryConfig = field(default_factory=MemoryConfig)
     tabular: TabularConfig = field(default_factory=TabularConfig)
     dqn: DQNConfig = field(default_factory=DQNConfig)
+    team: TeamConfig = field(default_factory=TeamConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     collector: CollectorConfig = field(default_factory=CollectorConfig)
     logging: LoggingConfig = field(default_factory=LoggingConfig)
@@ -930,6 +967,10 @@ RULES: dict = {
     "dqn.eval_missions": eval_missions_list, "dqn.init_from": optional(checkpoint_path),
     "dqn.ignore_channels": channel_name_list, "dqn.guide_actions": ANY,
     "dqn.lr_end": optional(at_least(0)),
+    # team
+    "team.robots": numbers(positive_int=True, min_len=1), "team.teams": at_least(1), "team.generations": at_least(1),
+    "team.population": at_least(1), "team.sigma": above(0), "team.lr": above(0), "team.init_from": checkpoint_path,
+    "team.learn_window": ANY, "team.holdout_teams": at_least(1), "team.eval_every": at_least(1),
     # train
     "train.episodes": at_least(1), "train.total_frames": at_least(1), "train.eval_every": at_least(0),
     "train.eval_episodes": at_least(1), "train.eval_maps": eval_maps_list,
@@ -957,6 +998,11 @@ def _cross_checks(cfg: "Config") -> list[tuple[str, str]]:
         out.append(("dqn.guide_actions", "needs env.obs_guide: true"))
     if cfg.env.obs_home_closer and not cfg.env.obs_home_guide:
         out.append(("env.obs_home_closer", "needs env.obs_home_guide: true"))
+    if cfg.mode == "team" and max(cfg.team.robots) > 64:
+        out.append(("team.robots", f"must be team sizes from 1 to 64, got {cfg.team.robots}"))
+    if cfg.mode == "team" and cfg.env.map != "random":
+        out.append(("env.map", "a team run trains on generated maps: must be 'random' (evaluate map files with "
+                               "eval.py --robots K)"))
     if cfg.collector.backend == "direct" and cfg.collector.workers != 1:
         out.append(("collector.workers", f"backend 'direct' runs one worker, got {cfg.collector.workers}"))
     return out

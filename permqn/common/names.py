@@ -22,6 +22,8 @@ PLANNERS = ("random", "frontier", "warnsdorff", "boustrophedon", "known-map", "k
 TEAM_PLANNERS = ("frontier-team", "coordinated-frontier")
 #: The shipped models (package data in both layouts).
 MODEL_DIR = PACKAGE_DIR / "data" / "models"
+#: Checkpoint kinds that drive a team (eval.py runs them with --robots, as the team planners).
+TEAM_KINDS = ("team-window",)
 
 
 def config_dir() -> Path:
@@ -53,6 +55,19 @@ def config_path(value: str | Path) -> Path:
         raise InputError("--config", f"no shipped config named {value!r} (shipped: {', '.join(config_names())}; "
                                      "or give a path to a YAML file)")
     return path
+
+
+def is_team_model(value: str | Path) -> bool:
+    """Whether ``--policy value`` is a checkpoint of a team policy (:data:`TEAM_KINDS`): a shipped
+    model's name is read from the shipped file, a path from the file (torch loads only then)."""
+    if str(value) in TEAM_PLANNERS or (not _looks_like_path(str(value)) and str(value) not in model_names()):
+        return False
+    path = model_path(value)
+    if not path.is_file():
+        return False
+    from permqn.common.checkpoint import load
+
+    return load(path).get("kind") in TEAM_KINDS
 
 
 def model_path(value: str | Path, key: str = "--policy") -> Path:

@@ -37,8 +37,6 @@ visited or the energy is spent (a cell left costs 2 steps in the objective).
 
 from __future__ import annotations
 
-import math
-import time
 from pathlib import Path
 from typing import Callable, Optional
 
@@ -48,6 +46,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from permqn.common.errors import InputError
+from permqn.learners import es
 from permqn.world import kernels
 from permqn.world.cells import FREE, NEIGHBOUR_OFFSETS, OBSTACLE, UNKNOWN, VISITED
 
@@ -137,7 +136,7 @@ if kernels.numba is not None:
         return stamp, bits, layer, nxt, in_next, np.zeros(1, dtype=np.int64), np.empty(4, dtype=np.bool_)
 
     @njit()
-    def _cls(known, visited, r, c, H, W):
+    def cell_class(known, visited, r, c, H, W):
         if r < 0 or r >= H or c < 0 or c >= W or known[r, c] == OBSTACLE:
             return 0
         if visited[r, c]:
@@ -147,12 +146,12 @@ if kernels.numba is not None:
         return 3
 
     @njit()
-    def _score(known, visited, nr, nc, fr, fc, H, W, w, off, R):
+    def score_at(known, visited, nr, nc, fr, fc, H, W, w, off, R):
         lr, lc = -fc, fr
         s = 0.0
         for i in range(-R, R + 1):
             for j in range(-R, R + 1):
-                cl = _cls(known, visited, nr + i * fr + j * lr, nc + i * fc + j * lc, H, W)
+                cl = cell_class(known, visited, nr + i * fr + j * lr, nc + i * fc + j * lc, H, W)
                 if cl > 0:
                     s += w[off + ((i + R) * (R + 1) + abs(j)) * 3 + cl - 1]
         return s
@@ -165,9 +164,9 @@ if kernels.numba is not None:
         a, best = -1, -1e300
         for q in range(4):
             rr, cc = r + moves[q, 0], c + moves[q, 1]
-            cl = _cls(known, visited, rr, cc, H, W)
+            cl = cell_class(known, visited, rr, cc, H, W)
             if cl == 1 or cl == 3:
-                s = _score(known, visited, rr, cc, moves[q, 0], moves[q, 1], H, W, w, 0, R)
+                s = score_at(known, visited, rr, cc, moves[q, 0], moves[q, 1], H, W, w, 0, R)
                 if q == heading:
                     s += w[nb - 1]
                 if s > best:
@@ -181,7 +180,7 @@ if kernels.numba is not None:
             if mv[q]:
                 if w.shape[0] == nb:  # no far block: the first in action order
                     return q
-                s = _score(known, visited, r + moves[q, 0], c + moves[q, 1], moves[q, 0], moves[q, 1], H, W, w, nb, R)
+                s = score_at(known, visited, r + moves[q, 0], c + moves[q, 1], moves[q, 0], moves[q, 1], H, W, w, nb, R)
                 if q == heading:
                     s += w[2 * nb - 1]
                 if s > best:
@@ -228,7 +227,7 @@ def _need_numba() -> None:
         raise RuntimeError("the window scorer is compiled by numba, which is not installed")
 
 
-def _check_weights(weights: torch.Tensor, radius: int) -> np.ndarray:
+def check_weights(weights: torch.Tensor, radius: int) -> np.ndarray:
     w = np.ascontiguousarray(torch.as_tensor(weights, dtype=torch.float64).numpy())
     if w.ndim != 1 or w.shape[0] not in (block_size(radius), 2 * block_size(radius)):
         raise ValueError(f"weights of length {w.shape} do not fit radius {radius} "
@@ -256,7 +255,7 @@ def simulate(state: WorldState, weights: torch.Tensor, radius: int) -> np.ndarra
     """Steps_ratio (steps / n_free, a cell left costing 2 steps) of every robot of ``state`` run to
     the end with the window policy ``weights`` (float64 ``[B]``; numba threads split the robots)."""
     _need_numba()
-    w = _check_weights(weights, radius)
+    w = check_weights(weights, radius)
     out = np.empty(state.obstacle.shape[0], dtype=np.int64)
     _episodes(state.obstacle, state.known, state.visited, state.pos, state.heading, state.remaining, state.energy,
               state.sensor_range, MOVES_NP, w, int(radius), out)
@@ -283,7 +282,7 @@ class WindowPolicy(TensorDictModuleBase):
         self.in_keys = ["known_map", "position", "step_count"]
         self.out_keys = ["action"]
         self.radius = int(radius)
-        self._w = _check_weights(weights, self.radius)
+        self._w = check_weights(weights, self.radius)
         self._heading = np.zeros(0, dtype=np.int64)
 
     def set_heading(self, heading: np.ndarray) -> None:
@@ -323,40 +322,17 @@ def evolve(draw: Callable[[int], WorldState], weights: torch.Tensor, radius: int
            population: int, sigma: float, lr: float, seed: int, holdout: Optional[WorldState] = None,
            eval_every: int = 10, log: Optional[Callable[[int, dict, torch.Tensor], None]] = None
            ) -> tuple[torch.Tensor, list]:
-    """Evolution strategies (antithetic pairs, common maps per generation, Adam on the estimated
-    gradient; ours: the settings of ``scripts/train_window.py``) minimising the mean steps_ratio.
-
-    Every generation draws fresh maps (``draw(generation)``), scores ``population`` pairs
-    ``weights +- sigma * eps`` on the same maps (so the map's randomness cancels in each pair's
-    difference), and takes an Adam step of size ``lr`` along ``mean((f+ - f-) eps) / (2 sigma)``.
-    Every ``eval_every`` generations (and the first and last) the current weights are scored on
-    ``holdout`` (fixed maps, never trained on). Returns the final weights and the history (one dict
-    per logged generation: ``generation``, ``train``, ``holdout``, ``seconds``); ``log`` is called
-    with each and the weights of that generation.
-    """
-    rng = np.random.default_rng(seed)
-    w = _check_weights(weights, radius).copy()
-    m = np.zeros_like(w)
-    v = np.zeros_like(w)
-    b1, b2 = 0.9, 0.999
-    history: list = []
-    t0 = time.perf_counter()
-    for g in range(1, generations + 1):
-        state = draw(g)
-        eps = rng.standard_normal((population, w.shape[0]))
-        fp = np.array([simulate(state, torch.from_numpy(w + sigma * e), radius).mean() for e in eps])
-        fm = np.array([simulate(state, torch.from_numpy(w - sigma * e), radius).mean() for e in eps])
-        grad = ((fp - fm)[:, None] * eps).mean(0) / (2 * sigma)
-        m = b1 * m + (1 - b1) * grad
-        v = b2 * v + (1 - b2) * grad ** 2
-        w = w - lr * (m / (1 - b1 ** g)) / (np.sqrt(v / (1 - b2 ** g)) + 1e-8)
-        if g == 1 or g == generations or g % max(1, eval_every) == 0:
-            row = {"generation": g, "train": float((fp.mean() + fm.mean()) / 2),
-                   "holdout": float(simulate(holdout, torch.from_numpy(w), radius).mean()) if holdout else math.nan,
-                   "seconds": time.perf_counter() - t0}
-            history.append(row)
-            if log is not None:
-                log(g, row, torch.from_numpy(w.copy()))
+    """Evolution strategies (:func:`permqn.learners.es.evolve`: antithetic pairs, common maps per
+    generation, Adam; ours: the settings of ``scripts/train_window.py``) minimising the mean
+    steps_ratio of the window policy on the maps ``draw(generation)`` returns; ``holdout`` (fixed
+    maps, never trained on) is scored every ``eval_every`` generations. Returns the final weights
+    and the history (``generation``, ``train``, ``holdout``, ``seconds`` per logged generation);
+    ``log`` is called with each and the weights of that generation."""
+    w0 = check_weights(weights, radius)
+    fitness = lambda state, w: float(simulate(state, torch.from_numpy(w), radius).mean())  # noqa: E731
+    on_log = None if log is None else (lambda g, row, w: log(g, row, torch.from_numpy(w)))
+    w, history = es.evolve(draw, w0, fitness, generations=generations, population=population, sigma=sigma, lr=lr,
+                           seed=seed, holdout=holdout, eval_every=eval_every, log=on_log)
     return torch.from_numpy(w), history
 
 
@@ -373,7 +349,7 @@ def policy_from_checkpoint(ckpt: dict, path: Path) -> tuple[dict, Callable]:
     try:
         radius = int(ckpt["radius"])
         weights = torch.as_tensor(ckpt["weights"], dtype=torch.float64)
-        _check_weights(weights, radius)
+        check_weights(weights, radius)
     except (KeyError, TypeError, ValueError) as e:
         raise InputError(path, f"window checkpoint is malformed ({e})") from None
     if kernels.numba is None:

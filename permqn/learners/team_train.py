@@ -1,0 +1,140 @@
+"""Training the learned team explorer (``mode: team``, docs/teams.md#the-learned-team).
+
+A run reads top to bottom (:func:`train`): the generated maps of each team size
+(:func:`make_team_envs`), the start (:func:`initial_vector`: the window model's local block and
+:data:`permqn.learners.team_window.START_PARAMS`), evolution strategies
+(:func:`permqn.learners.es.evolve`) on the mean makespan ratio of whole team episodes, a held-out
+score every ``team.eval_every`` generations (fixed maps of another seed, never trained on) logged
+to TensorBoard with ``checkpoint.pt``, and at the end ``metrics.json``: the greedy team evaluation
+of the final weights on the held-out maps of every team size. The shipped maps are never seen.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from permqn.common import checkpoint, names
+from permqn.common.config import Config, to_dict
+from permqn.common.errors import InputError
+from permqn.common.maps import RandomMaps
+from permqn.envs.team import TeamEnv
+from permqn.evaluation.team_episodes import run_team_episodes
+from permqn.evaluation.team_metrics import TEAM_METRICS, team_aggregate, team_combine
+from permqn.learners import es, team_window, window
+from permqn.world import kernels
+
+#: Seed offset of the held-out maps (ours; the training maps use ``seed * 100_003 + generation``).
+HOLDOUT_SEED = 1_000_000_007
+
+
+def make_team_envs(source: RandomMaps, robots: Sequence[int], teams: int, seed: int,
+                   budget_factor: float = 3.0, device: str = "cpu") -> dict[int, TeamEnv]:
+    """One :class:`TeamEnv` of ``teams`` teams per team size in ``robots`` over generated maps,
+    with the known map the policy reads and the smallest observation the env allows."""
+    return {int(K): TeamEnv(source, robots=int(K), batch_size=(int(teams),), seed=int(seed), budget_factor=budget_factor,
+                            include_known_map=True, obs_crop=3, device=device) for K in robots}
+
+
+def initial_vector(init_from: str, learn_window: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """``(x0, scales, window_weights, radius)``: the ES start (the window model's first block, when
+    ``learn_window``, then the team weights), each entry's perturbation scale, and the window
+    weights the policy uses when they are not learned."""
+    path = names.model_path(init_from, "team.init_from")
+    ckpt = checkpoint.read_checkpoint(path)
+    if ckpt["kind"] != "window":
+        raise InputError("team.init_from", f"must be a kind: window model, {path} is kind {ckpt['kind']}")
+    radius = int(ckpt["radius"])
+    w = torch.as_tensor(ckpt["weights"], dtype=torch.float64).numpy()[: window.block_size(radius)].copy()
+    params, scales = np.array(team_window.START_PARAMS), np.array(team_window.PARAM_SCALES)
+    if learn_window:
+        return np.concatenate([w, params]), np.concatenate([np.ones_like(w), scales]), w, radius
+    return params, scales, w, radius
+
+
+def split(x: np.ndarray, w: np.ndarray, learn_window: bool) -> tuple[torch.Tensor, np.ndarray]:
+    """``(window weights, team weights)`` of an ES vector."""
+    if learn_window:
+        return torch.from_numpy(x[: w.shape[0]].copy()), x[w.shape[0]:].copy()
+    return torch.from_numpy(w), x.copy()
+
+
+def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
+    """Fit the team explorer by ES; write ``checkpoint.pt`` and ``metrics.json`` in ``run_dir``.
+
+    Returns the ``metrics.json`` dict: the team evaluation's JSON shape (one row per team size, on
+    the held-out maps) plus ``policy``, ``seed`` and a ``training`` summary.
+    """
+    if resume:
+        raise InputError("--resume", "a team run (mode: team) cannot be resumed: start a new run")
+    if kernels.numba is None:
+        raise InputError("mode", "team needs numba (pip install numba): the team policy is compiled")
+    torch.set_num_threads(1)
+    run_dir = Path(run_dir)
+    t, e = cfg.team, cfg.env
+    size = lambda v: tuple(v) if isinstance(v, (list, tuple)) else v  # noqa: E731
+    source = RandomMaps(size(e.random_height), size(e.random_width), size(e.obstacle_density), style=e.map_style)
+    budget = float(e.budget_factor) if not isinstance(e.budget_factor, list) else float(e.budget_factor[0])
+    envs = make_team_envs(source, t.robots, t.teams, cfg.seed, budget, cfg.device)
+    holdout = make_team_envs(source, t.robots, t.holdout_teams, cfg.seed, budget, cfg.device)
+    x0, scales, w_fixed, radius = initial_vector(t.init_from, t.learn_window)
+    holdout_seed = HOLDOUT_SEED + cfg.seed
+
+    def policy(x: np.ndarray) -> team_window.TeamWindowPolicy:
+        w, p = split(x, w_fixed, t.learn_window)
+        return team_window.TeamWindowPolicy(w, radius, p, shared=True)
+
+    def fitness(state, x: np.ndarray) -> float:
+        K, seed = state
+        if K == 0:  # the held-out score: every team size
+            return float(np.mean([team_window.makespan_ratios(env, policy(x), seed).mean() for env in holdout.values()]))
+        return float(team_window.makespan_ratios(envs[K], policy(x), seed).mean())
+
+    def draw(g: int):
+        return int(t.robots[(g - 1) % len(t.robots)]), cfg.seed * 100_003 + g
+
+    start = fitness((0, holdout_seed), x0)
+    print(f"team ES: {x0.shape[0]} weights, team sizes {list(t.robots)}, {t.teams} maps a generation; "
+          f"held-out makespan ratio at the start {start:.4f}", flush=True)
+    history: list = []
+    train_info = dict(to_dict(cfg)["team"], start_holdout=start, map_style=e.map_style,
+                      random_height=e.random_height, random_width=e.random_width, obstacle_density=e.obstacle_density)
+
+    def save(x: np.ndarray) -> None:
+        w, p = split(x, w_fixed, t.learn_window)
+        checkpoint.save(team_window.to_checkpoint(w, radius, p, train_info, history), run_dir / "checkpoint.pt")
+
+    def log(g: int, row: dict, x: np.ndarray) -> None:
+        row["ratio_to_start"] = row["holdout"] / start
+        print(f"gen {g:4d}  train {row['train']:.4f}  held-out {row['holdout']:.4f} "
+              f"({row['ratio_to_start']:.4f}x the start)  {row['seconds']:.0f} s", flush=True)
+        logger.scalars({"train/makespan_ratio": row["train"], "eval/makespan_ratio": row["holdout"],
+                        "eval/ratio_to_start": row["ratio_to_start"], "time/seconds": row["seconds"]}, g)
+        history.append(row)
+        save(x)
+
+    t0 = time.perf_counter()
+    x, _ = es.evolve(draw, x0, fitness, generations=t.generations, population=t.population, sigma=t.sigma, lr=t.lr,
+                     seed=cfg.seed, scales=scales, holdout=(0, holdout_seed), eval_every=t.eval_every, log=log)
+    save(x)
+    per_map = []
+    for K, env in holdout.items():
+        env.set_seed(holdout_seed)
+        eps, _ = run_team_episodes(env, policy(x))
+        agg = team_aggregate(eps)
+        row = {"map": f"generated (K={K})", "robots": K, "episodes": len(eps), "per_episode": eps}
+        for suffix in ("", "_std", "_count"):
+            row.update({f"{k}{suffix}": agg.get(f"{k}{suffix}") for k in TEAM_METRICS if k in agg})
+        per_map.append(row)
+    w, p = split(x, w_fixed, t.learn_window)
+    metrics = {"policy": str(run_dir / "checkpoint.pt"), "robots": list(t.robots), "seed": cfg.seed,
+               "per_map": per_map, "aggregate": team_combine(per_map),
+               "training": {"generations": t.generations, "seconds": time.perf_counter() - t0,
+                            "start_holdout": start, "final_holdout": history[-1]["holdout"] if history else None,
+                            "params": dict(zip(team_window.PARAM_NAMES, map(float, p)))}}
+    checkpoint.write_json(run_dir / "metrics.json", metrics)
+    return metrics

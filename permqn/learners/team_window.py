@@ -1,0 +1,432 @@
+"""A learned team explorer: the window scorer per robot, far targets chosen against the team mates,
+the team weights fitted by evolution strategies on whole team episodes (docs/teams.md#learned-team).
+
+Why this design. A team's makespan is lost in two places a single robot's policy does not see:
+robots that cover the same cells (overlap), and robots that walk to the same far leftover cells
+while another region waits (imbalance). Locally, one robot's best move is what the single-robot
+window scorer (:mod:`permqn.learners.window`, trained by ES on whole episodes) already knows; what a
+team needs on top is *where each robot goes next when its local work is done*, against where its
+mates are and are going. So the policy keeps the window scorer for the adjacent cells and replaces
+its "first move towards the nearest open cell" by a committed far target chosen as coordinated
+frontier exploration does (Burgard et al., 2005), with a small set of team weights
+(:data:`PARAM_NAMES`) that ES fits to the mean makespan ratio of whole team episodes on generated
+maps (as window-es was fitted to the steps ratio). One set of weights runs any team size K and any
+map size: every term is per robot and per mate.
+
+Per robot, every step (all robots decide from the same state; the world then applies the moves in
+index order, docs/teams.md#the-rules):
+
+1. **Local**: each adjacent cell still to cover (unknown, or known free and not visited) and not
+   occupied by a mate is a candidate, scored by the window scorer (its first block and heading
+   weight) minus ``local_weight * sum_mates P(|cell - mate|, local_radius)``; the best is taken
+   (ties: action order). ``P(d, r) = max(0, 1 - d / r)``, Euclidean distance in cells.
+2. **Far**, when there is no candidate: the robot keeps its far target while it is still to cover
+   and not reached; otherwise it takes the cell still to cover that maximises
+   ``-beta * depth - target_weight * sum_mates P(|cell - mate's target|, target_radius)
+   - mate_weight * sum_mates P(|cell - mate|, mate_radius)`` (``depth``: its breadth-first distance
+   over cells not known to be obstacles; the first met on a tie), and steps along a shortest such
+   path, around the mates if it can, else through them (a blocked move: it waits).
+3. A robot that has not moved for :data:`STUCK_STEPS` steps takes a free neighbour (a standoff in
+   a corridor); with nothing reachable to cover it walks home and stays (a bump into a blocked side).
+
+With ``target_weight = mate_weight = local_weight = 0`` and a large ``beta`` each robot is the
+window policy with the nearest open cell as its far target. Nothing of the true map is read.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from permqn.common.errors import InputError
+from permqn.learners import window
+from permqn.world import kernels
+from permqn.world.cells import FREE, VISITED
+
+KIND = "team-window"
+#: The team weights, in the order of the parameter vector.
+PARAM_NAMES = ("beta", "target_weight", "target_radius", "mate_weight", "mate_radius", "local_weight",
+               "local_radius", "crowd_radius")
+#: Where ES starts (ours): the coordinated frontier baseline's beta and radius, no mate terms.
+START_PARAMS = (0.1, 1.0, 16.0, 0.0, 8.0, 0.0, 4.0, 0.0)
+#: The scale of each weight's ES perturbation (multiplied by sigma).
+PARAM_SCALES = (0.05, 0.5, 4.0, 0.5, 4.0, 0.5, 2.0, 1.0)
+#: Steps without a move after which a robot takes a free neighbour (ours, as the team planners).
+STUCK_STEPS = 3
+#: Per-robot state the policy keeps between steps: heading, far target (flat cell, -1 none), the
+#: last cell, steps without a move, a counter that varies the standoff move, and whether the
+#: robot is on its way out of a crowd (step 1 skipped until the target is reached).
+STATE_ROWS = 6
+
+
+def check_params(params) -> np.ndarray:
+    """The team weights as float64 ``[len(PARAM_NAMES)]`` (a ValueError names a wrong length)."""
+    p = np.ascontiguousarray(torch.as_tensor(params, dtype=torch.float64).numpy()).reshape(-1)
+    if p.shape[0] != len(PARAM_NAMES):
+        raise ValueError(f"team weights must have {len(PARAM_NAMES)} entries ({', '.join(PARAM_NAMES)}), "
+                         f"got {p.shape[0]}")
+    return p
+
+
+if kernels.numba is not None:
+    njit = kernels.njit
+    cell_class, score_at = window.cell_class, window.score_at
+
+    @njit()
+    def _falloff(dr, dc, radius):
+        d = math.sqrt(dr * dr + dc * dc)
+        return 1.0 - d / radius if d < radius else 0.0
+
+    @njit()
+    def _mates_near(r, c, k, pos, out, radius):
+        """``sum_mates P(|(r, c) - mate|, radius)`` over the robots other than ``k`` still in."""
+        s = 0.0
+        for j in range(pos.shape[0]):
+            if j != k and not out[j]:
+                s += _falloff(r - pos[j, 0], c - pos[j, 1], radius)
+        return s
+
+    @njit()
+    def _occupied(r, c, k, pos):
+        for j in range(pos.shape[0]):
+            if j != k and pos[j, 0] == r and pos[j, 1] == c:
+                return True
+        return False
+
+    @njit()
+    def _to_cover(known, visited, q, W):
+        cl = cell_class(known, visited, q // W, q % W, known.shape[0], W)
+        return cl == 1 or cl == 3
+
+    @njit()
+    def _choose_target(known, visited, r0, c0, k, pos, out, target, p, stamp, queue, depth, sid):
+        """The far target of robot ``k`` (flat cell, -1: nothing reachable to cover): step 2."""
+        H, W = known.shape
+        beta = max(p[0], 1e-3)
+        tw, tr = max(p[1], 0.0), max(p[2], 1.0)
+        mw, mr = max(p[3], 0.0), max(p[4], 1.0)
+        start = r0 * W + c0
+        stamp[start] = sid
+        depth[start] = 0
+        queue[0] = start
+        head, tail = 0, 1
+        best, best_s = -1, -1e300
+        while head < tail:
+            q = queue[head]
+            head += 1
+            d = depth[q]
+            if -beta * d <= best_s:  # the penalties are >= 0: nothing deeper can do better
+                break
+            r, c = q // W, q % W
+            if d > 0 and _to_cover(known, visited, q, W):
+                s = -beta * d - mw * _mates_near(r, c, k, pos, out, mr)
+                if tw > 0.0:
+                    for j in range(pos.shape[0]):
+                        t = target[j]
+                        if j != k and t >= 0 and not out[j]:
+                            s -= tw * _falloff(r - t // W, c - t % W, tr)
+                if s > best_s:
+                    best, best_s = q, s
+            for a in range(4):
+                rr, cc = r + window.MOVES_NP[a, 0], c + window.MOVES_NP[a, 1]
+                if 0 <= rr < H and 0 <= cc < W:
+                    nb = rr * W + cc
+                    if stamp[nb] != sid and cell_class(known, visited, rr, cc, H, W) != 0:
+                        stamp[nb] = sid
+                        depth[nb] = d + 1
+                        queue[tail] = nb
+                        tail += 1
+        return best
+
+    @njit()
+    def _first_move(known, visited, r0, c0, goal, k, pos, avoid, stamp, queue, first, sid):
+        """The first move of a shortest path from ``(r0, c0)`` to ``goal`` over cells not known to
+        be obstacles (with ``avoid``, not through a mate either); -1: no such path."""
+        H, W = known.shape
+        stamp[r0 * W + c0] = sid
+        head, tail = 0, 0
+        for a in range(4):
+            rr, cc = r0 + window.MOVES_NP[a, 0], c0 + window.MOVES_NP[a, 1]
+            if 0 <= rr < H and 0 <= cc < W and cell_class(known, visited, rr, cc, H, W) != 0:
+                nb = rr * W + cc
+                if avoid and nb != goal and _occupied(rr, cc, k, pos):
+                    continue
+                if stamp[nb] != sid:
+                    stamp[nb] = sid
+                    first[nb] = a
+                    queue[tail] = nb
+                    tail += 1
+        while head < tail:
+            q = queue[head]
+            head += 1
+            if q == goal:
+                return first[q]
+            r, c = q // W, q % W
+            for a in range(4):
+                rr, cc = r + window.MOVES_NP[a, 0], c + window.MOVES_NP[a, 1]
+                if 0 <= rr < H and 0 <= cc < W:
+                    nb = rr * W + cc
+                    if stamp[nb] == sid or cell_class(known, visited, rr, cc, H, W) == 0:
+                        continue
+                    if avoid and nb != goal and _occupied(rr, cc, k, pos):
+                        continue
+                    stamp[nb] = sid
+                    first[nb] = first[q]
+                    queue[tail] = nb
+                    tail += 1
+        return -1
+
+    @njit()
+    def _path_move(known, visited, r, c, goal, k, pos, sc):
+        stamp, queue, aux, sid = sc
+        sid[0] += 1
+        a = _first_move(known, visited, r, c, goal, k, pos, True, stamp, queue, aux, sid[0])
+        if a < 0:
+            sid[0] += 1
+            a = _first_move(known, visited, r, c, goal, k, pos, False, stamp, queue, aux, sid[0])
+        return a
+
+    @njit()
+    def _stay(known, visited, r, c, k, pos):
+        """A move that keeps the robot in place: into the edge or a known obstacle, else a mate."""
+        H, W = known.shape
+        for a in range(4):
+            rr, cc = r + window.MOVES_NP[a, 0], c + window.MOVES_NP[a, 1]
+            if cell_class(known, visited, rr, cc, H, W) == 0:
+                return a
+        for a in range(4):
+            if _occupied(r + window.MOVES_NP[a, 0], c + window.MOVES_NP[a, 1], k, pos):
+                return a
+        return 0
+
+    @njit()
+    def _act(known, visited, k, pos, out, base, state, w, R, p, sc):
+        """The move of robot ``k`` of one team (steps 1-3 of the module docstring); updates its
+        row of ``state`` (``[STATE_ROWS, K]``: heading, target, last cell, still, standoffs, leaving)."""
+        H, W = known.shape
+        r, c = pos[k, 0], pos[k, 1]
+        cell = r * W + c
+        if state[2, k] == cell:
+            state[3, k] += 1
+        else:
+            state[3, k] = 0
+        state[2, k] = cell
+        if state[3, k] >= STUCK_STEPS:  # a standoff: a free neighbour, a different one each time
+            n = 0
+            for a in range(4):
+                rr, cc = r + window.MOVES_NP[a, 0], c + window.MOVES_NP[a, 1]
+                if cell_class(known, visited, rr, cc, H, W) != 0 and not _occupied(rr, cc, k, pos):
+                    n += 1
+            if n > 0:
+                pick = (state[4, k] + k) % n
+                state[4, k] += 1
+                state[3, k] = 0
+                for a in range(4):
+                    rr, cc = r + window.MOVES_NP[a, 0], c + window.MOVES_NP[a, 1]
+                    if cell_class(known, visited, rr, cc, H, W) != 0 and not _occupied(rr, cc, k, pos):
+                        if pick == 0:
+                            return a
+                        pick -= 1
+        nb = (2 * R + 1) * (R + 1) * 3 + 1
+        lw, lr = p[5], max(p[6], 1.0)
+        best_a, best = -1, -1e300
+        t = state[1, k]
+        if state[5, k] and (t < 0 or t == cell or not _to_cover(known, visited, t, W)):
+            state[5, k] = 0  # the journey away from a crowd is over
+        if p[7] > 0.0 and not state[5, k]:  # a mate with a lower index too near: leave the area to it
+            for j in range(k):
+                if not out[j] and (pos[j, 0] - r) ** 2 + (pos[j, 1] - c) ** 2 < p[7] * p[7]:
+                    state[5, k] = 1
+                    state[1, k] = -1
+                    break
+        for a in range(0 if state[5, k] else 4):
+            rr, cc = r + window.MOVES_NP[a, 0], c + window.MOVES_NP[a, 1]
+            cl = cell_class(known, visited, rr, cc, H, W)
+            if (cl == 1 or cl == 3) and not _occupied(rr, cc, k, pos):
+                s = score_at(known, visited, rr, cc, window.MOVES_NP[a, 0], window.MOVES_NP[a, 1], H, W, w, 0, R)
+                if a == state[0, k]:
+                    s += w[nb - 1]
+                if lw != 0.0:
+                    s -= lw * _mates_near(rr, cc, k, pos, out, lr)
+                if s > best:
+                    best_a, best = a, s
+        if best_a >= 0:
+            return best_a
+        stamp, queue, aux, sid = sc
+        for _ in range(2):  # a stale target (covered, reached, walled in) is replaced once
+            t = state[1, k]
+            if t < 0 or t == cell or not _to_cover(known, visited, t, W):
+                sid[0] += 1
+                t = _choose_target(known, visited, r, c, k, pos, out, state[1], p, stamp, queue, aux, sid[0])
+                state[1, k] = t
+            if t < 0:
+                break
+            a = _path_move(known, visited, r, c, t, k, pos, sc)
+            if a >= 0:
+                return a
+            state[1, k] = -1
+        home = base[k, 0] * W + base[k, 1]
+        if cell != home:
+            a = _path_move(known, visited, r, c, home, k, pos, sc)
+            if a >= 0:
+                return a
+        return _stay(known, visited, r, c, k, pos)
+
+    @njit()
+    def _one_team(codes, pos, out, base, state, w, R, p, actions):
+        """The moves of one team's robots (``codes`` ``[1 or K, H, W]``; see :func:`_team_actions`)."""
+        K, H, W = pos.shape[0], codes.shape[1], codes.shape[2]
+        sc = (np.zeros(H * W, dtype=np.int64), np.empty(H * W, dtype=np.int64), np.empty(H * W, dtype=np.int64),
+              np.zeros(1, dtype=np.int64))
+        known = np.empty((H, W), dtype=np.int8)
+        visited = np.empty((H, W), dtype=np.bool_)
+        converted = -1
+        for k in range(K):
+            if out[k]:
+                actions[k] = 0
+                continue
+            row = 0 if codes.shape[0] == 1 else k
+            if row != converted:  # the robot's known map as (known, visited)
+                for i in range(H):
+                    for j in range(W):
+                        v = codes[row, i, j]
+                        visited[i, j] = v == VISITED
+                        known[i, j] = FREE if v == VISITED else v
+                converted = row
+            a = _act(known, visited, k, pos, out, base, state, w, R, p, sc)
+            actions[k] = a
+            state[0, k] = a
+
+    @njit(parallel=True)
+    def _team_actions(codes, pos, out, base, state, w, R, p, actions):
+        """``actions[b, k]``: the move of robot ``k`` of team ``b`` (``codes`` int8 ``[B, 1 or K, H, W]``:
+        the team's known map with VISITED, or each robot's; ``state`` ``[B, STATE_ROWS, K]``, updated)."""
+        for b in kernels.numba.prange(codes.shape[0]):
+            _one_team(codes[b], pos[b], out[b], base[b], state[b], w, R, p, actions[b])
+
+
+def _need_numba() -> None:
+    if kernels.numba is None:
+        raise RuntimeError("the team window policy is compiled by numba, which is not installed")
+
+
+class TeamWindowPolicy(TensorDictModuleBase):
+    """The learned team explorer over a :class:`permqn.envs.team.TeamEnv` step (built with
+    ``include_known_map=True``): reads ``("agents", "known_map")``, ``"position"``, ``"base"``,
+    ``"out"`` and ``"team_step_count"`` (0 marks a new episode: the robots' state is reset), writes
+    ``("agents", "action")``. Each robot reads its own known map (the team's with full
+    communication).
+
+    Args:
+        weights: the window scorer's weights (its first block and heading weight are used).
+        radius: the window radius R.
+        params: the team weights (:data:`PARAM_NAMES`).
+        shared: the robots of a team share one known map (full communication: read robot 0's);
+            ``None``: check every step.
+    """
+
+    reads_observation = False
+
+    def __init__(self, weights: torch.Tensor, radius: int, params, shared: bool | None = None):
+        super().__init__()
+        self.shared = shared
+        _need_numba()
+        self.in_keys = [("agents", "known_map"), ("agents", "position"), ("agents", "base"), ("agents", "out"),
+                        "team_step_count"]
+        self.out_keys = [("agents", "action")]
+        self.radius = int(radius)
+        self._w = window.check_weights(weights, self.radius)
+        self.params = check_params(params)
+        self._state = np.zeros((0, STATE_ROWS, 0), dtype=np.int64)
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        a = td.get("agents")
+        if "known_map" not in a.keys():
+            raise KeyError("the team window policy reads ('agents', 'known_map'): build the TeamEnv with "
+                           "include_known_map=True")
+        known = a.get("known_map").to("cpu", torch.int8)
+        B, K = known.shape[:2]
+        codes = known.numpy()
+        if K > 1 and (self.shared if self.shared is not None else bool((known == known[:, :1]).all())):
+            codes = codes[:, :1]  # full communication: one map per team
+        codes = np.ascontiguousarray(codes)
+        pos = np.ascontiguousarray(a.get("position").to("cpu", torch.int64).numpy())
+        base = np.ascontiguousarray(a.get("base").to("cpu", torch.int64).numpy())
+        out = np.ascontiguousarray(a.get("out").reshape(B, K).cpu().numpy())
+        if self._state.shape[0] != B or self._state.shape[2] != K:
+            self._state = np.zeros((B, STATE_ROWS, K), dtype=np.int64)
+            self._state[:, 1:3] = -1
+        new = td.get("team_step_count").reshape(B).cpu().numpy() == 0
+        if new.any():
+            self._state[new] = 0
+            self._state[new, 1:3] = -1
+        actions = np.empty((B, K), dtype=np.int64)
+        _team_actions(codes, pos, out, base, self._state, self._w, self.radius, self.params, actions)
+        td.set(("agents", "action"), torch.as_tensor(actions, device=a.get("position").device))
+        return td
+
+
+def to_checkpoint(weights: torch.Tensor, radius: int, params, train: dict, history: list) -> dict:
+    """A ``kind: team-window`` checkpoint (plain tensors and numbers: loads with ``weights_only=True``)."""
+    return {"kind": KIND, "radius": int(radius), "weights": torch.as_tensor(weights, dtype=torch.float64).clone(),
+            "params": torch.as_tensor(check_params(params)).clone(), "param_names": list(PARAM_NAMES),
+            "train": dict(train), "history": list(history)}
+
+
+def policy_from_checkpoint(ckpt: dict, path: Path) -> Callable:
+    """``make_policy(env)`` for a ``kind: team-window`` checkpoint (used by ``eval.py --robots``)."""
+    try:
+        radius = int(ckpt["radius"])
+        weights = torch.as_tensor(ckpt["weights"], dtype=torch.float64)
+        window.check_weights(weights, radius)
+        params = check_params(ckpt["params"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise InputError(path, f"team-window checkpoint is malformed ({e})") from None
+    if kernels.numba is None:
+        raise InputError(path, "a team-window checkpoint runs on compiled kernels: install numba (pip install numba)")
+    return lambda env: TeamWindowPolicy(weights, radius, params, shared=getattr(env, "comm_range", 0) is None)
+
+
+def makespan_ratios(env, policy, seed: int) -> np.ndarray:
+    """Run one greedy episode per team of ``env`` (a :class:`permqn.envs.team.TeamEnv` with
+    ``include_known_map``) after a reset seeded ``seed`` (the same maps and bases for the same
+    seed), and return each team's makespan ratio (float64 ``[B]``; a team that did not cover its
+    map counts its steps plus two per cell left, split over the K robots): the ES objective."""
+    env.set_seed(int(seed))
+    td = env.reset()
+    for _ in range(int(env.world.max_steps.max()) + 1):
+        td = env.fast_step(policy(td).get(("agents", "action")), observation=False)
+        if bool(td["done"].all()):
+            break
+    K = env.K
+    n_free = td["n_free"].reshape(-1).double()
+    makespan = td["makespan"].reshape(-1).double()
+    left = n_free - td["n_visited"].reshape(-1).double()
+    steps = td["team_step_count"].reshape(-1).double() + 2.0 * left / K
+    m = torch.where(makespan >= 0, makespan, steps)
+    return (m / ((n_free - 1).clamp(min=1) / K)).numpy()
+
+
+def far_target(codes: np.ndarray, positions, k: int, targets, params, out=None) -> int:
+    """Step 2's choice for robot ``k`` of one team, as the policy makes it: ``codes`` its known map
+    (int8 ``[H, W]`` cell codes with VISITED), ``positions`` every robot's cell ``[K, 2]``,
+    ``targets`` every robot's far target (flat cells, -1 none; robot ``k``'s own is ignored),
+    ``out`` which robots are out (default none). Returns the flat cell (-1: nothing to cover)."""
+    _need_numba()
+    codes = np.asarray(codes, dtype=np.int8)
+    H, W = codes.shape
+    visited = codes == VISITED
+    known = np.where(visited, np.int8(FREE), codes).astype(np.int8)
+    pos = np.ascontiguousarray(positions, dtype=np.int64).reshape(-1, 2)
+    tgt = np.ascontiguousarray(targets, dtype=np.int64).reshape(-1)
+    gone = np.zeros(pos.shape[0], dtype=np.bool_) if out is None else np.asarray(out, dtype=np.bool_)
+    stamp, queue, depth = (np.zeros(H * W, dtype=np.int64), np.empty(H * W, dtype=np.int64),
+                           np.empty(H * W, dtype=np.int64))
+    return int(_choose_target(known, visited, int(pos[k, 0]), int(pos[k, 1]), int(k), pos, gone, tgt,
+                              check_params(params), stamp, queue, depth, 1))

@@ -1,0 +1,183 @@
+"""The learned team explorer (permqn.learners.team_window): its far-target rule by hand, its
+episodes in the team env, its checkpoint, and eval.py with a team model."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("numba")
+
+from permqn.common import checkpoint  # noqa: E402
+from permqn.common.errors import InputError  # noqa: E402
+from permqn.envs.team import TeamEnv  # noqa: E402
+from permqn.evaluation.team_episodes import run_team_episodes  # noqa: E402
+from permqn.learners import team_window as tw  # noqa: E402
+from permqn.learners import window  # noqa: E402
+from permqn.world.cells import FREE, OBSTACLE, UNKNOWN, VISITED  # noqa: E402
+
+ZERO_TEAM = (0.1, 0.0, 16.0, 0.0, 8.0, 0.0, 4.0, 0.0)  # no mate terms: each robot takes the nearest open cell
+
+
+def corridor(n: int = 9) -> np.ndarray:
+    """A 3 x n corridor: row 1 visited, rows 0 and 2 obstacles, both ends (columns 0 and n-1) unknown."""
+    codes = np.full((3, n), OBSTACLE, dtype=np.int8)
+    codes[1, :] = VISITED
+    codes[1, 0] = codes[1, n - 1] = UNKNOWN
+    return codes
+
+
+def test_far_target_nearest_open_cell_without_mates():
+    codes = corridor()
+    # robot at column 3: the unknown end at column 0 is 3 away, the one at 8 is 5 away
+    assert tw.far_target(codes, [[1, 3]], 0, [-1], ZERO_TEAM) == 1 * 9 + 0
+
+
+def test_far_target_leaves_a_mates_target_to_it():
+    codes = corridor()
+    pos = [[1, 3], [1, 5]]
+    # the mate (robot 1) goes for column 0: with target_weight 1 and radius 16 the near end costs
+    # 1 * (1 - 0/16) = 1 in utility, more than the 0.1 * 2 extra cells to the far end
+    params = (0.1, 1.0, 16.0, 0.0, 8.0, 0.0, 4.0, 0.0)
+    assert tw.far_target(codes, pos, 0, [-1, 1 * 9 + 0], params) == 1 * 9 + 8
+    # a high cost per cell keeps it at the near end (-0.3 - 1 > -0.5 - 0 fails; beta 1: -3 - 1 > -5)
+    assert tw.far_target(codes, pos, 0, [-1, 1 * 9 + 0], (1.0, 1.0, 16.0, 0.0, 8.0, 0.0, 4.0, 0.0)) == 9
+    # an out robot's target does not count
+    assert tw.far_target(codes, pos, 0, [-1, 9], params, out=[False, True]) == 9
+
+
+def test_far_target_mate_positions():
+    codes = corridor(11)
+    # robot 0 at column 4 (ends 4 and 6 away), mate standing at column 2: mate_weight pushes it right
+    params = (0.1, 0.0, 16.0, 1.0, 8.0, 0.0, 4.0, 0.0)
+    assert tw.far_target(codes, [[1, 4], [1, 2]], 0, [-1, -1], params) == 1 * 11 + 10
+    assert tw.far_target(codes, [[1, 4], [1, 2]], 0, [-1, -1], ZERO_TEAM) == 1 * 11 + 0
+
+
+def test_far_target_nothing_to_cover():
+    codes = np.full((3, 3), VISITED, dtype=np.int8)
+    assert tw.far_target(codes, [[1, 1]], 0, [-1], ZERO_TEAM) == -1
+
+
+def test_check_params_names_the_length():
+    with pytest.raises(ValueError, match="8 entries"):
+        tw.check_params([0.1, 1.0])
+
+
+def _policy(params=tw.START_PARAMS):
+    return tw.TeamWindowPolicy(window.warnsdorff_weights(2), 2, params)
+
+
+@pytest.mark.parametrize("robots", [1, 2, 4])
+@pytest.mark.parametrize("teams", [1, 3])
+def test_episodes_cover_the_map_and_are_repeatable(robots, teams):
+    def run():
+        env = TeamEnv("permqn/data/maps/random-32-32-20.map", robots=robots, batch_size=(teams,), seed=3,
+                      include_known_map=True, obs_crop=3)
+        eps, _ = run_team_episodes(env, _policy())
+        return eps
+
+    a, b = run(), run()
+    assert all(e["coverage"] == 1.0 for e in a)
+    assert [e["makespan"] for e in a] == [e["makespan"] for e in b]
+
+
+def test_local_move_is_the_window_scorers_choice():
+    """A robot with open neighbours takes the window scorer's choice (no mate near: no local term)."""
+    env = TeamEnv("permqn/data/maps/random-32-32-10.map", robots=1, batch_size=(4,), seed=1, include_known_map=True,
+                  obs_crop=3)
+    w = window.warnsdorff_weights(2)
+    team, single = tw.TeamWindowPolicy(w, 2, tw.START_PARAMS), window.WindowPolicy(w, 2)
+    td = env.reset()
+    checked = 0
+    for _ in range(60):
+        team(td)
+        flat = td["agents"].reshape(-1).select("known_map", "position", "step_count").clone()
+        known = flat["known_map"]
+        pos = flat["position"]
+        has_open = []
+        for b in range(known.shape[0]):
+            r, c = pos[b].tolist()
+            nbrs = [(r + dr, c + dc) for dr, dc in ((-1, 0), (1, 0), (0, -1), (0, 1))]
+            has_open.append(any(0 <= i < known.shape[1] and 0 <= j < known.shape[2]
+                                and int(known[b, i, j]) in (UNKNOWN, FREE) for i, j in nbrs))
+        single.set_heading(env.world.heading.numpy())
+        expect = single(flat)["action"]
+        got = td["agents", "action"].reshape(-1)
+        for b, ok in enumerate(has_open):
+            if ok:
+                assert int(got[b]) == int(expect[b])
+                checked += 1
+        td = env.fast_step(td["agents", "action"], observation=False)
+    assert checked > 100
+
+
+def test_makespan_ratios_match_the_team_evaluation():
+    env = TeamEnv("permqn/data/maps/random-32-32-10.map", robots=3, batch_size=(2,), seed=5, include_known_map=True,
+                  obs_crop=3)
+    ratios = tw.makespan_ratios(env, _policy(), seed=5)
+    env.set_seed(5)
+    eps, _ = run_team_episodes(env, _policy())
+    assert np.allclose(ratios, [e["makespan_ratio"] for e in eps])
+
+
+def test_checkpoint_round_trip(tmp_path):
+    ck = tw.to_checkpoint(window.warnsdorff_weights(2), 2, tw.START_PARAMS, {"seed": 0}, [])
+    path = tmp_path / "team.pt"
+    checkpoint.save(ck, path)
+    loaded = checkpoint.read_checkpoint(path)
+    make = tw.policy_from_checkpoint(loaded, path)
+    env = TeamEnv("permqn/data/maps/empty-32-32.map", robots=2, seed=0, include_known_map=True, obs_crop=3)
+    policy = make(env)
+    assert policy.shared is True and np.allclose(policy.params, tw.START_PARAMS)
+    bad = dict(ck, params=torch.zeros(3))
+    with pytest.raises(InputError, match="malformed"):
+        tw.policy_from_checkpoint(bad, path)
+
+
+TINY_TEAM = ["--config", "team-es", "team.generations=2", "team.teams=2", "team.holdout_teams=2", "team.population=1",
+             "team.robots=[2, 3]", "env.random_height=[8, 12]", "env.random_width=[8, 12]", "team.eval_every=1",
+             "logging.tensorboard=false"]
+
+
+def test_train_team_tiny_run_then_eval(tmp_path):
+    import json
+
+    from conftest import run_script
+
+    run = tmp_path / "run"
+    rc, out, err = run_script("permqn.cli.train", ["--run-dir", str(run)] + TINY_TEAM)
+    assert rc == 0, err
+    assert "makespan_ratio" in out and "--robots 4" in out
+    metrics = json.loads((run / "metrics.json").read_text())
+    assert [row["robots"] for row in metrics["per_map"]] == [2, 3]
+    assert metrics["aggregate"]["coverage"] == 1.0
+    assert set(metrics["training"]["params"]) == set(tw.PARAM_NAMES)
+    ck = checkpoint.read_checkpoint(run / "checkpoint.pt")
+    assert ck["kind"] == "team-window" and len(ck["history"]) == 2
+    rc, out, err = run_script("permqn.cli.eval", ["--policy", str(run / "checkpoint.pt"), "--robots", "2", "--random",
+                                                  "10", "10", "0.1", "1", "--json", str(tmp_path / "e.json")])
+    assert rc == 0, err
+    assert json.loads((tmp_path / "e.json").read_text())["robots"] == 2
+    # a team model is not a single-robot policy, and a single-robot model is not a team
+    from permqn.learners import checkpoint_policy, team_checkpoint_policy
+
+    with pytest.raises(InputError, match="--robots"):
+        checkpoint_policy(run / "checkpoint.pt")
+    with pytest.raises(InputError, match="drives one robot"):
+        team_checkpoint_policy("permqn/data/models/window-es.pt")
+
+
+@pytest.mark.parametrize("override,key", [
+    ("team.robots=[0]", "team.robots"),
+    ("team.robots=[65]", "team.robots"),
+    ("team.sigma=0", "team.sigma"),
+    ("env.map=permqn/data/maps/empty-32-32.map", "env.map"),
+    ("team.init_from=nothing", "team.init_from"),
+])
+def test_team_config_errors_name_the_key(override, key):
+    from conftest import run_script
+
+    rc, out, err = run_script("permqn.cli.train", TINY_TEAM + [override])
+    assert rc == 2 and key in err and "Traceback" not in err
