@@ -54,7 +54,30 @@ def test_the_models_are_shipped():
     assert {"cnn-default", "window-es"} <= set(names.model_names())
 
 
-@pytest.mark.parametrize("name", names.model_names())
+def test_the_team_models_are_shipped_and_of_a_team_kind():
+    from permqn.common.checkpoint import read_checkpoint
+
+    assert set(names.TEAM_MODELS) <= set(names.model_names())
+    for name in names.model_names():
+        kind = read_checkpoint(names.model_path(name))["kind"]
+        assert (kind in names.TEAM_KINDS) == (name in names.TEAM_MODELS) == names.is_team_model(name)
+
+
+def test_shipped_team_model_covers_a_map_with_four_robots():
+    from permqn.evaluation.team_episodes import evaluate_team_maps
+    from permqn.learners import team_checkpoint_policy
+
+    for name in names.TEAM_MODELS:
+        result, _ = evaluate_team_maps(team_checkpoint_policy(names.model_path(name)), [shipped_map(MAP)], robots=4,
+                                       episodes=1, seed=0)
+        assert result["aggregate"]["coverage"] == 1.0
+        assert result["aggregate"]["makespan_ratio"] < 1.2
+
+
+SINGLE = [n for n in names.model_names() if n not in names.TEAM_MODELS]
+
+
+@pytest.mark.parametrize("name", SINGLE)
 def test_shipped_model_loads_by_name_and_explores(name):
     row = _evaluate(name, max_steps=20)
     assert row["steps"] == 20
@@ -66,7 +89,7 @@ SLOW_EPISODES = {"cnn-mission", "cnn-mission-guided"}
 
 
 @pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n in SLOW_EPISODES else n
-                                  for n in names.model_names()])
+                                  for n in SINGLE])
 def test_shipped_model_covers_a_shipped_map(name):
     assert _evaluate(name)["coverage"] >= COVERAGE.get(name, 1.0)
 

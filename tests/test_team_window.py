@@ -181,3 +181,22 @@ def test_team_config_errors_name_the_key(override, key):
 
     rc, out, err = run_script("permqn.cli.train", TINY_TEAM + [override])
     assert rc == 2 and key in err and "Traceback" not in err
+
+
+def test_log_coordinates_round_trip_and_need_positive_weights():
+    theta = tw.encode(tw.START_PARAMS)
+    assert np.allclose(tw.decode(theta), tw.START_PARAMS)
+    with pytest.raises(ValueError, match="> 0"):
+        tw.encode(ZERO_TEAM)
+
+
+def test_crowd_radius_below_one_never_triggers():
+    """START_PARAMS's crowd_radius (0.5) is off: the same moves as crowd_radius 0 on a whole episode."""
+    def makespans(crowd):
+        env = TeamEnv("permqn/data/maps/random-32-32-10.map", robots=4, batch_size=(2,), seed=2,
+                      include_known_map=True, obs_crop=3)
+        params = list(tw.START_PARAMS[:7]) + [crowd]
+        return tw.makespan_ratios(env, _policy(params), seed=2)
+
+    assert np.array_equal(makespans(0.5), makespans(0.0))
+    assert not np.array_equal(makespans(0.5), makespans(4.0))

@@ -31,7 +31,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--policy", required=True,
                    help="a planner (random | frontier | warnsdorff | boustrophedon; known-map, the near-optimal tour, "
                         "and known-map-greedy are privileged references that see the true map) | "
-                        f"a team planner with --robots ({' | '.join(names.TEAM_PLANNERS)}) | "
+                        "a team planner or team model with --robots "
+                        f"({' | '.join(names.TEAM_PLANNERS + names.TEAM_MODELS)}) | "
                         f"a shipped model ({', '.join(names.model_names())}) | PATH/TO/checkpoint.pt")
     p.add_argument("--maps", nargs="*", default=[], help="map files or directories")
     p.add_argument("--random", nargs=4, metavar=("H", "W", "DENSITY", "COUNT"), help="also generated maps")
@@ -57,7 +58,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                                                          "(default: half of this machine's memory)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--robots", type=int, metavar="K",
-                   help=f"robots per team (1-{MAX_ROBOTS}) for the team policies ({', '.join(names.TEAM_PLANNERS)}); "
+                   help=f"robots per team (1-{MAX_ROBOTS}) for the team policies "
+                        f"({', '.join(names.TEAM_PLANNERS + names.TEAM_MODELS)}, a team checkpoint); "
                         "with 1 and a single-robot policy the run is the plain one")
     p.add_argument("--comm-range", type=int, metavar="CELLS",
                    help="team policies: robots share their maps only within this Chebyshev distance "

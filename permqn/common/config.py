@@ -659,8 +659,8 @@ class TeamConfig:
         teams: teams (generated maps, fresh each generation) per generation.
         generations: ES generations.
         population: antithetic pairs per generation.
-        sigma: perturbation scale, times each weight's own scale (1 for the window scorer's
-            weights, ``team_window.PARAM_SCALES`` for the team weights).
+        sigma: perturbation scale (of the window scorer's weights, and of the logarithms of the
+            team weights: 0.3 changes a team weight by about a third).
         lr: Adam step size, in the same units.
         init_from: the ``kind: window`` model whose first block starts the local scorer (a shipped
             model's name or a checkpoint file).
@@ -671,15 +671,15 @@ class TeamConfig:
     """
 
     robots: list[int] = field(default_factory=lambda: [2, 4, 8])
-    teams: int = 32
-    generations: int = 90
+    teams: int = 48
+    generations: int = 40
     population: int = 8
     sigma: float = 0.3
-    lr: float = 0.03
+    lr: float = 0.1
     init_from: str = "window-es"
-    learn_window: bool = True
+    learn_window: bool = False
     holdout_teams: int = 32
-    eval_every: int = 6
+    eval_every: int = 5
 
 
 @dataclass

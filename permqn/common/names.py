@@ -24,6 +24,8 @@ TEAM_PLANNERS = ("frontier-team", "coordinated-frontier")
 MODEL_DIR = PACKAGE_DIR / "data" / "models"
 #: Checkpoint kinds that drive a team (eval.py runs them with --robots, as the team planners).
 TEAM_KINDS = ("team-window",)
+#: The shipped models of those kinds (tested to match their files' kind).
+TEAM_MODELS = ("team-es",)
 
 
 def config_dir() -> Path:
@@ -60,8 +62,8 @@ def config_path(value: str | Path) -> Path:
 def is_team_model(value: str | Path) -> bool:
     """Whether ``--policy value`` is a checkpoint of a team policy (:data:`TEAM_KINDS`): a shipped
     model's name is read from the shipped file, a path from the file (torch loads only then)."""
-    if str(value) in TEAM_PLANNERS or (not _looks_like_path(str(value)) and str(value) not in model_names()):
-        return False
+    if not _looks_like_path(str(value)):
+        return str(value) in TEAM_MODELS
     path = model_path(value)
     if not path.is_file():
         return False

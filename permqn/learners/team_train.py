@@ -50,17 +50,17 @@ def initial_vector(init_from: str, learn_window: bool) -> tuple[np.ndarray, np.n
         raise InputError("team.init_from", f"must be a kind: window model, {path} is kind {ckpt['kind']}")
     radius = int(ckpt["radius"])
     w = torch.as_tensor(ckpt["weights"], dtype=torch.float64).numpy()[: window.block_size(radius)].copy()
-    params, scales = np.array(team_window.START_PARAMS), np.array(team_window.PARAM_SCALES)
+    theta = team_window.encode(team_window.START_PARAMS)
     if learn_window:
-        return np.concatenate([w, params]), np.concatenate([np.ones_like(w), scales]), w, radius
-    return params, scales, w, radius
+        return np.concatenate([w, theta]), np.ones(w.shape[0] + theta.shape[0]), w, radius
+    return theta, np.ones_like(theta), w, radius
 
 
 def split(x: np.ndarray, w: np.ndarray, learn_window: bool) -> tuple[torch.Tensor, np.ndarray]:
-    """``(window weights, team weights)`` of an ES vector."""
+    """``(window weights, team weights)`` of an ES vector (the team weights' logarithms last)."""
     if learn_window:
-        return torch.from_numpy(x[: w.shape[0]].copy()), x[w.shape[0]:].copy()
-    return torch.from_numpy(w), x.copy()
+        return torch.from_numpy(x[: w.shape[0]].copy()), team_window.decode(x[w.shape[0]:])
+    return torch.from_numpy(w), team_window.decode(x)
 
 
 def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:

@@ -53,16 +53,30 @@ KIND = "team-window"
 #: The team weights, in the order of the parameter vector.
 PARAM_NAMES = ("beta", "target_weight", "target_radius", "mate_weight", "mate_radius", "local_weight",
                "local_radius", "crowd_radius")
-#: Where ES starts (ours): the coordinated frontier baseline's beta and radius, no mate terms.
-START_PARAMS = (0.1, 1.0, 16.0, 0.0, 8.0, 0.0, 4.0, 0.0)
-#: The scale of each weight's ES perturbation (multiplied by sigma).
-PARAM_SCALES = (0.05, 0.5, 4.0, 0.5, 4.0, 0.5, 2.0, 1.0)
+#: Where ES starts (ours): the coordinated frontier baseline's beta and radius, the other terms
+#: nearly off (ES searches the logarithms of the weights, so a start cannot be exactly 0; a
+#: ``crowd_radius`` below 1 never triggers, every robot being at least one cell from its mates).
+START_PARAMS = (0.1, 1.0, 16.0, 0.01, 8.0, 0.01, 4.0, 0.5)
 #: Steps without a move after which a robot takes a free neighbour (ours, as the team planners).
 STUCK_STEPS = 3
 #: Per-robot state the policy keeps between steps: heading, far target (flat cell, -1 none), the
 #: last cell, steps without a move, a counter that varies the standoff move, and whether the
 #: robot is on its way out of a crowd (step 1 skipped until the target is reached).
 STATE_ROWS = 6
+
+
+def encode(params) -> np.ndarray:
+    """The ES coordinates of team weights: their natural logarithms (every weight is > 0 there, and
+    a step changes a weight by a factor, whatever its size)."""
+    p = check_params(params)
+    if not (p > 0).all():
+        raise ValueError(f"team weights must be > 0 to be searched in log space, got {p.tolist()}")
+    return np.log(p)
+
+
+def decode(theta) -> np.ndarray:
+    """The team weights of ES coordinates (:func:`encode`'s inverse)."""
+    return np.exp(np.asarray(theta, dtype=np.float64))
 
 
 def check_params(params) -> np.ndarray:
