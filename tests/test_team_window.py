@@ -138,7 +138,7 @@ def test_checkpoint_round_trip(tmp_path):
 
 TINY_TEAM = ["--config", "team-es", "team.generations=2", "team.teams=2", "team.holdout_teams=2", "team.population=1",
              "team.robots=[2, 3]", "env.random_height=[8, 12]", "env.random_width=[8, 12]", "team.eval_every=1",
-             "logging.tensorboard=false"]
+             "team.random_samples=2", "logging.tensorboard=false"]
 
 
 def test_train_team_tiny_run_then_eval(tmp_path):

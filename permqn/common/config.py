@@ -664,6 +664,9 @@ class TeamConfig:
         lr: Adam step size, in the same units.
         init_from: the ``kind: window`` model whose first block starts the local scorer (a shipped
             model's name or a checkpoint file).
+        random_samples: team weight vectors drawn log-uniformly from
+            ``team_window.PARAM_BOX`` and scored on one set of training maps before ES; ES starts
+            from the best of them and the start weights (0 = ES from the start weights).
         learn_window: also fit the window scorer's weights (else only the team weights).
         holdout_teams: fixed held-out generated maps per team size (another seed), scored every
             ``eval_every`` generations and used for ``metrics.json``.
@@ -672,11 +675,12 @@ class TeamConfig:
 
     robots: list[int] = field(default_factory=lambda: [2, 4, 8])
     teams: int = 48
-    generations: int = 40
+    generations: int = 24
     population: int = 8
     sigma: float = 0.3
     lr: float = 0.1
     init_from: str = "window-es"
+    random_samples: int = 48
     learn_window: bool = False
     holdout_teams: int = 32
     eval_every: int = 5
@@ -970,6 +974,7 @@ RULES: dict = {
     # team
     "team.robots": numbers(positive_int=True, min_len=1), "team.teams": at_least(1), "team.generations": at_least(1),
     "team.population": at_least(1), "team.sigma": above(0), "team.lr": above(0), "team.init_from": checkpoint_path,
+    "team.random_samples": at_least(0),
     "team.learn_window": ANY, "team.holdout_teams": at_least(1), "team.eval_every": at_least(1),
     # train
     "train.episodes": at_least(1), "train.total_frames": at_least(1), "train.eval_every": at_least(0),

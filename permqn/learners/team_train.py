@@ -30,6 +30,8 @@ from permqn.world import kernels
 
 #: Seed offset of the held-out maps (ours; the training maps use ``seed * 100_003 + generation``).
 HOLDOUT_SEED = 1_000_000_007
+#: Seed offset of the random search's maps.
+SEARCH_SEED = 2_000_000_011
 
 
 def make_team_envs(source: RandomMaps, robots: Sequence[int], teams: int, seed: int,
@@ -61,6 +63,20 @@ def split(x: np.ndarray, w: np.ndarray, learn_window: bool) -> tuple[torch.Tenso
     if learn_window:
         return torch.from_numpy(x[: w.shape[0]].copy()), team_window.decode(x[w.shape[0]:])
     return torch.from_numpy(w), team_window.decode(x)
+
+
+def random_search(x0: np.ndarray, fitness, robots: Sequence[int], seed: int, n: int, learn_window: bool,
+                  w: np.ndarray) -> np.ndarray:
+    """The best of ``x0`` and ``n`` team weight vectors drawn from ``team_window.PARAM_BOX``, each
+    scored by ``fitness`` on the same training maps of every team size (a seed of their own: maps
+    ES never draws)."""
+    rng = np.random.default_rng([seed, 7])
+    thetas = np.log(team_window.sample_params(rng, n))
+    candidates = [x0] + [np.concatenate([w, th]) if learn_window else th for th in thetas]
+    scores = [float(np.mean([fitness((K, SEARCH_SEED + seed), x) for K in robots])) for x in candidates]
+    best = int(np.argmin(scores))
+    print(f"random search: {n} samples, best {scores[best]:.4f} (the start {scores[0]:.4f})", flush=True)
+    return candidates[best]
 
 
 def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
@@ -97,6 +113,8 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
     def draw(g: int):
         return int(t.robots[(g - 1) % len(t.robots)]), cfg.seed * 100_003 + g
 
+    if t.random_samples > 0:  # a global look before the local search: ES alone stays near its start
+        x0 = random_search(x0, fitness, t.robots, cfg.seed, t.random_samples, t.learn_window, w_fixed)
     start = fitness((0, holdout_seed), x0)
     print(f"team ES: {x0.shape[0]} weights, team sizes {list(t.robots)}, {t.teams} maps a generation; "
           f"held-out makespan ratio at the start {start:.4f}", flush=True)

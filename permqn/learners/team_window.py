@@ -65,6 +65,17 @@ STUCK_STEPS = 3
 STATE_ROWS = 6
 
 
+#: The box of the random search that precedes ES (ours): ``(low, high)`` of each team weight,
+#: sampled log-uniformly.
+PARAM_BOX = ((0.02, 0.5), (0.05, 4.0), (4.0, 48.0), (0.01, 4.0), (2.0, 24.0), (0.01, 300.0), (1.5, 12.0), (0.5, 6.0))
+
+
+def sample_params(rng: np.random.Generator, n: int) -> np.ndarray:
+    """``n`` team weight vectors drawn log-uniformly from :data:`PARAM_BOX` (float64 ``[n, 8]``)."""
+    lo, hi = np.log(np.array(PARAM_BOX)).T
+    return np.exp(rng.uniform(lo, hi, size=(int(n), lo.shape[0])))
+
+
 def encode(params) -> np.ndarray:
     """The ES coordinates of team weights: their natural logarithms (every weight is > 0 there, and
     a step changes a weight by a factor, whatever its size)."""
