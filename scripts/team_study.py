@@ -174,6 +174,21 @@ def big_table() -> list[str]:
             f"({a['n_free']:.0f} coverable cells), in {b['wall_s'] / a['wall_s']:.2f} x its wall time."]
 
 
+def curve_table() -> list[str]:
+    """The shipped team model's training run, read off its checkpoint (held-out: 32 generated maps
+    of each team size, never trained on)."""
+    import torch
+
+    ck = torch.load(MODEL_DIR / f"{TEAM}.pt", weights_only=True)
+    t = ck["train"]
+    lines = [f"Trained by `python train.py --config team-es` (seed 0): held-out mean makespan ratio "
+             f"{t['start_holdout']:.4f} at the start of ES (the best of the random search), then:", "",
+             "| generation | train (that generation's maps) | held-out | seconds |", "| ---: | ---: | ---: | ---: |"]
+    lines += [f"| {r['generation']} | {r['train']:.4f} | {r['holdout']:.4f} | {r['seconds']:.0f} |" for r in ck["history"]]
+    params = ", ".join(f"`{n}` {float(v):.3g}" for n, v in zip(ck["param_names"], ck["params"].tolist()))
+    return lines + ["", f"Its team weights: {params}."]
+
+
 def replace_block(text: str, body: str) -> str:
     head, rest = text.split(BEGIN)
     _, tail = rest.split(END)
@@ -181,7 +196,8 @@ def replace_block(text: str, body: str) -> str:
 
 
 def main() -> None:
-    body = ["**K = 4 on the shipped maps** (one episode per map, seed 0, budget 3 × n_free per robot):", "",
+    body = ["**The learned team's training**:", "", *curve_table(), "",
+            "**K = 4 on the shipped maps** (one episode per map, seed 0, budget 3 × n_free per robot):", "",
             *k4_table(), "", "**Scaling on Berlin_1_256** (46,880 coverable cells):", "", *scaling_table(), "",
             "**The tight return-to-base mission** (K = 4, battery 1.0 × n_free / K per robot, the six shipped maps "
             "below 256 × 256, the safe-return shield on):", "", *mission_table(), "",

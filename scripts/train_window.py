@@ -71,7 +71,7 @@ def main(argv=None) -> None:
     import torch
 
     from permqn.common import checkpoint
-    from permqn.learners import window
+    from permqn.learners import es, window
     from permqn.envs.coverage import CoverageEnv
     from permqn.common.logging import RunLogger
     from permqn.common.maps import RandomMaps
@@ -107,11 +107,7 @@ def main(argv=None) -> None:
     history: list = []
 
     def log(g: int, row: dict, weights) -> None:
-        row["ratio_to_start"] = row["holdout"] / base
-        print(f"gen {g:4d}  train {row['train']:.4f}  held-out {row['holdout']:.4f} "
-              f"({row['ratio_to_start']:.4f}x the start)  {row['seconds']:.0f} s", flush=True)
-        logger.scalars({"train/steps_ratio": row["train"], "eval/steps_ratio": row["holdout"],
-                        "eval/ratio_to_start": row["ratio_to_start"], "time/seconds": row["seconds"]}, g)
+        es.report(g, row, base, logger, "steps_ratio")
         history.append(row)
         checkpoint.save(window.to_checkpoint(weights, args.radius, train, history), args.run_dir / "window.pt")
 

@@ -58,3 +58,14 @@ def evolve(draw: Callable[[int], Any], x0: np.ndarray, fitness: Callable[[Any, n
             if log is not None:
                 log(g, row, x.copy())
     return x, history
+
+
+def report(g: int, row: dict, start: float, logger: Any, metric: str) -> None:
+    """Print one logged generation of :func:`evolve` and log it to TensorBoard (``train/METRIC``,
+    ``eval/METRIC``, ``eval/ratio_to_start``: the held-out figure over ``start``'s, ``time/seconds``);
+    adds ``ratio_to_start`` to ``row``."""
+    row["ratio_to_start"] = row["holdout"] / start
+    print(f"gen {g:4d}  train {row['train']:.4f}  held-out {row['holdout']:.4f} "
+          f"({row['ratio_to_start']:.4f}x the start)  {row['seconds']:.0f} s", flush=True)
+    logger.scalars({f"train/{metric}": row["train"], f"eval/{metric}": row["holdout"],
+                    "eval/ratio_to_start": row["ratio_to_start"], "time/seconds": row["seconds"]}, g)

@@ -127,11 +127,7 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
         checkpoint.save(team_window.to_checkpoint(w, radius, p, train_info, history), run_dir / "checkpoint.pt")
 
     def log(g: int, row: dict, x: np.ndarray) -> None:
-        row["ratio_to_start"] = row["holdout"] / start
-        print(f"gen {g:4d}  train {row['train']:.4f}  held-out {row['holdout']:.4f} "
-              f"({row['ratio_to_start']:.4f}x the start)  {row['seconds']:.0f} s", flush=True)
-        logger.scalars({"train/makespan_ratio": row["train"], "eval/makespan_ratio": row["holdout"],
-                        "eval/ratio_to_start": row["ratio_to_start"], "time/seconds": row["seconds"]}, g)
+        es.report(g, row, start, logger, "makespan_ratio")
         history.append(row)
         save(x)
 
