@@ -156,6 +156,22 @@ def mission_table() -> list[str]:
     return lines
 
 
+COMM_MAPS = [f"permqn/data/maps/{m}.map" for m in ("lak307d", "random-32-32-20", "random-64-64-20")]
+
+
+def comm_table() -> list[str]:
+    lines = ["| policy | communication | mean makespan | mean makespan_ratio | overlap | coverage |",
+             "| --- | --- | ---: | ---: | ---: | ---: |"]
+    for p in POLICIES[:2]:
+        for comm in (None, 8):
+            extra = [] if comm is None else ["--comm-range", str(comm)]
+            res = run(f"comm{comm or 'full'}__{p}", p, ["--maps", *COMM_MAPS, *extra], 4)
+            a = res["aggregate"]
+            lines.append(f"| `{p}` | {'full' if comm is None else f'range {comm}'} | {a['makespan']:.0f} | "
+                         f"{fmt(a['makespan_ratio'])} | {fmt(a['overlap'])} | {fmt(a['coverage'])} |")
+    return lines
+
+
 def big_table() -> list[str]:
     one = OUT_DIR / "big__window-es.json"
     team = OUT_DIR / "big__team-es.json"
@@ -201,6 +217,8 @@ def main() -> None:
             *k4_table(), "", "**Scaling on Berlin_1_256** (46,880 coverable cells):", "", *scaling_table(), "",
             "**The tight return-to-base mission** (K = 4, battery 1.0 × n_free / K per robot, the six shipped maps "
             "below 256 × 256, the safe-return shield on):", "", *mission_table(), "",
+            "**Limited communication** (K = 4, lak307d, random-32-32-20, random-64-64-20; `--comm-range 8`: "
+            "maps merge only within 8 cells, Chebyshev, relays included):", "", *comm_table(), "",
             "**A 969 × 487 generated map** (independent cells, density 0.2; the same base):", "", *big_table()]
     DOC.write_text(replace_block(DOC.read_text(), "\n".join(body)))
     print("docs/teams.md team tables updated")
