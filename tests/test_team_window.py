@@ -175,6 +175,7 @@ def test_train_team_tiny_run_then_eval(tmp_path):
     ("team.sigma=0", "team.sigma"),
     ("env.map=permqn/data/maps/empty-32-32.map", "env.map"),
     ("team.init_from=nothing", "team.init_from"),
+    ("env.budget_factor=[1.0, 2.0]", "env.budget_factor"),
 ])
 def test_team_config_errors_name_the_key(override, key):
     from conftest import run_script

@@ -1005,6 +1005,8 @@ def _cross_checks(cfg: "Config") -> list[tuple[str, str]]:
         out.append(("env.obs_home_closer", "needs env.obs_home_guide: true"))
     if cfg.mode == "team" and max(cfg.team.robots) > 64:
         out.append(("team.robots", f"must be team sizes from 1 to 64, got {cfg.team.robots}"))
+    if cfg.mode == "team" and isinstance(cfg.env.budget_factor, list):
+        out.append(("env.budget_factor", f"a team run takes one budget factor, got {cfg.env.budget_factor}"))
     if cfg.mode == "team" and cfg.env.map != "random":
         out.append(("env.map", "a team run trains on generated maps: must be 'random' (evaluate map files with "
                                "eval.py --robots K)"))

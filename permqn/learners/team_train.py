@@ -94,7 +94,7 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
     t, e = cfg.team, cfg.env
     size = lambda v: tuple(v) if isinstance(v, (list, tuple)) else v  # noqa: E731
     source = RandomMaps(size(e.random_height), size(e.random_width), size(e.obstacle_density), style=e.map_style)
-    budget = float(e.budget_factor) if not isinstance(e.budget_factor, list) else float(e.budget_factor[0])
+    budget = float(e.budget_factor)  # one number in a team run (checked with the config)
     envs = make_team_envs(source, t.robots, t.teams, cfg.seed, budget, cfg.device)
     holdout = make_team_envs(source, t.robots, t.holdout_teams, cfg.seed, budget, cfg.device)
     x0, scales, w_fixed, radius = initial_vector(t.init_from, t.learn_window)
