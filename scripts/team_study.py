@@ -5,8 +5,9 @@
     python scripts/team_study.py --big     # also the 969 x 487 map (one robot and 16; about 20 min)
 
 Every figure comes from an eval.py JSON cached in docs/eval/teams/ (seed 0, one episode per map).
-A cached file is reused only for the very policy (the team model's checkpoint file, or the team
-planners' source files: their SHA-256 is stored beside the results) and the same command; otherwise
+A cached file is reused only for the very policy (the model's checkpoint file and the source files
+that run it, or the team planners' source files: their SHA-256 is stored beside the results) and the
+same command; otherwise
 the evaluation is rerun. Every policy of a table runs on the same maps, bases, budget and episodes.
 """
 
@@ -39,10 +40,15 @@ MISSION = ["--return-to-base", "--safe-return", "--budget-factor", "0.25"]
 BIG_MAP = ["--random", "487", "969", "0.2", "1"]
 
 
+#: The source files that decide a model's moves, hashed with its checkpoint.
+MODEL_SOURCES = {"team-es": ["permqn/learners/team_window.py", "permqn/learners/window.py"],
+                 "window-es": ["permqn/learners/window.py"]}
+
+
 def digest(policy: str) -> str:
-    """SHA-256 of a model's checkpoint, or of the team planners' (or a single planner's) sources."""
+    """SHA-256 of a model's checkpoint and the code that runs it, or of the team planners' sources."""
     path = MODEL_DIR / f"{policy}.pt"
-    files = [path] if path.is_file() else [ROOT / f for f in PLANNER_SOURCES]
+    files = [path] + [ROOT / f for f in MODEL_SOURCES[policy]] if path.is_file() else [ROOT / f for f in PLANNER_SOURCES]
     h = hashlib.sha256()
     for f in files:
         h.update(f.read_bytes())
