@@ -1,12 +1,15 @@
 """The learned team's weights against its start on fresh generated maps (docs/research/teams.md).
 
-    python scripts/team_validate.py [--model team-es] [--teams 96] [--seed 31337]
+    python scripts/team_validate.py [--model team-es [more models]] [--teams 96] [--seed 31337]
 
-Scores the team weights of a team model (default the shipped ``team-es``) and the weights ES starts
-from (``permqn.learners.team_window.START_PARAMS``, with the same local scorer) on generated maps
-of a seed that neither training nor the held-out score uses: mixed maps (24-64 cells a side,
-independent cells and floor plans, density 0-0.3) at K = 2, 4, 8, and independent-cell maps at
-K = 4 and 16 (a team size never trained on). Prints the mean makespan ratio of each (lower is better).
+Scores the team weights of team models (default the shipped ``team-es``; each with its own units)
+and the weights ES starts from (``permqn.learners.team_window.START_PARAMS``, in cells, with the
+first model's local scorer) on generated maps of a seed that neither training nor the held-out
+score uses: mixed maps (24-64 cells a side, independent cells and floor plans, density 0-0.3) at
+K = 2, 4, 8, independent-cell maps at K = 4 and 16, and large mixed maps (96-160 cells a side) at
+K = 16 (larger than any training map). Prints the mean makespan ratio of each (lower is better).
+These generated sets are where team models are compared and selected; the shipped maps and
+Berlin_1_256, which docs/teams.md reports, are not used.
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ from permqn.common.errors import InputError, cli_errors  # noqa: E402
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--model", default="team-es", help="a team model's name or checkpoint")
+    p.add_argument("--model", nargs="+", default=["team-es"], help="team models' names or checkpoints")
     p.add_argument("--teams", type=int, default=96, help="generated maps per team size")
     p.add_argument("--seed", type=int, default=31337)
     args = p.parse_args(argv)
@@ -37,22 +40,30 @@ def main(argv=None) -> None:
     from permqn.learners import team_train, team_window
 
     torch.set_num_threads(1)
-    path = names.model_path(args.model, "--model")
-    ck = checkpoint.read_checkpoint(path)
-    if ck["kind"] != "team-window":
-        raise InputError(path, f"is a {ck['kind']} checkpoint, not a team model")
-    weights, radius = torch.as_tensor(ck["weights"], dtype=torch.float64), int(ck["radius"])
-    candidates = {"start (START_PARAMS)": np.array(team_window.START_PARAMS), args.model: team_window.check_params(ck["params"])}
-    sets = [("mixed", K, args.teams) for K in (2, 4, 8)] + [("iid", 4, args.teams // 2), ("iid", 16, args.teams // 2)]
-    print(f"{'weights':<24}" + "".join(f"{f'{s} K={K}':>14}" for s, K, _ in sets))
-    for name, params in candidates.items():
+    candidates = {}
+    for model in args.model:
+        path = names.model_path(model, "--model")
+        ck = checkpoint.read_checkpoint(path)
+        if ck["kind"] != "team-window":
+            raise InputError(path, f"is a {ck['kind']} checkpoint, not a team model")
+        if not candidates:
+            weights, radius = torch.as_tensor(ck["weights"], dtype=torch.float64), int(ck["radius"])
+            candidates["start (START_PARAMS)"] = (weights, radius, np.array(team_window.START_PARAMS), "cells")
+        candidates[model] = (torch.as_tensor(ck["weights"], dtype=torch.float64), int(ck["radius"]),
+                             team_window.check_params(ck["params"]), ck.get("units", "cells"))
+    small, large = ((24, 64), (24, 64)), ((96, 160), (96, 160))
+    sets = ([("mixed", small, K, args.teams) for K in (2, 4, 8)]
+            + [("iid", small, 4, args.teams // 2), ("iid", small, 16, args.teams // 2),
+               ("mixed", large, 16, args.teams // 4)])
+    label = lambda style, size, K: f"{style}{'-L' if size is large else ''} K={K}"  # noqa: E731
+    print(f"{'weights':<24}" + "".join(f"{label(*s[:3]):>14}" for s in sets) + f"{'mean':>10}")
+    for name, (weights, radius, params, units) in candidates.items():
         row = []
-        for style, K, teams in sets:
-            env = team_train.make_team_envs(RandomMaps((24, 64), (24, 64), (0.0, 0.3), style=style), [K], max(1, teams),
-                                            0)[K]
-            policy = team_window.TeamWindowPolicy(weights, radius, params, shared=True)
+        for style, (hs, ws), K, teams in sets:
+            env = team_train.make_team_envs(RandomMaps(hs, ws, (0.0, 0.3), style=style), [K], max(1, teams), 0)[K]
+            policy = team_window.TeamWindowPolicy(weights, radius, params, shared=True, units=units)
             row.append(float(team_window.makespan_ratios(env, policy, args.seed).mean()))
-        print(f"{name:<24}" + "".join(f"{v:>14.4f}" for v in row), flush=True)
+        print(f"{name:<24}" + "".join(f"{v:>14.4f}" for v in row) + f"{np.mean(row):>10.4f}", flush=True)
 
 
 if __name__ == "__main__":

@@ -136,6 +136,56 @@ def test_checkpoint_round_trip(tmp_path):
         tw.policy_from_checkpoint(bad, path)
 
 
+def test_share_scale_by_hand():
+    codes = torch.full((2, 10, 10), UNKNOWN, dtype=torch.int8)
+    codes[1, :, 5:] = OBSTACLE  # half the grid off the map: area 50
+    got = tw.share_scale(codes, 2)
+    assert np.allclose(got, [np.sqrt(100 / 2) / tw.SHARE_REF, np.sqrt(50 / 2) / tw.SHARE_REF])
+
+
+@pytest.mark.parametrize("robots", [2, 4])
+def test_share_units_are_cells_scaled_by_the_share(robots):
+    """A policy in ``share`` units makes the moves of a ``cells`` policy whose radii are multiplied
+    by the team's share L and beta divided by it (L from the known map at the episode's start)."""
+    params = np.array(tw.START_PARAMS) * np.array([1.0, 2.0, 1.0, 50.0, 1.0, 30.0, 1.0, 1.0])
+
+    def actions(policy):
+        env = TeamEnv("permqn/data/maps/random-64-64-20.map", robots=robots, batch_size=(2,), seed=4,
+                      include_known_map=True, obs_crop=3)
+        td, out = env.reset(), []
+        for _ in range(200):
+            policy(td)
+            out.append(td["agents", "action"].clone())
+            td = env.fast_step(td["agents", "action"], observation=False)
+        return torch.stack(out), env
+
+    w = window.warnsdorff_weights(2)
+    shared, env = actions(tw.TeamWindowPolicy(w, 2, params, units="share"))
+    env.set_seed(4)
+    L = float(tw.share_scale(env.reset()["agents", "known_map"][:1, 0], robots)[0])
+    scaled = params.copy()
+    scaled[0] /= L
+    scaled[list(tw.SCALED_RADII)] *= L
+    cells, _ = actions(tw.TeamWindowPolicy(w, 2, scaled, units="cells"))
+    assert L != pytest.approx(1.0)
+    assert torch.equal(shared, cells)
+    plain, _ = actions(tw.TeamWindowPolicy(w, 2, params, units="cells"))
+    assert not torch.equal(shared, plain)
+
+
+def test_checkpoint_units(tmp_path):
+    path = tmp_path / "team.pt"
+    ck = tw.to_checkpoint(window.warnsdorff_weights(2), 2, tw.START_PARAMS, {}, [], units="share")
+    env = TeamEnv("permqn/data/maps/empty-32-32.map", robots=2, seed=0, include_known_map=True, obs_crop=3)
+    assert tw.policy_from_checkpoint(ck, path)(env).units == "share"
+    old = {k: v for k, v in ck.items() if k != "units"}  # a checkpoint from before units: cells
+    assert tw.policy_from_checkpoint(old, path)(env).units == "cells"
+    with pytest.raises(InputError, match="units"):
+        tw.policy_from_checkpoint(dict(ck, units="metres"), path)
+    with pytest.raises(ValueError, match="units"):
+        tw.TeamWindowPolicy(window.warnsdorff_weights(2), 2, tw.START_PARAMS, units="metres")
+
+
 TINY_TEAM = ["--config", "team-es", "team.generations=2", "team.teams=2", "team.holdout_teams=2", "team.population=1",
              "team.robots=[2, 3]", "env.random_height=[8, 12]", "env.random_width=[8, 12]", "team.eval_every=1",
              "team.random_samples=2", "logging.tensorboard=false"]

@@ -671,6 +671,9 @@ class TeamConfig:
         holdout_teams: fixed held-out generated maps per team size (another seed), scored every
             ``eval_every`` generations and used for ``metrics.json``.
         eval_every: generations between held-out scores (and ``checkpoint.pt`` writes).
+        units: the units of the team weights (``team_window.UNITS``): ``cells``, or ``share``
+            (lengths in units of one robot's share of the map, so that weights fitted on small maps
+            carry over to large maps and large teams).
     """
 
     robots: list[int] = field(default_factory=lambda: [2, 4, 8])
@@ -684,6 +687,7 @@ class TeamConfig:
     learn_window: bool = False
     holdout_teams: int = 32
     eval_every: int = 5
+    units: Literal["cells", "share"] = "cells"
 
 
 @dataclass
@@ -976,6 +980,7 @@ RULES: dict = {
     "team.population": at_least(1), "team.sigma": above(0), "team.lr": above(0), "team.init_from": checkpoint_path,
     "team.random_samples": at_least(0),
     "team.learn_window": ANY, "team.holdout_teams": at_least(1), "team.eval_every": at_least(1),
+    "team.units": ANY,
     # train
     "train.episodes": at_least(1), "train.total_frames": at_least(1), "train.eval_every": at_least(0),
     "train.eval_episodes": at_least(1), "train.eval_maps": eval_maps_list,

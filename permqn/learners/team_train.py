@@ -102,7 +102,7 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
 
     def policy(x: np.ndarray) -> team_window.TeamWindowPolicy:
         w, p = split(x, w_fixed, t.learn_window)
-        return team_window.TeamWindowPolicy(w, radius, p, shared=True)
+        return team_window.TeamWindowPolicy(w, radius, p, shared=True, units=t.units)
 
     def fitness(state, x: np.ndarray) -> float:
         K, seed = state
@@ -124,7 +124,7 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
 
     def save(x: np.ndarray) -> None:
         w, p = split(x, w_fixed, t.learn_window)
-        checkpoint.save(team_window.to_checkpoint(w, radius, p, train_info, history), run_dir / "checkpoint.pt")
+        checkpoint.save(team_window.to_checkpoint(w, radius, p, train_info, history, t.units), run_dir / "checkpoint.pt")
 
     def log(g: int, row: dict, x: np.ndarray) -> None:
         es.report(g, row, start, logger, "makespan_ratio")

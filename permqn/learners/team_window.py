@@ -47,7 +47,7 @@ from tensordict.nn import TensorDictModuleBase
 from permqn.common.errors import InputError
 from permqn.learners import window
 from permqn.world import kernels
-from permqn.world.cells import FREE, VISITED
+from permqn.world.cells import FREE, OBSTACLE, VISITED
 
 KIND = "team-window"
 #: The team weights, in the order of the parameter vector.
@@ -63,6 +63,20 @@ STUCK_STEPS = 3
 #: last cell, steps without a move, a counter that varies the standoff move, and whether the
 #: robot is on its way out of a crowd (step 1 skipped until the target is reached).
 STATE_ROWS = 6
+#: Units of the team weights (``TeamWindowPolicy(units=...)``, a checkpoint's ``units``): ``cells``
+#: (the radii and ``beta`` as they are), or ``share`` (ours): lengths in units of one robot's share
+#: of the map, ``L = sqrt(area / K) / SHARE_REF`` cells, where ``area`` is the number of cells of the
+#: map's grid not known to be off the map at the episode's start (what every robot knows of the
+#: map's extent; never the true map): the radii are multiplied by ``L`` and ``beta`` divided by it,
+#: so one set of weights makes the same trade-offs on a 32 x 32 map with 4 robots and on a 256 x 256
+#: map with 16 (a depth cost per cell against penalties that fall off over a radius).
+UNITS = ("cells", "share")
+#: The share side (cells) at which ``share`` units equal cells (ours: one robot's share on the
+#: generated training maps, 24-64 cells a side, 2-8 robots).
+SHARE_REF = 22.0
+#: The weights that are lengths (target_radius, mate_radius, local_radius); ``crowd_radius`` is a
+#: switch below 1 and is never scaled.
+SCALED_RADII = (2, 4, 6)
 
 
 #: The box of the random search that precedes ES (ours): ``(low, high)`` of each team weight,
@@ -304,9 +318,14 @@ if kernels.numba is not None:
         return _stay(known, visited, r, c, k, pos)
 
     @njit()
-    def _one_team(codes, pos, out, base, state, w, R, p, actions):
+    def _one_team(codes, pos, out, base, state, w, R, p0, scale, actions):
         """The moves of one team's robots (``codes`` ``[1 or K, H, W]``; see :func:`_team_actions`)."""
         K, H, W = pos.shape[0], codes.shape[1], codes.shape[2]
+        p = p0.copy()
+        if scale != 1.0:  # radii in units of the robot's share of the map (scaled_weights)
+            p[0] = p0[0] / scale
+            for i in SCALED_RADII:
+                p[i] = p0[i] * scale
         sc = (np.zeros(H * W, dtype=np.int64), np.empty(H * W, dtype=np.int64), np.empty(H * W, dtype=np.int64),
               np.zeros(1, dtype=np.int64))
         known = np.empty((H, W), dtype=np.int8)
@@ -329,11 +348,12 @@ if kernels.numba is not None:
             state[0, k] = a
 
     @njit(parallel=True)
-    def _team_actions(codes, pos, out, base, state, w, R, p, actions):
+    def _team_actions(codes, pos, out, base, state, w, R, p, scale, actions):
         """``actions[b, k]``: the move of robot ``k`` of team ``b`` (``codes`` int8 ``[B, 1 or K, H, W]``:
-        the team's known map with VISITED, or each robot's; ``state`` ``[B, STATE_ROWS, K]``, updated)."""
+        the team's known map with VISITED, or each robot's; ``state`` ``[B, STATE_ROWS, K]``, updated;
+        ``scale`` float64 ``[B]``: each team's length unit, 1.0 = cells)."""
         for b in kernels.numba.prange(codes.shape[0]):
-            _one_team(codes[b], pos[b], out[b], base[b], state[b], w, R, p, actions[b])
+            _one_team(codes[b], pos[b], out[b], base[b], state[b], w, R, p, scale[b], actions[b])
 
 
 def _need_numba() -> None:
@@ -354,13 +374,20 @@ class TeamWindowPolicy(TensorDictModuleBase):
         params: the team weights (:data:`PARAM_NAMES`).
         shared: the robots of a team share one known map (full communication: read robot 0's);
             ``None``: check every step.
+        units: the units of the team weights (:data:`UNITS`): ``cells``, or ``share`` (lengths
+            in units of one robot's share of the map, fixed per episode from the known map at its
+            first step).
     """
 
     reads_observation = False
 
-    def __init__(self, weights: torch.Tensor, radius: int, params, shared: bool | None = None):
+    def __init__(self, weights: torch.Tensor, radius: int, params, shared: bool | None = None, units: str = "cells"):
         super().__init__()
         self.shared = shared
+        if units not in UNITS:
+            raise ValueError(f"units must be one of {', '.join(UNITS)}, got {units!r}")
+        self.units = units
+        self._scale = np.ones(0)
         _need_numba()
         self.in_keys = [("agents", "known_map"), ("agents", "position"), ("agents", "base"), ("agents", "out"),
                         "team_step_count"]
@@ -384,24 +411,35 @@ class TeamWindowPolicy(TensorDictModuleBase):
         pos = np.ascontiguousarray(a.get("position").to("cpu", torch.int64).numpy())
         base = np.ascontiguousarray(a.get("base").to("cpu", torch.int64).numpy())
         out = np.ascontiguousarray(a.get("out").reshape(B, K).cpu().numpy())
+        new = td.get("team_step_count").reshape(B).cpu().numpy() == 0
         if self._state.shape[0] != B or self._state.shape[2] != K:
             self._state = np.zeros((B, STATE_ROWS, K), dtype=np.int64)
             self._state[:, 1:3] = -1
-        new = td.get("team_step_count").reshape(B).cpu().numpy() == 0
+            self._scale = np.ones(B)
+            new = np.ones(B, dtype=bool)
         if new.any():
             self._state[new] = 0
             self._state[new, 1:3] = -1
+            if self.units == "share":
+                self._scale[new] = share_scale(known[torch.from_numpy(new), 0], K)
         actions = np.empty((B, K), dtype=np.int64)
-        _team_actions(codes, pos, out, base, self._state, self._w, self.radius, self.params, actions)
+        _team_actions(codes, pos, out, base, self._state, self._w, self.radius, self.params, self._scale, actions)
         td.set(("agents", "action"), torch.as_tensor(actions, device=a.get("position").device))
         return td
 
 
-def to_checkpoint(weights: torch.Tensor, radius: int, params, train: dict, history: list) -> dict:
+def share_scale(codes: torch.Tensor, robots: int) -> np.ndarray:
+    """``L`` of :data:`UNITS` ``share`` per map of ``codes`` (int8 ``[n, H, W]`` known maps):
+    ``sqrt(area / robots) / SHARE_REF``, ``area`` the cells not known as obstacles (float64 ``[n]``)."""
+    area = (codes != OBSTACLE).flatten(1).sum(1).double().clamp(min=1)
+    return (area / int(robots)).sqrt().div(SHARE_REF).numpy()
+
+
+def to_checkpoint(weights: torch.Tensor, radius: int, params, train: dict, history: list, units: str = "cells") -> dict:
     """A ``kind: team-window`` checkpoint (plain tensors and numbers: loads with ``weights_only=True``)."""
     return {"kind": KIND, "radius": int(radius), "weights": torch.as_tensor(weights, dtype=torch.float64).clone(),
             "params": torch.as_tensor(check_params(params)).clone(), "param_names": list(PARAM_NAMES),
-            "train": dict(train), "history": list(history)}
+            "units": str(units), "train": dict(train), "history": list(history)}
 
 
 def policy_from_checkpoint(ckpt: dict, path: Path) -> Callable:
@@ -411,11 +449,15 @@ def policy_from_checkpoint(ckpt: dict, path: Path) -> Callable:
         weights = torch.as_tensor(ckpt["weights"], dtype=torch.float64)
         window.check_weights(weights, radius)
         params = check_params(ckpt["params"])
+        units = ckpt.get("units", "cells")
+        if units not in UNITS:
+            raise ValueError(f"units must be one of {', '.join(UNITS)}, got {units!r}")
     except (KeyError, TypeError, ValueError) as e:
         raise InputError(path, f"team-window checkpoint is malformed ({e})") from None
     if kernels.numba is None:
         raise InputError(path, "a team-window checkpoint runs on compiled kernels: install numba (pip install numba)")
-    return lambda env: TeamWindowPolicy(weights, radius, params, shared=getattr(env, "comm_range", 0) is None)
+    return lambda env: TeamWindowPolicy(weights, radius, params, shared=getattr(env, "comm_range", 0) is None,
+                                        units=units)
 
 
 def makespan_ratios(env, policy, seed: int) -> np.ndarray:
