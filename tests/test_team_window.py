@@ -186,6 +186,16 @@ def test_checkpoint_units(tmp_path):
         tw.TeamWindowPolicy(window.warnsdorff_weights(2), 2, tw.START_PARAMS, units="metres")
 
 
+@pytest.mark.parametrize("robots,sides", [(4, (24, 64)), (16, (48, 128)), (1, (12, 32))])
+def test_grown_maps_keep_the_share_per_robot(robots, sides):
+    from permqn.common.maps import RandomMaps
+    from permqn.learners.team_train import grown
+
+    g = grown(RandomMaps((24, 64), (24, 64), (0.0, 0.3), style="mixed"), robots)
+    assert g.height_range == sides and g.width_range == sides
+    assert g.density_range == (0.0, 0.3) and g.style == "mixed"
+
+
 TINY_TEAM = ["--config", "team-es", "team.generations=2", "team.teams=2", "team.holdout_teams=2", "team.population=1",
              "team.robots=[2, 3]", "env.random_height=[8, 12]", "env.random_width=[8, 12]", "team.eval_every=1",
              "team.random_samples=2", "logging.tensorboard=false"]

@@ -674,6 +674,9 @@ class TeamConfig:
         units: the units of the team weights (``team_window.UNITS``): ``cells``, or ``share``
             (lengths in units of one robot's share of the map, so that weights fitted on small maps
             carry over to large maps and large teams).
+        grow_maps: the generated maps of team size K have ``env``'s sides times ``sqrt(K / 4)``
+            (every robot's share of a map about the same at every K, as a larger team is sent to a
+            larger map); off: the same maps for every K.
     """
 
     robots: list[int] = field(default_factory=lambda: [2, 4, 8])
@@ -688,6 +691,7 @@ class TeamConfig:
     holdout_teams: int = 32
     eval_every: int = 5
     units: Literal["cells", "share"] = "cells"
+    grow_maps: bool = False
 
 
 @dataclass
@@ -980,7 +984,7 @@ RULES: dict = {
     "team.population": at_least(1), "team.sigma": above(0), "team.lr": above(0), "team.init_from": checkpoint_path,
     "team.random_samples": at_least(0),
     "team.learn_window": ANY, "team.holdout_teams": at_least(1), "team.eval_every": at_least(1),
-    "team.units": ANY,
+    "team.units": ANY, "team.grow_maps": ANY,
     # train
     "train.episodes": at_least(1), "train.total_frames": at_least(1), "train.eval_every": at_least(0),
     "train.eval_episodes": at_least(1), "train.eval_maps": eval_maps_list,

@@ -34,12 +34,26 @@ HOLDOUT_SEED = 1_000_000_007
 SEARCH_SEED = 2_000_000_011
 
 
+#: With ``team.grow_maps``, the team size whose maps keep the configured sides (ours).
+GROW_REF = 4
+
+
+def grown(source: RandomMaps, robots: int) -> RandomMaps:
+    """``source`` with its sides multiplied by ``sqrt(robots / GROW_REF)`` (at least 2 cells): maps
+    whose area per robot is the same for every team size (``team.grow_maps``)."""
+    f = (int(robots) / GROW_REF) ** 0.5
+    side = lambda lo_hi: tuple(max(2, round(x * f)) for x in lo_hi)  # noqa: E731
+    return RandomMaps(side(source.height_range), side(source.width_range), source.density_range, style=source.style)
+
+
 def make_team_envs(source: RandomMaps, robots: Sequence[int], teams: int, seed: int,
-                   budget_factor: float = 3.0, device: str = "cpu") -> dict[int, TeamEnv]:
-    """One :class:`TeamEnv` of ``teams`` teams per team size in ``robots`` over generated maps,
-    with the known map the policy reads and the smallest observation the env allows."""
-    return {int(K): TeamEnv(source, robots=int(K), batch_size=(int(teams),), seed=int(seed), budget_factor=budget_factor,
-                            include_known_map=True, obs_crop=3, device=device) for K in robots}
+                   budget_factor: float = 3.0, device: str = "cpu", grow_maps: bool = False) -> dict[int, TeamEnv]:
+    """One :class:`TeamEnv` of ``teams`` teams per team size in ``robots`` over generated maps
+    (with ``grow_maps``, :func:`grown` per team size), with the known map the policy reads and the
+    smallest observation the env allows."""
+    return {int(K): TeamEnv(grown(source, K) if grow_maps else source, robots=int(K), batch_size=(int(teams),),
+                            seed=int(seed), budget_factor=budget_factor, include_known_map=True, obs_crop=3,
+                            device=device) for K in robots}
 
 
 def initial_vector(init_from: str, learn_window: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
@@ -95,8 +109,8 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
     size = lambda v: tuple(v) if isinstance(v, (list, tuple)) else v  # noqa: E731
     source = RandomMaps(size(e.random_height), size(e.random_width), size(e.obstacle_density), style=e.map_style)
     budget = float(e.budget_factor)  # one number in a team run (checked with the config)
-    envs = make_team_envs(source, t.robots, t.teams, cfg.seed, budget, cfg.device)
-    holdout = make_team_envs(source, t.robots, t.holdout_teams, cfg.seed, budget, cfg.device)
+    envs = make_team_envs(source, t.robots, t.teams, cfg.seed, budget, cfg.device, t.grow_maps)
+    holdout = make_team_envs(source, t.robots, t.holdout_teams, cfg.seed, budget, cfg.device, t.grow_maps)
     x0, scales, w_fixed, radius = initial_vector(t.init_from, t.learn_window)
     holdout_seed = HOLDOUT_SEED + cfg.seed
 
