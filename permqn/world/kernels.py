@@ -725,7 +725,7 @@ if numba is not None:
                    budget, heading, steps, path, bumps, revisits, n_visited, n_free, t90, t99, th90, th99, R,
                    max_steps, base, team_visited, first_visitor, shared, team_n, team_steps, robot_blocks,
                    makespan, with_outcome, moved, bump, new_cell, revisit, cost_out, p_prev, touched, touched_old,
-                   touched_first, robot_blocked, team_new, row_out, team_out):
+                   touched_first, robot_blocked, team_new, row_out, team_out, scratch):
         """:meth:`permqn.world.team.TeamWorld.step` with full communication, as the torch ops do it
         but touching only the cells the step touches: per team the occupancy rule
         (``_resolve_team``) and each row's marks (the other robots within sensor range, the blocked
@@ -741,25 +741,19 @@ if numba is not None:
         cf = codes.reshape(n_rows, HW)
         of = obstacle.reshape(n_rows, HW)
         tv, fv, sh = team_visited.reshape(B, HW), first_visitor.reshape(B, HW), shared.reshape(B, HW)
-        act = np.empty(n_rows, dtype=np.int64)
+        # Scratch of the team's size, kept between steps (team_scratch): fresh arrays of some hundred KB
+        # every step would cost page faults at many robots. ``slot`` is all -1 and ``occ`` all False
+        # between steps (every use below restores them).
+        act, blk, n_marks, mcell, msave, mray, frozen_f, frozen_i, slot, occ = scratch
         tpos = np.empty((K, 2), dtype=np.int64)
         tcl = np.empty((K, 2), dtype=np.int64)
         wants = np.empty(K, dtype=np.bool_)
         cur = np.empty((K, 2), dtype=np.int64)
-        blk = np.empty((B, K), dtype=np.bool_)
-        n_marks = np.empty(n_rows, dtype=np.int64)
-        mcell = np.empty((n_rows, K), dtype=np.int64)
-        msave = np.empty((n_rows, K, 3), dtype=np.int8)
-        mray = np.empty((n_rows, K), dtype=np.bool_)  # the mark is on the row's target or sensor ray
-        frozen_f = np.empty(n_rows, dtype=np.float32)
-        frozen_i = np.empty((n_rows, 5), dtype=np.int64)
         ek = np.empty(K * T, dtype=np.int8)
         ev = np.empty(K * T, dtype=np.bool_)
         cell = np.empty(K * T, dtype=np.int64)
         chg = np.empty(K * T, dtype=np.bool_)
-        slot = np.full(HW, -1, dtype=np.int32)  # a touched cell's first entry in its team, -1 = none
         by_box = (2 * R + 1) ** 2 < K
-        occ = np.zeros(HW if by_box else 1, dtype=np.bool_)  # the cells of the team's robots (by_box)
         # Teams in chunks of about 64 rows: each pass over a chunk finds the cells of the pass before
         # it in the cache (three passes over all B * K rows would fetch them three times).
         chunk = max(1, 64 // K)
@@ -957,7 +951,7 @@ def team_step(team, action: torch.Tensor) -> tuple:
     c = w.kernel_consts
     _team_step(_np(action.contiguous()), _np(t.out), K, *_state_arrays(w), c.th90, c.th99, w.sensor_range,
                *_team_arrays(t), with_outcome, f[0], f[1], f[2], f[3], x[0], x[1], touched, touched_old,
-               touched_first, r[0], r[1], f[4:9], team_out)
+               touched_first, r[0], r[1], f[4:9], team_out, team_scratch(t))
     rows = torch.from_numpy(flags).unbind(0)
     cost, p_prev = torch.from_numpy(floats).unbind(0)
     ev = Events(moved=rows[0], bump=rows[1], new_cell=rows[2], revisit=rows[3], cost=cost, p_prev=p_prev,
@@ -967,6 +961,23 @@ def team_step(team, action: torch.Tensor) -> tuple:
     if not with_outcome:
         return ev, blocked, team_new, None, None
     return ev, blocked, team_new, rows[4:9], torch.from_numpy(team_out).unbind(0)
+
+
+def team_scratch(t) -> tuple:
+    """The scratch arrays of ``_team_step`` for team ``t``, allocated once per shape (``slot`` all
+    -1 and ``occ`` all False, as the kernel leaves them)."""
+    w = t.world
+    n, K, HW, R = w.B, t.K, w.H * w.W, w.sensor_range
+    key = (n, K, HW, R)
+    cached = getattr(t, "_kernel_scratch", None)
+    if cached is None or cached[0] != key:
+        by_box = (2 * R + 1) ** 2 < K
+        arrays = (np.empty(n, dtype=np.int64), np.empty((t.B, K), dtype=np.bool_), np.empty(n, dtype=np.int64),
+                  np.empty((n, K), dtype=np.int64), np.empty((n, K, 3), dtype=np.int8), np.empty((n, K), dtype=np.bool_),
+                  np.empty(n, dtype=np.float32), np.empty((n, 5), dtype=np.int64), np.full(HW, -1, dtype=np.int32),
+                  np.zeros(HW if by_box else 1, dtype=np.bool_))
+        cached = t._kernel_scratch = (key, arrays)
+    return cached[1]
 
 
 def _team_arrays(t) -> tuple:
