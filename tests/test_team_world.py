@@ -319,7 +319,11 @@ def test_compiled_and_torch_occupancy_rule_agree(K):
 
 
 def _team_state(tw):
-    """Every state tensor of a team world and of its world (clones)."""
+    """Every state tensor of a team world and of its world (clones), the team's known map and the
+    world's rows both brought up to date first."""
+    tw.sync_rows()
+    if tw.team_known is not None:
+        tw._sync_maps()
     out = {f"team.{k}": v.clone() for k, v in vars(tw).items() if isinstance(v, torch.Tensor)}
     out.update({f"world.{k}": v for k, v in _state(tw.world).items()})
     return out
@@ -360,3 +364,37 @@ def test_compiled_and_torch_team_step_agree_step_by_step(K, options):
             assert torch.equal(getattr(o1.robots, f.name), getattr(o2.robots, f.name)), f"step {t}: robots {f.name}"
         saw_out |= bool(fused.out.any())
     assert saw_out
+
+
+@pytest.mark.parametrize("K", [2, 6])
+def test_team_map_and_rows_stay_one_map_across_step_kinds(K):
+    """The compiled step keeps the team's one known map, the torch operations every robot's row:
+    a team that switches between them mid-episode (and resets some teams on the way) gives the
+    states, known maps and observation reads of a team that only takes the torch operations."""
+    from permqn.world import kernels
+
+    if not kernels.AVAILABLE:
+        pytest.skip("numba off")
+    B = 4
+    grids = RandomMaps(12, 12, 0.2).sample(B, torch.Generator().manual_seed(K))
+    mixed, plain = (TeamWorld(B, K, 12, 12, device="cpu") for _ in range(2))
+    plain.world.fused = plain.fused_resolve = False
+    for tw in (mixed, plain):
+        _reset(tw, grids, K, team=True)
+    gen = torch.Generator().manual_seed(K + 7)
+    for t in range(90):
+        compiled = (t // 15) % 2 == 0
+        mixed.world.fused = mixed.fused_resolve = compiled
+        a = torch.randint(0, 4, (B, K), generator=gen)
+        mixed.step(a), plain.step(a)
+        assert mixed.rows_current is not compiled  # the compiled step leaves the rows behind
+        assert torch.equal(mixed.known_map(), plain.known_map()), f"step {t}"
+        (c1, o1), (c2, o2) = mixed.codes_flat(), plain.codes_flat()
+        cells = torch.randint(0, 144, (B * K, 5), generator=gen)
+        assert torch.equal(c1.take(cells + o1[:, None]), c2.take(cells + o2[:, None])), f"step {t}"
+        if t == 40:  # new episodes for two teams, in the middle of a compiled phase
+            some = torch.tensor([1, 3])
+            for tw in (mixed, plain):
+                tw.reset(some, grids[some], torch.ones_like(grids[some]), "m", np.random.default_rng(9),
+                         torch.Generator().manual_seed(9))
+    _same(_team_state(mixed), _team_state(plain), "end")

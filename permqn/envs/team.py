@@ -272,8 +272,8 @@ class TeamEnv(EnvBase):
         cols = pos[:, 1:2] + self._off
         valid = ((rows >= 0) & (rows < self.H))[:, :, None] & ((cols >= 0) & (cols < self.W))[:, None, :]
         flat = (rows.clamp(0, self.H - 1) * self.W)[:, :, None] + cols.clamp(0, self.W - 1)[:, None, :]
-        flat = flat + w.cell_offset[:, None, None]
-        codes = w.codes.view(-1).take(flat).to(torch.uint8)
+        known, offset = tw.codes_flat()
+        codes = known.take(flat + offset[:, None, None]).to(torch.uint8)
         codes = torch.where(valid, codes, torch.full_like(codes, OBSTACLE))
         mates = torch.zeros(B * K, L * L, dtype=torch.uint8, device=self.device)
         if K > 1:
@@ -294,8 +294,8 @@ class TeamEnv(EnvBase):
         target = w.pos[:, None, :] + self._deltas[None]
         ok = ((target >= 0) & (target < torch.tensor([self.H, self.W], device=self.device))).all(-1)
         t = torch.stack([target[..., 0].clamp(0, self.H - 1), target[..., 1].clamp(0, self.W - 1)], -1)
-        flat = w.cell_offset[:, None] + t[..., 0] * self.W + t[..., 1]
-        ok &= w.codes.view(-1).take(flat) != OBSTACLE
+        known, offset = tw.codes_flat()
+        ok &= known.take(offset[:, None] + t[..., 0] * self.W + t[..., 1]) != OBSTACLE
         if K > 1:
             tt = t.view(B, K, -1, 2)
             occupied = (tt[:, :, :, None, :] == tw.pos[:, None, None, :, :]).all(-1)  # [B, K, A, K]

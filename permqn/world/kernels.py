@@ -720,183 +720,164 @@ if numba is not None:
         for b in range(wants.shape[0]):
             _resolve_team(pos[b], target[b], wants[b], cur[b], blocked[b])
 
+    @njit(inline="always")
+    def _is_mark(cell, k, own, cur, occ, W, R):
+        """Whether ``cell`` stops robot ``k``'s move and ray as another robot does (and is never
+        recorded): a mate's cell after the step within sensor range (``occ``: robot index + 1 at
+        each robot's cell, 0 elsewhere), or (``own``) its own target."""
+        if cell == own:
+            return True
+        j = occ[cell] - 1
+        if j < 0 or j == k:
+            return False
+        return max(abs(cur[k, 0] - cur[j, 0]), abs(cur[k, 1] - cur[j, 1])) <= R
+
     @_jit
-    def _team_step(action, out, K, pos, moves, obstacle, known, visited, codes, cost_map, varying, energy,
-                   budget, heading, steps, path, bumps, revisits, n_visited, n_free, t90, t99, th90, th99, R,
-                   max_steps, base, team_visited, first_visitor, shared, team_n, team_steps, robot_blocks,
-                   makespan, with_outcome, moved, bump, new_cell, revisit, cost_out, p_prev, touched, touched_old,
+    def _team_step(action, out, K, pos, moves, obstacle, cost_map, varying, energy, budget, heading, steps, path,
+                   bumps, revisits, n_visited, n_free, t90, t99, th90, th99, R, max_steps, base, team_known,
+                   team_visited, team_codes, first_visitor, shared, team_n, team_steps, robot_blocks, makespan,
+                   with_outcome, moved, bump, new_cell, revisit, cost_out, p_prev, touched, touched_old,
                    touched_first, robot_blocked, team_new, row_out, team_out, scratch):
-        """:meth:`permqn.world.team.TeamWorld.step` with full communication, as the torch ops do it
-        but touching only the cells the step touches: per team the occupancy rule
-        (``_resolve_team``) and each row's marks (the other robots within sensor range, the blocked
-        target); the world step of every row (``_world_step``); per team the marks' restore, the
-        frozen counters of the robots out, the union coverage, the merge of the touched cells into
-        every row of the team, the team counts and (``with_outcome``) the outcome."""
+        """:meth:`permqn.world.team.TeamWorld.step` with full communication on the team's one known
+        map (``team_known`` / ``team_visited`` / ``team_codes``, ``[B, H, W]``): per team the
+        occupancy rule (``_resolve_team``), then every robot's world step as ``_world_step`` makes
+        it on a map where the other robots' cells (and, for a blocked or out robot, its target) are
+        obstacles that are never recorded -- first every robot's reads and writes against the map
+        before the step, then the writes (a robot's writes in its own order; robots never disagree
+        on a cell: a robot's cell is a mark to the others, and sensing agrees with the true map),
+        so each robot sees the team's map as it was before the step, as the torch operations'
+        per-robot maps do; then the frozen counters of the robots out, the union coverage, the team
+        counts and (``with_outcome``) the outcome."""
         n_rows, H, W = obstacle.shape
         B = n_rows // K
         T = R + 1
         HW = H * W
-        kf = known.reshape(n_rows, HW)
-        vf = visited.reshape(n_rows, HW)
-        cf = codes.reshape(n_rows, HW)
         of = obstacle.reshape(n_rows, HW)
-        tv, fv, sh = team_visited.reshape(B, HW), first_visitor.reshape(B, HW), shared.reshape(B, HW)
-        # Scratch of the team's size, kept between steps (team_scratch): fresh arrays of some hundred KB
-        # every step would cost page faults at many robots. ``slot`` is all -1 and ``occ`` all False
-        # between steps (every use below restores them).
-        act, blk, n_marks, mcell, msave, mray, frozen_f, frozen_i, slot, occ = scratch
+        tk, tv, tc = team_known.reshape(B, HW), team_visited.reshape(B, HW), team_codes.reshape(B, HW)
+        fv, sh = first_visitor.reshape(B, HW), shared.reshape(B, HW)
+        act, blk, occ = scratch  # occ: all 0 between steps
         tpos = np.empty((K, 2), dtype=np.int64)
         tcl = np.empty((K, 2), dtype=np.int64)
         wants = np.empty(K, dtype=np.bool_)
         cur = np.empty((K, 2), dtype=np.int64)
-        ek = np.empty(K * T, dtype=np.int8)
-        ev = np.empty(K * T, dtype=np.bool_)
-        cell = np.empty(K * T, dtype=np.int64)
-        chg = np.empty(K * T, dtype=np.bool_)
-        by_box = (2 * R + 1) ** 2 < K
-        # Teams in chunks of about 64 rows: each pass over a chunk finds the cells of the pass before
-        # it in the cache (three passes over all B * K rows would fetch them three times).
-        chunk = max(1, 64 // K)
-        for b0 in range(0, B, chunk):
-            b1 = min(B, b0 + chunk)
-            for b in range(b0, b1):
-                r0 = b * K
-                for k in range(K):  # targets and wanted moves (an out robot's action is 0, never wanted)
-                    i = r0 + k
-                    a = 0 if out[b, k] else action[i]
-                    if a < 0 or a >= moves.shape[0]:
-                        raise ValueError("action out of range (0-3: up, down, left, right)")
-                    act[i] = a
-                    tpos[k, 0], tpos[k, 1] = pos[i, 0], pos[i, 1]
-                    tr, tc = pos[i, 0] + moves[a, 0], pos[i, 1] + moves[a, 1]
-                    in_map = 0 <= tr < H and 0 <= tc < W
-                    tcl[k, 0], tcl[k, 1] = min(max(tr, 0), H - 1), min(max(tc, 0), W - 1)
-                    wants[k] = in_map and not obstacle[i, tcl[k, 0], tcl[k, 1]] and not out[b, k]
-                _resolve_team(tpos, tcl, wants, cur, blk[b])
-                if by_box:  # the team's cells, for the look-ups around each robot
-                    for j in range(K):
-                        occ[cur[j, 0] * W + cur[j, 1]] = True
-                for k in range(K):
-                    i = r0 + k
-                    # The row's marks: its own blocked target, the other robots' cells within sensor
-                    # range (pairwise, or with many robots the cells of the box around it).
-                    m = 0
-                    if blk[b, k] or out[b, k]:
-                        mcell[i, m] = tcl[k, 0] * W + tcl[k, 1]
+        # each robot's pending writes (cell, known, visited, code), in its order; at a mark: dropped
+        w_cell = np.empty((K, T), dtype=np.int64)
+        w_known = np.empty((K, T), dtype=np.int8)
+        w_vis = np.empty((K, T), dtype=np.bool_)
+        w_drop = np.empty((K, T), dtype=np.bool_)
+        n_w = np.empty(K, dtype=np.int64)
+        for b in range(B):
+            r0 = b * K
+            for k in range(K):  # targets and wanted moves (an out robot's action is 0, never wanted)
+                i = r0 + k
+                a = 0 if out[b, k] else action[i]
+                if a < 0 or a >= moves.shape[0]:
+                    raise ValueError("action out of range (0-3: up, down, left, right)")
+                act[i] = a
+                tpos[k, 0], tpos[k, 1] = pos[i, 0], pos[i, 1]
+                tr, tc_ = pos[i, 0] + moves[a, 0], pos[i, 1] + moves[a, 1]
+                in_map = 0 <= tr < H and 0 <= tc_ < W
+                tcl[k, 0], tcl[k, 1] = min(max(tr, 0), H - 1), min(max(tc_, 0), W - 1)
+                wants[k] = in_map and not obstacle[i, tcl[k, 0], tcl[k, 1]] and not out[b, k]
+            _resolve_team(tpos, tcl, wants, cur, blk[b])
+            for k in range(K):
+                occ[cur[k, 0] * W + cur[k, 1]] = k + 1
+            for k in range(K):  # every robot's step against the map before the step
+                i = r0 + k
+                a = act[i]
+                p_prev[i] = energy[i] / budget[i]
+                tr, tc_ = pos[i, 0] + moves[a, 0], pos[i, 1] + moves[a, 1]
+                in_map = 0 <= tr < H and 0 <= tc_ < W
+                tcell = tcl[k, 0] * W + tcl[k, 1]
+                own = tcell if (blk[b, k] or out[b, k]) else -1
+                mv = wants[k] and not blk[b, k]
+                kt, vt = tk[b, tcell], tv[b, tcell]
+                touched[i, 0] = tcell
+                touched_old[i, 0] = VISITED if vt else kt
+                nc = mv and not vt
+                if (not mv) and in_map and not vt:
+                    kt = OBSTACLE
+                elif nc:
+                    kt = FREE
+                w_cell[k, 0], w_known[k, 0], w_vis[k, 0] = tcell, kt, vt or mv
+                w_drop[k, 0] = _is_mark(tcell, k, own, cur, occ, W, R)
+                m = 1
+                if not out[b, k]:
+                    moved[i], bump[i], new_cell[i], revisit[i] = mv, not mv, nc, mv and vt
+                    heading[i] = a
+                    c = cost_map[i, tcl[k, 0], tcl[k, 1]] if (varying and mv) else np.float32(1.0)
+                    cost_out[i] = c
+                    e = energy[i] - c
+                    energy[i] = e if e > 0 else np.float32(0.0)
+                    steps[i] += 1
+                    path[i] += mv
+                    bumps[i] += not mv
+                    revisits[i] += mv and vt
+                    pos[i, 0], pos[i, 1] = cur[k, 0], cur[k, 1]
+                else:  # an out robot keeps its counters and battery; its events are zeroed
+                    moved[i] = bump[i] = new_cell[i] = revisit[i] = False
+                    cost_out[i] = 0.0
+                dr, dc = moves[a, 0], moves[a, 1]
+                alive = True
+                for t in range(1, R + 1):  # sensing ahead, stopping at an obstacle or a mate
+                    sr, sc = cur[k, 0] + t * dr, cur[k, 1] + t * dc
+                    alive = alive and (0 <= sr < H and 0 <= sc < W)
+                    sr = min(max(sr, 0), H - 1)
+                    sc = min(max(sc, 0), W - 1)
+                    cell = sr * W + sc
+                    mark = _is_mark(cell, k, own, cur, occ, W, R)
+                    blocked = of[i, cell] or mark
+                    old, vis = tk[b, cell], tv[b, cell]
+                    for q in range(m - 1, -1, -1):  # this robot's own writes come first
+                        if w_cell[k, q] == cell:
+                            old, vis = w_known[k, q], w_vis[k, q]
+                            break
+                    touched[i, t] = cell
+                    touched_old[i, t] = VISITED if vis else old
+                    if alive and not vis:
+                        w_cell[k, m], w_known[k, m], w_vis[k, m] = cell, OBSTACLE if blocked else FREE, False
+                        w_drop[k, m] = mark
                         m += 1
-                    if by_box:
-                        for r in range(max(cur[k, 0] - R, 0), min(cur[k, 0] + R, H - 1) + 1):
-                            for c in range(max(cur[k, 1] - R, 0), min(cur[k, 1] + R, W - 1) + 1):
-                                if occ[r * W + c] and not (r == cur[k, 0] and c == cur[k, 1]):
-                                    mcell[i, m] = r * W + c
-                                    m += 1
-                    else:
-                        for j in range(K):
-                            if j != k and max(abs(cur[k, 0] - cur[j, 0]), abs(cur[k, 1] - cur[j, 1])) <= R:
-                                mcell[i, m] = cur[j, 0] * W + cur[j, 1]
-                                m += 1
-                    n_marks[i] = m
-                    # Every save before any mark (a cell may be marked twice). The world step writes
-                    # knowledge only on the row's target and sensor ray: elsewhere a mark's save and
-                    # restore are its obstacle bit alone.
-                    a = act[i]
-                    for q in range(m):
-                        c = mcell[i, q]
-                        msave[i, q, 0] = of[i, c]
-                        hit = c == tcl[k, 0] * W + tcl[k, 1]
-                        for t in range(1, R + 1):
-                            sr = min(max(cur[k, 0] + t * moves[a, 0], 0), H - 1)
-                            sc = min(max(cur[k, 1] + t * moves[a, 1], 0), W - 1)
-                            hit = hit or c == sr * W + sc
-                        mray[i, q] = hit
-                        if hit:
-                            msave[i, q, 1], msave[i, q, 2] = kf[i, c], cf[i, c]
-                    for q in range(m):
-                        of[i, mcell[i, q]] = True
-                    if out[b, k]:
-                        frozen_f[i] = energy[i]
-                        frozen_i[i, 0], frozen_i[i, 1], frozen_i[i, 2] = heading[i], steps[i], path[i]
-                        frozen_i[i, 3], frozen_i[i, 4] = bumps[i], revisits[i]
-                if by_box:
-                    for j in range(K):
-                        occ[cur[j, 0] * W + cur[j, 1]] = False
-            _world_step(act, pos, moves, obstacle, known, visited, codes, cost_map, varying, energy, budget,
-                        heading, steps, path, bumps, revisits, n_visited, n_free, t90, t99, th90, th99, R,
-                        moved, bump, new_cell, revisit, cost_out, p_prev, touched, touched_old, touched_first,
-                        b0 * K, b1 * K)
-            for b in range(b0, b1):
-                r0 = b * K
-                for k in range(K):
-                    i = r0 + k
-                    for q in range(n_marks[i]):
-                        c = mcell[i, q]
-                        of[i, c] = msave[i, q, 0]
-                        if mray[i, q]:
-                            kf[i, c], cf[i, c] = msave[i, q, 1], msave[i, q, 2]
-                    if out[b, k]:  # an out robot keeps its counters and battery; its events are zeroed
-                        energy[i] = frozen_f[i]
-                        heading[i], steps[i], path[i] = frozen_i[i, 0], frozen_i[i, 1], frozen_i[i, 2]
-                        bumps[i], revisits[i] = frozen_i[i, 3], frozen_i[i, 4]
-                        moved[i] = bump[i] = new_cell[i] = revisit[i] = False
-                        cost_out[i] = 0.0
-                    robot_blocked[b, k] = blk[b, k]
-                    robot_blocks[b, k] += blk[b, k]
-                for k in range(K):  # the union coverage (no two robots share a cell: no write twice)
-                    i = r0 + k
-                    team_new[b, k] = False
-                    if not moved[i]:
-                        continue
-                    c = pos[i, 0] * W + pos[i, 1]
-                    who = np.int8(k)
-                    first = fv[b, c]
-                    new = not tv[b, c]
-                    team_new[b, k] = new
-                    team_n[b] += new
-                    if first >= 0 and first != who:
-                        sh[b, c] = True
-                    elif first < 0:
-                        fv[b, c] = who
-                    if new:
-                        tv[b, c] = True
-                # The merge of the touched cells: visited if a toucher visited it, else their highest code
-                # (entries of one cell combine in the slot of its first entry). The rows of a team hold
-                # one known map before the step (the reset merges them, every step merges what it
-                # touched), so a cell that no toucher's row changed (its code is the one it had before
-                # the step: the old code of the row's first entry of it) already holds the merged value
-                # in every row; a changed cell takes it in all K rows.
-                for e in range(K * T):
-                    i, t = r0 + e // T, e % T
-                    c = touched[i, t]
-                    cell[e] = c
-                    s0 = slot[c]
-                    if s0 < 0:
-                        slot[c] = s0 = e
-                        ek[e], ev[e], chg[e] = kf[i, c], vf[i, c], False
-                    else:
-                        ek[s0] = max(ek[s0], kf[i, c])
-                        ev[s0] = ev[s0] or vf[i, c]
-                    if touched_first[i, t] and cf[i, c] != touched_old[i, t]:
-                        chg[s0] = True
-                for e in range(K * T):
-                    c = cell[e]
-                    if slot[c] != e:
-                        continue
-                    slot[c] = -1
-                    if not chg[e]:
-                        continue
-                    vm = ev[e]
-                    kv = FREE if vm else ek[e]
-                    cv = VISITED if vm else kv
-                    for j in range(r0, r0 + K):
-                        kf[j, c], vf[j, c], cf[j, c] = kv, vm, cv
-                team_steps[b] += 1
-                for j in range(r0, r0 + K):  # every row's n_visited is the team's; the t-marks follow
-                    n_visited[j] = team_n[b]
-                    cov = np.float32(n_visited[j]) / np.float32(max(n_free[j], 1))
-                    if t90[j] < 0 and cov >= th90:
-                        t90[j] = team_steps[b]
-                    if t99[j] < 0 and cov >= th99:
-                        t99[j] = team_steps[b]
+                    alive = alive and not blocked
+                n_w[k] = m
+                for j in range(T):
+                    first = True
+                    for q in range(j):
+                        if touched[i, q] == touched[i, j]:
+                            first = False
+                    touched_first[i, j] = first
+            for k in range(K):
+                occ[cur[k, 0] * W + cur[k, 1]] = 0
+            for k in range(K):  # the writes, on the team's map
+                for q in range(n_w[k]):
+                    if not w_drop[k, q]:
+                        c = w_cell[k, q]
+                        v = w_vis[k, q]
+                        tk[b, c], tv[b, c] = w_known[k, q], v
+                        tc[b, c] = VISITED if v else w_known[k, q]
+            for k in range(K):  # the union coverage (no two robots share a cell: no write twice)
+                i = r0 + k
+                robot_blocked[b, k] = blk[b, k]
+                robot_blocks[b, k] += blk[b, k]
+                team_new[b, k] = new_cell[i]
+                if not moved[i]:
+                    continue
+                c = pos[i, 0] * W + pos[i, 1]
+                who = np.int8(k)
+                first = fv[b, c]
+                team_n[b] += new_cell[i]
+                if first >= 0 and first != who:
+                    sh[b, c] = True
+                elif first < 0:
+                    fv[b, c] = who
+            team_steps[b] += 1
+            for j in range(r0, r0 + K):  # every row's n_visited is the team's; the t-marks follow
+                n_visited[j] = team_n[b]
+                cov = np.float32(n_visited[j]) / np.float32(max(n_free[j], 1))
+                if t90[j] < 0 and cov >= th90:
+                    t90[j] = team_steps[b]
+                if t99[j] < 0 and cov >= th99:
+                    t99[j] = team_steps[b]
         if not with_outcome:
             return
         _outcome(n_visited, n_free, pos, base, energy, steps, max_steps, row_out)
@@ -949,7 +930,8 @@ def team_step(team, action: torch.Tensor) -> tuple:
     with_outcome = not w.rules.active
     f, x, r = flags, floats, flags[9:].reshape(2, t.B, K)
     c = w.kernel_consts
-    _team_step(_np(action.contiguous()), _np(t.out), K, *_state_arrays(w), c.th90, c.th99, w.sensor_range,
+    state = _state_arrays(w)
+    _team_step(_np(action.contiguous()), _np(t.out), K, *state[:3], *state[6:], c.th90, c.th99, w.sensor_range,
                *_team_arrays(t), with_outcome, f[0], f[1], f[2], f[3], x[0], x[1], touched, touched_old,
                touched_first, r[0], r[1], f[4:9], team_out, team_scratch(t))
     rows = torch.from_numpy(flags).unbind(0)
@@ -964,19 +946,14 @@ def team_step(team, action: torch.Tensor) -> tuple:
 
 
 def team_scratch(t) -> tuple:
-    """The scratch arrays of ``_team_step`` for team ``t``, allocated once per shape (``slot`` all
-    -1 and ``occ`` all False, as the kernel leaves them)."""
-    w = t.world
-    n, K, HW, R = w.B, t.K, w.H * w.W, w.sensor_range
-    key = (n, K, HW, R)
+    """The scratch arrays of ``_team_step`` for team ``t`` (actions, blocked moves, the robots'
+    cells of one team, all 0 between steps), allocated once per shape: fresh arrays every step cost
+    page faults at many robots."""
+    n, K, HW = t.world.B, t.K, t.H * t.W
     cached = getattr(t, "_kernel_scratch", None)
-    if cached is None or cached[0] != key:
-        by_box = (2 * R + 1) ** 2 < K
-        arrays = (np.empty(n, dtype=np.int64), np.empty((t.B, K), dtype=np.bool_), np.empty(n, dtype=np.int64),
-                  np.empty((n, K), dtype=np.int64), np.empty((n, K, 3), dtype=np.int8), np.empty((n, K), dtype=np.bool_),
-                  np.empty(n, dtype=np.float32), np.empty((n, 5), dtype=np.int64), np.full(HW, -1, dtype=np.int32),
-                  np.zeros(HW if by_box else 1, dtype=np.bool_))
-        cached = t._kernel_scratch = (key, arrays)
+    if cached is None or cached[0] != (n, K, HW):
+        arrays = (np.empty(n, dtype=np.int64), np.empty((t.B, K), dtype=np.bool_), np.zeros(HW, dtype=np.int32))
+        cached = t._kernel_scratch = ((n, K, HW), arrays)
     return cached[1]
 
 
@@ -984,8 +961,8 @@ def _team_arrays(t) -> tuple:
     """The team-state arguments of ``_team_step`` after the world's, as numpy views cached while the
     team keeps the same tensors (as :func:`_state_arrays`)."""
     w = t.world
-    tensors = (w.max_steps, w.base, t.team_visited, t.first_visitor, t.shared, t.team_n, t.team_steps,
-               t.robot_blocks, t.makespan)
+    tensors = (w.max_steps, w.base, t.team_known, t.team_visited, t.team_codes, t.first_visitor, t.shared, t.team_n,
+               t.team_steps, t.robot_blocks, t.makespan)
     cached = t.kernel_views
     if (cached is None or not all(map(operator.is_, cached[0], tensors))
             or cached[1][0].ctypes.data != tensors[0].data_ptr()):

@@ -24,9 +24,14 @@ every row of a team holds the team's true map). Around each world step it adds t
 
 On the CPU, with full communication and the world on its compiled kernels
 (:func:`permqn.world.kernels.enabled_for`), a step is one compiled pass,
-:func:`permqn.world.kernels.team_step`, that touches only the cells the step touched (the same
-state, events and outcome as the torch operations, tested step by step); limited communication and
-other devices take the torch operations.
+:func:`permqn.world.kernels.team_step`, on the team's one known map (:attr:`TeamWorld.team_known`,
+``team_visited``, ``team_codes``), where the other robots are obstacles that are never recorded
+(the same state, events and outcome as the torch operations, tested step by step); it leaves the
+world's per-robot rows of the known map behind until :meth:`TeamWorld.sync_rows` (which a torch
+step calls; :meth:`TeamWorld.known_map` and :meth:`TeamWorld.codes_flat` read whichever is
+current). One map per team instead of K is what makes a team step about as fast per robot as the
+single-robot world's (bench/team_throughput.py). Limited communication and other devices take the
+torch operations.
 
 Coverage is the team's: a row's ``n_visited`` is the number of cells visited by any robot of the
 team (the true union, whatever the robot knows), so the world's ``full`` and its ``t90`` /
@@ -182,6 +187,15 @@ class TeamWorld:
             self.shared = z(B, self.H, self.W, dtype=torch.bool)  # covered by more than one robot
             self.team_n = z(B)
             self.team_steps = z(B)
+        # With full communication the team's known map is one map; the compiled step keeps it here
+        # (known codes, and the codes with VISITED; ``team_visited`` is its visited layer) and leaves
+        # the world's rows behind, the torch operations keep it in every row of the team: which of
+        # the two is current is tracked, and the other is brought up to date when it is needed
+        # (sync_rows, _sync_maps).
+        shared_map = K > 1 and self.comm_range is None
+        self.team_known = z(B, self.H, self.W, dtype=torch.int8) if shared_map else None
+        self.team_codes = z(B, self.H, self.W, dtype=torch.int8) if shared_map else None
+        self.rows_current, self.maps_current = True, False
         self.makespan = torch.full((B,), -1, dtype=torch.long, device=self.device)
         self.out = z(B, K, dtype=torch.bool)
         self.robot_blocks = z(B, K)  # moves blocked by another robot, this episode
@@ -212,9 +226,40 @@ class TeamWorld:
         return self.world.base.view(self.B, self.K, 2)
 
     def known_map(self) -> torch.Tensor:
-        """Int8 ``[B, K, H, W]``: each robot's known map (cell codes, a copy; one map per team
-        with full communication)."""
+        """Int8 ``[B, K, H, W]``: each robot's known map (cell codes, a copy; with full
+        communication one map per team, the same for its K robots: then a copy of the team's map
+        expanded over the robots, read-only)."""
+        if not self.rows_current:
+            return self.team_codes.clone()[:, None].expand(self.B, self.K, self.H, self.W)
         return self.world.known_map().view(self.B, self.K, self.H, self.W)
+
+    def codes_flat(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(codes, offsets)``: the known maps' cell codes as one flat tensor and each robot's
+        offset into it (long ``[B * K]``): the team's map where the compiled step keeps it, else
+        the world's rows (for reads of a few cells around each robot without a copy)."""
+        if not self.rows_current:
+            return self.team_codes.view(-1), self._row_team * (self.H * self.W)
+        return self.world.codes.view(-1), self.world.cell_offset
+
+    def sync_rows(self) -> None:
+        """Bring the world's rows of ``known`` / ``visited`` / ``codes`` up to date with the team's
+        map (after compiled steps, which keep only the team's map)."""
+        if self.rows_current:
+            return
+        w, shape = self.world, (self.B, self.K, self.H, self.W)
+        w.known.view(shape).copy_(self.team_known[:, None].expand(shape))
+        w.visited.view(shape).copy_(self.team_visited[:, None].expand(shape))
+        w.codes.view(shape).copy_(self.team_codes[:, None].expand(shape))
+        self.rows_current = True
+
+    def _sync_maps(self) -> None:
+        """Bring the team's map up to date with the world's rows (after torch steps or a reset)."""
+        if self.maps_current:
+            return
+        w, shape = self.world, (self.B, self.K, self.H, self.W)
+        self.team_known.copy_(w.known.view(shape)[:, 0])
+        self.team_codes.copy_(w.codes.view(shape)[:, 0])
+        self.maps_current = True
 
     def coverage(self) -> torch.Tensor:
         """Float ``[B]``: the team's union coverage."""
@@ -270,6 +315,10 @@ class TeamWorld:
         self._merge_groups(teams, same)
         self._groups[teams] = same
         self._team_counts(rows)
+        if self.team_known is not None and self.maps_current:  # the new episodes' maps, from their rows
+            lead = rows.view(n, K)[:, 0]
+            self.team_known[teams] = w.known[lead]
+            self.team_codes[teams] = w.codes[lead]
         return sensed
 
     def _place_team(self, teams: torch.Tensor, rows: torch.Tensor, grids: torch.Tensor, map_name: str,
@@ -326,6 +375,8 @@ class TeamWorld:
             return TeamEvents(rows=ev, robot_blocked=no, team_new=ev.new_cell.view(B, 1))
         if self.comm_range is None and w.fused and self.fused_resolve:
             return self._fused_step(action)
+        self.sync_rows()
+        self.maps_current = False
         out = self.out.view(-1)
         action = action.masked_fill(out, 0)  # an out robot's action is ignored (made a marked bump)
         frozen = self._snapshot() if bool(out.any()) else None
@@ -387,7 +438,9 @@ class TeamWorld:
         """:meth:`step` with full communication in one compiled pass over the cells the step touches
         (:func:`permqn.world.kernels.team_step`; the same state, events and outcome as the torch ops,
         tested): the torch ops' merge and marks cost ~100 small ops a step, ten times the world's."""
+        self._sync_maps()
         ev, blocked, team_new, row_out, team_out = kernels.team_step(self, action)
+        self.rows_current = False
         self._outcome = None
         if team_out is None:  # a mission: the world's own outcome decides the robots' ends
             self._finish_step()
