@@ -68,4 +68,7 @@ def test_team_throughput_quick():
     text = _run("bench/team_throughput.py", "--quick", "--env", "--comm-range", "2")
     assert "settings: 16 robots" in text
     rows = [line.split() for line in text.splitlines() if line.startswith(("World", "TeamWorld", "TeamEnv"))]
-    assert len(rows) == 2 + 2 * 2 + 2 + 2  # World, K = 1, K = 4 (full and limited), TeamEnv x 2; fused on/off
+    # World, World + outcome, K = 1, K = 4 (full and limited), fused on/off; TeamEnv x 2
+    assert len(rows) == 2 * 2 + 2 * 2 + 2 + 2
+    world = [r for r in rows if r[0] == "World"]
+    assert [r[-1] for r in world if "outcome" in r] == ["1.00", "1.00"]  # the x-world reference
