@@ -124,7 +124,7 @@ if numba is not None:
     def _world_step(action, pos, moves, obstacle, known, visited, codes, cost_map, varying, energy, budget,
                     heading, steps, path, bumps, revisits, n_visited, n_free, t90, t99, th90, th99, R,
                     moved, bump, new_cell, revisit, cost_out, p_prev, touched, touched_old, touched_first, lo, hi):
-        """The world step of the rows ``lo .. hi - 1`` (:func:`world_step`: all; ``_team_step``: a chunk of teams)."""
+        """The world step of the rows ``lo .. hi - 1`` (:func:`world_step`: all of them)."""
         B, H, W = obstacle.shape
         for b in range(lo, hi):
             p_prev[b] = energy[b] / budget[b]
