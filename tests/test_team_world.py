@@ -389,6 +389,8 @@ def test_team_map_and_rows_stay_one_map_across_step_kinds(K):
         mixed.step(a), plain.step(a)
         assert mixed.rows_current is not compiled  # the compiled step leaves the rows behind
         assert torch.equal(mixed.known_map(), plain.known_map()), f"step {t}"
+        for tw in (mixed, plain):  # the running count of cells covered by more than one robot
+            assert torch.equal(tw.shared_cells(), tw.shared.flatten(1).sum(1)), f"step {t}"
         (c1, o1), (c2, o2) = mixed.codes_flat(), plain.codes_flat()
         cells = torch.randint(0, 144, (B * K, 5), generator=gen)
         assert torch.equal(c1.take(cells + o1[:, None]), c2.take(cells + o2[:, None])), f"step {t}"

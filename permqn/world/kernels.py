@@ -735,7 +735,7 @@ if numba is not None:
     @_jit
     def _team_step(action, out, K, pos, moves, obstacle, cost_map, varying, energy, budget, heading, steps, path,
                    bumps, revisits, n_visited, n_free, t90, t99, th90, th99, R, max_steps, base, team_known,
-                   team_visited, team_codes, first_visitor, shared, team_n, team_steps, robot_blocks, makespan,
+                   team_visited, team_codes, first_visitor, shared, shared_n, team_n, team_steps, robot_blocks, makespan,
                    with_outcome, moved, bump, new_cell, revisit, cost_out, p_prev, touched, touched_old,
                    touched_first, robot_blocked, team_new, row_out, team_out, scratch):
         """:meth:`permqn.world.team.TeamWorld.step` with full communication on the team's one known
@@ -867,7 +867,9 @@ if numba is not None:
                 first = fv[b, c]
                 team_n[b] += new_cell[i]
                 if first >= 0 and first != who:
-                    sh[b, c] = True
+                    if not sh[b, c]:
+                        sh[b, c] = True
+                        shared_n[b] += 1
                 elif first < 0:
                     fv[b, c] = who
             team_steps[b] += 1
@@ -961,8 +963,8 @@ def _team_arrays(t) -> tuple:
     """The team-state arguments of ``_team_step`` after the world's, as numpy views cached while the
     team keeps the same tensors (as :func:`_state_arrays`)."""
     w = t.world
-    tensors = (w.max_steps, w.base, t.team_known, t.team_visited, t.team_codes, t.first_visitor, t.shared, t.team_n,
-               t.team_steps, t.robot_blocks, t.makespan)
+    tensors = (w.max_steps, w.base, t.team_known, t.team_visited, t.team_codes, t.first_visitor, t.shared, t.shared_n,
+               t.team_n, t.team_steps, t.robot_blocks, t.makespan)
     cached = t.kernel_views
     if (cached is None or not all(map(operator.is_, cached[0], tensors))
             or cached[1][0].ctypes.data != tensors[0].data_ptr()):

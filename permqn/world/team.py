@@ -185,6 +185,7 @@ class TeamWorld:
             self.team_visited = z(B, self.H, self.W, dtype=torch.bool)  # the union coverage
             self.first_visitor = torch.full((B, self.H, self.W), -1, dtype=torch.int8, device=self.device)
             self.shared = z(B, self.H, self.W, dtype=torch.bool)  # covered by more than one robot
+            self.shared_n = z(B)  # their count (a sum over the map every step would cost more than the step)
             self.team_n = z(B)
             self.team_steps = z(B)
         # With full communication the team's known map is one map; the compiled step keeps it here
@@ -270,7 +271,7 @@ class TeamWorld:
         """Long ``[B]``: cells covered by more than one robot of the team (0 with one robot)."""
         if self.shared is None:
             return torch.zeros(self.B, dtype=torch.long, device=self.device)
-        return self.shared.flatten(1).sum(1)
+        return self.shared_n.clone()
 
     def rows(self, teams: torch.Tensor) -> torch.Tensor:
         """The world rows of the robots of ``teams`` (long ``[n * K]``, team-major)."""
@@ -309,6 +310,7 @@ class TeamWorld:
         fv[ar, pos[..., 0], pos[..., 1]] = self._robot_index[:n].to(torch.int8)
         self.first_visitor[teams] = fv
         self.shared[teams] = False
+        self.shared_n[teams] = 0
         self.team_n[teams] = self.team_visited[teams].flatten(1).sum(1)
         same = (torch.ones(n, K, K, dtype=torch.bool, device=self.device) if self.comm_range is None
                 else comm_groups(pos, self.comm_range))
@@ -495,7 +497,12 @@ class TeamWorld:
         tv, fv = self.team_visited.view(-1), self.first_visitor.view(-1)
         new = ~tv.take(flat)
         first = fv.take(flat)
-        self.shared.view(-1).put_(flat, self.shared.view(-1).take(flat) | ((first >= 0) & (first != who)))
+        was = self.shared.view(-1).take(flat)
+        now = was | ((first >= 0) & (first != who))
+        self.shared.view(-1).put_(flat, now)
+        gained = torch.zeros_like(moved)
+        gained[moved] = now & ~was  # no two robots share a cell: each cell counts once
+        self.shared_n += gained.sum(1)
         fv.put_(flat, torch.where(first < 0, who, first))
         tv.put_(flat, torch.ones_like(new))
         team_new = torch.zeros_like(moved)
