@@ -29,8 +29,8 @@ On the CPU, with full communication and the world on its compiled kernels
 (the same state, events and outcome as the torch operations, tested step by step); it leaves the
 world's per-robot rows of the known map behind until :meth:`TeamWorld.sync_rows` (which a torch
 step calls; :meth:`TeamWorld.known_map` and :meth:`TeamWorld.codes_flat` read whichever is
-current). One map per team instead of K is what makes a team step about as fast per robot as the
-single-robot world's (bench/team_throughput.py). Limited communication and other devices take the
+current). One map per team instead of K is what brings a team step to 0.74-0.82 times the
+single-robot world's rate per robot (with its outcome; bench/team_throughput.py, docs/teams.md). Limited communication and other devices take the
 torch operations.
 
 Coverage is the team's: a row's ``n_visited`` is the number of cells visited by any robot of the
