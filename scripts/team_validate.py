@@ -2,7 +2,8 @@
 
     python scripts/team_validate.py [--model team-es [more models]] [--teams 96] [--seed 31337]
 
-Scores the team weights of team models (default the shipped ``team-es``; each with its own units)
+Scores the team weights of team models (default the shipped ``team-es``; each with its own units
+and its weights per team size)
 and the weights ES starts from (``permqn.learners.team_window.START_PARAMS``, in cells, with the
 first model's local scorer) on generated maps of a seed that neither training nor the held-out
 score uses: mixed maps (24-64 cells a side, independent cells and floor plans, density 0-0.3) at
@@ -48,20 +49,21 @@ def main(argv=None) -> None:
             raise InputError(path, f"is a {ck['kind']} checkpoint, not a team model")
         if not candidates:
             weights, radius = torch.as_tensor(ck["weights"], dtype=torch.float64), int(ck["radius"])
-            candidates["start (START_PARAMS)"] = (weights, radius, np.array(team_window.START_PARAMS), "cells")
+            candidates["start (START_PARAMS)"] = (weights, radius, np.array(team_window.START_PARAMS), "cells", ())
         candidates[model] = (torch.as_tensor(ck["weights"], dtype=torch.float64), int(ck["radius"]),
-                             team_window.check_params(ck["params"]), ck.get("units", "cells"))
+                             team_window.check_params(ck["params"]), ck.get("units", "cells"),
+                             team_window.check_rows(ck.get("by_robots", ())))
     small, large = ((24, 64), (24, 64)), ((96, 160), (96, 160))
     sets = ([("mixed", small, K, args.teams) for K in (2, 4, 8)]
             + [("iid", small, 4, args.teams // 2), ("iid", small, 16, args.teams // 2),
                ("mixed", large, 16, args.teams // 4)])
     label = lambda style, size, K: f"{style}{'-L' if size is large else ''} K={K}"  # noqa: E731
     print(f"{'weights':<24}" + "".join(f"{label(*s[:3]):>14}" for s in sets) + f"{'mean':>10}")
-    for name, (weights, radius, params, units) in candidates.items():
+    for name, (weights, radius, params, units, rows) in candidates.items():
         row = []
         for style, (hs, ws), K, teams in sets:
             env = team_train.make_team_envs(RandomMaps(hs, ws, (0.0, 0.3), style=style), [K], max(1, teams), 0)[K]
-            policy = team_window.TeamWindowPolicy(weights, radius, params, shared=True, units=units)
+            policy = team_window.TeamWindowPolicy(weights, radius, params, shared=True, units=units, by_robots=rows)
             row.append(float(team_window.makespan_ratios(env, policy, args.seed).mean()))
         print(f"{name:<24}" + "".join(f"{v:>14.4f}" for v in row) + f"{np.mean(row):>10.4f}", flush=True)
 

@@ -186,6 +186,62 @@ def test_checkpoint_units(tmp_path):
         tw.TeamWindowPolicy(window.warnsdorff_weights(2), 2, tw.START_PARAMS, units="metres")
 
 
+def _moves(policy, robots, steps=150):
+    env = TeamEnv("permqn/data/maps/random-64-64-20.map", robots=robots, batch_size=(2,), seed=5,
+                  include_known_map=True, obs_crop=3)
+    td, out = env.reset(), []
+    for _ in range(steps):
+        policy(td)
+        out.append(td["agents", "action"].clone())
+        td = env.fast_step(td["agents", "action"], observation=False)
+    return torch.stack(out)
+
+
+@pytest.mark.parametrize("robots", [2, 3, 4, 6])
+def test_rows_by_team_size_pick_the_largest_min_robots_at_most_k(robots):
+    """A team of K robots moves exactly as a one-row policy with the weights of the row whose
+    min_robots is the largest at most K (the base weights below every row)."""
+    w = window.warnsdorff_weights(2)
+    base = np.array(tw.START_PARAMS)
+    three = base * np.array([1.0, 2.0, 1.0, 50.0, 1.0, 30.0, 1.0, 1.0])
+    six = base * np.array([2.0, 0.5, 2.0, 1.0, 0.5, 1.0, 2.0, 1.0])
+    rows = [(6, six, "share"), (3, three, "cells")]  # unsorted on purpose
+    policy = tw.TeamWindowPolicy(w, 2, base, by_robots=rows)
+    params, units = policy.row(robots)
+    want = {2: (base, "cells"), 3: (three, "cells"), 4: (three, "cells"), 6: (six, "share")}[robots]
+    assert np.array_equal(params, want[0]) and units == want[1]
+    got = _moves(policy, robots)
+    assert torch.equal(got, _moves(tw.TeamWindowPolicy(w, 2, want[0], units=want[1]), robots))
+    if robots >= 3:
+        assert not torch.equal(got, _moves(tw.TeamWindowPolicy(w, 2, base), robots))
+
+
+def test_rows_errors_and_checkpoint_round_trip(tmp_path):
+    w = window.warnsdorff_weights(2)
+    with pytest.raises(ValueError, match="min_robots must be >= 2"):
+        tw.TeamWindowPolicy(w, 2, tw.START_PARAMS, by_robots=[(1, tw.START_PARAMS, "cells")])
+    with pytest.raises(ValueError, match="each min_robots once"):
+        tw.check_rows([(4, tw.START_PARAMS, "cells"), (4, tw.START_PARAMS, "share")])
+    with pytest.raises(ValueError, match="8 entries"):
+        tw.check_rows([(4, [1.0], "cells")])
+    ck = tw.to_checkpoint(w, 2, tw.START_PARAMS, {}, [])
+    large = np.array(tw.START_PARAMS) * 2
+    ck8 = tw.with_rows(tw.with_rows(ck, large, "share", 8), large * 2, "cells", 16)
+    assert [r["min_robots"] for r in ck8["by_robots"]] == [8, 16]
+    path = tmp_path / "rows.pt"
+    checkpoint.save(ck8, path)
+    env = TeamEnv("permqn/data/maps/empty-32-32.map", robots=2, seed=0, include_known_map=True, obs_crop=3)
+    policy = tw.policy_from_checkpoint(torch.load(path, weights_only=True), path)(env)
+    assert policy.row(4)[1] == "cells" and np.array_equal(policy.row(4)[0], tw.START_PARAMS)
+    assert policy.row(8)[1] == "share" and np.array_equal(policy.row(12)[0], large)
+    assert np.array_equal(policy.row(64)[0], large * 2)
+    # a row from 8 up replaces every row from 8 (the 16 row too), smaller teams keep theirs
+    again = tw.with_rows(ck8, large * 3, "cells", 8)
+    assert [r["min_robots"] for r in again["by_robots"]] == [8]
+    with pytest.raises(InputError, match="malformed"):
+        tw.policy_from_checkpoint(dict(ck, by_robots=[{"min_robots": 0, "params": large}]), path)
+
+
 @pytest.mark.parametrize("robots,sides", [(4, (24, 64)), (16, (48, 128)), (1, (12, 32))])
 def test_grown_maps_keep_the_share_per_robot(robots, sides):
     from permqn.common.maps import RandomMaps
@@ -229,6 +285,26 @@ def test_train_team_tiny_run_then_eval(tmp_path):
         team_checkpoint_policy("permqn/data/models/window-es.pt")
 
 
+def test_train_team_extend_keeps_the_base_for_small_teams(tmp_path):
+    """``team.extend``: the checkpoint holds the extended model's weights for teams below
+    ``extend_from`` and the run's from there up."""
+    from conftest import run_script
+
+    run = tmp_path / "run"
+    rc, out, err = run_script("permqn.cli.train", ["--run-dir", str(run)] + TINY_TEAM
+                              + ["team.extend=team-es", "team.extend_from=3", "team.units=share"])
+    assert rc == 0, err
+    ck, base = checkpoint.read_checkpoint(run / "checkpoint.pt"), checkpoint.read_checkpoint("permqn/data/models/team-es.pt")
+    assert torch.equal(ck["params"], base["params"]) and ck.get("units", "cells") == base.get("units", "cells")
+    assert torch.equal(ck["weights"], base["weights"]) and ck["history"] == base["history"]
+    (row,) = ck["by_robots"]
+    assert row["min_robots"] == 3 and row["units"] == "share"
+    assert ck["extend_train"]["extend_from"] == 3 and len(ck["extend_history"]) == 2
+    rc, out, err = run_script("permqn.cli.train", ["--run-dir", str(tmp_path / "bad")] + TINY_TEAM
+                              + ["team.extend=team-es", "team.learn_window=true"])
+    assert rc == 2 and "team.learn_window" in err
+
+
 @pytest.mark.parametrize("override,key", [
     ("team.robots=[0]", "team.robots"),
     ("team.robots=[65]", "team.robots"),
@@ -236,11 +312,13 @@ def test_train_team_tiny_run_then_eval(tmp_path):
     ("env.map=permqn/data/maps/empty-32-32.map", "env.map"),
     ("team.init_from=nothing", "team.init_from"),
     ("env.budget_factor=[1.0, 2.0]", "env.budget_factor"),
+    ("team.extend=nothing", "team.extend"),
+    (("team.extend=team-es", "team.extend_from=1"), "team.extend_from"),
 ])
 def test_team_config_errors_name_the_key(override, key):
     from conftest import run_script
 
-    rc, out, err = run_script("permqn.cli.train", TINY_TEAM + [override])
+    rc, out, err = run_script("permqn.cli.train", TINY_TEAM + ([override] if isinstance(override, str) else list(override)))
     assert rc == 2 and key in err and "Traceback" not in err
 
 

@@ -677,6 +677,12 @@ class TeamConfig:
         grow_maps: the generated maps of team size K have ``env``'s sides times ``sqrt(K / 4)``
             (every robot's share of a map about the same at every K, as a larger team is sent to a
             larger map); off: the same maps for every K.
+        extend: a team model (a shipped model's name or a ``kind: team-window`` checkpoint) that
+            this run's weights extend: ``checkpoint.pt`` holds its weights for teams smaller than
+            ``extend_from`` and this run's for teams of ``extend_from`` robots or more (one policy
+            for every K, with weights of its own for large teams); null: the run's weights alone.
+        extend_from: the smallest team size that uses this run's weights when ``extend`` is set
+            (0: the smallest of ``robots``).
     """
 
     robots: list[int] = field(default_factory=lambda: [2, 4, 8])
@@ -692,6 +698,8 @@ class TeamConfig:
     eval_every: int = 5
     units: Literal["cells", "share"] = "cells"
     grow_maps: bool = False
+    extend: Optional[str] = None
+    extend_from: int = 0
 
 
 @dataclass
@@ -984,7 +992,7 @@ RULES: dict = {
     "team.population": at_least(1), "team.sigma": above(0), "team.lr": above(0), "team.init_from": checkpoint_path,
     "team.random_samples": at_least(0),
     "team.learn_window": ANY, "team.holdout_teams": at_least(1), "team.eval_every": at_least(1),
-    "team.units": ANY, "team.grow_maps": ANY,
+    "team.units": ANY, "team.grow_maps": ANY, "team.extend": optional(checkpoint_path), "team.extend_from": at_least(0),
     # train
     "train.episodes": at_least(1), "train.total_frames": at_least(1), "train.eval_every": at_least(0),
     "train.eval_episodes": at_least(1), "train.eval_maps": eval_maps_list,
@@ -1014,6 +1022,9 @@ def _cross_checks(cfg: "Config") -> list[tuple[str, str]]:
         out.append(("env.obs_home_closer", "needs env.obs_home_guide: true"))
     if cfg.mode == "team" and max(cfg.team.robots) > 64:
         out.append(("team.robots", f"must be team sizes from 1 to 64, got {cfg.team.robots}"))
+    if cfg.mode == "team" and cfg.team.extend is not None and (cfg.team.extend_from or min(cfg.team.robots)) < 2:
+        out.append(("team.extend_from", "an extending run's weights are for teams of 2 or more robots: set it (or "
+                                        f"team.robots) to 2 or more, got {cfg.team.extend_from}"))
     if cfg.mode == "team" and isinstance(cfg.env.budget_factor, list):
         out.append(("env.budget_factor", f"a team run takes one budget factor, got {cfg.env.budget_factor}"))
     if cfg.mode == "team" and cfg.env.map != "random":

@@ -79,6 +79,20 @@ def split(x: np.ndarray, w: np.ndarray, learn_window: bool) -> tuple[torch.Tenso
     return torch.from_numpy(w), team_window.decode(x)
 
 
+def extended_model(extend: str, w: np.ndarray, radius: int) -> dict:
+    """The checkpoint of ``team.extend`` (a ``kind: team-window`` model whose local scorer is the
+    run's, ``w`` of ``radius``): the rows an extending run keeps for small teams."""
+    path = names.model_path(extend, "team.extend")
+    ckpt = checkpoint.read_checkpoint(path)
+    if ckpt["kind"] != team_window.KIND:
+        raise InputError("team.extend", f"must be a kind: {team_window.KIND} model, {path} is kind {ckpt['kind']}")
+    same = int(ckpt["radius"]) == radius and np.allclose(torch.as_tensor(ckpt["weights"]).numpy()[: w.shape[0]], w)
+    if not same:
+        raise InputError("team.extend", f"{path} has another local scorer than team.init_from: train both from the "
+                                        "same window model")
+    return ckpt
+
+
 def random_search(x0: np.ndarray, fitness, robots: Sequence[int], seed: int, n: int, learn_window: bool,
                   w: np.ndarray) -> np.ndarray:
     """The best of ``x0`` and ``n`` team weight vectors drawn from ``team_window.PARAM_BOX``, each
@@ -114,6 +128,10 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
     x0, scales, w_fixed, radius = initial_vector(t.init_from, t.learn_window)
     holdout_seed = HOLDOUT_SEED + cfg.seed
 
+    if t.extend is not None and t.learn_window:
+        raise InputError("team.learn_window", "an extending run (team.extend) keeps the extended model's local "
+                                              "scorer: must be false")
+
     def policy(x: np.ndarray) -> team_window.TeamWindowPolicy:
         w, p = split(x, w_fixed, t.learn_window)
         return team_window.TeamWindowPolicy(w, radius, p, shared=True, units=t.units)
@@ -136,9 +154,17 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
     train_info = dict(to_dict(cfg)["team"], start_holdout=start, map_style=e.map_style,
                       random_height=e.random_height, random_width=e.random_width, obstacle_density=e.obstacle_density)
 
+    base = extended_model(t.extend, w_fixed, radius) if t.extend is not None else None
+    extend_from = t.extend_from or min(t.robots)
+
     def save(x: np.ndarray) -> None:
         w, p = split(x, w_fixed, t.learn_window)
-        checkpoint.save(team_window.to_checkpoint(w, radius, p, train_info, history, t.units), run_dir / "checkpoint.pt")
+        if base is None:
+            ckpt = team_window.to_checkpoint(w, radius, p, train_info, history, t.units)
+        else:
+            ckpt = team_window.with_rows(dict(base, extend_train=dict(train_info, extend_from=extend_from),
+                                              extend_history=history), p, t.units, extend_from)
+        checkpoint.save(ckpt, run_dir / "checkpoint.pt")
 
     def log(g: int, row: dict, x: np.ndarray) -> None:
         es.report(g, row, start, logger, "makespan_ratio")

@@ -377,16 +377,20 @@ class TeamWindowPolicy(TensorDictModuleBase):
         units: the units of the team weights (:data:`UNITS`): ``cells``, or ``share`` (lengths
             in units of one robot's share of the map, fixed per episode from the known map at its
             first step).
+        by_robots: team weights for larger teams, ``(min_robots, params, units)`` each: a team of
+            K robots uses the row with the largest ``min_robots <= K`` (``params`` and ``units``
+            when there is none). One policy still runs any K; the rows let a team size the base
+            weights were not fitted for have weights of its own (:func:`with_rows`).
     """
 
     reads_observation = False
 
-    def __init__(self, weights: torch.Tensor, radius: int, params, shared: bool | None = None, units: str = "cells"):
+    def __init__(self, weights: torch.Tensor, radius: int, params, shared: bool | None = None, units: str = "cells",
+                 by_robots=()):
         super().__init__()
         self.shared = shared
-        if units not in UNITS:
-            raise ValueError(f"units must be one of {', '.join(UNITS)}, got {units!r}")
-        self.units = units
+        self.units = check_units(units)
+        self.by_robots = check_rows(by_robots)
         self._scale = np.ones(0)
         _need_numba()
         self.in_keys = [("agents", "known_map"), ("agents", "position"), ("agents", "base"), ("agents", "out"),
@@ -396,6 +400,14 @@ class TeamWindowPolicy(TensorDictModuleBase):
         self._w = window.check_weights(weights, self.radius)
         self.params = check_params(params)
         self._state = np.zeros((0, STATE_ROWS, 0), dtype=np.int64)
+
+    def row(self, robots: int) -> tuple[np.ndarray, str]:
+        """``(params, units)`` a team of ``robots`` robots uses (see ``by_robots``)."""
+        params, units = self.params, self.units
+        for k, p, u in self.by_robots:
+            if int(robots) >= k:
+                params, units = p, u
+        return params, units
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         a = td.get("agents")
@@ -412,6 +424,7 @@ class TeamWindowPolicy(TensorDictModuleBase):
         base = np.ascontiguousarray(a.get("base").to("cpu", torch.int64).numpy())
         out = np.ascontiguousarray(a.get("out").reshape(B, K).cpu().numpy())
         new = td.get("team_step_count").reshape(B).cpu().numpy() == 0
+        params, units = self.row(K)
         if self._state.shape[0] != B or self._state.shape[2] != K:
             self._state = np.zeros((B, STATE_ROWS, K), dtype=np.int64)
             self._state[:, 1:3] = -1
@@ -420,12 +433,50 @@ class TeamWindowPolicy(TensorDictModuleBase):
         if new.any():
             self._state[new] = 0
             self._state[new, 1:3] = -1
-            if self.units == "share":
-                self._scale[new] = share_scale(known[torch.from_numpy(new), 0], K)
+            self._scale[new] = share_scale(known[torch.from_numpy(new), 0], K) if units == "share" else 1.0
         actions = np.empty((B, K), dtype=np.int64)
-        _team_actions(codes, pos, out, base, self._state, self._w, self.radius, self.params, self._scale, actions)
+        _team_actions(codes, pos, out, base, self._state, self._w, self.radius, params, self._scale, actions)
         td.set(("agents", "action"), torch.as_tensor(actions, device=a.get("position").device))
         return td
+
+
+def check_units(units: str) -> str:
+    """``units`` if it is one of :data:`UNITS` (else a ValueError naming them)."""
+    if units not in UNITS:
+        raise ValueError(f"units must be one of {', '.join(UNITS)}, got {units!r}")
+    return units
+
+
+def check_rows(rows) -> tuple:
+    """``by_robots`` rows as ``((min_robots, params, units), ...)`` sorted by ``min_robots``
+    (ValueErrors name a team size below 2, a repeated one, bad weights or units). Rows may be
+    tuples or the checkpoint's dicts (``min_robots``, ``params``, ``units``)."""
+    out = []
+    for r in rows:
+        k, p, u = (r["min_robots"], r["params"], r.get("units", "cells")) if isinstance(r, dict) else r
+        if int(k) < 2:
+            raise ValueError(f"by_robots: min_robots must be >= 2 (a row below applies to every team), got {k}")
+        out.append((int(k), check_params(p), check_units(u)))
+    out.sort(key=lambda r: r[0])
+    if len({r[0] for r in out}) != len(out):
+        raise ValueError(f"by_robots: each min_robots once, got {[r[0] for r in out]}")
+    return tuple(out)
+
+
+def with_rows(ckpt: dict, params, units: str, min_robots: int) -> dict:
+    """A copy of team checkpoint ``ckpt`` whose teams of ``min_robots`` robots or more use
+    ``params`` in ``units`` (rows of ``ckpt`` from ``min_robots`` up are replaced; smaller teams keep
+    what ``ckpt`` gives them)."""
+    rows = [r for r in check_rows(ckpt.get("by_robots", ())) if r[0] < int(min_robots)]
+    rows.append((int(min_robots), check_params(params), check_units(units)))
+    out = dict(ckpt)
+    out["by_robots"] = rows_to_checkpoint(check_rows(rows))
+    return out
+
+
+def rows_to_checkpoint(rows) -> list:
+    """``by_robots`` rows as a checkpoint stores them (plain dicts of tensors, ints and strings)."""
+    return [{"min_robots": int(k), "params": torch.as_tensor(p).clone(), "units": str(u)} for k, p, u in rows]
 
 
 def share_scale(codes: torch.Tensor, robots: int) -> np.ndarray:
@@ -449,15 +500,14 @@ def policy_from_checkpoint(ckpt: dict, path: Path) -> Callable:
         weights = torch.as_tensor(ckpt["weights"], dtype=torch.float64)
         window.check_weights(weights, radius)
         params = check_params(ckpt["params"])
-        units = ckpt.get("units", "cells")
-        if units not in UNITS:
-            raise ValueError(f"units must be one of {', '.join(UNITS)}, got {units!r}")
+        units = check_units(ckpt.get("units", "cells"))
+        rows = check_rows(ckpt.get("by_robots", ()))
     except (KeyError, TypeError, ValueError) as e:
         raise InputError(path, f"team-window checkpoint is malformed ({e})") from None
     if kernels.numba is None:
         raise InputError(path, "a team-window checkpoint runs on compiled kernels: install numba (pip install numba)")
     return lambda env: TeamWindowPolicy(weights, radius, params, shared=getattr(env, "comm_range", 0) is None,
-                                        units=units)
+                                        units=units, by_robots=rows)
 
 
 def makespan_ratios(env, policy, seed: int) -> np.ndarray:
