@@ -208,7 +208,20 @@ def curve_table() -> list[str]:
              "| generation | train (that generation's maps) | held-out | seconds |", "| ---: | ---: | ---: | ---: |"]
     lines += [f"| {r['generation']} | {r['train']:.4f} | {r['holdout']:.4f} | {r['seconds']:.0f} |" for r in ck["history"]]
     params = ", ".join(f"`{n}` {float(v):.3g}" for n, v in zip(ck["param_names"], ck["params"].tolist()))
-    return lines + ["", f"Its team weights: {params}."]
+    lines += ["", f"Its team weights: {params}."]
+    if ck.get("by_robots"):  # the rows of the last extending run (team.extend)
+        row, e = ck["by_robots"][-1], ck["extend_train"]
+        lines += ["", f"Teams of {row['min_robots']} robots or more use weights of their own, trained by `python train.py "
+                  f"--config team-es-large` (seed 0; team sizes {', '.join(map(str, e['robots']))}, lengths in units of "
+                  f"`{row['units']}`{', maps growing with the team' if e.get('grow_maps') else ''}; held-out: "
+                  f"{e['holdout_teams']} generated maps of each team size): held-out mean makespan ratio "
+                  f"{e['start_holdout']:.4f} at the start of ES, then:", "",
+                  "| generation | train (that generation's maps) | held-out | seconds |", "| ---: | ---: | ---: | ---: |"]
+        lines += [f"| {r['generation']} | {r['train']:.4f} | {r['holdout']:.4f} | {r['seconds']:.0f} |"
+                  for r in ck["extend_history"]]
+        lines += ["", "Their team weights: " + ", ".join(f"`{n}` {float(v):.3g}" for n, v in
+                                                        zip(ck["param_names"], row["params"].tolist())) + "."]
+    return lines
 
 
 def replace_block(text: str, body: str) -> str:

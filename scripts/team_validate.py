@@ -1,6 +1,6 @@
 """The learned team's weights against its start on fresh generated maps (docs/research/teams.md).
 
-    python scripts/team_validate.py [--model team-es [more models]] [--teams 96] [--seed 31337]
+    python scripts/team_validate.py [--model team-es [more models]] [--teams 96] [--seed 31337] [--robots 16]
 
 Scores the team weights of team models (default the shipped ``team-es``; each with its own units
 and its weights per team size)
@@ -30,6 +30,8 @@ def main(argv=None) -> None:
     p.add_argument("--model", nargs="+", default=["team-es"], help="team models' names or checkpoints")
     p.add_argument("--teams", type=int, default=96, help="generated maps per team size")
     p.add_argument("--seed", type=int, default=31337)
+    p.add_argument("--robots", type=int, nargs="+", help="only the sets of these team sizes (default: every set)")
+    p.add_argument("--no-start", action="store_true", help="leave out the start weights' row")
     args = p.parse_args(argv)
     if args.teams < 1:
         raise InputError("--teams", f"must be >= 1, got {args.teams}")
@@ -47,7 +49,7 @@ def main(argv=None) -> None:
         ck = checkpoint.read_checkpoint(path)
         if ck["kind"] != "team-window":
             raise InputError(path, f"is a {ck['kind']} checkpoint, not a team model")
-        if not candidates:
+        if not candidates and not args.no_start:
             weights, radius = torch.as_tensor(ck["weights"], dtype=torch.float64), int(ck["radius"])
             candidates["start (START_PARAMS)"] = (weights, radius, np.array(team_window.START_PARAMS), "cells", ())
         candidates[model] = (torch.as_tensor(ck["weights"], dtype=torch.float64), int(ck["radius"]),
@@ -57,6 +59,10 @@ def main(argv=None) -> None:
     sets = ([("mixed", small, K, args.teams) for K in (2, 4, 8)]
             + [("iid", small, 4, args.teams // 2), ("iid", small, 16, args.teams // 2),
                ("mixed", large, 16, args.teams // 4)])
+    if args.robots:
+        sets = [s for s in sets if s[2] in args.robots]
+        if not sets:
+            raise InputError("--robots", f"no set has a team of {args.robots} robots (the sets have 2, 4, 8 and 16)")
     label = lambda style, size, K: f"{style}{'-L' if size is large else ''} K={K}"  # noqa: E731
     print(f"{'weights':<24}" + "".join(f"{label(*s[:3]):>14}" for s in sets) + f"{'mean':>10}")
     for name, (weights, radius, params, units, rows) in candidates.items():

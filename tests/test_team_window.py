@@ -216,6 +216,16 @@ def test_rows_by_team_size_pick_the_largest_min_robots_at_most_k(robots):
         assert not torch.equal(got, _moves(tw.TeamWindowPolicy(w, 2, base), robots))
 
 
+def test_select_row_by_hand():
+    base, big = np.array(tw.START_PARAMS), np.array(tw.START_PARAMS) * 3
+    rows = tw.check_rows([(12, big, "share")])
+    p, u = tw.select_row(base, "cells", rows, 11)
+    assert np.array_equal(p, base) and u == "cells"
+    p, u = tw.select_row(base, "cells", rows, 12)
+    assert np.array_equal(p, big) and u == "share"
+    assert tw.select_row(base, "cells", (), 64)[1] == "cells"
+
+
 def test_rows_errors_and_checkpoint_round_trip(tmp_path):
     w = window.warnsdorff_weights(2)
     with pytest.raises(ValueError, match="min_robots must be >= 2"):
@@ -292,13 +302,18 @@ def test_train_team_extend_keeps_the_base_for_small_teams(tmp_path):
 
     run = tmp_path / "run"
     rc, out, err = run_script("permqn.cli.train", ["--run-dir", str(run)] + TINY_TEAM
-                              + ["team.extend=team-es", "team.extend_from=3", "team.units=share"])
+                              + ["team.extend=team-es", "team.extend_from=3", "team.units=share",
+                                 "team.random_samples=0", "team.lr=0.1"])
     assert rc == 0, err
     ck, base = checkpoint.read_checkpoint(run / "checkpoint.pt"), checkpoint.read_checkpoint("permqn/data/models/team-es.pt")
     assert torch.equal(ck["params"], base["params"]) and ck.get("units", "cells") == base.get("units", "cells")
     assert torch.equal(ck["weights"], base["weights"]) and ck["history"] == base["history"]
     (row,) = ck["by_robots"]
     assert row["min_robots"] == 3 and row["units"] == "share"
+    # the search started from the extended model's weights: two Adam steps of lr 0.1 in log space
+    # move each weight by at most a factor exp(0.2) (START_PARAMS are orders of magnitude away)
+    moved = np.abs(np.log(row["params"].numpy()) - np.log(base["params"].numpy()))
+    assert moved.max() <= 0.2 + 1e-6 and moved.max() > 0
     assert ck["extend_train"]["extend_from"] == 3 and len(ck["extend_history"]) == 2
     rc, out, err = run_script("permqn.cli.train", ["--run-dir", str(tmp_path / "bad")] + TINY_TEAM
                               + ["team.extend=team-es", "team.learn_window=true"])

@@ -680,7 +680,10 @@ class TeamConfig:
         extend: a team model (a shipped model's name or a ``kind: team-window`` checkpoint) that
             this run's weights extend: ``checkpoint.pt`` holds its weights for teams smaller than
             ``extend_from`` and this run's for teams of ``extend_from`` robots or more (one policy
-            for every K, with weights of its own for large teams); null: the run's weights alone.
+            for every K, with weights of its own for large teams). The search starts from the
+            weights the extended model gives a team of ``extend_from`` robots, read in this run's
+            ``units`` (the random search, if any, keeps them unless a sample beats them); null:
+            the run's weights alone, started from ``START_PARAMS``.
         extend_from: the smallest team size that uses this run's weights when ``extend`` is set
             (0: the smallest of ``robots``).
     """

@@ -145,6 +145,12 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
     def draw(g: int):
         return int(t.robots[(g - 1) % len(t.robots)]), cfg.seed * 100_003 + g
 
+    base = extended_model(t.extend, w_fixed, radius) if t.extend is not None else None
+    extend_from = t.extend_from or min(t.robots)
+    if base is not None:  # start from the weights the extended model gives this run's team size
+        p0, _ = team_window.select_row(base["params"], base.get("units", "cells"),
+                                       team_window.check_rows(base.get("by_robots", ())), extend_from)
+        x0 = team_window.encode(p0)
     if t.random_samples > 0:  # a global look before the local search: ES alone stays near its start
         x0 = random_search(x0, fitness, t.robots, cfg.seed, t.random_samples, t.learn_window, w_fixed)
     start = fitness((0, holdout_seed), x0)
@@ -154,8 +160,6 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
     train_info = dict(to_dict(cfg)["team"], start_holdout=start, map_style=e.map_style,
                       random_height=e.random_height, random_width=e.random_width, obstacle_density=e.obstacle_density)
 
-    base = extended_model(t.extend, w_fixed, radius) if t.extend is not None else None
-    extend_from = t.extend_from or min(t.robots)
 
     def save(x: np.ndarray) -> None:
         w, p = split(x, w_fixed, t.learn_window)

@@ -403,11 +403,7 @@ class TeamWindowPolicy(TensorDictModuleBase):
 
     def row(self, robots: int) -> tuple[np.ndarray, str]:
         """``(params, units)`` a team of ``robots`` robots uses (see ``by_robots``)."""
-        params, units = self.params, self.units
-        for k, p, u in self.by_robots:
-            if int(robots) >= k:
-                params, units = p, u
-        return params, units
+        return select_row(self.params, self.units, self.by_robots, robots)
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         a = td.get("agents")
@@ -461,6 +457,15 @@ def check_rows(rows) -> tuple:
     if len({r[0] for r in out}) != len(out):
         raise ValueError(f"by_robots: each min_robots once, got {[r[0] for r in out]}")
     return tuple(out)
+
+
+def select_row(params, units: str, rows, robots: int) -> tuple[np.ndarray, str]:
+    """``(params, units)`` of the row of ``rows`` (:func:`check_rows`) with the largest
+    ``min_robots <= robots``; the base ``params`` and ``units`` when there is none."""
+    for k, p, u in rows:
+        if int(robots) >= k:
+            params, units = p, u
+    return check_params(params), units
 
 
 def with_rows(ckpt: dict, params, units: str, min_robots: int) -> dict:
