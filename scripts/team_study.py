@@ -209,13 +209,15 @@ def curve_table() -> list[str]:
     lines += [f"| {r['generation']} | {r['train']:.4f} | {r['holdout']:.4f} | {r['seconds']:.0f} |" for r in ck["history"]]
     params = ", ".join(f"`{n}` {float(v):.3g}" for n, v in zip(ck["param_names"], ck["params"].tolist()))
     lines += ["", f"Its team weights: {params}."]
-    if ck.get("by_robots"):  # the rows of the last extending run (team.extend)
-        row, e = ck["by_robots"][-1], ck["extend_train"]
-        lines += ["", f"Teams of {row['min_robots']} robots or more use weights of their own, trained by `python train.py "
-                  f"--config team-es-large` (seed 0; team sizes {', '.join(map(str, e['robots']))}, lengths in units of "
-                  f"`{row['units']}`{', maps growing with the team' if e.get('grow_maps') else ''}; held-out: "
-                  f"{e['holdout_teams']} generated maps of each team size): held-out mean makespan ratio "
-                  f"{e['start_holdout']:.4f} at the start of ES, then:", "",
+    for row in ck.get("by_robots", ()):
+        if torch.equal(row["params"], ck["params"]):
+            lines += ["", f"Teams of {row['min_robots']} robots or more read the same weights in `{row['units']}` units "
+                      "(a `by_robots` row; no training of their own)."]
+            continue
+        e = ck["extend_train"]  # a row trained by an extending run (team.extend)
+        lines += ["", f"Teams of {row['min_robots']} robots or more use weights of their own, trained by ES with "
+                  f"`team.extend` (team sizes {', '.join(map(str, e['robots']))}, `{row['units']}` units): held-out "
+                  f"mean makespan ratio {e['start_holdout']:.4f} at the start, then:", "",
                   "| generation | train (that generation's maps) | held-out | seconds |", "| ---: | ---: | ---: | ---: |"]
         lines += [f"| {r['generation']} | {r['train']:.4f} | {r['holdout']:.4f} | {r['seconds']:.0f} |"
                   for r in ck["extend_history"]]

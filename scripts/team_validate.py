@@ -8,7 +8,7 @@ and the weights ES starts from (``permqn.learners.team_window.START_PARAMS``, in
 first model's local scorer) on generated maps of a seed that neither training nor the held-out
 score uses: mixed maps (24-64 cells a side, independent cells and floor plans, density 0-0.3) at
 K = 2, 4, 8, independent-cell maps at K = 4 and 16, and large mixed maps (96-160 cells a side) at
-K = 16 (larger than any training map). Prints the mean makespan ratio of each (lower is better).
+K = 4 and 16 (larger than any training map). Prints the mean makespan ratio of each (lower is better).
 These generated sets are where team models are compared and selected; the shipped maps and
 Berlin_1_256, which docs/teams.md reports, are not used.
 """
@@ -58,7 +58,7 @@ def main(argv=None) -> None:
     small, large = ((24, 64), (24, 64)), ((96, 160), (96, 160))
     sets = ([("mixed", small, K, args.teams) for K in (2, 4, 8)]
             + [("iid", small, 4, args.teams // 2), ("iid", small, 16, args.teams // 2),
-               ("mixed", large, 16, args.teams // 4)])
+               ("mixed", large, 4, args.teams // 4), ("mixed", large, 16, args.teams // 4)])
     if args.robots:
         sets = [s for s in sets if s[2] in args.robots]
         if not sets:
