@@ -59,7 +59,7 @@ OUT_OF_RANGE = {
     "team.robots": "[0]", "team.teams": "0", "team.generations": "0", "team.population": "0", "team.sigma": "0",
     "team.lr": "-1", "team.init_from": "''", "team.random_samples": "-1", "team.holdout_teams": "0",
     "team.eval_every": "0",
-    "team.units": "metres",
+    "team.units": "metres", "team.extend": "''", "team.extend_from": "-1",
     "collector.backend": "mpi", "collector.workers": "0", "collector.worker_cpus": "0",
 }
 
