@@ -203,12 +203,16 @@ def curve_table() -> list[str]:
 
     ck = torch.load(MODEL_DIR / f"{TEAM}.pt", weights_only=True)
     t = ck["train"]
+    def history(rows) -> list[str]:
+        return ["| generation | train (that generation's maps) | held-out | seconds |", "| ---: | ---: | ---: | ---: |"] + [
+            f"| {r['generation']} | {r['train']:.4f} | {r['holdout']:.4f} | {r['seconds']:.0f} |" for r in rows]
+
+    def weights(params) -> str:
+        return ", ".join(f"`{n}` {float(v):.3g}" for n, v in zip(ck["param_names"], params.tolist()))
+
     lines = [f"Trained by `python train.py --config team-es` (seed 0): held-out mean makespan ratio "
              f"{t['start_holdout']:.4f} at the start of ES (the best of the random search), then:", "",
-             "| generation | train (that generation's maps) | held-out | seconds |", "| ---: | ---: | ---: | ---: |"]
-    lines += [f"| {r['generation']} | {r['train']:.4f} | {r['holdout']:.4f} | {r['seconds']:.0f} |" for r in ck["history"]]
-    params = ", ".join(f"`{n}` {float(v):.3g}" for n, v in zip(ck["param_names"], ck["params"].tolist()))
-    lines += ["", f"Its team weights: {params}."]
+             *history(ck["history"]), "", f"Its team weights: {weights(ck['params'])}."]
     for row in ck.get("by_robots", ()):
         if torch.equal(row["params"], ck["params"]):
             lines += ["", f"Teams of {row['min_robots']} robots or more read the same weights in `{row['units']}` units "
@@ -218,11 +222,7 @@ def curve_table() -> list[str]:
         lines += ["", f"Teams of {row['min_robots']} robots or more use weights of their own, trained by ES with "
                   f"`team.extend` (team sizes {', '.join(map(str, e['robots']))}, `{row['units']}` units): held-out "
                   f"mean makespan ratio {e['start_holdout']:.4f} at the start, then:", "",
-                  "| generation | train (that generation's maps) | held-out | seconds |", "| ---: | ---: | ---: | ---: |"]
-        lines += [f"| {r['generation']} | {r['train']:.4f} | {r['holdout']:.4f} | {r['seconds']:.0f} |"
-                  for r in ck["extend_history"]]
-        lines += ["", "Their team weights: " + ", ".join(f"`{n}` {float(v):.3g}" for n, v in
-                                                        zip(ck["param_names"], row["params"].tolist())) + "."]
+                  *history(ck["extend_history"]), "", f"Their team weights: {weights(row['params'])}."]
     return lines
 
 

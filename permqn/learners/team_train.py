@@ -160,7 +160,6 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
     train_info = dict(to_dict(cfg)["team"], start_holdout=start, map_style=e.map_style,
                       random_height=e.random_height, random_width=e.random_width, obstacle_density=e.obstacle_density)
 
-
     def save(x: np.ndarray) -> None:
         w, p = split(x, w_fixed, t.learn_window)
         if base is None:

@@ -461,11 +461,12 @@ def check_rows(rows) -> tuple:
 
 def select_row(params, units: str, rows, robots: int) -> tuple[np.ndarray, str]:
     """``(params, units)`` of the row of ``rows`` (:func:`check_rows`) with the largest
-    ``min_robots <= robots``; the base ``params`` and ``units`` when there is none."""
+    ``min_robots <= robots``; the base ``params`` and ``units`` when there is none (as given:
+    the policy calls it every step with weights it has checked once)."""
     for k, p, u in rows:
         if int(robots) >= k:
             params, units = p, u
-    return check_params(params), units
+    return params, units
 
 
 def with_rows(ckpt: dict, params, units: str, min_robots: int) -> dict:
