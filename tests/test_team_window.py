@@ -354,3 +354,18 @@ def test_crowd_radius_below_one_never_triggers():
 
     assert np.array_equal(makespans(0.5), makespans(0.0))
     assert not np.array_equal(makespans(0.5), makespans(4.0))
+
+
+def test_team_validate_one_team_size_and_its_errors():
+    """``scripts/team_validate.py --robots 16 --no-start`` scores only the K = 16 sets of the given
+    model; a team size no set has, or no team, is a one-line error naming the option."""
+    from conftest import run_script
+
+    rc, out, err = run_script("scripts/team_validate.py", ["--robots", "16", "--no-start", "--teams", "4"])
+    assert rc == 0, err
+    head, row = out.strip().splitlines()
+    assert head.split() == ["weights", "iid", "K=16", "mixed-L", "K=16", "mean"]
+    assert row.split()[0] == "team-es" and all(float(v) >= 0.9 for v in row.split()[1:])
+    for argv, option in ((["--robots", "3"], "--robots"), (["--teams", "0"], "--teams")):
+        rc, out, err = run_script("scripts/team_validate.py", argv)
+        assert rc == 2 and option in err and len(err.strip().splitlines()) == 1
