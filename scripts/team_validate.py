@@ -51,26 +51,25 @@ def main(argv=None) -> None:
             raise InputError(path, f"is a {ck['kind']} checkpoint, not a team model")
         if not candidates and not args.no_start:
             weights, radius = torch.as_tensor(ck["weights"], dtype=torch.float64), int(ck["radius"])
-            candidates["start (START_PARAMS)"] = (weights, radius, np.array(team_window.START_PARAMS), "cells", ())
-        candidates[model] = (torch.as_tensor(ck["weights"], dtype=torch.float64), int(ck["radius"]),
-                             team_window.check_params(ck["params"]), ck.get("units", "cells"),
-                             team_window.check_rows(ck.get("by_robots", ())))
+            candidates["start (START_PARAMS)"] = lambda env, w=weights, r=radius: team_window.TeamWindowPolicy(
+                w, r, np.array(team_window.START_PARAMS), shared=True)
+        candidates[model] = team_window.policy_from_checkpoint(ck, path)
     small, large = ((24, 64), (24, 64)), ((96, 160), (96, 160))
     sets = ([("mixed", small, K, args.teams) for K in (2, 4, 8)]
             + [("iid", small, 4, args.teams // 2), ("iid", small, 16, args.teams // 2),
                ("mixed", large, 4, args.teams // 4), ("mixed", large, 16, args.teams // 4)])
     if args.robots:
+        sizes = sorted({s[2] for s in sets})
         sets = [s for s in sets if s[2] in args.robots]
         if not sets:
-            raise InputError("--robots", f"no set has a team of {args.robots} robots (the sets have 2, 4, 8 and 16)")
+            raise InputError("--robots", f"no set has a team of {args.robots} robots (the sets have {sizes})")
     label = lambda style, size, K: f"{style}{'-L' if size is large else ''} K={K}"  # noqa: E731
     print(f"{'weights':<24}" + "".join(f"{label(*s[:3]):>14}" for s in sets) + f"{'mean':>10}")
-    for name, (weights, radius, params, units, rows) in candidates.items():
+    for name, make_policy in candidates.items():
         row = []
         for style, (hs, ws), K, teams in sets:
             env = team_train.make_team_envs(RandomMaps(hs, ws, (0.0, 0.3), style=style), [K], max(1, teams), 0)[K]
-            policy = team_window.TeamWindowPolicy(weights, radius, params, shared=True, units=units, by_robots=rows)
-            row.append(float(team_window.makespan_ratios(env, policy, args.seed).mean()))
+            row.append(float(team_window.makespan_ratios(env, make_policy(env), args.seed).mean()))
         print(f"{name:<24}" + "".join(f"{v:>14.4f}" for v in row) + f"{np.mean(row):>10.4f}", flush=True)
 
 
