@@ -55,14 +55,42 @@ def test_far_target_mate_positions():
     assert tw.far_target(codes, [[1, 4], [1, 2]], 0, [-1, -1], ZERO_TEAM) == 1 * 11 + 0
 
 
+def test_far_target_leaves_a_cell_a_mate_is_nearer_to():
+    """MinPos's term: the mate at column 2 is 2 cells from the left end, robot 0 (column 4) is 4
+    from it and 6 from the right end, which no mate is nearer to."""
+    codes = corridor(11)
+    pos = [[1, 4], [1, 2]]
+    # nearer_weight 1: left costs 0.4 + 1, right 0.6
+    assert tw.far_target(codes, pos, 0, [-1, -1], ZERO_TEAM + (1.0, 0.0)) == 1 * 11 + 10
+    # nearer_weight 0.1: left 0.4 + 0.1 = 0.5 < 0.6, still the left end
+    assert tw.far_target(codes, pos, 0, [-1, -1], ZERO_TEAM + (0.1, 0.0)) == 1 * 11 + 0
+    # lead_weight 0.2: left 0.4 + 0.2 * (4 - 2) = 0.8 > 0.6; lead_weight 0.05: 0.5 < 0.6
+    assert tw.far_target(codes, pos, 0, [-1, -1], ZERO_TEAM + (0.0, 0.2)) == 1 * 11 + 10
+    assert tw.far_target(codes, pos, 0, [-1, -1], ZERO_TEAM + (0.0, 0.05)) == 1 * 11 + 0
+    # an out mate, or one walled off from the cell, is nearer to nothing
+    assert tw.far_target(codes, pos, 0, [-1, -1], ZERO_TEAM + (1.0, 0.0), out=[False, True]) == 1 * 11 + 0
+    # by path, not by sight: a mate in a parallel corridor (row 3, column 1) next to the left end but
+    # walled off from it is nearer to nothing of robot 0's corridor
+    two = np.full((5, 11), OBSTACLE, dtype=np.int8)
+    two[1:2] = corridor(11)[1:2]
+    two[3, :] = VISITED
+    assert tw.far_target(two, [[1, 4], [3, 1]], 0, [-1, -1], ZERO_TEAM + (1.0, 0.0)) == 1 * 11 + 0
+
+
 def test_far_target_nothing_to_cover():
     codes = np.full((3, 3), VISITED, dtype=np.int8)
     assert tw.far_target(codes, [[1, 1]], 0, [-1], ZERO_TEAM) == -1
 
 
 def test_check_params_names_the_length():
-    with pytest.raises(ValueError, match="8 entries"):
+    with pytest.raises(ValueError, match="10 entries"):
         tw.check_params([0.1, 1.0])
+
+
+def test_check_params_reads_an_older_model_with_the_nearer_terms_off():
+    p = tw.check_params(ZERO_TEAM)
+    assert p.shape == (len(tw.PARAM_NAMES),) and p[tw.OLD_PARAMS:].tolist() == [0.0, 0.0]
+    assert p[:tw.OLD_PARAMS].tolist() == list(ZERO_TEAM)
 
 
 def _policy(params=tw.START_PARAMS):
@@ -146,8 +174,9 @@ def test_share_scale_by_hand():
 @pytest.mark.parametrize("robots", [2, 4])
 def test_share_units_are_cells_scaled_by_the_share(robots):
     """A policy in ``share`` units makes the moves of a ``cells`` policy whose radii are multiplied
-    by the team's share L and beta divided by it (L from the known map at the episode's start)."""
-    params = np.array(tw.START_PARAMS) * np.array([1.0, 2.0, 1.0, 50.0, 1.0, 30.0, 1.0, 1.0])
+    by the team's share L and beta and lead_weight divided by it (L from the known map at the
+    episode's start)."""
+    params = np.array(tw.START_PARAMS) * np.array([1.0, 2.0, 1.0, 50.0, 1.0, 30.0, 1.0, 1.0, 100.0, 100.0])
 
     def actions(policy):
         env = TeamEnv("permqn/data/maps/random-64-64-20.map", robots=robots, batch_size=(2,), seed=4,
@@ -164,7 +193,7 @@ def test_share_units_are_cells_scaled_by_the_share(robots):
     env.set_seed(4)
     L = float(tw.share_scale(env.reset()["agents", "known_map"][:1, 0], robots)[0])
     scaled = params.copy()
-    scaled[0] /= L
+    scaled[list(tw.PER_CELL)] /= L
     scaled[list(tw.SCALED_RADII)] *= L
     cells, _ = actions(tw.TeamWindowPolicy(w, 2, scaled, units="cells"))
     assert L != pytest.approx(1.0)
@@ -203,8 +232,8 @@ def test_rows_by_team_size_pick_the_largest_min_robots_at_most_k(robots):
     min_robots is the largest at most K (the base weights below every row)."""
     w = window.warnsdorff_weights(2)
     base = np.array(tw.START_PARAMS)
-    three = base * np.array([1.0, 2.0, 1.0, 50.0, 1.0, 30.0, 1.0, 1.0])
-    six = base * np.array([2.0, 0.5, 2.0, 1.0, 0.5, 1.0, 2.0, 1.0])
+    three = base * np.array([1.0, 2.0, 1.0, 50.0, 1.0, 30.0, 1.0, 1.0, 300.0, 1.0])
+    six = base * np.array([2.0, 0.5, 2.0, 1.0, 0.5, 1.0, 2.0, 1.0, 1.0, 200.0])
     rows = [(6, six, "share"), (3, three, "cells")]  # unsorted on purpose
     policy = tw.TeamWindowPolicy(w, 2, base, by_robots=rows)
     params, units = policy.row(robots)
@@ -232,7 +261,7 @@ def test_rows_errors_and_checkpoint_round_trip(tmp_path):
         tw.TeamWindowPolicy(w, 2, tw.START_PARAMS, by_robots=[(1, tw.START_PARAMS, "cells")])
     with pytest.raises(ValueError, match="each min_robots once"):
         tw.check_rows([(4, tw.START_PARAMS, "cells"), (4, tw.START_PARAMS, "share")])
-    with pytest.raises(ValueError, match="8 entries"):
+    with pytest.raises(ValueError, match="10 entries"):
         tw.check_rows([(4, [1.0], "cells")])
     ck = tw.to_checkpoint(w, 2, tw.START_PARAMS, {}, [])
     large = np.array(tw.START_PARAMS) * 2
@@ -311,8 +340,11 @@ def test_train_team_extend_keeps_the_base_for_small_teams(tmp_path):
     (row,) = ck["by_robots"]
     assert row["min_robots"] == 3 and row["units"] == "share"
     # the search started from the extended model's weights: two Adam steps of lr 0.1 in log space
-    # move each weight by at most a factor exp(0.2) (START_PARAMS are orders of magnitude away)
-    moved = np.abs(np.log(row["params"].numpy()) - np.log(base["params"].numpy()))
+    # move each weight by at most a factor exp(0.2) (START_PARAMS are orders of magnitude away; a
+    # term the extended model has off starts from START_PARAMS)
+    p0 = tw.check_params(base["params"])
+    p0 = np.where(p0 > 0, p0, tw.START_PARAMS)
+    moved = np.abs(np.log(row["params"].numpy()) - np.log(p0))
     assert moved.max() <= 0.2 + 1e-6 and moved.max() > 0
     assert ck["extend_train"]["extend_from"] == 3 and len(ck["extend_history"]) == 2
     rc, out, err = run_script("permqn.cli.train", ["--run-dir", str(tmp_path / "bad")] + TINY_TEAM

@@ -150,7 +150,9 @@ def train(cfg: Config, run_dir: Path, logger, resume: bool = False) -> dict:
     if base is not None:  # start from the weights the extended model gives this run's team size
         p0, _ = team_window.select_row(base["params"], base.get("units", "cells"),
                                        team_window.check_rows(base.get("by_robots", ())), extend_from)
-        x0 = team_window.encode(p0)
+        # a term the extended model has off (0: a model written before it) starts nearly off
+        p0 = team_window.check_params(p0)
+        x0 = team_window.encode(np.where(p0 > 0, p0, team_window.START_PARAMS))
     if t.random_samples > 0:  # a global look before the local search: ES alone stays near its start
         x0 = random_search(x0, fitness, t.robots, cfg.seed, t.random_samples, t.learn_window, w_fixed)
     start = fitness((0, holdout_seed), x0)

@@ -23,14 +23,18 @@ index order, docs/teams.md#the-rules):
 2. **Far**, when there is no candidate: the robot keeps its far target while it is still to cover
    and not reached; otherwise it takes the cell still to cover that maximises
    ``-beta * depth - target_weight * sum_mates P(|cell - mate's target|, target_radius)
-   - mate_weight * sum_mates P(|cell - mate|, mate_radius)`` (``depth``: its breadth-first distance
-   over cells not known to be obstacles; the first met on a tie), and steps along a shortest such
-   path, around the mates if it can, else through them (a blocked move: it waits).
+   - mate_weight * sum_mates P(|cell - mate|, mate_radius)
+   - [mate_depth < depth] * (nearer_weight + lead_weight * (depth - mate_depth))``
+   (``depth``: its breadth-first distance over cells not known to be obstacles, ``mate_depth``
+   the same distance from the nearest mate still in; the first met on a tie), and steps along a
+   shortest such path, around the mates if it can, else through them (a blocked move: it waits).
+   The last term is MinPos's idea (Bautin, Simonin and Charpillet, 2012): leave a cell to a mate
+   that is nearer to it by path, so that each robot takes the work no one else is closer to.
 3. A robot that has not moved for :data:`STUCK_STEPS` steps takes a free neighbour (a standoff in
    a corridor); with nothing reachable to cover it walks home and stays (a bump into a blocked side).
 
-With ``target_weight = mate_weight = local_weight = 0`` and a large ``beta`` each robot is the
-window policy with the nearest open cell as its far target. Nothing of the true map is read.
+With ``target_weight = mate_weight = local_weight = nearer_weight = lead_weight = 0`` and a large
+``beta`` each robot is the window policy with the nearest open cell as its far target. Nothing of the true map is read.
 """
 
 from __future__ import annotations
@@ -52,11 +56,14 @@ from permqn.world.cells import FREE, OBSTACLE, VISITED
 KIND = "team-window"
 #: The team weights, in the order of the parameter vector.
 PARAM_NAMES = ("beta", "target_weight", "target_radius", "mate_weight", "mate_radius", "local_weight",
-               "local_radius", "crowd_radius")
+               "local_radius", "crowd_radius", "nearer_weight", "lead_weight")
+#: The length of a team checkpoint's weights written before the nearer-mate terms
+#: (``nearer_weight``, ``lead_weight``): they read as 0 there (off), so such a model moves as it did.
+OLD_PARAMS = 8
 #: Where ES starts (ours): the coordinated frontier baseline's beta and radius, the other terms
 #: nearly off (ES searches the logarithms of the weights, so a start cannot be exactly 0; a
 #: ``crowd_radius`` below 1 never triggers, every robot being at least one cell from its mates).
-START_PARAMS = (0.1, 1.0, 16.0, 0.01, 8.0, 0.01, 4.0, 0.5)
+START_PARAMS = (0.1, 1.0, 16.0, 0.01, 8.0, 0.01, 4.0, 0.5, 0.01, 0.001)
 #: Steps without a move after which a robot takes a free neighbour (ours, as the team planners).
 STUCK_STEPS = 3
 #: Per-robot state the policy keeps between steps: heading, far target (flat cell, -1 none), the
@@ -77,11 +84,14 @@ SHARE_REF = 22.0
 #: The weights that are lengths (target_radius, mate_radius, local_radius); ``crowd_radius`` is a
 #: switch below 1 and is never scaled.
 SCALED_RADII = (2, 4, 6)
+#: ``lead_weight``, a cost per cell as ``beta``: divided by ``L`` in share units as ``beta`` is.
+PER_CELL = (0, 9)
 
 
 #: The box of the random search that precedes ES (ours): ``(low, high)`` of each team weight,
 #: sampled log-uniformly.
-PARAM_BOX = ((0.02, 0.5), (0.05, 4.0), (4.0, 48.0), (0.01, 4.0), (2.0, 24.0), (0.01, 300.0), (1.5, 12.0), (0.5, 6.0))
+PARAM_BOX = ((0.02, 0.5), (0.05, 4.0), (4.0, 48.0), (0.01, 4.0), (2.0, 24.0), (0.01, 300.0), (1.5, 12.0), (0.5, 6.0),
+             (0.01, 10.0), (0.001, 0.5))
 
 
 def sample_params(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -105,11 +115,14 @@ def decode(theta) -> np.ndarray:
 
 
 def check_params(params) -> np.ndarray:
-    """The team weights as float64 ``[len(PARAM_NAMES)]`` (a ValueError names a wrong length)."""
+    """The team weights as float64 ``[len(PARAM_NAMES)]`` (a ValueError names a wrong length); the
+    first :data:`OLD_PARAMS` alone are padded with zeros (the nearer-mate terms off)."""
     p = np.ascontiguousarray(torch.as_tensor(params, dtype=torch.float64).numpy()).reshape(-1)
+    if p.shape[0] == OLD_PARAMS:
+        p = np.concatenate([p, np.zeros(len(PARAM_NAMES) - OLD_PARAMS)])
     if p.shape[0] != len(PARAM_NAMES):
-        raise ValueError(f"team weights must have {len(PARAM_NAMES)} entries ({', '.join(PARAM_NAMES)}), "
-                         f"got {p.shape[0]}")
+        raise ValueError(f"team weights must have {len(PARAM_NAMES)} entries ({', '.join(PARAM_NAMES)}; "
+                         f"{OLD_PARAMS} in a model written before the last two), got {p.shape[0]}")
     return p
 
 
@@ -144,12 +157,43 @@ if kernels.numba is not None:
         return cl == 1 or cl == 3
 
     @njit()
-    def _choose_target(known, visited, r0, c0, k, pos, out, target, p, stamp, queue, depth, sid):
+    def _mates_depth(known, visited, k, pos, out, mstamp, queue, mdist, sid):
+        """``mdist[q]`` (where ``mstamp[q] == sid``): the breadth-first distance from ``q`` to the
+        nearest mate of robot ``k`` still in, over cells not known to be obstacles."""
+        H, W = known.shape
+        head, tail = 0, 0
+        for j in range(pos.shape[0]):
+            if j != k and not out[j]:
+                q = pos[j, 0] * W + pos[j, 1]
+                if mstamp[q] != sid:
+                    mstamp[q] = sid
+                    mdist[q] = 0
+                    queue[tail] = q
+                    tail += 1
+        while head < tail:
+            q = queue[head]
+            head += 1
+            r, c = q // W, q % W
+            for a in range(4):
+                rr, cc = r + window.MOVES_NP[a, 0], c + window.MOVES_NP[a, 1]
+                if 0 <= rr < H and 0 <= cc < W:
+                    nb = rr * W + cc
+                    if mstamp[nb] != sid and cell_class(known, visited, rr, cc, H, W) != 0:
+                        mstamp[nb] = sid
+                        mdist[nb] = mdist[q] + 1
+                        queue[tail] = nb
+                        tail += 1
+
+    @njit()
+    def _choose_target(known, visited, r0, c0, k, pos, out, target, p, stamp, queue, depth, sid, mstamp, mdist):
         """The far target of robot ``k`` (flat cell, -1: nothing reachable to cover): step 2."""
         H, W = known.shape
         beta = max(p[0], 1e-3)
         tw, tr = max(p[1], 0.0), max(p[2], 1.0)
         mw, mr = max(p[3], 0.0), max(p[4], 1.0)
+        nw, lw = max(p[8], 0.0), max(p[9], 0.0)
+        if nw > 0.0 or lw > 0.0:
+            _mates_depth(known, visited, k, pos, out, mstamp, queue, mdist, sid)
         start = r0 * W + c0
         stamp[start] = sid
         depth[start] = 0
@@ -165,6 +209,8 @@ if kernels.numba is not None:
             r, c = q // W, q % W
             if d > 0 and _to_cover(known, visited, q, W):
                 s = -beta * d - mw * _mates_near(r, c, k, pos, out, mr)
+                if (nw > 0.0 or lw > 0.0) and mstamp[q] == sid and mdist[q] < d:
+                    s -= nw + lw * (d - mdist[q])
                 if tw > 0.0:
                     for j in range(pos.shape[0]):
                         t = target[j]
@@ -223,7 +269,7 @@ if kernels.numba is not None:
 
     @njit()
     def _path_move(known, visited, r, c, goal, k, pos, sc):
-        stamp, queue, aux, sid = sc
+        stamp, queue, aux, sid = sc[0], sc[1], sc[2], sc[3]
         sid[0] += 1
         a = _first_move(known, visited, r, c, goal, k, pos, True, stamp, queue, aux, sid[0])
         if a < 0:
@@ -297,12 +343,12 @@ if kernels.numba is not None:
                     best_a, best = a, s
         if best_a >= 0:
             return best_a
-        stamp, queue, aux, sid = sc
+        stamp, queue, aux, sid = sc[0], sc[1], sc[2], sc[3]
         for _ in range(2):  # a stale target (covered, reached, walled in) is replaced once
             t = state[1, k]
             if t < 0 or t == cell or not _to_cover(known, visited, t, W):
                 sid[0] += 1
-                t = _choose_target(known, visited, r, c, k, pos, out, state[1], p, stamp, queue, aux, sid[0])
+                t = _choose_target(known, visited, r, c, k, pos, out, state[1], p, stamp, queue, aux, sid[0], sc[4], sc[5])
                 state[1, k] = t
             if t < 0:
                 break
@@ -323,11 +369,12 @@ if kernels.numba is not None:
         K, H, W = pos.shape[0], codes.shape[1], codes.shape[2]
         p = p0.copy()
         if scale != 1.0:  # radii in units of the robot's share of the map (scaled_weights)
-            p[0] = p0[0] / scale
+            for i in PER_CELL:
+                p[i] = p0[i] / scale
             for i in SCALED_RADII:
                 p[i] = p0[i] * scale
         sc = (np.zeros(H * W, dtype=np.int64), np.empty(H * W, dtype=np.int64), np.empty(H * W, dtype=np.int64),
-              np.zeros(1, dtype=np.int64))
+              np.zeros(1, dtype=np.int64), np.zeros(H * W, dtype=np.int64), np.empty(H * W, dtype=np.int64))
         known = np.empty((H, W), dtype=np.int8)
         visited = np.empty((H, W), dtype=np.bool_)
         converted = -1
@@ -552,4 +599,5 @@ def far_target(codes: np.ndarray, positions, k: int, targets, params, out=None) 
     stamp, queue, depth = (np.zeros(H * W, dtype=np.int64), np.empty(H * W, dtype=np.int64),
                            np.empty(H * W, dtype=np.int64))
     return int(_choose_target(known, visited, int(pos[k, 0]), int(pos[k, 1]), int(k), pos, gone, tgt,
-                              check_params(params), stamp, queue, depth, 1))
+                              check_params(params), stamp, queue, depth, 1, np.zeros(H * W, dtype=np.int64),
+                              np.empty(H * W, dtype=np.int64)))
