@@ -1,4 +1,4 @@
-# The learned team explorer (docs/teams.md#the-learned-team): a random search over the 8 team weights,
+# The learned team explorer (docs/teams.md#the-learned-team): a random search over the 10 team weights,
 # then evolution strategies (in log space) from the best, on whole team episodes of generated maps
 # (independent cells and floor plans, 24-64 cells a side; team sizes 2, 4, 8), minimising the mean
 # makespan ratio; the local scorer is window-es's. Every value here is ours.

@@ -41,7 +41,8 @@ BIG_MAP = ["--random", "487", "969", "0.2", "1"]
 
 
 #: The source files that decide a model's moves, hashed with its checkpoint.
-MODEL_SOURCES = {"team-es": ["permqn/learners/team_window.py", "permqn/learners/window.py"],
+MODEL_SOURCES = {"team-es": ["permqn/learners/team_window.py", "permqn/learners/window.py", "permqn/planners/team.py",
+                             "permqn/planners/safety.py"],
                  "window-es": ["permqn/learners/window.py"]}
 
 

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Retrain the learned team explorer team-es (permqn.learners.team_window, docs/teams.md "The learned
-# team"): a random search, then ES over the 8 team weights at K = 2, 4, 8 (configs/team-es.yaml;
+# team"): a random search, then ES over the 10 team weights at K = 2, 4, 8 (configs/team-es.yaml;
 # about 25 minutes on a 2-core CPU), fitted in cells; teams of 12 or more robots read the same
 # weights in units of one robot's share (a by_robots row: on the training maps one robot's share is
 # about 22 cells a side, where the two readings agree; on larger shares the radii grow with it),

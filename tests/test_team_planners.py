@@ -84,3 +84,18 @@ def test_coordination_spreads_the_robots():
         shared[name] = td["shared"].item()
     assert shared["coordinated-frontier"] < shared["frontier-team"]
     assert not math.isnan(shared["frontier-team"])
+
+
+@pytest.mark.parametrize("name,map_name,seed", [("coordinated-frontier", "random-32-32-10", 3),
+                                                ("frontier-team", "random-32-32-20", 4)])
+def test_safe_return_depot_mission(name, map_name, seed):
+    """The K = 4 return-to-base mission of docs/teams.md (battery a quarter of the budget, no dock
+    action): the robots come home together into the depot, whose bases are side by side; the shield
+    walks them home around the mates' bases, untangles two walks home that swap cells (on
+    random-32-32-10 two walks home meet nose to nose in a corridor), and
+    keeps a robot at home there. Every robot ends on its base."""
+    env = TeamEnv(f"permqn/data/maps/{map_name}.map", robots=4, seed=seed, include_known_map=True,
+                  return_to_base=True, budget_factor=0.25)
+    td = run(env, make_team_policy(name, env, safe_return=True))
+    a = td["agents"]
+    assert a["at_base"].all() and not ((a["energy"] <= 0) & ~a["at_base"]).any()

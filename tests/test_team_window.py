@@ -401,3 +401,17 @@ def test_team_validate_one_team_size_and_its_errors():
     for argv, option in ((["--robots", "3"], "--robots"), (["--teams", "0"], "--teams")):
         rc, out, err = run_script("scripts/team_validate.py", argv)
         assert rc == 2 and option in err and len(err.strip().splitlines()) == 1
+
+
+def test_shielded_team_comes_home_around_the_depot():
+    """The K = 4 return-to-base mission of docs/teams.md on random-32-32-20 (battery a quarter of
+    the budget, no dock action): the depot's bases are next to each other, so the shield plans
+    home around the mates' bases and a robot at home stays there by bumping into a mate that
+    cannot leave first; every robot ends on its base (one was stranded before)."""
+    from permqn.planners.team import TeamSafeReturn
+
+    env = TeamEnv("permqn/data/maps/random-32-32-20.map", robots=4, batch_size=(1,), seed=4, include_known_map=True,
+                  budget_factor=0.25, return_to_base=True)
+    ck = checkpoint.read_checkpoint("permqn/data/models/team-es.pt")
+    eps, _ = run_team_episodes(env, TeamSafeReturn(tw.policy_from_checkpoint(ck, "team-es.pt")(env), env))
+    assert eps[0]["robot_returned"] == [1.0, 1.0, 1.0, 1.0]

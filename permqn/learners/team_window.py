@@ -157,21 +157,28 @@ if kernels.numba is not None:
         return cl == 1 or cl == 3
 
     @njit()
-    def _mates_depth(known, visited, k, pos, out, mstamp, queue, mdist, sid):
-        """``mdist[q]`` (where ``mstamp[q] == sid``): the breadth-first distance from ``q`` to the
-        nearest mate of robot ``k`` still in, over cells not known to be obstacles."""
-        H, W = known.shape
-        head, tail = 0, 0
+    def _mates_start(W, k, pos, out, mstamp, mqueue, mdist, sid):
+        """Seed the breadth-first search from robot ``k``'s mates still in (:func:`_mates_grow`);
+        returns the queue's tail."""
+        tail = 0
         for j in range(pos.shape[0]):
             if j != k and not out[j]:
                 q = pos[j, 0] * W + pos[j, 1]
                 if mstamp[q] != sid:
                     mstamp[q] = sid
                     mdist[q] = 0
-                    queue[tail] = q
+                    mqueue[tail] = q
                     tail += 1
-        while head < tail:
-            q = queue[head]
+        return tail
+
+    @njit()
+    def _mates_grow(known, visited, mstamp, mqueue, mdist, sid, head, tail, upto):
+        """Grow the mates' search until every cell at most ``upto`` from the nearest mate has its
+        distance ``mdist`` (stamped ``sid``; over cells not known to be obstacles); returns the new
+        ``(head, tail)``. Grown only as deep as the robot's own search looks, not over the map."""
+        H, W = known.shape
+        while head < tail and mdist[mqueue[head]] < upto:
+            q = mqueue[head]
             head += 1
             r, c = q // W, q % W
             for a in range(4):
@@ -181,19 +188,23 @@ if kernels.numba is not None:
                     if mstamp[nb] != sid and cell_class(known, visited, rr, cc, H, W) != 0:
                         mstamp[nb] = sid
                         mdist[nb] = mdist[q] + 1
-                        queue[tail] = nb
+                        mqueue[tail] = nb
                         tail += 1
+        return head, tail
 
     @njit()
-    def _choose_target(known, visited, r0, c0, k, pos, out, target, p, stamp, queue, depth, sid, mstamp, mdist):
+    def _choose_target(known, visited, r0, c0, k, pos, out, target, p, stamp, queue, depth, sid, mstamp, mdist,
+                       mqueue):
         """The far target of robot ``k`` (flat cell, -1: nothing reachable to cover): step 2."""
         H, W = known.shape
         beta = max(p[0], 1e-3)
         tw, tr = max(p[1], 0.0), max(p[2], 1.0)
         mw, mr = max(p[3], 0.0), max(p[4], 1.0)
         nw, lw = max(p[8], 0.0), max(p[9], 0.0)
-        if nw > 0.0 or lw > 0.0:
-            _mates_depth(known, visited, k, pos, out, mstamp, queue, mdist, sid)
+        nearer = nw > 0.0 or lw > 0.0
+        mhead, mtail = 0, 0
+        if nearer:
+            mtail = _mates_start(W, k, pos, out, mstamp, mqueue, mdist, sid)
         start = r0 * W + c0
         stamp[start] = sid
         depth[start] = 0
@@ -209,8 +220,10 @@ if kernels.numba is not None:
             r, c = q // W, q % W
             if d > 0 and _to_cover(known, visited, q, W):
                 s = -beta * d - mw * _mates_near(r, c, k, pos, out, mr)
-                if (nw > 0.0 or lw > 0.0) and mstamp[q] == sid and mdist[q] < d:
-                    s -= nw + lw * (d - mdist[q])
+                if nearer:  # is a mate nearer? (every cell closer than d to a mate is known then)
+                    mhead, mtail = _mates_grow(known, visited, mstamp, mqueue, mdist, sid, mhead, mtail, d - 1)
+                    if mstamp[q] == sid and mdist[q] < d:
+                        s -= nw + lw * (d - mdist[q])
                 if tw > 0.0:
                     for j in range(pos.shape[0]):
                         t = target[j]
@@ -348,7 +361,8 @@ if kernels.numba is not None:
             t = state[1, k]
             if t < 0 or t == cell or not _to_cover(known, visited, t, W):
                 sid[0] += 1
-                t = _choose_target(known, visited, r, c, k, pos, out, state[1], p, stamp, queue, aux, sid[0], sc[4], sc[5])
+                t = _choose_target(known, visited, r, c, k, pos, out, state[1], p, stamp, queue, aux, sid[0], sc[4], sc[5],
+                                   sc[6])
                 state[1, k] = t
             if t < 0:
                 break
@@ -374,7 +388,8 @@ if kernels.numba is not None:
             for i in SCALED_RADII:
                 p[i] = p0[i] * scale
         sc = (np.zeros(H * W, dtype=np.int64), np.empty(H * W, dtype=np.int64), np.empty(H * W, dtype=np.int64),
-              np.zeros(1, dtype=np.int64), np.zeros(H * W, dtype=np.int64), np.empty(H * W, dtype=np.int64))
+              np.zeros(1, dtype=np.int64), np.zeros(H * W, dtype=np.int64), np.empty(H * W, dtype=np.int64),
+              np.empty(H * W, dtype=np.int64))
         known = np.empty((H, W), dtype=np.int8)
         visited = np.empty((H, W), dtype=np.bool_)
         converted = -1
@@ -600,4 +615,4 @@ def far_target(codes: np.ndarray, positions, k: int, targets, params, out=None) 
                            np.empty(H * W, dtype=np.int64))
     return int(_choose_target(known, visited, int(pos[k, 0]), int(pos[k, 1]), int(k), pos, gone, tgt,
                               check_params(params), stamp, queue, depth, 1, np.zeros(H * W, dtype=np.int64),
-                              np.empty(H * W, dtype=np.int64)))
+                              np.empty(H * W, dtype=np.int64), np.empty(H * W, dtype=np.int64)))

@@ -143,6 +143,17 @@ class SafeReturn(TensorDictModuleBase):
         td.set("shield", torch.tensor(shield, dtype=torch.bool, device=td.get("position").device).reshape(td.batch_size))
         return td
 
+    def forget(self, rows, plans: bool = False) -> None:
+        """Drop the distance bound carried for ``rows`` (flat batch indices; with ``plans`` their
+        cached walk home too): their next step searches again. For a map that changed by more
+        than the robot's own move (a team mate that stopped for good in the way home), or a robot
+        moved off its walk home by its caller."""
+        for b in rows:
+            if b < len(self._bound):
+                self._bound[b] = None
+                if plans:
+                    self._plans[b].clear()
+
     def _safe(self, b, codes, height, width, cell, home, energy) -> bool:
         """The rule without the env's distance field: a search, and a bound carried between them.
 

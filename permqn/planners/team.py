@@ -43,9 +43,9 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from permqn.common.names import TEAM_PLANNERS
-from permqn.planners.classical import NOT_OBSTACLE, OPEN, Plan, neighbour, stay_action, step_action
+from permqn.planners.classical import KNOWN_FREE, NOT_OBSTACLE, OPEN, Plan, neighbour, stay_action, step_action
 from permqn.planners.safety import SafeReturn, next_cell_home
-from permqn.world.cells import FREE, OBSTACLE, VISITED
+from permqn.world.cells import FREE, NEIGHBOUR_OFFSETS, OBSTACLE, UNKNOWN, VISITED
 from permqn.world.search import breadth_first_layers, shortest_path
 
 __all__ = ["TEAM_POLICIES", "CoordinatedFrontierPolicy", "FrontierTeamPolicy", "TeamPlanner", "TeamSafeReturn",
@@ -258,12 +258,23 @@ class TeamSafeReturn(TensorDictModuleBase):
     The team policy acts first; the shield then sees every robot as a row of a flat batch
     (``B * K``) and takes over the robots whose energy only just covers their known path home.
     It writes ``("agents", "shield")``.
+
+    Mates can stand in the way home for good: a mate out (docked for good, or stranded) never
+    moves again, and a mate the shield has brought home stays on its base. So each robot plans
+    home over its known map with its mates' bases and the out mates' cells as obstacles (the
+    distance it keeps is then one no mate can lengthen; live mates on the way cost blocked moves,
+    which ``margin`` pays). When a mate goes out the team's robots search their way home again. A
+    robot at home that must stay without a dock action bumps into the edge, a known obstacle, or a
+    mate that cannot leave before it moves (out, later in the step order, or staying too), rather
+    than stepping out into the depot. A base whose every way in crosses another base is not
+    protected (no path home is known then).
     """
 
     def __init__(self, policy: Any, env: Any = None, margin: float = 2.0):
         super().__init__()
         self.policy = policy
         self.shield = SafeReturn(lambda td: td, env, margin=margin)
+        self._gone = torch.zeros(0, 0, dtype=torch.bool)
         self.in_keys = list(policy.in_keys) + [("agents", "energy")]
         self.reads_observation = getattr(policy, "reads_observation", True)
         self.out_keys = [("agents", "action"), ("agents", "shield")]
@@ -276,11 +287,117 @@ class TeamSafeReturn(TensorDictModuleBase):
         flat = TensorDict({key: a.get(key).reshape(B * K, *a.get(key).shape[2:]) for key in keys if key in a.keys()},
                           batch_size=[B * K])
         flat["step_count"] = a.get("step_count").reshape(B * K, 1)
+        gone = a.get("out").reshape(B, K)
+        pos, base = a.get("position"), a.get("base")
+        if K > 1:
+            known = flat["known_map"].reshape(B, K, *flat["known_map"].shape[1:]).clone()
+            H, W = known.shape[-2:]
+            ks, bs = torch.arange(K, device=known.device), torch.arange(B, device=known.device)[:, None]
+            for j in range(K):  # mate j's base, in every other robot's map
+                others = ks[ks != j][None, :]
+                known[bs, others, base[:, j, 0][:, None], base[:, j, 1][:, None]] = OBSTACLE
+            if bool(gone.any()):
+                b, k = gone.nonzero(as_tuple=True)
+                known[b, :, pos[b, k, 0], pos[b, k, 1]] = OBSTACLE
+                new_out = gone & ~self._gone if self._gone.shape == gone.shape else gone
+                teams = new_out.any(1).nonzero().reshape(-1).tolist()
+                self.shield.forget([t * K + j for t in teams for j in range(K)])
+            flat["known_map"] = known.reshape(B * K, H, W)
+        self._gone = gone.clone()
         flat = self.shield(flat)
+        if K > 1:
+            self._untangle(flat, a, B, K)
+            self._stay_put(flat, a, B, K)
         out = a.get("out").reshape(B * K)
         td.set(("agents", "action"), flat["action"].reshape(B, K))
         td.set(("agents", "shield"), (flat["shield"] & ~out).reshape(B, K))
         return td
+
+
+    def _untangle(self, flat: TensorDictBase, a: TensorDictBase, B: int, K: int) -> None:
+        """Two shielded robots whose walks home swap their cells would block each other for good
+        (a swap is two blocked moves): the later one in the step order walks around the other
+        (a shortest way home with the other's cell as an obstacle), if it has one."""
+        act = flat["action"].reshape(B, K)
+        sh = flat["shield"].reshape(B, K) & (act < 4) & ~a.get("out").reshape(B, K)
+        if int(sh.sum()) < 2:
+            return
+        pos = a.get("position")
+        known = flat["known_map"].reshape(B, K, *flat["known_map"].shape[1:])
+        H, W = known.shape[-2:]
+        act = act.clone()
+        for b in (sh.sum(1) >= 2).nonzero().reshape(-1).tolist():
+            cells = {tuple(pos[b, j].tolist()): j for j in range(K)}
+            for k in range(K):
+                if not bool(sh[b, k]):
+                    continue
+                r, c = pos[b, k].tolist()
+                dr, dc = NEIGHBOUR_OFFSETS[int(act[b, k])]
+                j = cells.get((r + dr, c + dc))
+                if j is None or j < k or not bool(sh[b, j]):
+                    continue
+                jr, jc = NEIGHBOUR_OFFSETS[int(act[b, j])]
+                if (r + dr + jr, c + dc + jc) != (r, c):
+                    continue
+                for mover, other in ((j, k), (k, j)):  # the later one walks around, else the earlier
+                    move = self._around(known[b, mover], pos[b, mover].tolist(), pos[b, other].tolist(),
+                                        a.get("base")[b, mover].tolist(), set(cells) - {tuple(pos[b, mover].tolist())})
+                    if move is not None:
+                        act[b, mover] = move
+                        self.shield.forget([b * K + mover], plans=True)
+                        break
+        flat["action"] = act.reshape(B * K)
+
+    @staticmethod
+    def _around(known: torch.Tensor, cell, blocker, base, mates) -> Optional[int]:
+        """A move of a robot on ``cell`` whose way home is blocked by a mate on ``blocker``: the
+        first move of a shortest known way home around the mate, else a step aside into a cell
+        no robot stands on (known free first, then unknown) to let the mate pass; None if none."""
+        H, W = known.shape
+        codes = known.to(torch.uint8).clone()
+        codes[blocker[0], blocker[1]] = OBSTACLE
+        start = cell[0] * W + cell[1]
+        path = shortest_path(codes.reshape(-1).tolist(), H, W, start, KNOWN_FREE, goal=base[0] * W + base[1])
+        if path:
+            return step_action(start, path[0], W)
+        for wanted in (FREE, VISITED, UNKNOWN):
+            for move, (dr, dc) in enumerate(NEIGHBOUR_OFFSETS):
+                rr, cc = cell[0] + dr, cell[1] + dc
+                if 0 <= rr < H and 0 <= cc < W and int(codes[rr, cc]) == wanted and (rr, cc) not in mates:
+                    return move
+        return None
+
+    def _stay_put(self, flat: TensorDictBase, a: TensorDictBase, B: int, K: int) -> None:
+        """Make the stay of shielded robots at home a real one (see the class docstring)."""
+        pos, base, gone = a.get("position"), a.get("base"), a.get("out").reshape(B, K)
+        act = flat["action"].reshape(B, K)
+        parked = flat["shield"].reshape(B, K) & (pos == base).all(-1) & ~gone & (act < 4)
+        if not bool(parked.any()):
+            return
+        known = a.get("known_map")
+        H, W = known.shape[-2:]
+        act = act.clone()
+        for b in parked.any(1).nonzero().reshape(-1).tolist():
+            cells = {tuple(pos[b, j].tolist()): j for j in range(K)}
+            staying = set()
+            for k in range(K):
+                if not bool(parked[b, k]):
+                    continue
+                r, c = pos[b, k].tolist()
+                chosen = None
+                for move in [int(act[b, k])] + [m for m in range(4) if m != int(act[b, k])]:
+                    rr, cc = r + NEIGHBOUR_OFFSETS[move][0], c + NEIGHBOUR_OFFSETS[move][1]
+                    if not (0 <= rr < H and 0 <= cc < W) or int(known[b, k, rr, cc]) == OBSTACLE:
+                        chosen = move
+                        break
+                    j = cells.get((rr, cc))
+                    if j is not None and j != k and (bool(gone[b, j]) or j > k or j in staying):
+                        chosen = move
+                        break
+                if chosen is not None:
+                    act[b, k] = chosen
+                    staying.add(k)
+        flat["action"] = act.reshape(B * K)
 
 
 def make_team_policy(name: str, env: Any = None, seed: int = 0, safe_return: bool = False) -> TensorDictModuleBase:
