@@ -172,24 +172,31 @@ if kernels.numba is not None:
         return tail
 
     @njit()
+    def _push_neighbours(known, visited, q, stamp, dist, queue, tail, sid):
+        """One breadth-first expansion of cell ``q``: its neighbours not known to be obstacles and
+        not yet stamped ``sid`` get ``dist[q] + 1`` and join ``queue`` at ``tail``; returns the
+        new tail."""
+        H, W = known.shape
+        r, c = q // W, q % W
+        for a in range(4):
+            rr, cc = r + window.MOVES_NP[a, 0], c + window.MOVES_NP[a, 1]
+            if 0 <= rr < H and 0 <= cc < W:
+                nb = rr * W + cc
+                if stamp[nb] != sid and cell_class(known, visited, rr, cc, H, W) != 0:
+                    stamp[nb] = sid
+                    dist[nb] = dist[q] + 1
+                    queue[tail] = nb
+                    tail += 1
+        return tail
+
+    @njit()
     def _mates_grow(known, visited, mstamp, mqueue, mdist, sid, head, tail, upto):
         """Grow the mates' search until every cell at most ``upto`` from the nearest mate has its
         distance ``mdist`` (stamped ``sid``; over cells not known to be obstacles); returns the new
         ``(head, tail)``. Grown only as deep as the robot's own search looks, not over the map."""
-        H, W = known.shape
         while head < tail and mdist[mqueue[head]] < upto:
-            q = mqueue[head]
+            tail = _push_neighbours(known, visited, mqueue[head], mstamp, mdist, mqueue, tail, sid)
             head += 1
-            r, c = q // W, q % W
-            for a in range(4):
-                rr, cc = r + window.MOVES_NP[a, 0], c + window.MOVES_NP[a, 1]
-                if 0 <= rr < H and 0 <= cc < W:
-                    nb = rr * W + cc
-                    if mstamp[nb] != sid and cell_class(known, visited, rr, cc, H, W) != 0:
-                        mstamp[nb] = sid
-                        mdist[nb] = mdist[q] + 1
-                        mqueue[tail] = nb
-                        tail += 1
         return head, tail
 
     @njit()
@@ -231,15 +238,7 @@ if kernels.numba is not None:
                             s -= tw * _falloff(r - t // W, c - t % W, tr)
                 if s > best_s:
                     best, best_s = q, s
-            for a in range(4):
-                rr, cc = r + window.MOVES_NP[a, 0], c + window.MOVES_NP[a, 1]
-                if 0 <= rr < H and 0 <= cc < W:
-                    nb = rr * W + cc
-                    if stamp[nb] != sid and cell_class(known, visited, rr, cc, H, W) != 0:
-                        stamp[nb] = sid
-                        depth[nb] = d + 1
-                        queue[tail] = nb
-                        tail += 1
+            tail = _push_neighbours(known, visited, q, stamp, depth, queue, tail, sid)
         return best
 
     @njit()
