@@ -34,7 +34,8 @@ index order, docs/teams.md#the-rules):
    a corridor); with nothing reachable to cover it walks home and stays (a bump into a blocked side).
 
 With ``target_weight = mate_weight = local_weight = nearer_weight = lead_weight = 0`` and a large
-``beta`` each robot is the window policy with the nearest open cell as its far target. Nothing of the true map is read.
+``beta`` each robot is the window policy with the nearest open cell as its far target. Nothing of
+the true map is read.
 """
 
 from __future__ import annotations
@@ -84,7 +85,7 @@ SHARE_REF = 22.0
 #: The weights that are lengths (target_radius, mate_radius, local_radius); ``crowd_radius`` is a
 #: switch below 1 and is never scaled.
 SCALED_RADII = (2, 4, 6)
-#: ``lead_weight``, a cost per cell as ``beta``: divided by ``L`` in share units as ``beta`` is.
+#: The weights that are costs per cell (beta, lead_weight): divided by ``L`` in share units.
 PER_CELL = (0, 9)
 
 

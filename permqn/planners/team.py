@@ -266,8 +266,9 @@ class TeamSafeReturn(TensorDictModuleBase):
     which ``margin`` pays). When a mate goes out the team's robots search their way home again. A
     robot at home that must stay without a dock action bumps into the edge, a known obstacle, or a
     mate that cannot leave before it moves (out, later in the step order, or staying too), rather
-    than stepping out into the depot. A base whose every way in crosses another base is not
-    protected (no path home is known then).
+    than stepping out into the depot. Two shielded robots whose walks home swap cells (a
+    standoff in a corridor: both moves blocked, every step) are untangled. A base whose every way
+    in crosses another base is not protected (no path home is known then).
     """
 
     def __init__(self, policy: Any, env: Any = None, margin: float = 2.0):
@@ -313,11 +314,10 @@ class TeamSafeReturn(TensorDictModuleBase):
         td.set(("agents", "shield"), (flat["shield"] & ~out).reshape(B, K))
         return td
 
-
     def _untangle(self, flat: TensorDictBase, a: TensorDictBase, B: int, K: int) -> None:
         """Two shielded robots whose walks home swap their cells would block each other for good
         (a swap is two blocked moves): the later one in the step order walks around the other
-        (a shortest way home with the other's cell as an obstacle), if it has one."""
+        or steps aside (:meth:`_around`), else the earlier one does."""
         act = flat["action"].reshape(B, K)
         sh = flat["shield"].reshape(B, K) & (act < 4) & ~a.get("out").reshape(B, K)
         if int(sh.sum()) < 2:
