@@ -361,8 +361,8 @@ if kernels.numba is not None:
             t = state[1, k]
             if t < 0 or t == cell or not _to_cover(known, visited, t, W):
                 sid[0] += 1
-                t = _choose_target(known, visited, r, c, k, pos, out, state[1], p, stamp, queue, aux, sid[0], sc[4], sc[5],
-                                   sc[6])
+                t = _choose_target(known, visited, r, c, k, pos, out, state[1], p, stamp, queue, aux, sid[0],
+                                   sc[4], sc[5], sc[6])
                 state[1, k] = t
             if t < 0:
                 break
